@@ -1,0 +1,244 @@
+"""The distributed BLF position laws (Theorems 1 and 2) and the per-vehicle control step.
+
+One generic per-axis law (:func:`axis_law`) serves z (paper index 1), x (3) and y (5); the altitude
+law Eq. 16 and the translational laws Eq. 27 differ only in how its output is turned into an input.
+Written in plain Python floats: a step for one vehicle with two neighbours costs a few µs, which
+numpy's per-call overhead on 3-vectors would multiply.
+
+Frames and units: positions [m], velocities [m/s] in ENU world; attitude ZYX (roll, pitch, yaw)
+[rad] ENU world / FLU body; thrust u1 [N] along body +z.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple, Sequence
+
+from .barrier import GAP_FLOOR, BarrierBreach
+from .filters import command_filter_step
+
+REGULARIZED = "regularized"
+PAPER = "paper"
+VARIANTS = (REGULARIZED, PAPER)
+AXES = ("x", "y", "z")
+_A_EPS = 1e-12  # |A| below which the paper variant's e²/A is taken at its 0/0 limit
+
+
+class AxisResult(NamedTuple):
+    """Output of :func:`axis_law` for one vehicle and one axis."""
+
+    accel: float        # commanded axis acceleration w = α̇ − A − k₂ z [m/s²] (Eqs. 16, 27 before scaling)
+    alpha: float        # virtual velocity α [m/s] (Eq. 17, or its regularized form)
+    A: float            # A_i = B_i e_i + 2 Σ B_ij (e_i − e_j) [m, weighted]
+    B: float            # tracking barrier weight B_i [-]
+    margin: float       # smallest (Ω − d)/Ω over this axis' tracking and pair barriers [-]
+    breached: bool      # some barrier of this axis was at or beyond its pole
+
+
+def axis_law(e: float, e_dot: float, v_d: float, a_d: float,
+             nb_e: Sequence[float], nb_e_dot: Sequence[float],
+             k_pos: float, k_vel: float, omega_track: float, omega_pair: float,
+             variant: str) -> AxisResult:
+    """Distributed BLF backstepping law for one position axis of vehicle i (DESIGN.md §2).
+
+    e, e_dot: own tracking error p − p_d [m] and its rate [m/s]; v_d, a_d: reference velocity and
+    acceleration on this axis; nb_e, nb_e_dot: the neighbours' (e_j, ė_j).  Returns the commanded
+    acceleration w = α̇ − A − k₂ z so that Eq. 16 is u1 = (g + w_z)·m/(cosφ cosθ) and Eq. 27 is
+    u_v = w·m/u1.
+
+        B_i  = Ω³/(Ω − |e_i|)³,   B_ij = Ω_ij³/(Ω_ij − |e_i − e_j|)³  (E4: |e_i − e_j|, not |d_ij − L_ij|)
+        A_i  = B_i e_i + 2 Σ_j B_ij (e_i − e_j)  = D_i e_i − 2 Σ_j B_ij e_j   (Eq. 17; D_i per E3)
+        α    = v_d − k₁ e²/A  (paper, Eq. 17)   or   α = v_d − k₁ A  (regularized, E5)
+        z    = v − α,  w = α̇ − A − k₂ z                                      (Eqs. 16, 27)
+
+    α̇ is analytic (E6): d/dt(B e) = B ė (1 + 3|e|/(Ω − |e|)) and likewise for each pair term.
+    """
+    gap = omega_track - abs(e)
+    margin = gap / omega_track                   # true margin, negative once breached
+    floor = GAP_FLOOR * omega_track
+    breached = gap <= floor
+    if breached:
+        gap = floor
+    ratio = omega_track / gap
+    b_track = ratio * ratio * ratio
+    A = b_track * e
+    A_dot = b_track * e_dot * (1.0 + 3.0 * abs(e) / gap)
+    D = b_track
+    floor = GAP_FLOOR * omega_pair
+    for e_j, e_dot_j in zip(nb_e, nb_e_dot):
+        delta = e - e_j
+        gap = omega_pair - abs(delta)
+        m = gap / omega_pair
+        if m < margin:
+            margin = m
+        if gap <= floor:
+            breached = True
+            gap = floor
+        ratio = omega_pair / gap
+        b_pair = ratio * ratio * ratio
+        A += 2.0 * b_pair * delta
+        A_dot += 2.0 * b_pair * (e_dot - e_dot_j) * (1.0 + 3.0 * abs(delta) / gap)
+        D += 2.0 * b_pair
+    if variant == REGULARIZED:
+        shaping = k_pos * A                      # α = v_d − k₁ A
+        shaping_dot = k_pos * A_dot
+    elif abs(A) > _A_EPS:                        # paper, Eq. 17: α = v_d − k₁ e²/A
+        shaping = k_pos * e * e / A
+        shaping_dot = k_pos * (2.0 * e * e_dot * A - e * e * A_dot) / (A * A)
+    else:                                        # paper at its 0/0 point: e²/A → e/D as A → D e
+        shaping = k_pos * e / D
+        shaping_dot = k_pos * e_dot / D
+    alpha = v_d - shaping
+    alpha_dot = a_d - shaping_dot
+    z = e_dot + shaping                          # z = v − α, with v = v_d + ė
+    return AxisResult(alpha_dot - A - k_vel * z, alpha, A, b_track, margin, breached)
+
+
+@dataclass(frozen=True)
+class AxisParams:
+    """Gains and barrier bounds of one position axis (paper pairs (k1,k2) z, (k3,k4) x, (k5,k6) y)."""
+
+    k_pos: float            # k₁/k₃/k₅ [1/s]
+    k_vel: float            # k₂/k₄/k₆ [1/s]
+    omega_track_m: float    # Ω_idH [m]
+    omega_pair_m: float     # Ω_ijH [m]
+
+
+@dataclass(frozen=True)
+class VehicleLawParams:
+    """Everything the per-vehicle step needs besides the measurements."""
+
+    vehicle_id: int
+    axes: tuple[AxisParams, AxisParams, AxisParams]   # x, y, z
+    variant: str                     # "regularized" | "paper"
+    mass_kg: float
+    gravity_mps2: float
+    max_thrust_n: float              # thrust that normalised 1.0 stands for [N]
+    tilt_max_rad: float              # limit on |φ_d| and |θ_d|
+    yaw_rad: float                   # desired yaw ψ_d [rad; ENU, 0 = east]
+    rate_filter_natural_freq_rad_s: float   # command filter estimating η̇_d (filters.py)
+    rate_filter_damping: float
+
+    def __post_init__(self):
+        if self.variant not in VARIANTS:
+            raise ValueError(f"variant must be one of {VARIANTS}, got {self.variant!r}")
+
+
+class ControlOutput(NamedTuple):
+    """One setpoint and the diagnostics the logs need.  Frames: ENU world, FLU body, ZYX Euler."""
+
+    thrust_n: float                  # u1 after clipping [N]
+    thrust_norm: float               # u1 / max thrust, in [0, 1]
+    euler_d: tuple                   # (φ_d, θ_d, ψ_d) [rad] (Eq. 29, after tilt clipping)
+    euler_rate_d: tuple              # η̇_d estimate [rad/s] (command filter; convert to body rates at the link)
+    error: tuple                     # e = p − p_d (x, y, z) [m]
+    error_rate: tuple                # ė = v − v_d [m/s]
+    B: tuple                         # tracking barrier weights (x, y, z)
+    A: tuple                         # (x, y, z)
+    alpha: tuple                     # virtual velocities (x, y, z) [m/s]
+    margin_min: float                # smallest (Ω − d)/Ω over every position barrier of this vehicle
+    sat_tilt: bool                   # φ_d or θ_d was clipped to the tilt limit
+    sat_thrust: bool                 # u1 was clipped to [0, max thrust]
+    breach: BarrierBreach | None     # the first barrier found at or beyond its pole, else None
+
+
+class FormationController:
+    """Per-vehicle step of the formation law; the companion calls :meth:`step` once per telemetry sample.
+
+    The only state is the command filter that estimates η̇_d for the body-rate feed-forward.
+    """
+
+    def __init__(self, params: VehicleLawParams):
+        self.params = params
+        self._filter_state = None   # (t, [η], [η̇]) of the η̇_d estimator
+
+    def reset(self) -> None:
+        """Forget the η̇_d estimator (after a hold, a re-join, a gap in telemetry)."""
+        self._filter_state = None
+
+    def step(self, t_s: float, position_m, velocity_mps, euler_rad,
+             ref_position_m, ref_velocity_mps, ref_acceleration_mps2,
+             neighbours: Sequence[tuple[int, Sequence[float], Sequence[float]]] = ()) -> ControlOutput:
+        """Compute u1 and the attitude target from the vehicle's state and its neighbours' errors.
+
+        position/velocity/euler: own state (3 floats each; ENU, ZYX); ref_*: the vehicle's reference
+        p_d, v_d, a_d; neighbours: ``(id, e_j (x,y,z) [m], ė_j (x,y,z) [m/s])`` for each live neighbour.
+        """
+        p = self.params
+        e = [position_m[i] - ref_position_m[i] for i in range(3)]
+        e_dot = [velocity_mps[i] - ref_velocity_mps[i] for i in range(3)]
+        results = []
+        for i in range(3):
+            ax = p.axes[i]
+            results.append(axis_law(e[i], e_dot[i], ref_velocity_mps[i], ref_acceleration_mps2[i],
+                                    [nb[1][i] for nb in neighbours], [nb[2][i] for nb in neighbours],
+                                    ax.k_pos, ax.k_vel, ax.omega_track_m, ax.omega_pair_m, p.variant))
+        rx, ry, rz = results
+        roll, pitch, yaw = euler_rad[0], euler_rad[1], euler_rad[2]
+        m = p.mass_kg
+        # Eq. 16: u1 = (g + α̇ − A − k₂z)·m/(cosφ cosθ), with the tilt factor floored at 80° of tilt.
+        tilt_factor = max(math.cos(roll) * math.cos(pitch), 0.17)
+        u1 = (p.gravity_mps2 + rz.accel) * m / tilt_factor
+        sat_thrust = not (0.0 <= u1 <= p.max_thrust_n)
+        u1 = min(max(u1, 0.0), p.max_thrust_n)
+        # Eq. 27: u_v = (α̇ − A − k z)·m/u1 (u1 floored at 10 % of hover to stay finite).
+        inv_g4 = m / max(u1, 0.1 * m * p.gravity_mps2)
+        u_v3 = rx.accel * inv_g4
+        u_v5 = ry.accel * inv_g4
+        # Eq. 29 with E1 (sinψ sinφ in Eq. 7): desired roll and pitch from the virtual inputs.
+        s_yaw, c_yaw = math.sin(yaw), math.cos(yaw)
+        s_max = math.sin(p.tilt_max_rad)
+        s_roll = u_v3 * s_yaw - u_v5 * c_yaw
+        sat_tilt = abs(s_roll) > s_max
+        if sat_tilt:
+            s_roll = math.copysign(s_max, s_roll)
+        roll_d = math.asin(s_roll)
+        s_pitch = (u_v3 * c_yaw + u_v5 * s_yaw) / math.cos(roll_d)
+        if abs(s_pitch) > s_max:
+            sat_tilt = True
+            s_pitch = math.copysign(s_max, s_pitch)
+        euler_d = (roll_d, math.asin(s_pitch), p.yaw_rad)
+        if not math.isfinite(u1 + roll_d + euler_d[1]):
+            raise ValueError(f"vehicle {p.vehicle_id}: non-finite control input at t={t_s} "
+                             f"(state {position_m}, {velocity_mps}, {euler_rad}; neighbours {neighbours})")
+        euler_rate_d = self._estimate_euler_rate(t_s, euler_d)
+        margin_min = min(rx.margin, ry.margin, rz.margin)
+        breach = None
+        if rx.breached or ry.breached or rz.breached:
+            breach = self._first_breach(t_s, e, neighbours)
+        return ControlOutput(u1, u1 / p.max_thrust_n, euler_d, euler_rate_d, tuple(e), tuple(e_dot),
+                             (rx.B, ry.B, rz.B), (rx.A, ry.A, rz.A), (rx.alpha, ry.alpha, rz.alpha),
+                             margin_min, sat_tilt, sat_thrust, breach)
+
+    def _estimate_euler_rate(self, t_s: float, euler_d) -> tuple:
+        """η̇_d by the command filter of filters.py (rate input 0), restarted after a gap > 0.1 s."""
+        p = self.params
+        state = self._filter_state
+        dt = None if state is None else t_s - state[0]
+        if dt is None or not (0.0 < dt <= 0.1):
+            self._filter_state = (t_s, list(euler_d), [0.0, 0.0, 0.0])
+            return (0.0, 0.0, 0.0)
+        values, rates = state[1], state[2]
+        for i in range(3):
+            command = euler_d[i]
+            if i == 2:  # yaw: unwrap the command relative to the filter state
+                command = values[2] + (command - values[2] + math.pi) % (2.0 * math.pi) - math.pi
+            # Advance the state from the previous sample to now with the command now.
+            _, values[i], rates[i] = command_filter_step(
+                values[i], rates[i], command, 0.0, dt,
+                p.rate_filter_natural_freq_rad_s, p.rate_filter_damping)
+        self._filter_state = (t_s, values, rates)
+        return (rates[0], rates[1], rates[2])
+
+    def _first_breach(self, t_s, e, neighbours) -> BarrierBreach:
+        """Name the barrier that was reached (rare path, only called on a breach)."""
+        p = self.params
+        for i, name in enumerate(AXES):
+            ax = p.axes[i]
+            if abs(e[i]) >= ax.omega_track_m * (1.0 - GAP_FLOOR):
+                return BarrierBreach("track", name, p.vehicle_id, None, abs(e[i]), ax.omega_track_m, t_s)
+            for nb_id, e_j, _ in neighbours:
+                d = abs(e[i] - e_j[i])
+                if d >= ax.omega_pair_m * (1.0 - GAP_FLOOR):
+                    return BarrierBreach("pair", name, p.vehicle_id, nb_id, d, ax.omega_pair_m, t_s)
+        raise AssertionError("breach flagged but no barrier found")

@@ -1,0 +1,138 @@
+"""Frame conversions: the one place where ENU/FLU (the paper, all control code) meets NED/FRD (MAVLink).
+
+Conventions
+-----------
+* Control side: world ENU (x east, y north, z up), body FLU (x forward, y left, z up),
+  Euler angles ZYX ``(roll φ, pitch θ, yaw ψ)`` so that R_world_body = Rz(ψ) Ry(θ) Rx(φ); this is
+  the rotation of the paper's Eq. 4 (thrust along body +z).
+* MAVLink side: world NED (x north, y east, z down), body FRD (x forward, y right, z down),
+  attitude quaternion ``(w, x, y, z)`` rotating FRD body vectors into NED, as in ATTITUDE_QUATERNION
+  and SET_ATTITUDE_TARGET.
+
+Both worlds and both bodies are related by fixed axis permutations, so
+``R_ned_frd = P_ned_enu · R_enu_flu · P_flu_frd``.  In Euler terms that is
+``(φ, θ, ψ)_NED/FRD = (φ, −θ, π/2 − ψ)`` (yaw wrapped to (−π, π]).
+
+All functions accept arrays with any leading shape (``(..., 3)`` or ``(..., 4)``).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+# ENU <-> NED: swap x/y, negate z (the map is its own inverse).
+_ENU_NED = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+# FLU <-> FRD: negate y and z (its own inverse).
+_FLU_FRD = np.diag([1.0, -1.0, -1.0])
+
+
+def enu_to_ned(v):
+    """World vector(s) [any unit; ENU] -> [same unit; NED]."""
+    v = np.asarray(v, dtype=float)
+    return np.stack([v[..., 1], v[..., 0], -v[..., 2]], axis=-1)
+
+
+ned_to_enu = enu_to_ned  # the permutation is an involution
+
+
+def flu_to_frd(w):
+    """Body vector(s) [any unit; FLU] -> [same unit; FRD]; the inverse map is the same."""
+    w = np.asarray(w, dtype=float)
+    return np.stack([w[..., 0], -w[..., 1], -w[..., 2]], axis=-1)
+
+
+frd_to_flu = flu_to_frd
+
+
+def wrap_angle(a):
+    """Angle(s) [rad] wrapped to [−π, π)."""
+    return (np.asarray(a, dtype=float) + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def euler_zyx_to_matrix(euler):
+    """ZYX Euler ``(roll, pitch, yaw)`` [rad] -> rotation matrix R = Rz(yaw) Ry(pitch) Rx(roll), shape (..., 3, 3)."""
+    euler = np.asarray(euler, dtype=float)
+    cr, sr = np.cos(euler[..., 0]), np.sin(euler[..., 0])
+    cp, sp = np.cos(euler[..., 1]), np.sin(euler[..., 1])
+    cy, sy = np.cos(euler[..., 2]), np.sin(euler[..., 2])
+    row0 = np.stack([cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr], axis=-1)
+    row1 = np.stack([sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr], axis=-1)
+    row2 = np.stack([-sp, cp * sr, cp * cr], axis=-1)
+    return np.stack([row0, row1, row2], axis=-2)
+
+
+def matrix_to_euler_zyx(m):
+    """Rotation matrix (..., 3, 3) -> ZYX Euler ``(roll, pitch, yaw)`` [rad]."""
+    m = np.asarray(m, dtype=float)
+    roll = np.arctan2(m[..., 2, 1], m[..., 2, 2])
+    pitch = -np.arcsin(np.clip(m[..., 2, 0], -1.0, 1.0))
+    yaw = np.arctan2(m[..., 1, 0], m[..., 0, 0])
+    return np.stack([roll, pitch, yaw], axis=-1)
+
+
+def euler_enu_flu_to_euler_ned_frd(euler):
+    """Attitude as ZYX Euler [rad; ENU world / FLU body] -> ZYX Euler [rad; NED / FRD]."""
+    euler = np.asarray(euler, dtype=float)
+    return np.stack([euler[..., 0], -euler[..., 1], wrap_angle(np.pi / 2 - euler[..., 2])], axis=-1)
+
+
+def euler_ned_frd_to_euler_enu_flu(euler):
+    """Attitude as ZYX Euler [rad; NED / FRD] -> ZYX Euler [rad; ENU / FLU] (same formula: an involution)."""
+    return euler_enu_flu_to_euler_ned_frd(euler)
+
+
+def euler_to_quat(euler):
+    """ZYX Euler (roll, pitch, yaw) [rad] -> unit quaternion (w, x, y, z) of the same rotation (Hamilton)."""
+    euler = np.asarray(euler, dtype=float)
+    hr, hp, hy = euler[..., 0] / 2, euler[..., 1] / 2, euler[..., 2] / 2
+    cr, sr, cp, sp, cy, sy = np.cos(hr), np.sin(hr), np.cos(hp), np.sin(hp), np.cos(hy), np.sin(hy)
+    return np.stack([
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+    ], axis=-1)
+
+
+def quat_to_euler(q):
+    """Quaternion (w, x, y, z) (need not be unit) -> ZYX Euler (roll, pitch, yaw) [rad]."""
+    q = np.asarray(q, dtype=float)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
+    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return np.stack([roll, pitch, yaw], axis=-1)
+
+
+def euler_enu_flu_to_quat_ned_frd(euler):
+    """Attitude [rad; ZYX, ENU/FLU] -> MAVLink quaternion (w, x, y, z) rotating FRD body into NED."""
+    return euler_to_quat(euler_enu_flu_to_euler_ned_frd(euler))
+
+
+def quat_ned_frd_to_euler_enu_flu(q):
+    """MAVLink quaternion (w, x, y, z) [FRD body -> NED] -> attitude [rad; ZYX, ENU/FLU]."""
+    return euler_ned_frd_to_euler_enu_flu(quat_to_euler(q))
+
+
+def euler_rates_to_body_rates(euler, euler_rate):
+    """ZYX Euler rates (φ̇, θ̇, ψ̇) [rad/s] at attitude ``euler`` -> body rates (p, q, r) [rad/s; same body frame].
+
+    p = φ̇ − sinθ ψ̇,  q = cosφ θ̇ + sinφ cosθ ψ̇,  r = −sinφ θ̇ + cosφ cosθ ψ̇.
+    Valid in either convention as long as ``euler`` and the rates are in the same one.
+    """
+    euler = np.asarray(euler, dtype=float)
+    rate = np.asarray(euler_rate, dtype=float)
+    sr, cr = np.sin(euler[..., 0]), np.cos(euler[..., 0])
+    sp, cp = np.sin(euler[..., 1]), np.cos(euler[..., 1])
+    dr, dp, dy = rate[..., 0], rate[..., 1], rate[..., 2]
+    return np.stack([dr - sp * dy, cr * dp + sr * cp * dy, -sr * dp + cr * cp * dy], axis=-1)
+
+
+def body_rates_to_euler_rates(euler, body_rate):
+    """Body rates (p, q, r) [rad/s] -> ZYX Euler rates (φ̇, θ̇, ψ̇) [rad/s]; singular at pitch ±90°."""
+    euler = np.asarray(euler, dtype=float)
+    w = np.asarray(body_rate, dtype=float)
+    sr, cr = np.sin(euler[..., 0]), np.cos(euler[..., 0])
+    cp, tp = np.cos(euler[..., 1]), np.tan(euler[..., 1])
+    p, q, r = w[..., 0], w[..., 1], w[..., 2]
+    return np.stack([p + (sr * q + cr * r) * tp, cr * q - sr * r, (sr * q + cr * r) / cp], axis=-1)
