@@ -1,0 +1,443 @@
+"""Vectorised rigid-body model of N quadcopters (the paper's Eqs. 3-4), integrated with RK4.
+
+Frames: ENU world / FLU body, ZYX Euler angles (roll phi about x, pitch theta about y, yaw psi
+about z), thrust along body +z (up). Units are SI throughout.
+
+Model, per vehicle i (vectorised over all vehicles at once):
+
+* Translation, Eq. 4 in full (no small-angle approximation)::
+
+      acc = (u1/m) * R(euler) @ [0, 0, 1] - [0, 0, g] + F_ext/m,   R = Rz(psi) Ry(theta) Rx(phi)
+      R[:, 2] = [cψ sθ cφ + sψ sφ,  sψ sθ cφ − cψ sφ,  cθ cφ]      (DESIGN.md E1: sψ sφ, not sψ cφ)
+      F_ext   = −c · (v − wind)                                    linear drag, c = drag_n_s_per_m
+
+* Rotation, Eq. 3 with erratum E2 (a5 = (Ixx − Iyy)/Izz; the paper prints (Izz − Ixx)/Iyy),
+  acting on the Euler-angle rates::
+
+      φ'' = a1 θ'ψ' + u2/Ixx,  a1 = (Iyy − Izz)/Ixx
+      θ'' = a3 φ'ψ' + u3/Iyy,  a3 = (Izz − Ixx)/Iyy
+      ψ'' = a5 φ'θ' + u4/Izz,  a5 = (Ixx − Iyy)/Izz
+
+  The propeller gyroscopic terms ∓I_r·Ω_r·θ'/Ixx and ±I_r·Ω_r·φ'/Iyy of Eq. 3 are neglected, as the
+  paper does for Eq. 9 ("assuming that I_r is very small"). Like the paper, the model treats the
+  body torques u2..u4 as driving the Euler-angle rates directly, which is the small-angle reading
+  of Eq. 3 (Euler rates ≈ body rates near level); the same model underlies the attitude law
+  (Eq. 30), so the inner loop and the plant agree. With zero torque these are exactly Euler's
+  equations of a torque-free rigid body, so kinetic energy and |angular momentum| are conserved
+  (only with the E2 coefficient).
+
+Yaw is not wrapped: the state's euler angles are continuous, as the ODE produces them.
+
+Public API: `FleetParams` (per-vehicle constants), `FleetState` (the 12 states as four (N,3)
+arrays), `WindModel`, `SensorNoise`, and `QuadcopterFleet` (time / step / state / measure /
+shutdown, plus `frozen`, `on_ground`, clip counters). `coupling_coefficients` and
+`euler_coupling_accel` give the Eq. 3 coupling (f2 of Eq. 9) for controllers that need it.
+The derivative `_fleet_derivative` is pure (arrays in, arrays out); everything else is
+bookkeeping around it (saturation, ground, freezing, wind, noise).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+# Row layout of the packed (12, N) state used internally (component-first, for speed).
+_POS = slice(0, 3)
+_VEL = slice(3, 6)
+_EUL = slice(6, 9)
+_RATE = slice(9, 12)
+_STATE_SIZE = 12
+# Index pairs for f2 = coupling * rate[first] * rate[second] (Eq. 9): θ'ψ', φ'ψ', φ'θ'.
+_COUPLED_FIRST = np.array([1, 0, 0])
+_COUPLED_SECOND = np.array([2, 2, 1])
+
+
+def _read_only(array: np.ndarray) -> np.ndarray:
+    array.setflags(write=False)
+    return array
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class FleetParams:
+    """Physical parameters of N vehicles (arrays are copied and made read-only)."""
+
+    mass_kg: np.ndarray
+    """(N,) vehicle mass [kg]."""
+    inertia_kgm2: np.ndarray
+    """(N,3) principal moments of inertia [kg·m²] about FLU body axes: Ixx, Iyy, Izz."""
+    max_thrust_n: np.ndarray
+    """(N,) collective thrust limit [N]; commanded thrust is clipped to [0, max]."""
+    max_torque_nm: np.ndarray
+    """(N,3) torque limit [N·m] per FLU body axis; torque is clipped to ±max."""
+    gravity_mps2: float = 9.81
+    """Gravitational acceleration [m/s²], acting along ENU −z."""
+    ground_z_m: float | None = None
+    """ENU height [m] of a flat ground plane; None means no ground."""
+    drag_n_s_per_m: float = 0.0
+    """Linear drag coefficient c [N·s/m]: drag force = −c·(v − wind), same for all vehicles."""
+
+    def __post_init__(self) -> None:
+        mass = np.array(self.mass_kg, dtype=float).reshape(-1)
+        n = mass.shape[0]
+        shapes = {"inertia_kgm2": (n, 3), "max_thrust_n": (n,), "max_torque_nm": (n, 3)}
+        arrays = {"mass_kg": mass}
+        for name, shape in shapes.items():
+            value = np.array(getattr(self, name), dtype=float)
+            if value.shape != shape:
+                raise ValueError(f"FleetParams.{name}: shape {value.shape}, expected {shape}")
+            arrays[name] = value
+        if n == 0:
+            raise ValueError("FleetParams: need at least one vehicle")
+        for name, value in arrays.items():
+            if not np.all(np.isfinite(value)) or np.any(value <= 0.0):
+                raise ValueError(f"FleetParams.{name}: every entry must be finite and > 0")
+            object.__setattr__(self, name, _read_only(value))
+        if not (math.isfinite(self.gravity_mps2) and self.gravity_mps2 >= 0.0):
+            raise ValueError("FleetParams.gravity_mps2 must be finite and >= 0")
+        if self.ground_z_m is not None and not math.isfinite(self.ground_z_m):
+            raise ValueError("FleetParams.ground_z_m must be finite or None")
+        if not (math.isfinite(self.drag_n_s_per_m) and self.drag_n_s_per_m >= 0.0):
+            raise ValueError("FleetParams.drag_n_s_per_m must be finite and >= 0")
+
+    @property
+    def n_vehicles(self) -> int:
+        return self.mass_kg.shape[0]
+
+    @classmethod
+    def uniform(cls, n_vehicles: int, *, mass_kg: float, inertia_kgm2, max_thrust_n: float,
+                max_torque_nm, **scalars) -> FleetParams:
+        """N identical vehicles; inertia_kgm2 and max_torque_nm are (3,) [Ixx,Iyy,Izz] / per axis.
+
+        `scalars` are passed through (gravity_mps2, ground_z_m, drag_n_s_per_m).
+        """
+        return cls(mass_kg=np.full(n_vehicles, float(mass_kg)),
+                   inertia_kgm2=np.tile(np.asarray(inertia_kgm2, dtype=float), (n_vehicles, 1)),
+                   max_thrust_n=np.full(n_vehicles, float(max_thrust_n)),
+                   max_torque_nm=np.tile(np.asarray(max_torque_nm, dtype=float), (n_vehicles, 1)),
+                   **scalars)
+
+
+@dataclasses.dataclass(eq=False)
+class FleetState:
+    """Kinematic state of N vehicles; every field is an (N,3) float array."""
+
+    position: np.ndarray
+    """Position [m; ENU world]."""
+    velocity: np.ndarray
+    """Velocity [m/s; ENU world]."""
+    euler: np.ndarray
+    """Attitude [rad]: ZYX Euler angles roll, pitch, yaw of the FLU body in the ENU world."""
+    euler_rate: np.ndarray
+    """Time derivative of `euler` [rad/s] (not body rates)."""
+
+    @property
+    def n_vehicles(self) -> int:
+        return self.position.shape[0]
+
+    def copy(self) -> FleetState:
+        """Deep copy (new arrays)."""
+        return FleetState(self.position.copy(), self.velocity.copy(), self.euler.copy(),
+                          self.euler_rate.copy())
+
+    @classmethod
+    def at_rest(cls, position_m, yaw_rad=None) -> FleetState:
+        """Vehicles at `position_m` (N,3) [m; ENU], level, still; optional yaw (N,) [rad]."""
+        position = np.array(position_m, dtype=float).reshape(-1, 3)
+        euler = np.zeros_like(position)
+        if yaw_rad is not None:
+            euler[:, 2] = yaw_rad
+        return cls(position, np.zeros_like(position), euler, np.zeros_like(position))
+
+
+@dataclasses.dataclass(frozen=True)
+class WindModel:
+    """Wind at each vehicle = mean + an independent Ornstein–Uhlenbeck gust per vehicle and axis.
+
+    The gust g obeys dg = −g/τ dt + σ·sqrt(2/τ) dW (stationary std σ, correlation time τ); it is
+    drawn from its stationary distribution at start and advanced exactly (not Euler–Maruyama)
+    after every step. Wind acts only through the drag force −c·(v − wind).
+    """
+
+    mean_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Mean wind velocity [m/s; ENU world] (the velocity of the air, not the direction it comes from)."""
+    gust_std_mps: float = 0.0
+    """Stationary standard deviation σ of each gust component [m/s]."""
+    gust_tau_s: float = 1.0
+    """Gust correlation time τ [s]."""
+
+    def __post_init__(self) -> None:
+        if len(self.mean_mps) != 3 or not all(math.isfinite(v) for v in self.mean_mps):
+            raise ValueError("WindModel.mean_mps must be 3 finite numbers (ENU)")
+        if not (math.isfinite(self.gust_std_mps) and self.gust_std_mps >= 0.0):
+            raise ValueError("WindModel.gust_std_mps must be finite and >= 0")
+        if not (math.isfinite(self.gust_tau_s) and self.gust_tau_s > 0.0):
+            raise ValueError("WindModel.gust_tau_s must be finite and > 0")
+
+
+@dataclasses.dataclass(frozen=True)
+class SensorNoise:
+    """Standard deviations of the zero-mean Gaussian noise `QuadcopterFleet.measure()` adds."""
+
+    position_std_m: float = 0.0
+    """Per position component [m]."""
+    velocity_std_mps: float = 0.0
+    """Per velocity component [m/s]."""
+    attitude_std_rad: float = 0.0
+    """Per Euler angle [rad]."""
+    rate_std_rad_s: float = 0.0
+    """Per Euler-angle rate [rad/s]."""
+
+    def __post_init__(self) -> None:
+        for field in dataclasses.fields(self):
+            value = getattr(self, field.name)
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ValueError(f"SensorNoise.{field.name} must be finite and >= 0")
+
+
+
+def coupling_coefficients(inertia_kgm2: np.ndarray) -> np.ndarray:
+    """(…,3) inertias [Ixx,Iyy,Izz] -> (…,3) Eq. 3 coefficients [a1, a3, a5] (with erratum E2)."""
+    inertia = np.asarray(inertia_kgm2, dtype=float)
+    ixx, iyy, izz = inertia[..., 0], inertia[..., 1], inertia[..., 2]
+    return np.stack([(iyy - izz) / ixx, (izz - ixx) / iyy, (ixx - iyy) / izz], axis=-1)
+
+
+def euler_coupling_accel(euler_rate: np.ndarray, coupling: np.ndarray) -> np.ndarray:
+    """The paper's f2 (Eq. 9): [a1 θ'ψ', a3 φ'ψ', a5 φ'θ'] [rad/s²] from (…,3) euler rates and
+    (…,3) coefficients of `coupling_coefficients`."""
+    rate = np.asarray(euler_rate)
+    return coupling * rate[..., _COUPLED_FIRST] * rate[..., _COUPLED_SECOND]
+
+
+def _fleet_derivative(y: np.ndarray, out: np.ndarray, thrust_over_mass: np.ndarray,
+                      torque_over_inertia: np.ndarray, coupling: np.ndarray, gravity: float,
+                      drag_over_mass: np.ndarray | None, wind: np.ndarray) -> None:
+    """Writes dy/dt of the packed state `y` into `out` (Eqs. 3-4, inputs held constant).
+
+    Component-first layout for speed: y, out are (12,N); torque_over_inertia, wind are (3,N);
+    coupling is (N,3) as from `coupling_coefficients`; thrust_over_mass, drag_over_mass are (N,).
+    """
+    sin_e = np.sin(y[_EUL])
+    cos_e = np.cos(y[_EUL])
+    s_phi, s_theta, s_psi = sin_e
+    c_phi, c_theta, c_psi = cos_e
+    s_theta_c_phi = s_theta * c_phi
+    out[_POS] = y[_VEL]
+    # Eq. 4: (u1/m) times the third column of Rz(ψ)Ry(θ)Rx(φ), minus gravity.
+    np.multiply(thrust_over_mass, c_psi * s_theta_c_phi + s_psi * s_phi, out=out[3])
+    np.multiply(thrust_over_mass, s_psi * s_theta_c_phi - c_psi * s_phi, out=out[4])
+    np.multiply(thrust_over_mass, c_theta * c_phi, out=out[5])
+    out[5] -= gravity
+    if drag_over_mass is not None:
+        out[_VEL] -= drag_over_mass * (y[_VEL] - wind)
+    out[_EUL] = y[_RATE]
+    # Eq. 3 (E2, I_r neglected).
+    np.add(euler_coupling_accel(y[_RATE].T, coupling).T, torque_over_inertia, out=out[_RATE])
+
+
+class QuadcopterFleet:
+    """N quadcopters stepped together (Crazyswarm2-like backend: time / step / state / measure).
+
+    seed: one seed drives both the wind gusts and the sensor noise (independent streams, so
+    turning one on does not change the other). Same seed and same calls give the same results;
+    seed=None draws fresh OS entropy.
+    """
+
+    def __init__(self, params: FleetParams, initial_state: FleetState, *, seed: int | None = None,
+                 wind: WindModel | None = None, sensor_noise: SensorNoise | None = None) -> None:
+        n = params.n_vehicles
+        self._params = params
+        self._y = np.empty((_STATE_SIZE, n))     # packed state, component-first (rows _POS.._RATE)
+        for rows, name in ((_POS, "position"), (_VEL, "velocity"), (_EUL, "euler"),
+                           (_RATE, "euler_rate")):
+            value = np.asarray(getattr(initial_state, name), dtype=float)
+            if value.shape != (n, 3) or not np.isfinite(value).all():
+                raise ValueError(f"initial_state.{name}: need finite shape ({n}, 3), got {value.shape}")
+            self._y[rows] = value.T
+        ground = params.ground_z_m
+        if ground is not None and np.any(self._y[2] < ground):
+            raise ValueError(f"initial_state: vehicles below the ground (z < {ground} m)")
+        if wind is not None and params.drag_n_s_per_m == 0.0:
+            raise ValueError("wind acts through drag: set FleetParams.drag_n_s_per_m > 0")
+
+        self._time_ns = 0
+        self._frozen = np.zeros(n, dtype=bool)
+        self._on_ground = np.zeros(n, dtype=bool) if ground is None else self._y[2] <= ground
+        self._thrust_clip_count = np.zeros(n, dtype=np.int64)
+        self._torque_clip_count = np.zeros(n, dtype=np.int64)
+
+        # Per-vehicle constants precomputed for the RK4 derivative.
+        self._inv_mass = 1.0 / params.mass_kg
+        self._inv_inertia = np.ascontiguousarray(1.0 / params.inertia_kgm2.T)      # (3,N)
+        self._coupling = coupling_coefficients(params.inertia_kgm2)                # (N,3)
+        self._weight_n = params.mass_kg * params.gravity_mps2
+        self._drag_over_mass = (None if params.drag_n_s_per_m == 0.0
+                                else params.drag_n_s_per_m * self._inv_mass)
+        self._k = [np.empty_like(self._y) for _ in range(4)]
+        self._y_stage = np.empty_like(self._y)
+
+        wind_seed, noise_seed = np.random.SeedSequence(seed).spawn(2)
+        self._wind = wind
+        self._wind_rng = np.random.default_rng(wind_seed)
+        self._noise_rng = np.random.default_rng(noise_seed)
+        self._wind_mean = np.zeros((3, 1)) if wind is None else np.reshape(wind.mean_mps, (3, 1))
+        self._gust = (np.zeros((3, n)) if wind is None                              # (3,N)
+                      else wind.gust_std_mps * self._wind_rng.standard_normal((3, n)))
+        self._wind_now = self._wind_mean + self._gust                               # (3,N)
+        self._noise_std = (None if sensor_noise is None                             # (12,1)
+                           else np.repeat([sensor_noise.position_std_m, sensor_noise.velocity_std_mps,
+                                           sensor_noise.attitude_std_rad,
+                                           sensor_noise.rate_std_rad_s], 3)[:, None])
+
+    # ---- read-only views -------------------------------------------------------------------
+    @property
+    def params(self) -> FleetParams:
+        return self._params
+
+    @property
+    def n_vehicles(self) -> int:
+        return self._params.n_vehicles
+
+    def time(self) -> float:
+        """Simulation time [s] since construction (kept in integer ns, so exact to 1 ns)."""
+        return self._time_ns / 1e9
+
+    @property
+    def state(self) -> FleetState:
+        """True state, as a copy (mutating it does not affect the simulation)."""
+        return _unpack(self._y)
+
+    @property
+    def on_ground(self) -> np.ndarray:
+        """(N,) bool: vehicle touching the ground plane (always False without a ground). Copy."""
+        return self._on_ground.copy()
+
+    @property
+    def wind_mps(self) -> np.ndarray:
+        """(N,3) wind velocity [m/s; ENU] at each vehicle during the next step. Copy."""
+        return self._wind_now.T.copy()
+
+    @property
+    def thrust_clip_count(self) -> np.ndarray:
+        """(N,) number of steps whose thrust command was outside [0, max_thrust_n]. Copy."""
+        return self._thrust_clip_count.copy()
+
+    @property
+    def torque_clip_count(self) -> np.ndarray:
+        """(N,) number of steps with any torque axis outside ±max_torque_nm. Copy."""
+        return self._torque_clip_count.copy()
+
+    @property
+    def frozen(self) -> np.ndarray:
+        """(N,) bool: frozen vehicles keep their state exactly (inputs ignored, not clip-counted,
+        time still advances). Settable; a copy is returned and stored."""
+        return self._frozen.copy()
+
+    @frozen.setter
+    def frozen(self, mask) -> None:
+        mask = np.asarray(mask)
+        if mask.shape != (self.n_vehicles,) or mask.dtype != bool:
+            raise ValueError(f"frozen: need a bool array of shape ({self.n_vehicles},)")
+        self._frozen = mask.copy()
+
+    # ---- simulation ------------------------------------------------------------------------
+    def step(self, dt: float, thrust_n, torque_nm) -> None:
+        """Advance every vehicle by one RK4 step of `dt` [s] (1 ms for the default 1 kHz rate).
+
+        thrust_n: (N,) collective thrust [N] along body +z, clipped to [0, max_thrust_n].
+        torque_nm: (N,3) torques [N·m] about the FLU body axes, clipped to ±max_torque_nm.
+        Inputs are held constant over the step.
+
+        Ground (if any): a vehicle that would end the step below it is put on it with its
+        downward velocity removed; a vehicle on it with thrust <= its weight rests: it stays
+        put, level (yaw kept), with zero velocity and euler rates. Above-weight thrust lifts off.
+        """
+        if not (math.isfinite(dt) and dt > 0.0):
+            raise ValueError(f"dt must be finite and > 0, got {dt}")
+        n, p = self.n_vehicles, self._params
+        thrust = np.asarray(thrust_n, dtype=float)
+        torque = np.asarray(torque_nm, dtype=float)
+        if thrust.shape != (n,) or torque.shape != (n, 3):
+            raise ValueError(f"need thrust_n ({n},) and torque_nm ({n}, 3), "
+                             f"got {thrust.shape} and {torque.shape}")
+        if not (np.isfinite(thrust).all() and np.isfinite(torque).all()):
+            raise ValueError("thrust_n and torque_nm must be finite")
+
+        thrust_used = np.minimum(np.maximum(thrust, 0.0), p.max_thrust_n)
+        torque_used = np.minimum(np.maximum(torque, -p.max_torque_nm), p.max_torque_nm)
+        moving = ~self._frozen
+        self._thrust_clip_count += (thrust_used != thrust) & moving
+        self._torque_clip_count += (torque_used != torque).any(axis=1) & moving
+
+        resting = self._on_ground & (thrust_used <= self._weight_n) & moving
+        held = self._frozen | resting
+
+        y_old = self._y
+        y_new = self._rk4(y_old, dt, thrust_used * self._inv_mass,
+                          torque_used.T * self._inv_inertia)
+        if held.any():
+            y_new[:, held] = y_old[:, held]
+        if resting.any():
+            y_new[3:8, resting] = 0.0     # velocity, roll, pitch (level)
+            y_new[_RATE, resting] = 0.0   # euler rates; yaw angle kept
+        if p.ground_z_m is not None:
+            below = moving & (y_new[2] < p.ground_z_m)
+            if below.any():
+                y_new[2, below] = p.ground_z_m
+                y_new[5, below] = np.maximum(y_new[5, below], 0.0)   # remove downward velocity
+            self._on_ground = np.where(moving, resting | below, self._on_ground)
+        self._y = y_new
+        self._time_ns += round(dt * 1e9)
+        if self._wind is not None:
+            self._advance_gusts(dt)
+
+    def _rk4(self, y: np.ndarray, dt: float, thrust_over_mass: np.ndarray,
+             torque_over_inertia: np.ndarray) -> np.ndarray:
+        """Classical 4th-order Runge–Kutta step of the packed state; returns a new array."""
+        k1, k2, k3, k4 = self._k
+        stage = self._y_stage
+        args = (thrust_over_mass, torque_over_inertia, self._coupling, self._params.gravity_mps2,
+                self._drag_over_mass, self._wind_now)
+        _fleet_derivative(y, k1, *args)
+        np.multiply(k1, 0.5 * dt, out=stage)
+        stage += y
+        _fleet_derivative(stage, k2, *args)
+        np.multiply(k2, 0.5 * dt, out=stage)
+        stage += y
+        _fleet_derivative(stage, k3, *args)
+        np.multiply(k3, dt, out=stage)
+        stage += y
+        _fleet_derivative(stage, k4, *args)
+        k2 += k3
+        k2 *= 2.0
+        k2 += k1
+        k2 += k4
+        k2 *= dt / 6.0
+        return y + k2
+
+    def _advance_gusts(self, dt: float) -> None:
+        """Exact Ornstein–Uhlenbeck update of the gusts over dt."""
+        decay = math.exp(-dt / self._wind.gust_tau_s)
+        noise_std = self._wind.gust_std_mps * math.sqrt(1.0 - decay * decay)
+        self._gust *= decay
+        self._gust += noise_std * self._wind_rng.standard_normal(self._gust.shape)
+        np.add(self._wind_mean, self._gust, out=self._wind_now)
+
+    def measure(self) -> FleetState:
+        """The state as a sensor suite sees it: a copy plus seeded Gaussian noise (if configured).
+
+        Each call draws fresh noise from the fleet's seeded noise stream.
+        """
+        if self._noise_std is None:
+            return self.state
+        return _unpack(self._y + self._noise_std * self._noise_rng.standard_normal(self._y.shape))
+
+    def shutdown(self) -> None:
+        """Nothing to release (kept for the backend interface)."""
+
+
+def _unpack(y: np.ndarray) -> FleetState:
+    """Packed (12,N) state -> FleetState of new (N,3) arrays."""
+    return FleetState(y[_POS].T.copy(), y[_VEL].T.copy(), y[_EUL].T.copy(), y[_RATE].T.copy())
