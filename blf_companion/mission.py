@@ -1,0 +1,807 @@
+"""Mission file: YAML -> typed, frozen, validated configuration.
+
+``load_mission(path)`` reads a mission YAML (see ``configs/paper_3quads.yaml`` for an annotated
+example) and returns a :class:`Mission`. Any problem raises :class:`MissionError`, whose ``str`` is
+one line naming the file, the key path and the reason::
+
+    configs/x.yaml: controller.gains.z.k_pos: must be > 0 (got -1)
+
+How it works, in three steps:
+
+1. ``SCHEMA`` (below) declares every key: its check, its default (or that it is required), and the
+   nesting. A generic walk applies it, rejecting unknown keys and wrong types, and returns the
+   *resolved* document (plain data, defaults filled in; kept as ``Mission.raw``).
+   Adding a key is one line in ``SCHEMA``, e.g. ``"neighbour_timeout_s": Key(positive, 0.5),``
+   (a key without a default is required), plus the field on the typed dataclass it feeds.
+2. Cross-field checks that a schema cannot express: loop rates that divide the physics rate,
+   unique vehicle ids, the graph (unknown vehicles, self-loops, duplicates, connectivity), the
+   reference, hover thrust.
+3. The typed objects are built and the BLF precondition (Theorems 1 and 2: the initial errors must
+   lie inside the barrier sets) is checked for the configured initial state.
+
+Frames: positions and velocities ENU world, body quantities FLU body, Euler angles ZYX (roll about
+x, pitch about y, yaw about z). Angles are degrees in the YAML, radians in the typed objects.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import re
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import MappingProxyType
+from typing import Any
+
+import numpy as np
+import yaml
+
+from blf_companion.trajectory import Helix, Hover, Line, Offset, Trajectory, Waypoints
+
+AXES = ("x", "y", "z")
+"""Position axes in ENU array order (paper indices 3, 5, 1)."""
+
+
+class MissionError(ValueError):
+    """An invalid mission file; ``str`` is one line: ``<file>: <key path>: <reason>``."""
+
+    def __init__(self, source: str, path: str, reason: str):
+        self.source, self.path = source, path
+        self.reason = " ".join(reason.split())  # always one line
+        super().__init__(f"{source}: {path}: {self.reason}" if path else f"{source}: {self.reason}")
+
+
+# ---------------------------------------------------------------------------------------------
+# Typed configuration
+# ---------------------------------------------------------------------------------------------
+
+
+def _frozen_array(values: Any) -> np.ndarray:
+    array = np.array(values, dtype=float)
+    array.setflags(write=False)
+    return array
+
+
+@dataclass(frozen=True)
+class AxisConfig:
+    """Gains and barrier bounds of one position axis (paper: z -> k1, k2, Omega1; x -> k3, k4,
+    Omega3; y -> k5, k6, Omega5)."""
+
+    k_pos: float
+    """position-stage gain k1 / k3 / k5 [1/s]"""
+    k_vel: float
+    """velocity-stage gain k2 / k4 / k6 [1/s]"""
+    omega_track_m: float
+    """tracking barrier bound Omega_id: |e_i| must stay below it [m]"""
+    omega_pair_m: float
+    """inter-agent barrier bound Omega_ij: |e_i - e_j| must stay below it [m] (E4)"""
+
+
+@dataclass(frozen=True)
+class AttitudeConfig:
+    """Attitude law (Theorem 3, Eq. 30) and the command filter that differentiates eta_d (E6)."""
+
+    k_att: float
+    """attitude-stage gain k7 [1/s]"""
+    k_rate: float
+    """rate-stage gain k8 [1/s]"""
+    omega_rad: float
+    """attitude barrier bound Omega7 on ||eta - eta_d|| [rad]"""
+    filter_natural_freq_rad_s: float
+    """natural frequency of the 2nd-order command filter (Farrell et al. 2009) [rad/s]"""
+    filter_damping: float
+    """damping ratio of that filter [-]"""
+    filter_max_rate_rad_s: float
+    """rate limit of the filtered attitude reference [rad/s]"""
+    filter_max_acc_fraction: float
+    """acceleration limit of the filtered reference, as a fraction of max torque / inertia [-]"""
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """The formation law: variant, attitude targets, per-axis and attitude settings."""
+
+    variant: str
+    """'regularized' (alpha = v_d - k1*A) or 'paper' (alpha = v_d - k1*e^2/A, Eq. 17); see E5"""
+    yaw_rad: float
+    """desired yaw psi_d [rad; ENU: 0 = east, counter-clockwise positive]"""
+    tilt_max_rad: float
+    """limit on the desired roll and pitch [rad]"""
+    axes: Mapping[str, AxisConfig]
+    """'x', 'y', 'z' -> that axis's gains and barrier bounds (read-only mapping)"""
+    attitude: AttitudeConfig
+
+
+@dataclass(frozen=True)
+class RatesConfig:
+    """Loop rates."""
+
+    control_hz: float
+    """companion position-loop (formation law) rate [Hz]"""
+    attitude_hz: float
+    """autopilot attitude-loop rate [Hz]"""
+    physics_hz: float
+    """simulator integration rate [Hz]"""
+
+
+@dataclass(frozen=True, eq=False)
+class InitialState:
+    """A vehicle's state at mission time 0 (simulator start / precondition check)."""
+
+    position_m: np.ndarray
+    """position (3,) [m; ENU world]"""
+    velocity_mps: np.ndarray
+    """velocity (3,) [m/s; ENU world]"""
+    euler_rad: np.ndarray
+    """(roll, pitch, yaw) (3,) [rad; ZYX, ENU world / FLU body]"""
+    body_rate_rad_s: np.ndarray
+    """angular velocity (3,) [rad/s; FLU body]"""
+
+
+@dataclass(frozen=True, eq=False)
+class VehicleConfig:
+    """One quadcopter of the fleet."""
+
+    id: int
+    """vehicle id (positive, unique); names it in the graph and in Zenoh keys"""
+    mavlink_system_id: int
+    """MAVLink system id (1..255); defaults to ``id``"""
+    offset_m: np.ndarray
+    """formation offset from the virtual centre (3,) [m; ENU world]"""
+    initial: InitialState
+    mass_kg: float
+    """mass [kg]"""
+    inertia_kgm2: np.ndarray
+    """principal inertia (Ixx, Iyy, Izz) (3,) [kg m^2; FLU body]"""
+    max_thrust_n: float
+    """maximum collective thrust [N]; maps newtons to MAVLink's normalised thrust"""
+    max_torque_nm: np.ndarray
+    """torque limits about body x, y, z (3,) [N m; FLU body]"""
+
+
+@dataclass(frozen=True, eq=False)
+class WindConfig:
+    """Wind acting on every simulated vehicle."""
+
+    mean_mps: np.ndarray
+    """mean wind velocity (3,) [m/s; ENU world]"""
+    gust_std_mps: float
+    """standard deviation of the gust (first-order Gauss-Markov) per axis [m/s]"""
+    gust_tau_s: float
+    """gust correlation time [s]"""
+    drag_n_s_per_m: float
+    """linear drag coefficient on the air-relative velocity [N s/m]"""
+
+
+@dataclass(frozen=True)
+class SensorNoiseConfig:
+    """White noise the simulator adds to telemetry (standard deviations, per axis)."""
+
+    position_std_m: float
+    """[m]"""
+    velocity_std_mps: float
+    """[m/s]"""
+    attitude_std_rad: float
+    """[rad]"""
+    rate_std_rad_s: float
+    """[rad/s]"""
+
+
+@dataclass(frozen=True, eq=False)
+class SimulationConfig:
+    """Options of the offline simulator and of the SITL plant."""
+
+    seed: int
+    """random seed (gusts, noise)"""
+    ground_z_m: float | None
+    """height of the ground [m; ENU world]; None = no ground"""
+    wind: WindConfig
+    sensor_noise: SensorNoiseConfig
+
+
+@dataclass(frozen=True, eq=False)
+class Mission:
+    """A validated mission. Build it with :func:`load_mission`."""
+
+    source: str
+    """the file it was read from"""
+    fleet: str
+    """fleet name ([a-z0-9_-]+), used in Zenoh keys ``blf/<fleet>/...``"""
+    duration_s: float
+    """tracking duration [s]"""
+    gravity_mps2: float
+    """gravitational acceleration g [m/s^2]"""
+    compare_with_paper: bool
+    """the paper's own scenario: reports put the paper's Table 1 beside the run"""
+    controller: ControllerConfig
+    rates: RatesConfig
+    edges: tuple[tuple[int, int], ...]
+    """undirected communication graph as sorted (i, j) pairs of vehicle ids, i < j"""
+    reference: Trajectory
+    """the formation's virtual centre p_c(t) [m; ENU world], t = mission time [s]"""
+    vehicles: tuple[VehicleConfig, ...]
+    simulation: SimulationConfig
+    raw: dict = field(repr=False)
+    """the resolved config as plain data (defaults filled in), e.g. to write a run's config.yaml"""
+
+    @property
+    def vehicle_ids(self) -> tuple[int, ...]:
+        """Ids of all vehicles, in file order."""
+        return tuple(vehicle.id for vehicle in self.vehicles)
+
+    def vehicle(self, vehicle_id: int) -> VehicleConfig:
+        """The vehicle with this id (KeyError if none)."""
+        for vehicle in self.vehicles:
+            if vehicle.id == vehicle_id:
+                return vehicle
+        raise KeyError(f"no vehicle {vehicle_id} in {self.source} (ids: {self.vehicle_ids})")
+
+    def neighbours(self, vehicle_id: int) -> tuple[int, ...]:
+        """Sorted ids of the vehicles sharing a graph edge with this one (the paper's N_i)."""
+        self.vehicle(vehicle_id)  # KeyError for an unknown id
+        return tuple(sorted({j if i == vehicle_id else i
+                             for i, j in self.edges if vehicle_id in (i, j)}))
+
+    def vehicle_reference(self, vehicle_id: int) -> Trajectory:
+        """This vehicle's reference p_d,i(t) = p_c(t) + offset_i [m; ENU world]."""
+        return Offset(self.reference, self.vehicle(vehicle_id).offset_m)
+
+
+# ---------------------------------------------------------------------------------------------
+# Schema: value checks and the declarative key tree
+# ---------------------------------------------------------------------------------------------
+
+
+class _Invalid(Exception):
+    """A value failed its check; ``subpath`` locates it inside the value (e.g. ``[1]``)."""
+
+    def __init__(self, reason: str, subpath: str = ""):
+        super().__init__(reason)
+        self.reason, self.subpath = reason, subpath
+
+
+def _describe(value: Any) -> str:
+    """'string 'abc'', 'list', 'null', ... for error messages, in YAML's vocabulary."""
+    if value is None:
+        return "null"
+    kinds = {bool: "boolean", int: "integer", float: "number", str: "string"}
+    if type(value) in kinds:
+        return f"{kinds[type(value)]} {value!r}"
+    return {dict: "mapping", list: "list"}.get(type(value), type(value).__name__)
+
+
+def number(*, gt: float | None = None, ge: float | None = None,
+           lt: float | None = None) -> Callable[[Any], float]:
+    """A finite real number within the given bounds."""
+    def check(value: Any) -> float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise _Invalid(f"expected a number, got {_describe(value)}")
+        if not math.isfinite(value):
+            raise _Invalid(f"must be finite (got {value})")
+        if gt is not None and not value > gt:
+            raise _Invalid(f"must be > {gt:g} (got {value})")
+        if ge is not None and not value >= ge:
+            raise _Invalid(f"must be >= {ge:g} (got {value})")
+        if lt is not None and not value < lt:
+            raise _Invalid(f"must be < {lt:g} (got {value})")
+        return float(value)
+    return check
+
+
+def integer(*, ge: int | None = None, le: int | None = None) -> Callable[[Any], int]:
+    """An integer within the given bounds (booleans are not integers here)."""
+    def check(value: Any) -> int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise _Invalid(f"expected an integer, got {_describe(value)}")
+        if (ge is not None and value < ge) or (le is not None and value > le):
+            raise _Invalid(f"must be in {ge if ge is not None else '-inf'}.."
+                           f"{le if le is not None else 'inf'} (got {value})")
+        return value
+    return check
+
+
+def text(pattern: str) -> Callable[[Any], str]:
+    """A string matching the regular expression ``pattern`` in full."""
+    def check(value: Any) -> str:
+        if not isinstance(value, str):
+            raise _Invalid(f"expected a string, got {_describe(value)}")
+        if not re.fullmatch(pattern, value):
+            raise _Invalid(f"must match {pattern} (got {value!r})")
+        return value
+    return check
+
+
+def choice(*options: str) -> Callable[[Any], str]:
+    """One of the given strings."""
+    def check(value: Any) -> str:
+        if not isinstance(value, str) or value not in options:
+            raise _Invalid(f"must be one of {', '.join(options)} (got {_describe(value)})")
+        return value
+    return check
+
+
+def boolean(value: Any) -> bool:
+    """true or false."""
+    if not isinstance(value, bool):
+        raise _Invalid(f"expected true or false, got {_describe(value)}")
+    return value
+
+
+def nullable(check: Callable[[Any], Any]) -> Callable[[Any], Any]:
+    """null, or a value passing ``check``."""
+    return lambda value: None if value is None else check(value)
+
+
+def list_of(item: Callable[[Any], Any], *, length: int | None = None,
+            min_length: int = 0) -> Callable[[Any], list]:
+    """A list whose items pass ``item``; exactly ``length`` items if given, else >= min_length."""
+    def check(value: Any) -> list:
+        if not isinstance(value, list):
+            raise _Invalid(f"expected a list, got {_describe(value)}")
+        if length is not None and len(value) != length:
+            raise _Invalid(f"expected {length} items, got {len(value)}")
+        if len(value) < min_length:
+            raise _Invalid(f"expected at least {min_length} items, got {len(value)}")
+        checked = []
+        for index, entry in enumerate(value):
+            try:
+                checked.append(item(entry))
+            except _Invalid as error:
+                raise _Invalid(error.reason, f"[{index}]{error.subpath}") from None
+        return checked
+    return check
+
+
+finite = number()
+positive = number(gt=0)
+non_negative = number(ge=0)
+vector3 = list_of(finite, length=3)
+positive_vector3 = list_of(positive, length=3)
+
+
+_REQUIRED = object()
+_ABSENT = object()
+
+
+@dataclass(frozen=True)
+class Key:
+    """A leaf key: its value check and its default (``_REQUIRED`` if it must be given)."""
+
+    check: Callable[[Any], Any]
+    default: Any = _REQUIRED
+
+
+@dataclass(frozen=True)
+class Section:
+    """A mapping of known keys. ``partial``: a template (``vehicle_defaults``) whose keys are all
+    optional and get no defaults filled in."""
+
+    keys: Mapping[str, Key | Section | Tagged | ListOf]
+    partial: bool = False
+
+
+@dataclass(frozen=True)
+class Tagged:
+    """A mapping whose ``tag`` key (e.g. ``type``) selects which Section applies to the rest."""
+
+    tag: str
+    options: Mapping[str, Section]
+
+
+@dataclass(frozen=True)
+class ListOf:
+    """A required list of entries, each checked against ``item``."""
+
+    item: Section
+    min_length: int = 1
+
+
+_GAINS = Section({"k_pos": Key(positive), "k_vel": Key(positive)})
+_OMEGA = Section({"track_m": Key(positive), "pair_m": Key(positive)})
+_ZERO3 = [0.0, 0.0, 0.0]
+_VEHICLE_BODY = {  # the keys ``vehicle_defaults`` may give for every vehicle
+    "offset_m": Key(vector3, _ZERO3),
+    "initial": Section({
+        "position_m": Key(vector3),
+        "velocity_mps": Key(vector3, _ZERO3),
+        "euler_deg": Key(vector3, _ZERO3),
+        "body_rate_deg_s": Key(vector3, _ZERO3),
+    }),
+    "mass_kg": Key(positive),
+    "inertia_kgm2": Key(positive_vector3),
+    "max_thrust_n": Key(positive),
+    "max_torque_nm": Key(positive_vector3),
+}
+
+SCHEMA = Section({
+    "fleet": Key(text(r"[a-z0-9_-]+")),
+    "duration_s": Key(positive),
+    "gravity_mps2": Key(positive, 9.81),
+    "compare_with_paper": Key(boolean, False),   # report shows the paper's Table 1 beside the run
+    "controller": Section({
+        "variant": Key(choice("regularized", "paper"), "regularized"),
+        "yaw_deg": Key(finite, 0.0),
+        "tilt_max_deg": Key(number(gt=0, lt=90), 35.0),
+        "gains": Section({"z": _GAINS, "x": _GAINS, "y": _GAINS,
+                          "attitude": Section({"k_att": Key(positive), "k_rate": Key(positive)})}),
+        "omega": Section({"z": _OMEGA, "x": _OMEGA, "y": _OMEGA,
+                          "attitude_rad": Key(positive)}),
+        "attitude_filter": Section({"natural_freq_rad_s": Key(positive, 40.0),
+                                    "damping": Key(positive, 0.9),
+                                    "max_rate_deg_s": Key(positive, 200.0),
+                                    "max_acc_fraction": Key(number(gt=0, lt=1), 0.7)}),
+    }),
+    "rates": Section({"control_hz": Key(positive, 100.0), "attitude_hz": Key(positive, 500.0),
+                      "physics_hz": Key(positive, 1000.0)}),
+    "graph": Section({"complete": Key(boolean, False),
+                      "edges": Key(nullable(list_of(list_of(integer(), length=2))), None)}),
+    "reference": Tagged("type", {
+        "hover": Section({"point_m": Key(vector3)}),
+        "line": Section({"start_m": Key(vector3), "velocity_mps": Key(vector3)}),
+        "helix": Section({"centre_m": Key(vector3), "radius_m": Key(positive),
+                          "angular_rate_rad_s": Key(finite), "phase_deg": Key(finite, 0.0),
+                          "climb_rate_mps": Key(finite, 0.0)}),
+        "waypoints": Section({"points_m": Key(list_of(vector3, min_length=2)),
+                              "speed_mps": Key(positive), "start_time_s": Key(finite, 0.0)}),
+    }),
+    "vehicle_defaults": Section(_VEHICLE_BODY, partial=True),
+    "vehicles": ListOf(Section({
+        "id": Key(integer(ge=1)),
+        "mavlink_system_id": Key(nullable(integer(ge=1, le=255)), None),  # None: same as id
+        **_VEHICLE_BODY,
+    })),
+    "simulation": Section({
+        "seed": Key(integer(ge=0), 0),
+        "ground_z_m": Key(nullable(finite), None),
+        "wind": Section({"mean_mps": Key(vector3, _ZERO3), "gust_std_mps": Key(non_negative, 0.0),
+                         "gust_tau_s": Key(positive, 2.0),
+                         "drag_n_s_per_m": Key(non_negative, 0.0)}),
+        "sensor_noise": Section({"position_std_m": Key(non_negative, 0.0),
+                                 "velocity_std_mps": Key(non_negative, 0.0),
+                                 "attitude_std_rad": Key(non_negative, 0.0),
+                                 "rate_std_rad_s": Key(non_negative, 0.0)}),
+    }),
+})
+"""Every key of a mission file. A key with no default is required."""
+
+
+def _child(path: str, key: Any) -> str:
+    return f"{path}.{key}" if path else str(key)
+
+
+def _has_required(node: Key | Section | Tagged | ListOf) -> bool:
+    if isinstance(node, Key):
+        return node.default is _REQUIRED
+    if isinstance(node, Section):
+        return not node.partial and any(_has_required(child) for child in node.keys.values())
+    return True
+
+
+def _resolve(node: Key | Section | Tagged | ListOf, value: Any, path: str, source: str,
+             partial: bool = False) -> Any:
+    """Check ``value`` against ``node``; return it as plain data with defaults filled in.
+
+    ``value`` is ``_ABSENT`` for a key missing from the file. Returns ``_ABSENT`` for a key left
+    out of a partial (template) section.
+    """
+    if isinstance(node, Key):
+        if value is _ABSENT:
+            if partial:
+                return _ABSENT
+            if node.default is _REQUIRED:
+                raise MissionError(source, path, "missing required key")
+            return copy.deepcopy(node.default)
+        try:
+            return node.check(value)
+        except _Invalid as error:
+            raise MissionError(source, path + error.subpath, error.reason) from None
+
+    if value is _ABSENT:
+        if partial or (isinstance(node, Section) and node.partial):
+            return _ABSENT
+        if _has_required(node):
+            raise MissionError(source, path, "missing required section")
+        value = {}
+    if isinstance(node, ListOf):
+        if not isinstance(value, list):
+            raise MissionError(source, path, f"expected a list, got {_describe(value)}")
+        if len(value) < node.min_length:
+            raise MissionError(source, path, f"must list at least {node.min_length} entry")
+        return [_resolve(node.item, entry, f"{path}[{index}]", source, partial)
+                for index, entry in enumerate(value)]
+
+    if value is None:  # an empty YAML section (``wind:``) means "all defaults"
+        value = {}
+    if not isinstance(value, dict):
+        raise MissionError(source, path, f"expected a mapping, got {_describe(value)}")
+    if isinstance(node, Tagged):
+        tag_path = _child(path, node.tag)
+        if node.tag not in value:
+            raise MissionError(source, tag_path, "missing required key")
+        tag = value[node.tag]
+        if not isinstance(tag, str) or tag not in node.options:
+            raise MissionError(source, tag_path, f"must be one of {', '.join(node.options)} "
+                                                 f"(got {_describe(tag)})")
+        keys = {node.tag: Key(lambda tag_value: tag_value), **node.options[tag].keys}
+    else:
+        keys = node.keys
+        partial = partial or node.partial
+    for key in value:
+        if key not in keys:
+            raise MissionError(source, _child(path, key),
+                               f"unknown key (expected one of: {', '.join(keys)})")
+    resolved = {key: _resolve(child, value.get(key, _ABSENT), _child(path, key), source, partial)
+                for key, child in keys.items()}
+    return {key: entry for key, entry in resolved.items() if entry is not _ABSENT}
+
+
+# ---------------------------------------------------------------------------------------------
+# Loading
+# ---------------------------------------------------------------------------------------------
+
+
+class _MissionYamlLoader(yaml.SafeLoader):
+    """SafeLoader that rejects duplicate keys and reads YAML 1.2 floats without a dot (1e-3)."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict:
+        seen = set()
+        for key_node, _ in node.value:
+            if isinstance(key_node, yaml.ScalarNode) and key_node.tag != "tag:yaml.org,2002:merge":
+                if key_node.value in seen:
+                    raise yaml.constructor.ConstructorError(
+                        None, None, f"duplicate key {key_node.value!r}", key_node.start_mark)
+                seen.add(key_node.value)
+        return super().construct_mapping(node, deep)
+
+
+_MissionYamlLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:float", re.compile(r"^[-+]?[0-9][0-9_]*[eE][-+]?[0-9]+$"),
+    list("-+0123456789"))
+
+
+def _read_yaml(path: Path, source: str) -> Any:
+    try:
+        text_ = path.read_text(encoding="utf-8")
+    except OSError as error:
+        reason = f"cannot read the file ({error.strerror or error})"
+        raise MissionError(source, "", reason) from None
+    try:
+        return yaml.load(text_, Loader=_MissionYamlLoader)
+    except yaml.MarkedYAMLError as error:
+        mark = error.problem_mark
+        where = f"line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        raise MissionError(source, where, f"invalid YAML: {error.problem}") from None
+    except yaml.YAMLError as error:
+        raise MissionError(source, "", f"invalid YAML: {error}") from None
+
+
+def _deep_merge(defaults: dict, entry: dict) -> dict:
+    """``entry`` laid over ``defaults``; nested mappings are merged key by key."""
+    merged = copy.deepcopy(defaults)
+    for key, value in entry.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = _deep_merge(merged[key], value)
+        else:
+            merged[key] = copy.deepcopy(value)
+    return merged
+
+
+def _apply_vehicle_defaults(document: dict, source: str) -> dict:
+    """The document with ``vehicle_defaults`` (checked first) merged under each vehicle entry."""
+    defaults = _resolve(SCHEMA.keys["vehicle_defaults"], document.get("vehicle_defaults", _ABSENT),
+                        "vehicle_defaults", source)
+    vehicles = document.get("vehicles")
+    if defaults is _ABSENT or not isinstance(vehicles, list):
+        return document
+    merged = [_deep_merge(defaults, entry) if isinstance(entry, dict) else entry
+              for entry in vehicles]
+    return {**document, "vehicles": merged}
+
+
+def load_mission(path: str | Path) -> Mission:
+    """Read, validate and type a mission file; raises :class:`MissionError` on any problem."""
+    source = str(path)
+    document = _read_yaml(Path(path), source)
+    if document is None:
+        raise MissionError(source, "", "the file is empty")
+    if not isinstance(document, dict):
+        raise MissionError(source, "", f"expected a mapping at the top level, "
+                                       f"got {_describe(document)}")
+    raw = _resolve(SCHEMA, _apply_vehicle_defaults(document, source), "", source)
+    _check_rates(raw["rates"], source)
+    _check_vehicles(raw, source)
+    edges = _graph_edges(raw, source)
+    mission = _build_mission(raw, edges, source)
+    index_of = {vehicle.id: index for index, vehicle in enumerate(mission.vehicles)}
+    initial = {vehicle.id: vehicle.initial.position_m for vehicle in mission.vehicles}
+    violations = _barrier_violations(mission, initial, 0.0)
+    if violations:
+        vehicle_id, message = violations[0]
+        more = f" (and {len(violations) - 1} more)" if len(violations) > 1 else ""
+        raise MissionError(source, f"vehicles[{index_of[vehicle_id]}].initial.position_m",
+                           f"barrier precondition violated at t = 0: {message}{more}")
+    return mission
+
+
+def _check_rates(rates: dict, source: str) -> None:
+    """The simulators step the loops every whole number of physics steps."""
+    for key in ("control_hz", "attitude_hz"):
+        steps = rates["physics_hz"] / rates[key]
+        if steps < 1 or abs(steps - round(steps)) > 1e-9:
+            raise MissionError(source, f"rates.{key}",
+                               f"physics_hz ({rates['physics_hz']:g}) must be a whole multiple of "
+                               f"{key} (got {rates[key]:g})")
+
+
+def _check_vehicles(raw: dict, source: str) -> None:
+    """Unique ids and MAVLink ids, and enough thrust to hover. Fills in ``mavlink_system_id``."""
+    first_index: dict[tuple[str, int], int] = {}
+    for index, vehicle in enumerate(raw["vehicles"]):
+        path = f"vehicles[{index}]"
+        if vehicle["mavlink_system_id"] is None:
+            if vehicle["id"] > 255:
+                raise MissionError(source, f"{path}.mavlink_system_id",
+                                   f"required when id > 255 (id is {vehicle['id']})")
+            vehicle["mavlink_system_id"] = vehicle["id"]
+        for key in ("id", "mavlink_system_id"):
+            seen = first_index.setdefault((key, vehicle[key]), index)
+            if seen != index:
+                raise MissionError(source, f"{path}.{key}",
+                                   f"duplicate {key} {vehicle[key]} (also vehicles[{seen}])")
+        hover_thrust_n = vehicle["mass_kg"] * raw["gravity_mps2"]
+        if not vehicle["max_thrust_n"] > hover_thrust_n:
+            raise MissionError(source, f"{path}.max_thrust_n",
+                               f"must exceed the hover thrust mass_kg * gravity_mps2 = "
+                               f"{hover_thrust_n:.4g} N (got {vehicle['max_thrust_n']:g})")
+
+
+def _graph_edges(raw: dict, source: str) -> tuple[tuple[int, int], ...]:
+    """The undirected edges as sorted (i, j) pairs, i < j, after checking the graph."""
+    graph, ids = raw["graph"], [vehicle["id"] for vehicle in raw["vehicles"]]
+    if graph["complete"] == (graph["edges"] is not None):
+        raise MissionError(source, "graph", "give exactly one of complete: true or "
+                                            "edges: [[i, j], ...]")
+    if graph["complete"]:
+        return tuple((i, j) for a, i in enumerate(sorted(ids)) for j in sorted(ids)[a + 1:])
+    first_index: dict[tuple[int, int], int] = {}
+    for index, (i, j) in enumerate(graph["edges"]):
+        path = f"graph.edges[{index}]"
+        for end in (i, j):
+            if end not in ids:
+                raise MissionError(source, path, f"vehicle {end} is not in vehicles "
+                                                 f"(ids: {', '.join(map(str, ids))})")
+        if i == j:
+            raise MissionError(source, path, f"self-loop on vehicle {i}")
+        seen = first_index.setdefault((min(i, j), max(i, j)), index)
+        if seen != index:
+            raise MissionError(source, path, f"duplicate edge {i}-{j} (also graph.edges[{seen}])")
+    edges = tuple(sorted(first_index))
+    reached, frontier = {ids[0]}, [ids[0]]
+    while frontier:
+        node = frontier.pop()
+        for i, j in edges:
+            for here, there in ((i, j), (j, i)):
+                if here == node and there not in reached:
+                    reached.add(there)
+                    frontier.append(there)
+    if len(reached) != len(ids):
+        cut_off = ", ".join(str(i) for i in ids if i not in reached)
+        raise MissionError(source, "graph.edges", f"the graph is disconnected: vehicle(s) "
+                                                  f"{cut_off} cannot reach vehicle {ids[0]}")
+    return edges
+
+
+_REFERENCE_BUILDERS: dict[str, Callable[[dict], Trajectory]] = {
+    "hover": lambda r: Hover(r["point_m"]),
+    "line": lambda r: Line(r["start_m"], r["velocity_mps"]),
+    "helix": lambda r: Helix(r["centre_m"], r["radius_m"], r["angular_rate_rad_s"],
+                             math.radians(r["phase_deg"]), r["climb_rate_mps"]),
+    "waypoints": lambda r: Waypoints(r["points_m"], r["speed_mps"], r["start_time_s"]),
+}
+
+
+def _build_mission(raw: dict, edges: tuple[tuple[int, int], ...], source: str) -> Mission:
+    """The typed objects from the resolved (already checked) document."""
+    control = raw["controller"]
+    gains, omega = control["gains"], control["omega"]
+    controller = ControllerConfig(
+        variant=control["variant"],
+        yaw_rad=math.radians(control["yaw_deg"]),
+        tilt_max_rad=math.radians(control["tilt_max_deg"]),
+        axes=MappingProxyType({
+            axis: AxisConfig(k_pos=gains[axis]["k_pos"], k_vel=gains[axis]["k_vel"],
+                             omega_track_m=omega[axis]["track_m"],
+                             omega_pair_m=omega[axis]["pair_m"])
+            for axis in AXES}),
+        attitude=AttitudeConfig(
+            k_att=gains["attitude"]["k_att"], k_rate=gains["attitude"]["k_rate"],
+            omega_rad=omega["attitude_rad"],
+            filter_natural_freq_rad_s=control["attitude_filter"]["natural_freq_rad_s"],
+            filter_damping=control["attitude_filter"]["damping"],
+            filter_max_rate_rad_s=math.radians(control["attitude_filter"]["max_rate_deg_s"]),
+            filter_max_acc_fraction=control["attitude_filter"]["max_acc_fraction"]),
+    )
+    try:
+        reference = _REFERENCE_BUILDERS[raw["reference"]["type"]](raw["reference"])
+    except ValueError as error:
+        raise MissionError(source, "reference", str(error)) from None
+    vehicles = tuple(
+        VehicleConfig(
+            id=v["id"], mavlink_system_id=v["mavlink_system_id"],
+            offset_m=_frozen_array(v["offset_m"]),
+            initial=InitialState(
+                position_m=_frozen_array(v["initial"]["position_m"]),
+                velocity_mps=_frozen_array(v["initial"]["velocity_mps"]),
+                euler_rad=_frozen_array(np.radians(v["initial"]["euler_deg"])),
+                body_rate_rad_s=_frozen_array(np.radians(v["initial"]["body_rate_deg_s"]))),
+            mass_kg=v["mass_kg"], inertia_kgm2=_frozen_array(v["inertia_kgm2"]),
+            max_thrust_n=v["max_thrust_n"], max_torque_nm=_frozen_array(v["max_torque_nm"]))
+        for v in raw["vehicles"])
+    sim = raw["simulation"]
+    simulation = SimulationConfig(
+        seed=sim["seed"], ground_z_m=sim["ground_z_m"],
+        wind=WindConfig(mean_mps=_frozen_array(sim["wind"]["mean_mps"]),
+                        gust_std_mps=sim["wind"]["gust_std_mps"],
+                        gust_tau_s=sim["wind"]["gust_tau_s"],
+                        drag_n_s_per_m=sim["wind"]["drag_n_s_per_m"]),
+        sensor_noise=SensorNoiseConfig(**sim["sensor_noise"]),
+    )
+    return Mission(
+        source=source, fleet=raw["fleet"], duration_s=raw["duration_s"],
+        gravity_mps2=raw["gravity_mps2"], compare_with_paper=raw["compare_with_paper"],
+        controller=controller,
+        rates=RatesConfig(**raw["rates"]), edges=edges, reference=reference, vehicles=vehicles,
+        simulation=simulation, raw=raw,
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# BLF precondition (Theorems 1 and 2)
+# ---------------------------------------------------------------------------------------------
+
+
+def check_barrier_precondition(mission: Mission, positions_m: Mapping[int, Any],
+                               time_s: float = 0.0) -> list[str]:
+    """Why the barrier guarantees cannot hold from these positions; an empty list means they can.
+
+    ``positions_m`` maps vehicle id -> position (3,) [m; ENU world] at mission time ``time_s`` [s]
+    (0 = mission start). With e_i = p_i - (p_c(t) + offset_i), Theorems 1 and 2 need, per axis,
+    |e_a,i| < Omega_track,a for every given vehicle and |e_a,i - e_a,j| < Omega_pair,a for every
+    graph edge whose two ends are both given (so a companion can check itself and the neighbours
+    it has heard from). Unknown vehicle ids raise ValueError.
+    """
+    return [message for _, message in _barrier_violations(mission, positions_m, time_s)]
+
+
+def _barrier_violations(mission: Mission, positions_m: Mapping[int, Any],
+                        time_s: float) -> list[tuple[int, str]]:
+    """(vehicle id, message) per violated barrier condition, in vehicle then edge order."""
+    unknown = sorted(set(positions_m) - set(mission.vehicle_ids))
+    if unknown:
+        raise ValueError(f"unknown vehicle id(s) {unknown}; mission has {mission.vehicle_ids}")
+    errors = {}
+    for vehicle_id, position in positions_m.items():
+        reference = mission.vehicle_reference(vehicle_id).sample(time_s).position_m
+        errors[vehicle_id] = (np.asarray(position, dtype=float).reshape(3), reference)
+    violations = []
+    for vehicle_id, (position, reference) in errors.items():
+        for index, axis in enumerate(AXES):
+            error, bound = position[index] - reference[index], mission.controller.axes[axis]
+            if not abs(error) < bound.omega_track_m:
+                violations.append((vehicle_id, (
+                    f"vehicle {vehicle_id} {axis}: tracking error |e| = {abs(error):.4g} m is not "
+                    f"< omega.{axis}.track_m = {bound.omega_track_m:g} m (position "
+                    f"{position[index]:.4g} m, reference {reference[index]:.4g} m)")))
+    for i, j in mission.edges:
+        if i not in errors or j not in errors:
+            continue
+        e_i, e_j = (errors[k][0] - errors[k][1] for k in (i, j))
+        for index, axis in enumerate(AXES):
+            gap, bound = abs(e_i[index] - e_j[index]), mission.controller.axes[axis].omega_pair_m
+            if not gap < bound:
+                violations.append((j, (
+                    f"vehicles {i}-{j} {axis}: pair error |e_{i} - e_{j}| = {gap:.4g} m is not "
+                    f"< omega.{axis}.pair_m = {bound:g} m (e_{i} = {e_i[index]:.4g} m, "
+                    f"e_{j} = {e_j[index]:.4g} m)")))
+    return violations

@@ -1,0 +1,234 @@
+"""Reference trajectories for the formation's virtual centre, with analytic derivatives.
+
+Pure math, no I/O. Every trajectory answers ``sample(t)`` with position, velocity,
+acceleration and jerk in the ENU world frame, computed in closed form (never by finite
+differences): the BLF law needs the reference velocity and acceleration (alpha-dot, DESIGN E6),
+and jerk lets a command filter or feed-forward go one level further.
+
+``t`` is mission time [s]. A scalar ``t`` gives arrays of shape (3,); a 1-D array of n times gives
+arrays of shape (n, 3).
+
+Primitives: :class:`Hover`, :class:`Line`, :class:`Helix` (the paper's Eq. 34), :class:`Waypoints`
+(rest-to-rest legs with a septic smoothstep), and :class:`Offset` (a per-vehicle reference: the
+centre plus a constant formation offset).
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+
+@dataclass(frozen=True, eq=False)
+class TrajectorySample:
+    """Reference state at one or more times: each field is (3,) for scalar t, (n, 3) for n times."""
+
+    position_m: np.ndarray
+    """position [m; ENU world]"""
+    velocity_mps: np.ndarray
+    """velocity [m/s; ENU world]"""
+    acceleration_mps2: np.ndarray
+    """acceleration [m/s^2; ENU world]"""
+    jerk_mps3: np.ndarray
+    """jerk [m/s^3; ENU world]"""
+
+
+def _vector3(value: ArrayLike, name: str) -> np.ndarray:
+    """A finite, read-only float vector of shape (3,)."""
+    vector = np.array(value, dtype=float)
+    if vector.shape != (3,) or not np.all(np.isfinite(vector)):
+        raise ValueError(f"{name} must be 3 finite numbers (got {value!r})")
+    vector.setflags(write=False)
+    return vector
+
+
+class Trajectory(ABC):
+    """A reference p(t) with analytic first to third derivatives [ENU world]."""
+
+    def sample(self, t: ArrayLike) -> TrajectorySample:
+        """Position, velocity, acceleration and jerk at mission time ``t`` [s] (scalar or 1-D)."""
+        times = np.asarray(t, dtype=float)
+        if times.ndim > 1:
+            raise ValueError(f"t must be a scalar or a 1-D array (got shape {times.shape})")
+        derivatives = self._derivatives(np.atleast_1d(times))
+        if times.ndim == 0:
+            derivatives = derivatives[:, 0, :]
+        return TrajectorySample(*derivatives)
+
+    @abstractmethod
+    def _derivatives(self, t: np.ndarray) -> np.ndarray:
+        """Array (4, n, 3): position, velocity, acceleration, jerk at the n times ``t`` [s]."""
+
+
+@dataclass(frozen=True, eq=False)
+class Hover(Trajectory):
+    """Stay at one point."""
+
+    point: ArrayLike
+    """the point [m; ENU world]"""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "point", _vector3(self.point, "point"))
+
+    def _derivatives(self, t: np.ndarray) -> np.ndarray:
+        out = np.zeros((4, t.size, 3))
+        out[0] = self.point
+        return out
+
+
+@dataclass(frozen=True, eq=False)
+class Line(Trajectory):
+    """Constant velocity: p(t) = start + velocity * t."""
+
+    start: ArrayLike
+    """position at t = 0 [m; ENU world]"""
+    velocity: ArrayLike
+    """constant velocity [m/s; ENU world]"""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "start", _vector3(self.start, "start"))
+        object.__setattr__(self, "velocity", _vector3(self.velocity, "velocity"))
+
+    def _derivatives(self, t: np.ndarray) -> np.ndarray:
+        out = np.zeros((4, t.size, 3))
+        out[0] = self.start + t[:, None] * self.velocity
+        out[1] = self.velocity
+        return out
+
+
+@dataclass(frozen=True, eq=False)
+class Helix(Trajectory):
+    """The paper's reference (Eq. 34), generalised; a circle when ``climb_rate_mps`` is 0.
+
+    x = cx + R sin(w t + phi0),  y = cy + R cos(w t + phi0),  z = cz + vz t.
+    With R = 4, w = 0.5, vz = -0.1 this is Eq. 34 (erratum E8: every y reference is 4 cos(0.5 t)).
+    Note the paper's sin/cos order: at phase 0 the start point is (cx, cy + R) and, for w > 0,
+    the motion is clockwise seen from above.
+    """
+
+    centre: ArrayLike
+    """circle centre at t = 0 [m; ENU world]; its z is the height at t = 0"""
+    radius_m: float
+    """radius R [m]"""
+    angular_rate_rad_s: float
+    """angular rate w [rad/s]"""
+    phase_rad: float = 0.0
+    """phase phi0 at t = 0 [rad]"""
+    climb_rate_mps: float = 0.0
+    """vertical speed vz [m/s; ENU, positive up]"""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "centre", _vector3(self.centre, "centre"))
+        for name in ("radius_m", "angular_rate_rad_s", "phase_rad", "climb_rate_mps"):
+            value = float(getattr(self, name))
+            if not np.isfinite(value):
+                raise ValueError(f"{name} must be finite (got {value})")
+            object.__setattr__(self, name, value)
+
+    def _derivatives(self, t: np.ndarray) -> np.ndarray:
+        radius, rate = self.radius_m, self.angular_rate_rad_s
+        angle = rate * t + self.phase_rad
+        sin, cos = np.sin(angle), np.cos(angle)
+        out = np.zeros((4, t.size, 3))
+        # Successive derivatives of (R sin, R cos) rotate by 90 degrees and scale by w.
+        out[0, :, 0], out[0, :, 1] = radius * sin, radius * cos
+        out[1, :, 0], out[1, :, 1] = radius * rate * cos, -radius * rate * sin
+        out[2, :, 0], out[2, :, 1] = -radius * rate**2 * sin, -radius * rate**2 * cos
+        out[3, :, 0], out[3, :, 1] = -radius * rate**3 * cos, radius * rate**3 * sin
+        out[0] += self.centre
+        out[0, :, 2] += self.climb_rate_mps * t
+        out[1, :, 2] = self.climb_rate_mps
+        return out
+
+
+def septic_smoothstep(tau: np.ndarray) -> np.ndarray:
+    """Array (4, n): s(tau) = 35 tau^4 - 84 tau^5 + 70 tau^6 - 20 tau^7 and its 3 derivatives.
+
+    s goes from 0 to 1 on tau in [0, 1]; s', s'' and s''' vanish at both ends, so chaining legs
+    keeps position, velocity, acceleration and jerk continuous. ``tau`` is clipped to [0, 1].
+    """
+    tau = np.clip(tau, 0.0, 1.0)
+    rest = 1.0 - tau
+    return np.stack(
+        [
+            tau**4 * (35.0 - 84.0 * tau + 70.0 * tau**2 - 20.0 * tau**3),
+            140.0 * tau**3 * rest**3,
+            420.0 * tau**2 * rest**2 * (1.0 - 2.0 * tau),
+            840.0 * tau * rest * (1.0 - 5.0 * tau + 5.0 * tau**2),
+        ]
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class Waypoints(Trajectory):
+    """A polyline through ``points``, stopping at each one; holds the last point afterwards.
+
+    Each leg moves along its straight segment with the septic smoothstep time law, so position to
+    jerk are continuous everywhere and the reference is at rest at every waypoint. A leg of length
+    L lasts L / speed_mps, so ``speed_mps`` is the mean speed of each leg; the peak speed is
+    35/16 (about 2.19) times that, at mid-leg. Before ``start_time_s`` it holds the first point.
+    """
+
+    points: ArrayLike
+    """waypoints, shape (k, 3), k >= 2 [m; ENU world]; consecutive points must differ"""
+    speed_mps: float
+    """mean speed along each leg [m/s] (> 0)"""
+    start_time_s: float = 0.0
+    """mission time at which the first leg starts [s]"""
+
+    def __post_init__(self) -> None:
+        points = np.array(self.points, dtype=float)
+        if points.ndim != 2 or points.shape[1] != 3 or len(points) < 2:
+            raise ValueError(f"points must have shape (k, 3) with k >= 2 (got {points.shape})")
+        if not np.all(np.isfinite(points)):
+            raise ValueError("points must be finite")
+        lengths = np.linalg.norm(np.diff(points, axis=0), axis=1)
+        if np.any(lengths == 0.0):
+            leg = int(np.argmax(lengths == 0.0))
+            raise ValueError(f"points[{leg + 1}] repeats points[{leg}] (zero-length leg)")
+        if not (np.isfinite(self.speed_mps) and self.speed_mps > 0):
+            raise ValueError(f"speed_mps must be > 0 (got {self.speed_mps})")
+        points.setflags(write=False)
+        object.__setattr__(self, "points", points)
+        object.__setattr__(self, "speed_mps", float(self.speed_mps))
+        object.__setattr__(self, "start_time_s", float(self.start_time_s))
+
+    @property
+    def leg_start_times_s(self) -> np.ndarray:
+        """Mission times at which the reference leaves each waypoint, then reaches the last [s]."""
+        lengths = np.linalg.norm(np.diff(self.points, axis=0), axis=1)
+        return self.start_time_s + np.concatenate([[0.0], np.cumsum(lengths / self.speed_mps)])
+
+    def _derivatives(self, t: np.ndarray) -> np.ndarray:
+        times = self.leg_start_times_s
+        # Leg index per time; times before the start or after the end fall on the first or last
+        # leg, where the clipped smoothstep holds the end point at rest.
+        leg = np.clip(np.searchsorted(times, t, side="right") - 1, 0, len(self.points) - 2)
+        duration = times[leg + 1] - times[leg]
+        s = septic_smoothstep((t - times[leg]) / duration)
+        step = (self.points[leg + 1] - self.points[leg])[None, :, :]
+        scale = duration[None, :, None] ** -np.arange(4.0)[:, None, None]
+        out = step * s[:, :, None] * scale
+        out[0] += self.points[leg]
+        return out
+
+
+@dataclass(frozen=True, eq=False)
+class Offset(Trajectory):
+    """``base`` shifted by a constant offset: a vehicle's reference = centre + formation offset."""
+
+    base: Trajectory
+    """the trajectory being shifted (usually the formation's virtual centre)"""
+    offset_m: ArrayLike
+    """constant offset [m; ENU world]"""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "offset_m", _vector3(self.offset_m, "offset_m"))
+
+    def _derivatives(self, t: np.ndarray) -> np.ndarray:
+        out = self.base._derivatives(t).copy()
+        out[0] += self.offset_m
+        return out
