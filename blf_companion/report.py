@@ -1,0 +1,661 @@
+"""Run report: metrics (metrics.json), plots mirroring the paper's Figures 3-9, report.md.
+
+Entry point: :func:`write_report` (run folder in, files out). The folder layout and log
+columns are defined in :mod:`blf_companion.runlog`.
+
+Adding a metric is one function decorated with :func:`metric`; it receives the loaded
+run (:class:`~blf_companion.runlog.RunLogs`) and returns a JSON value (None: not
+available). It lands in metrics.json, and report.md lists it under "Further metrics"
+unless the report formats it explicitly.
+
+Sections: pure math on arrays; the metric registry; plots; report.md; write_report.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from matplotlib.figure import Figure
+
+from blf_companion.runlog import RunLogs, load_run, variant_dirs
+
+SETTLING_BAND_M = 0.01          # settling band on |p - p_d| [m] (the paper's Fig. 9 / Table 1)
+STEADY_STATE_WINDOW_S = 10.0    # steady-state error: max |p - p_d| over the last 10 s [s]
+U1_FINAL_WINDOW_S = 5.0         # u1_final_n: mean u1 over the last 5 s [s]
+PLOT_MAX_POINTS = 2000          # lines are decimated to at most this many points
+FORMATION_SNAPSHOTS = 5         # formation snapshots in fig8
+
+POSITION = ("x_m", "y_m", "z_m")
+REFERENCE = ("xd_m", "yd_m", "zd_m")
+ERROR = ("ex_m", "ey_m", "ez_m")
+
+# Paper, Table 1, "Proposed method" row (seed/000_7ea46081d61a078c.txt).
+PAPER_TABLE1 = {
+    "settling_time_s": 50.0,
+    "rmse_m": 0.0083,
+    "controller_step_us_mean": 53.741,   # printed as 0.000053741 s
+    "steady_state_error_m": 0.0083,
+}
+
+# ----------------------------------------------------------------------------------------
+# Pure math (arrays in, arrays out)
+# ----------------------------------------------------------------------------------------
+
+
+def columns(log: np.ndarray, names: Sequence[str]) -> np.ndarray:
+    """Stack structured-array fields ``names`` into an (n, len(names)) float array."""
+    return np.column_stack([log[name] for name in names]) if len(log) else np.empty((0, len(names)))
+
+
+def error_norm(log: np.ndarray) -> np.ndarray:
+    """|p - p_d| per controller row [m]."""
+    return np.linalg.norm(columns(log, ERROR), axis=1)
+
+
+def last_window(t: np.ndarray, seconds: float) -> np.ndarray:
+    """Boolean mask of the samples within ``seconds`` of the last sample (all of a shorter log)."""
+    return t >= t[-1] - seconds if len(t) else np.zeros(0, dtype=bool)
+
+
+def settling_time(t: np.ndarray, err: np.ndarray, band: float) -> float | None:
+    """Time after which ``err`` stays <= ``band`` [s]; None if it ends outside (or no samples).
+
+    The exit from the band is located by linear interpolation between the last sample
+    outside and the next one. A signal that is never outside settles at ``t[0]``.
+    """
+    if len(t) == 0:
+        return None
+    outside = np.flatnonzero(err > band)
+    if len(outside) == 0:
+        return float(t[0])
+    k = outside[-1]
+    if k == len(t) - 1:
+        return None
+    fraction = (err[k] - band) / (err[k] - err[k + 1])
+    return float(t[k] + fraction * (t[k + 1] - t[k]))
+
+
+def common_grid(times: Sequence[np.ndarray]) -> np.ndarray:
+    """Union of the sample times of all series inside their common span [s].
+
+    Logs from the simulator share identical times (the grid is those times); SITL logs
+    do not, and every series is interpolated onto the union (:func:`resample`).
+    """
+    if not times or any(len(t) == 0 for t in times):
+        return np.empty(0)
+    start = max(t[0] for t in times)
+    end = min(t[-1] for t in times)
+    grid = np.unique(np.concatenate(times))
+    return grid[(grid >= start) & (grid <= end)]
+
+
+def resample(t: np.ndarray, values: np.ndarray, grid: np.ndarray) -> np.ndarray:
+    """Linear interpolation of (n, k) ``values`` sampled at ``t`` onto ``grid``: (len(grid), k)."""
+    return np.column_stack([np.interp(grid, t, values[:, c]) for c in range(values.shape[1])])
+
+
+def min_pairwise_distance(positions: np.ndarray) -> float | None:
+    """Smallest |p_i - p_j| over all pairs i < j and samples of (V, n, 3) positions [m]."""
+    vehicles, samples, _ = positions.shape
+    if vehicles < 2 or samples == 0:
+        return None
+    return float(min(
+        np.linalg.norm(positions[i] - positions[j], axis=1).min()
+        for i in range(vehicles) for j in range(i + 1, vehicles)
+    ))
+
+
+# ----------------------------------------------------------------------------------------
+# Metrics
+# ----------------------------------------------------------------------------------------
+
+MetricFn = Callable[[RunLogs], Any]
+
+
+@dataclass(frozen=True)
+class _Metric:
+    name: str
+    fn: MetricFn
+    modes: tuple[str, ...] | None   # run.json modes it applies to; None: every mode
+
+
+_METRICS: list[_Metric] = []
+
+
+def metric(name: str, modes: Sequence[str] | None = None) -> Callable[[MetricFn], MetricFn]:
+    """Register ``fn(run) -> JSON value`` as ``metrics[name]`` (for run.json mode in ``modes``)."""
+    def register(fn: MetricFn) -> MetricFn:
+        _METRICS.append(_Metric(name, fn, tuple(modes) if modes is not None else None))
+        return fn
+    return register
+
+
+def aligned(run: RunLogs, names: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+    """Controller columns ``names`` of every vehicle on the common grid: (grid, (V, n, k))."""
+    logs = [run.controller[v] for v in run.vehicle_ids]
+    grid = common_grid([log["t_s"] for log in logs])
+    if len(grid) == 0:
+        return grid, np.empty((len(logs), 0, len(names)))
+    return grid, np.stack([resample(log["t_s"], columns(log, names), grid) for log in logs])
+
+
+def _finite_or_none(x: float) -> float | None:
+    return float(x) if x is not None and math.isfinite(x) else None
+
+
+def _controller_logs(run: RunLogs) -> list[np.ndarray]:
+    return [run.controller[v] for v in run.vehicle_ids]
+
+
+def _plant_logs(run: RunLogs) -> list[np.ndarray]:
+    return [run.plant[v] for v in run.vehicle_ids]
+
+
+def _pooled(logs: list[np.ndarray], name: str) -> np.ndarray:
+    values = np.concatenate([log[name] for log in logs]) if logs else np.empty(0)
+    return values[np.isfinite(values)]
+
+
+@metric("mode")
+def _mode(run: RunLogs) -> str:
+    return run.info["mode"]
+
+
+@metric("variant")
+def _variant(run: RunLogs) -> str:
+    return run.info["variant"]
+
+
+@metric("status")
+def _status(run: RunLogs) -> str:
+    return run.info["status"]
+
+
+@metric("duration_s")
+def _duration(run: RunLogs) -> float:
+    """Planned mission length from run.json [s]."""
+    return float(run.info["duration_s"])
+
+
+@metric("logged_duration_s")
+def _logged_duration(run: RunLogs) -> float | None:
+    """Span of the controller logs, first to last sample over all vehicles [s]."""
+    t = np.concatenate([log["t_s"] for log in _controller_logs(run)])
+    return float(t.max() - t.min()) if len(t) else None
+
+
+@metric("first_breach_t_s")
+def _first_breach(run: RunLogs) -> float | None:
+    """Mission time of the first controller step flagged ``breach`` [s]."""
+    times = [log["t_s"][log["breach"] > 0] for log in _controller_logs(run)]
+    t = np.concatenate(times)
+    return float(t.min()) if len(t) else None
+
+
+@metric("status_detail")
+def _status_detail(run: RunLogs) -> str:
+    """Status in words: "completed", or e.g. "breach at t=12.34 s (vehicle 2: z pair barrier)".
+
+    Uses the first run.json event whose kind equals the status; for a breach without such
+    an event, the first breach-flagged controller step.
+    """
+    status = run.info["status"]
+    if status == "completed":
+        return status
+    for event in run.info.get("events", []):
+        if event.get("kind") == status:
+            who = [f"vehicle {event['vehicle']}"] if event.get("vehicle") is not None else []
+            what = [event["detail"]] if event.get("detail") else []
+            suffix = f" ({': '.join(who + what)})" if who or what else ""
+            return f"{status} at t={event['t_s']:.3f} s{suffix}"
+    t_breach = _first_breach(run)
+    if status == "breach" and t_breach is not None:
+        return f"breach at t={t_breach:.3f} s"
+    return status
+
+
+@metric("rmse_m")
+def _rmse(run: RunLogs) -> float | None:
+    """sqrt(mean over samples and vehicles of |p - p_d|^2) [m]."""
+    squared = np.concatenate([error_norm(log) ** 2 for log in _controller_logs(run)])
+    return float(np.sqrt(squared.mean())) if len(squared) else None
+
+
+@metric("steady_state_error_m")
+def _steady_state_error(run: RunLogs) -> float | None:
+    """max |p - p_d| over each vehicle's last 10 s of log (all of it if shorter), all vehicles [m]."""
+    tails = [error_norm(log)[last_window(log["t_s"], STEADY_STATE_WINDOW_S)]
+             for log in _controller_logs(run)]
+    values = np.concatenate(tails)
+    return float(values.max()) if len(values) else None
+
+
+@metric("settling_time_s")
+def _settling_time(run: RunLogs) -> float | None:
+    """Time after which every vehicle stays within 0.01 m of its reference [s]; None: never."""
+    times = [settling_time(log["t_s"], error_norm(log), SETTLING_BAND_M) for log in _controller_logs(run)]
+    return None if not times or any(t is None for t in times) else max(times)
+
+
+@metric("min_separation_m")
+def _min_separation(run: RunLogs) -> float | None:
+    """Smallest distance between any two vehicles (controller-logged positions) on the
+    common time grid [m]."""
+    _, positions = aligned(run, POSITION)
+    return min_pairwise_distance(positions)
+
+
+def _min_margins(run: RunLogs) -> dict[str, float | None]:
+    position = _pooled(_controller_logs(run), "margin_min")
+    attitude = _pooled(_plant_logs(run), "att_margin")
+    return {
+        "position": float(position.min()) if len(position) else None,
+        "attitude": float(attitude.min()) if len(attitude) else None,
+    }
+
+
+@metric("min_barrier_margin")
+def _min_barrier_margin(run: RunLogs) -> float | None:
+    """Smallest (Omega - d)/Omega over time, vehicles, tracking, pair and attitude barriers [-]."""
+    values = [v for v in _min_margins(run).values() if v is not None]
+    return min(values) if values else None
+
+
+@metric("min_barrier_margin_by_kind")
+def _min_barrier_margin_by_kind(run: RunLogs) -> dict[str, float | None]:
+    """min_barrier_margin split into position axes (controller) and attitude (plant)."""
+    return _min_margins(run)
+
+
+@metric("u1_final_n")
+def _u1_final(run: RunLogs) -> list[float | None]:
+    """Mean u1 over each vehicle's last 5 s, in run.json vehicle order [N]."""
+    means = []
+    for log in _controller_logs(run):
+        tail = log["u1_n"][last_window(log["t_s"], U1_FINAL_WINDOW_S)]
+        means.append(float(tail.mean()) if len(tail) else None)
+    return means
+
+
+def _step_time_percentile(run: RunLogs, q: float) -> float | None:
+    values = _pooled(_controller_logs(run), "compute_us")
+    return float(np.percentile(values, q)) if len(values) else None
+
+
+@metric("controller_step_us_p50")
+def _step_p50(run: RunLogs) -> float | None:
+    return _step_time_percentile(run, 50)
+
+
+@metric("controller_step_us_p99")
+def _step_p99(run: RunLogs) -> float | None:
+    return _step_time_percentile(run, 99)
+
+
+@metric("controller_step_us_mean")
+def _step_mean(run: RunLogs) -> float | None:
+    """Average controller step time [us] (Table 1's "average calculation time")."""
+    values = _pooled(_controller_logs(run), "compute_us")
+    return float(values.mean()) if len(values) else None
+
+
+@metric("saturation_events_by_kind")
+def _saturation_by_kind(run: RunLogs) -> dict[str, int]:
+    """Rows flagged per kind: tilt and thrust (controller steps), torque (plant samples)."""
+    return {
+        "tilt": int(sum((log["sat_tilt"] > 0).sum() for log in _controller_logs(run))),
+        "thrust": int(sum((log["sat_thrust"] > 0).sum() for log in _controller_logs(run))),
+        "torque": int(sum((log["sat_torque"] > 0).sum() for log in _plant_logs(run))),
+    }
+
+
+@metric("saturation_events")
+def _saturation_events(run: RunLogs) -> int:
+    """Rows with any saturation flag: controller steps (tilt or thrust) + plant samples (torque)."""
+    controller = sum(((log["sat_tilt"] > 0) | (log["sat_thrust"] > 0)).sum() for log in _controller_logs(run))
+    plant = sum((log["sat_torque"] > 0).sum() for log in _plant_logs(run))
+    return int(controller + plant)
+
+
+def metrics_of(run: RunLogs) -> dict:
+    """Every registered metric that applies to the run's mode, in registration order."""
+    mode = run.info["mode"]
+    return {m.name: m.fn(run) for m in _METRICS if m.modes is None or mode in m.modes}
+
+
+def compute_metrics(run_dir: str | os.PathLike) -> dict:
+    """Metrics of the run folder ``run_dir`` (see the module docstring for the keys)."""
+    return metrics_of(load_run(run_dir))
+
+
+def _to_json(value: Any) -> Any:
+    """Plain JSON: numpy scalars to Python numbers, NaN/inf to null."""
+    if isinstance(value, dict):
+        return {k: _to_json(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_to_json(v) for v in value]
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        return _finite_or_none(float(value))
+    return value
+
+
+def _write_metrics(run_dir: Path, metrics: dict) -> None:
+    (run_dir / "metrics.json").write_text(json.dumps(_to_json(metrics), indent=2) + "\n")
+
+
+# ----------------------------------------------------------------------------------------
+# Plots (matplotlib object API, Agg canvas: no pyplot, no global backend state)
+# ----------------------------------------------------------------------------------------
+
+
+def _decimated(log: np.ndarray) -> np.ndarray:
+    return log[:: max(1, math.ceil(len(log) / PLOT_MAX_POINTS))]
+
+
+def _colour(k: int) -> str:
+    return f"C{k % 10}"
+
+
+def _time_axes(fig: Figure, labels: Sequence[str], title: str) -> list:
+    axes = fig.subplots(len(labels), 1, sharex=True, squeeze=False)[:, 0]
+    for ax, label in zip(axes, labels):
+        ax.set_ylabel(label)
+        ax.grid(True, alpha=0.3)
+    axes[-1].set_xlabel("mission time t [s]")
+    fig.suptitle(title)
+    return list(axes)
+
+
+def _edges(run: RunLogs) -> list[tuple[int, int]]:
+    """Graph edges from run.json; all pairs when none are given."""
+    edges = [(int(i), int(j)) for i, j in run.info.get("edges", [])]
+    ids = run.vehicle_ids
+    return edges or [(ids[a], ids[b]) for a in range(len(ids)) for b in range(a + 1, len(ids))]
+
+
+def _plot_distances(run: RunLogs, fig: Figure) -> None:
+    grid, actual = aligned(run, POSITION)
+    _, reference = aligned(run, REFERENCE)
+    index = {v: k for k, v in enumerate(run.vehicle_ids)}
+    step = max(1, math.ceil(len(grid) / PLOT_MAX_POINTS))
+    (ax,) = _time_axes(fig, ["distance [m]"], "Fig. 3 - inter-agent distances |p_i - p_j|")
+    for n, (i, j) in enumerate(_edges(run)):
+        a, b = index[i], index[j]
+        d = np.linalg.norm(actual[a] - actual[b], axis=1)[::step]
+        d_ref = np.linalg.norm(reference[a] - reference[b], axis=1)[::step]
+        ax.plot(grid[::step], d, color=_colour(n), label=f"{i}-{j}")
+        ax.plot(grid[::step], d_ref, color=_colour(n), linestyle="--", label=f"{i}-{j} desired")
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(loc="best", fontsize="small", ncol=2)
+
+
+def _plot_attitude(run: RunLogs, fig: Figure) -> None:
+    labels = ["roll phi [rad]", "pitch theta [rad]", "yaw psi [rad]"]
+    axes = _time_axes(fig, labels, "Fig. 4 - attitude (plant) vs desired (controller, Eq. 29)")
+    for k, v in enumerate(run.vehicle_ids):
+        ctrl = _decimated(run.controller[v])
+        plant = _decimated(run.plant[v]) if len(run.plant[v]) else ctrl
+        for ax, angle in zip(axes, ("roll", "pitch", "yaw")):
+            ax.plot(plant["t_s"], plant[f"{angle}_rad"], color=_colour(k), label=f"vehicle {v}")
+            ax.plot(ctrl["t_s"], ctrl[f"{angle}_d_rad"], color=_colour(k), linestyle="--",
+                    label=f"vehicle {v} desired")
+    axes[0].legend(loc="best", fontsize="small", ncol=2)
+
+
+def _plot_position_errors(run: RunLogs, fig: Figure) -> None:
+    labels = ["e_x [m]", "e_y [m]", "e_z [m]"]
+    axes = _time_axes(fig, labels, "Fig. 5 - position tracking errors e = p - p_d")
+    for k, v in enumerate(run.vehicle_ids):
+        ctrl = _decimated(run.controller[v])
+        for ax, name in zip(axes, ERROR):
+            ax.plot(ctrl["t_s"], ctrl[name], color=_colour(k), label=f"vehicle {v}")
+    axes[0].legend(loc="best", fontsize="small")
+
+
+def _plot_inputs(run: RunLogs, fig: Figure) -> None:
+    labels = ["u1 thrust [N]", "u2 tau_x [N m]", "u3 tau_y [N m]", "u4 tau_z [N m]"]
+    axes = _time_axes(fig, labels, "Fig. 6 - control inputs (u1 companion, u2..u4 inner loop)")
+    for k, v in enumerate(run.vehicle_ids):
+        ctrl = _decimated(run.controller[v])
+        plant = _decimated(run.plant[v])
+        axes[0].plot(ctrl["t_s"], ctrl["u1_n"], color=_colour(k), label=f"vehicle {v}")
+        for ax, name in zip(axes[1:], ("tau_x_nm", "tau_y_nm", "tau_z_nm")):
+            ax.plot(plant["t_s"], plant[name], color=_colour(k), label=f"vehicle {v}")
+    axes[0].legend(loc="best", fontsize="small")
+
+
+def _plot_paths(run: RunLogs, fig: Figure) -> None:
+    ax = fig.add_subplot(projection="3d")
+    for k, v in enumerate(run.vehicle_ids):
+        ctrl = _decimated(run.controller[v])
+        ax.plot(ctrl["x_m"], ctrl["y_m"], ctrl["z_m"], color=_colour(k), label=f"vehicle {v}")
+        ax.plot(ctrl["xd_m"], ctrl["yd_m"], ctrl["zd_m"], color=_colour(k), linestyle="--",
+                label=f"vehicle {v} reference")
+    ax.set_xlabel("x east [m]")
+    ax.set_ylabel("y north [m]")
+    ax.set_zlabel("z up [m]")
+    ax.set_title("Fig. 7 - 3D paths and references")
+    ax.legend(loc="best", fontsize="small")
+
+
+def _formation_panel(ax, run: RunLogs, grid: np.ndarray, actual: np.ndarray,
+                     reference: np.ndarray, axes_xy: tuple[int, int]) -> None:
+    """Paths plus FORMATION_SNAPSHOTS snapshots (positions, references, graph edges) in the
+    plane of world axes ``axes_xy`` (0 x east, 1 y north, 2 z up)."""
+    h, v = axes_xy
+    index = {vid: k for k, vid in enumerate(run.vehicle_ids)}
+    step = max(1, math.ceil(len(grid) / PLOT_MAX_POINTS))
+    for k, vid in enumerate(run.vehicle_ids):
+        ax.plot(actual[k, ::step, h], actual[k, ::step, v], color=_colour(k), alpha=0.35,
+                linewidth=0.8, label=f"vehicle {vid} path")
+    snapshots = np.linspace(0, len(grid) - 1, FORMATION_SNAPSHOTS).astype(int) if len(grid) else []
+    for n in snapshots:
+        for i, j in _edges(run):
+            a, b = index[i], index[j]
+            ax.plot(actual[[a, b], n, h], actual[[a, b], n, v], color="0.2", linewidth=1.0)
+        for k in range(len(run.vehicle_ids)):
+            ax.plot(actual[k, n, h], actual[k, n, v], "o", color=_colour(k))
+            ax.plot(reference[k, n, h], reference[k, n, v], "o", markerfacecolor="none",
+                    markersize=10, color=_colour(k))
+        ax.annotate(f"t={grid[n]:.1f} s", actual[:, n, [h, v]].mean(axis=0), fontsize="small",
+                    xytext=(6, 6), textcoords="offset points")
+    names = ("x east [m]", "y north [m]", "z up [m]")
+    ax.set_xlabel(names[h])
+    ax.set_ylabel(names[v])
+    ax.grid(True, alpha=0.3)
+
+
+def _plot_formation(run: RunLogs, fig: Figure) -> None:
+    grid, actual = aligned(run, POSITION)
+    _, reference = aligned(run, REFERENCE)
+    top, side = fig.subplots(1, 2)
+    _formation_panel(top, run, grid, actual, reference, (0, 1))
+    top.set_aspect("equal", adjustable="datalim")
+    top.set_title("top view")
+    _formation_panel(side, run, grid, actual, reference, (0, 2))
+    side.set_title("side view")
+    top.plot([], [], "o", color="0.4", label="position (snapshot)")
+    top.plot([], [], "o", markerfacecolor="none", color="0.4", label="reference (snapshot)")
+    top.plot([], [], color="0.2", label="graph edges")
+    fig.legend(*top.get_legend_handles_labels(), loc="outside lower center", ncol=3, fontsize="small")
+    fig.suptitle("Fig. 8 - formation shape at snapshots")
+
+
+def _plot_error_norm(run: RunLogs, fig: Figure) -> None:
+    (ax,) = _time_axes(fig, ["|p - p_d| [m]"], "Fig. 9 - tracking error norm")
+    ax.set_yscale("log")
+    any_positive = False
+    for k, v in enumerate(run.vehicle_ids):
+        ctrl = _decimated(run.controller[v])
+        err = error_norm(ctrl)
+        err[err <= 0] = np.nan  # off the log axis
+        any_positive |= bool(np.isfinite(err).any())
+        ax.plot(ctrl["t_s"], err, color=_colour(k), label=f"vehicle {v}")
+    if not any_positive:  # nothing to autoscale a log axis on: frame the band
+        ax.set_ylim(SETTLING_BAND_M / 10, SETTLING_BAND_M * 10)
+    ax.axhline(SETTLING_BAND_M, color="k", linestyle=":", label=f"{SETTLING_BAND_M} m settling band")
+    settled = _settling_time(run)
+    if settled is not None:
+        ax.axvline(settled, color="k", linestyle="--", label=f"settled at {settled:.2f} s")
+    ax.legend(loc="best", fontsize="small")
+
+
+# (file name, caption, renderer, figure size [in]) in the paper's order.
+PLOTS: tuple[tuple[str, str, Callable[[RunLogs, Figure], None], tuple[float, float]], ...] = (
+    ("fig3_distances.png", "Fig. 3 - inter-agent distances", _plot_distances, (8, 4)),
+    ("fig4_attitude.png", "Fig. 4 - attitude vs desired", _plot_attitude, (8, 7)),
+    ("fig5_position_errors.png", "Fig. 5 - position errors per axis", _plot_position_errors, (8, 7)),
+    ("fig6_inputs.png", "Fig. 6 - control inputs u1..u4", _plot_inputs, (8, 8)),
+    ("fig7_paths_3d.png", "Fig. 7 - 3D paths", _plot_paths, (7, 6)),
+    ("fig8_formation.png", "Fig. 8 - formation shape", _plot_formation, (11, 6)),
+    ("fig9_error_norm.png", "Fig. 9 - tracking error norm", _plot_error_norm, (8, 4)),
+)
+
+
+def render_plots(run: RunLogs) -> list[Path]:
+    """Render every figure of PLOTS into ``run_dir/plots/``; returns the PNG paths."""
+    out_dir = run.run_dir / "plots"
+    out_dir.mkdir(exist_ok=True)
+    paths = []
+    for file_name, _, render, size in PLOTS:
+        fig = Figure(figsize=size, dpi=100, layout="constrained")
+        render(run, fig)
+        path = out_dir / file_name
+        fig.savefig(path, format="png")
+        paths.append(path)
+    return paths
+
+
+# ----------------------------------------------------------------------------------------
+# report.md
+# ----------------------------------------------------------------------------------------
+
+
+def _fmt(value: float | None, unit: str = "", missing: str = "n/a") -> str:
+    if value is None:
+        return missing
+    return f"{value:.5g}{' ' + unit if unit else ''}"
+
+
+def _table1_row(label: str, m: dict, status: str) -> str:
+    cells = [
+        label,
+        _fmt(m.get("settling_time_s"), missing="not settled"),
+        _fmt(m.get("rmse_m")),
+        _fmt(m.get("controller_step_us_mean")),
+        _fmt(m.get("steady_state_error_m")),
+        status,
+    ]
+    return "| " + " | ".join(cells) + " |"
+
+
+# Metrics the report formats itself; any other key goes to "Further metrics".
+_FORMATTED = {
+    "mode", "variant", "status", "status_detail", "duration_s", "logged_duration_s",
+    "settling_time_s", "rmse_m", "controller_step_us_mean", "steady_state_error_m",
+    "min_separation_m", "min_barrier_margin", "min_barrier_margin_by_kind", "u1_final_n",
+    "saturation_events", "saturation_events_by_kind", "controller_step_us_p50",
+    "controller_step_us_p99", "first_breach_t_s",
+}
+
+
+def render_markdown(run: RunLogs, metrics: dict, variants: dict[str, dict]) -> str:
+    """report.md text for ``run`` with its ``metrics`` and the sub-runs' metrics by name."""
+    info = run.info
+    vehicles = ", ".join(f"{v['id']} ({v['mass_kg']} kg)" for v in info["vehicles"])
+    edges = ", ".join(f"{i}-{j}" for i, j in info.get("edges", [])) or "none given"
+    lines = [
+        f"# Run report: {run.run_dir.name}",
+        "",
+        f"- Mode: {metrics['mode']}; controller variant: `{metrics['variant']}`; fleet: {info['fleet']}",
+        f"- Vehicles (id, mass): {vehicles}; graph edges: {edges}",
+        f"- Duration: {_fmt(metrics['duration_s'], 's')} planned, "
+        f"{_fmt(metrics['logged_duration_s'], 's', missing='no samples')} logged",
+        f"- Status: **{metrics['status_detail']}**",
+    ]
+    events = info.get("events", [])
+    if events:
+        lines += ["", "Events:", ""]
+        for e in events:
+            who = f" (vehicle {e['vehicle']})" if e.get("vehicle") is not None else ""
+            detail = f": {e['detail']}" if e.get("detail") else ""
+            lines.append(f"- t={e['t_s']:.3f} s {e['kind']}{who}{detail}")
+
+    lines += [
+        "",
+        "## Comparison with the paper's Table 1",
+        "",
+        f"Settling: every vehicle stays within {SETTLING_BAND_M} m of its reference. Steady-state error: "
+        f"max |p - p_d| over the last {STEADY_STATE_WINDOW_S:g} s. Calculation time: mean controller step.",
+        "",
+        "| | Settling time (s) | RMSE (m) | Average calculation time (µs) | Steady-state error (m) | Status |",
+        "|---|---|---|---|---|---|",
+    ]
+    if info.get("paper_reference"):
+        lines.append(_table1_row("Paper (Table 1)", PAPER_TABLE1, "reported"))
+    lines.append(_table1_row(f"This run (`{metrics['variant']}`)", metrics, metrics["status_detail"]))
+    for name, m in variants.items():
+        lines.append(_table1_row(f"variants/{name} (`{m['variant']}`)", m, m["status_detail"]))
+
+    by_kind = metrics["min_barrier_margin_by_kind"]
+    sat = metrics["saturation_events_by_kind"]
+    u1 = ", ".join(f"vehicle {v}: {_fmt(u, 'N')}" for v, u in zip(run.vehicle_ids, metrics["u1_final_n"]))
+    lines += [
+        "",
+        "## Other metrics",
+        "",
+        f"- Minimum separation between any two vehicles: {_fmt(metrics['min_separation_m'], 'm')}",
+        f"- Minimum barrier margin (Omega - d)/Omega: {_fmt(metrics['min_barrier_margin'])} "
+        f"(position axes {_fmt(by_kind['position'])}, attitude {_fmt(by_kind['attitude'])})",
+        f"- u1 final (mean over the last {U1_FINAL_WINDOW_S:g} s): {u1}",
+        f"- Saturation: {metrics['saturation_events']} flagged rows "
+        f"(tilt {sat['tilt']}, thrust {sat['thrust']}, torque {sat['torque']})",
+        f"- Controller step time: p50 {_fmt(metrics['controller_step_us_p50'], 'µs')}, "
+        f"p99 {_fmt(metrics['controller_step_us_p99'], 'µs')}, "
+        f"mean {_fmt(metrics['controller_step_us_mean'], 'µs')}",
+        f"- First breach-flagged step: {_fmt(metrics['first_breach_t_s'], 's', missing='none')}",
+    ]
+    further = {k: v for k, v in metrics.items() if k not in _FORMATTED and k != "variants"}
+    if further:
+        lines += ["", "## Further metrics", ""]
+        lines += [f"- {k}: {json.dumps(_to_json(v))}" for k, v in further.items()]
+
+    lines += ["", "## Figures", ""]
+    for file_name, caption, _, _ in PLOTS:
+        lines += [f"![{caption}](plots/{file_name})", ""]
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------------------
+# Entry point
+# ----------------------------------------------------------------------------------------
+
+
+def write_report(run_dir: str | os.PathLike) -> dict:
+    """Write metrics.json, plots/*.png and report.md into ``run_dir``; return its metrics.
+
+    Each ``variants/<name>/`` sub-run gets its own metrics.json and a row in the Table-1
+    comparison; the returned (and written) metrics carry them under ``"variants"``.
+    """
+    run = load_run(run_dir)
+    metrics = metrics_of(run)
+    variants = {}
+    for sub_dir in variant_dirs(run.run_dir):
+        variants[sub_dir.name] = compute_metrics(sub_dir)
+        _write_metrics(sub_dir, variants[sub_dir.name])
+    render_plots(run)
+    (run.run_dir / "report.md").write_text(render_markdown(run, metrics, variants) + "\n")
+    metrics["variants"] = variants
+    _write_metrics(run.run_dir, metrics)
+    return metrics

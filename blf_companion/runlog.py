@@ -1,0 +1,289 @@
+"""Run-folder layout and the per-vehicle CSV log format.
+
+Every run (offline simulator now, SITL fleet later) leaves one folder::
+
+    RUN/
+      config.yaml            resolved mission (written by the caller)
+      run.json               run description, see RUN_INFO_KEYS below
+      controller_<id>.csv    one row per control step (companion side), CONTROLLER_COLUMNS
+      plant_<id>.csv         one row per telemetry sample (autopilot/plant side), PLANT_COLUMNS
+      variants/<name>/       optional: the same mission flown with another controller variant
+      metrics.json, report.md, plots/   written by blf_companion.report.write_report
+
+The CSV files are plain comma-separated text with one header line, loadable with
+``numpy.genfromtxt(path, delimiter=",", names=True)``, ``pandas.read_csv(path)`` or
+:func:`load_log`. Floats are written with ``repr`` (shortest string that round-trips
+exactly), so 1e-4 m tracking errors lose nothing. Flags are 0.0/1.0. NaN means "not
+available for this row".
+
+Frames: ENU world (x east, y north, z up), FLU body (x forward, y left, z up), ZYX Euler
+angles (roll about x, pitch about y, yaw about z), as in the paper and all control code.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+
+# ----------------------------------------------------------------------------------------
+# Column lists. The single place where the log columns are defined.
+# ----------------------------------------------------------------------------------------
+
+CONTROLLER_COLUMNS: tuple[str, ...] = (
+    "t_s",                                   # mission time [s] (autopilot clock)
+    "x_m", "y_m", "z_m",                     # position p [m; ENU world]
+    "vx_mps", "vy_mps", "vz_mps",            # velocity v [m/s; ENU world]
+    "roll_rad", "pitch_rad", "yaw_rad",      # attitude [rad; ZYX Euler, ENU/FLU]
+    "xd_m", "yd_m", "zd_m",                  # reference position p_d [m; ENU world]
+    "vxd_mps", "vyd_mps", "vzd_mps",         # reference velocity v_d [m/s; ENU world]
+    "ex_m", "ey_m", "ez_m",                  # tracking error e = p - p_d [m; ENU world]
+    "evx_mps", "evy_mps", "evz_mps",         # velocity error v - v_d [m/s; ENU world]
+    "Bx", "By", "Bz",                        # tracking barrier weight B_i per axis [-]
+    "Ax", "Ay", "Az",                        # A_i = B_i e_i + 2 sum_j B_ij (e_i - e_j) per axis [m]
+    "alphax", "alphay", "alphaz",            # virtual velocity alpha_i per axis [m/s; ENU world]
+    "margin_min",                            # min over tracking and pair barriers (position axes)
+                                             #   of (Omega - d) / Omega [-]; <= 0 means breached
+    "u1_n",                                  # collective thrust u1 [N; along body +z]
+    "thrust_norm",                           # normalised thrust sent to the autopilot [0..1]
+    "roll_d_rad", "pitch_d_rad", "yaw_d_rad",  # attitude target (Eq. 29) [rad; ZYX Euler]
+    "rate_ff_p", "rate_ff_q", "rate_ff_r",   # body-rate feed-forward [rad/s; FLU body]
+    "sat_tilt",                              # 1 if the tilt target was clipped this step
+    "sat_thrust",                            # 1 if the thrust was clipped this step
+    "breach",                                # 1 if any barrier was at/over its limit this step
+    "compute_us",                            # controller step wall time [us]
+    "sample_age_ms",                         # telemetry sample age when the setpoint left [ms]
+    "neighbour_age_max_ms",                  # oldest neighbour sample used this step [ms]
+)
+
+PLANT_COLUMNS: tuple[str, ...] = (
+    "t_s",                                   # mission time [s] (autopilot clock)
+    "x_m", "y_m", "z_m",                     # position [m; ENU world]
+    "vx_mps", "vy_mps", "vz_mps",            # velocity [m/s; ENU world]
+    "roll_rad", "pitch_rad", "yaw_rad",      # attitude [rad; ZYX Euler, ENU/FLU]
+    "roll_sp_rad", "pitch_sp_rad", "yaw_sp_rad",  # attitude setpoint tracked by the inner loop
+                                             #   after its command filter [rad; ZYX Euler]
+    "thrust_n",                              # applied collective thrust [N; body +z]
+    "tau_x_nm", "tau_y_nm", "tau_z_nm",      # inner-loop torques u2, u3, u4 [N m; FLU body]
+    "att_margin",                            # attitude barrier margin (Omega7 - |e7|) / Omega7 [-]
+    "sat_torque",                            # 1 if a torque was clipped this sample
+)
+
+def controller_row(t_s: float, position_m, velocity_mps, euler_rad, ref_position_m, ref_velocity_mps,
+                   out, body_rate_ff_flu, compute_us: float, sample_age_ms: float,
+                   neighbour_age_max_ms: float) -> tuple:
+    """One CONTROLLER_COLUMNS row from a control step's inputs and its ``ControlOutput`` ``out``.
+
+    Shared by the offline simulator and the companion so both logs mean the same thing.
+    ``body_rate_ff_flu``: the feed-forward actually sent, as body rates [rad/s; FLU body].
+    """
+    return (t_s, *position_m, *velocity_mps, *euler_rad, *ref_position_m, *ref_velocity_mps,
+            *out.error, *out.error_rate, *out.B, *out.A, *out.alpha, out.margin_min, out.thrust_n,
+            out.thrust_norm, *out.euler_d, *body_rate_ff_flu, out.sat_tilt, out.sat_thrust,
+            out.breach is not None, compute_us, sample_age_ms, neighbour_age_max_ms)
+
+
+# ----------------------------------------------------------------------------------------
+# Folder layout
+# ----------------------------------------------------------------------------------------
+
+CONFIG_FILE = "config.yaml"
+RUN_INFO_FILE = "run.json"
+VARIANTS_DIR = "variants"
+
+# Keys of run.json (all required):
+#   mode "simulate"|"sitl"; variant (controller variant name); fleet (fleet name);
+#   duration_s (planned mission length [s]); gravity_mps2 [m/s^2];
+#   vehicles [{"id": int, "mass_kg": float}, ...] (this order is the report's vehicle order);
+#   edges [[id_i, id_j], ...] (communication graph); omega {"z"|"x"|"y": {"track_m", "pair_m"},
+#   "attitude_rad": float} (barrier limits); paper_reference (compare with the paper's Table 1);
+#   status "completed"|"breach"|"aborted"; events [see make_event].
+RUN_INFO_KEYS: tuple[str, ...] = (
+    "mode", "variant", "fleet", "duration_s", "gravity_mps2", "vehicles", "edges",
+    "omega", "paper_reference", "status", "events",
+)
+
+
+def controller_log_path(run_dir: str | os.PathLike, vehicle_id: int) -> Path:
+    """Path of vehicle ``vehicle_id``'s controller log inside ``run_dir``."""
+    return Path(run_dir) / f"controller_{vehicle_id}.csv"
+
+
+def plant_log_path(run_dir: str | os.PathLike, vehicle_id: int) -> Path:
+    """Path of vehicle ``vehicle_id``'s plant (autopilot side) log inside ``run_dir``."""
+    return Path(run_dir) / f"plant_{vehicle_id}.csv"
+
+
+def make_event(t_s: float, kind: str, vehicle: int | None = None, detail: str = "") -> dict:
+    """One entry of run.json ``events``.
+
+    ``t_s`` mission time [s]; ``kind`` e.g. "breach", "abort", "saturation", "failsafe";
+    ``vehicle`` the vehicle id it concerns (None: whole fleet); ``detail`` free text.
+    The report describes a non-completed run by its first event whose kind equals the status.
+    """
+    return {"t_s": float(t_s), "kind": kind, "vehicle": vehicle, "detail": detail}
+
+
+def write_run_info(run_dir: str | os.PathLike, info: Mapping[str, Any]) -> Path:
+    """Write run.json atomically (temp file + rename); refuses a dict missing RUN_INFO_KEYS."""
+    missing = [key for key in RUN_INFO_KEYS if key not in info]
+    if missing:
+        raise ValueError(f"run.json is missing keys: {', '.join(missing)}")
+    path = Path(run_dir) / RUN_INFO_FILE
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(dict(info), indent=2) + "\n")
+    os.replace(tmp, path)
+    return path
+
+
+def read_run_info(run_dir: str | os.PathLike) -> dict:
+    """Read run.json of ``run_dir``."""
+    return json.loads((Path(run_dir) / RUN_INFO_FILE).read_text())
+
+
+def variant_dirs(run_dir: str | os.PathLike) -> list[Path]:
+    """Sub-run folders under ``run_dir/variants/`` that hold a run.json, sorted by name."""
+    root = Path(run_dir) / VARIANTS_DIR
+    if not root.is_dir():
+        return []
+    return sorted(p for p in root.iterdir() if (p / RUN_INFO_FILE).is_file())
+
+
+# ----------------------------------------------------------------------------------------
+# Writer
+# ----------------------------------------------------------------------------------------
+
+class CsvLog:
+    """Append-only CSV writer: header on open, one row per :meth:`write`.
+
+    Rows are buffered and flushed to the OS when a write finds the last flush at least
+    ``flush_interval_s`` of wall time old, and on :meth:`close`. So the rows a crash can
+    lose were all written within one ``flush_interval_s`` window. ``clock`` returns wall
+    time [s] (monotonic); tests inject a fake one.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        columns: Sequence[str],
+        flush_interval_s: float = 1.0,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        if len(set(columns)) != len(columns):
+            raise ValueError("duplicate column names")
+        self.path = Path(path)
+        self.columns = tuple(columns)
+        self._index = {name: i for i, name in enumerate(self.columns)}
+        self._flush_interval_s = flush_interval_s
+        self._clock = clock
+        self._file: TextIO = open(self.path, "w", newline="", buffering=1 << 16)
+        self._file.write(",".join(self.columns) + "\n")
+        self.flush()
+
+    def write(self, row: Sequence[float] | Mapping[str, float]) -> None:
+        """Append one row: a sequence in column order, or a dict with exactly the columns."""
+        if isinstance(row, Mapping):
+            if row.keys() != self._index.keys():
+                missing = sorted(self._index.keys() - row.keys())
+                unknown = sorted(row.keys() - self._index.keys())
+                raise ValueError(f"row keys differ from columns: missing {missing}, unknown {unknown}")
+            values = [row[name] for name in self.columns]
+        else:
+            values = list(row)
+            if len(values) != len(self.columns):
+                raise ValueError(f"row has {len(values)} values, log has {len(self.columns)} columns")
+        self._file.write(",".join([repr(float(v)) for v in values]) + "\n")
+        if self._clock() - self._last_flush >= self._flush_interval_s:
+            self.flush()
+
+    def flush(self) -> None:
+        """Hand buffered rows to the OS now."""
+        self._file.flush()
+        self._last_flush = self._clock()
+
+    def close(self) -> None:
+        """Flush and close (idempotent)."""
+        if not self._file.closed:
+            self.flush()
+            self._file.close()
+
+    def __enter__(self) -> CsvLog:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+
+# ----------------------------------------------------------------------------------------
+# Readers
+# ----------------------------------------------------------------------------------------
+
+def load_log(path: str | os.PathLike) -> np.ndarray:
+    """Load a CSV log as a 1-D numpy structured array of float64 fields named by the header.
+
+    ``log["t_s"]`` is the time column, ``len(log)`` the row count, ``log.dtype.names`` the
+    columns. A final line without a newline (the writer was killed mid-row) is dropped.
+    A header-only file gives an empty array that still has the named fields.
+    """
+    text = Path(path).read_text()
+    lines = text.split("\n")
+    # After split, the last element is "" when the file ends in a newline; otherwise it is
+    # a partial row (or a partial header) and is discarded.
+    complete = lines[:-1]
+    if not complete:
+        raise ValueError(f"{path}: no header line")
+    names = complete[0].split(",")
+    dtype = np.dtype([(name, np.float64) for name in names])
+    rows = [line for line in complete[1:] if line]
+    if not rows:
+        return np.empty(0, dtype=dtype)
+    values = np.loadtxt(rows, delimiter=",", dtype=np.float64, ndmin=2)
+    out = np.empty(values.shape[0], dtype=dtype)
+    for i, name in enumerate(names):
+        out[name] = values[:, i]
+    return out
+
+
+def empty_log(columns: Sequence[str]) -> np.ndarray:
+    """A zero-row structured array with ``columns`` (stands in for a log never written)."""
+    return np.empty(0, dtype=[(name, np.float64) for name in columns])
+
+
+@dataclass
+class RunLogs:
+    """Everything in one run folder, loaded.
+
+    ``info`` is run.json; ``vehicle_ids`` the vehicles in run.json order; ``controller`` and
+    ``plant`` map vehicle id to its log (a zero-row array when the file does not exist,
+    e.g. a process that died before its first step).
+    """
+
+    run_dir: Path
+    info: dict
+    vehicle_ids: list[int]
+    controller: dict[int, np.ndarray] = field(default_factory=dict)
+    plant: dict[int, np.ndarray] = field(default_factory=dict)
+
+
+def load_run(run_dir: str | os.PathLike) -> RunLogs:
+    """Load run.json and every vehicle's controller and plant log from ``run_dir``."""
+    run_dir = Path(run_dir)
+    info = read_run_info(run_dir)
+    ids = [int(v["id"]) for v in info["vehicles"]]
+
+    def load_or_empty(path: Path, columns: Sequence[str]) -> np.ndarray:
+        return load_log(path) if path.is_file() else empty_log(columns)
+
+    return RunLogs(
+        run_dir=run_dir,
+        info=info,
+        vehicle_ids=ids,
+        controller={i: load_or_empty(controller_log_path(run_dir, i), CONTROLLER_COLUMNS) for i in ids},
+        plant={i: load_or_empty(plant_log_path(run_dir, i), PLANT_COLUMNS) for i in ids},
+    )
