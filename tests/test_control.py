@@ -7,7 +7,7 @@ import pytest
 from blf_companion.control.attitude import InnerAttitudeLoop, attitude_torque
 from blf_companion.control.filters import CommandFilter
 from blf_companion.control.formation import (PAPER, REGULARIZED, AxisParams, FormationController,
-                                             VehicleLawParams, axis_law)
+                                             VehicleLawParams, axis_law, nominal_euler_rate)
 
 G = 9.8
 MASS = 1.47
@@ -15,7 +15,7 @@ MASS = 1.47
 
 def law_params(variant=REGULARIZED, k=(4.0, 4.0), omega=(0.49, 0.25, 0.1), tilt_deg=35.0, vehicle_id=1):
     axes = tuple(AxisParams(k[0], k[1], o, o) for o in omega)
-    return VehicleLawParams(vehicle_id, axes, variant, MASS, G, 30.0, math.radians(tilt_deg), 0.0, 40.0, 0.9)
+    return VehicleLawParams(vehicle_id, axes, variant, MASS, G, 30.0, math.radians(tilt_deg), 0.0)
 
 
 def alpha_dot_from_law(res, k_vel, v_d, e_dot):
@@ -78,7 +78,7 @@ def test_regularized_reduces_to_pd_near_origin():
 
 def test_hover_on_target_gives_weight_and_level_attitude():
     ctrl = FormationController(law_params())
-    out = ctrl.step(0.0, (1.0, 2.0, 3.0), (0, 0, 0), (0, 0, 0), (1.0, 2.0, 3.0), (0, 0, 0), (0, 0, 0),
+    out = ctrl.step(0.0, (1.0, 2.0, 3.0), (0, 0, 0), (0, 0, 0), (1.0, 2.0, 3.0), (0, 0, 0), (0, 0, 0), (0, 0, 0),
                     [(2, (0, 0, 0), (0, 0, 0))])
     assert out.thrust_n == pytest.approx(MASS * G)
     assert out.thrust_norm == pytest.approx(MASS * G / 30.0)
@@ -91,31 +91,54 @@ def test_steady_circle_thrust_is_e7_value():
     # On the Eq. 34 circle at t = 0: a_d = (0, −1, 0); in steady state the tilt makes u1 = m√(g²+1).
     a_c = 1.0
     ctrl = FormationController(law_params())
-    out = ctrl.step(0.0, (0, 4, 0), (2, 0, 0), (0, 0, 0), (0, 4, 0), (2, 0, 0), (0, -a_c, 0))
+    out = ctrl.step(0.0, (0, 4, 0), (2, 0, 0), (0, 0, 0), (0, 4, 0), (2, 0, 0), (0, -a_c, 0), (0, 0, 0))
     # The commanded tilt: y acceleration −1 at yaw 0 means sinφ_d = −u_v5 = a_c m/u1 > 0 (FLU roll right).
     assert out.euler_d[0] > 0 and abs(out.euler_d[1]) < 1e-12
     # Flying at that tilt, Eq. 16 gives the E7 thrust (computed from the paper's formula, not the code).
     roll = math.atan2(a_c, G)
-    out = ctrl.step(0.01, (0, 4, 0), (2, 0, 0), (roll, 0, 0), (0, 4, 0), (2, 0, 0), (0, -a_c, 0))
+    out = ctrl.step(0.01, (0, 4, 0), (2, 0, 0), (roll, 0, 0), (0, 4, 0), (2, 0, 0), (0, -a_c, 0), (0, 0, 0))
     assert out.thrust_n == pytest.approx(MASS * math.sqrt(G * G + a_c * a_c), rel=1e-12)
     assert out.euler_d[0] == pytest.approx(roll, rel=1e-9)
 
 
 def test_eq29_directions_at_yaw_0_and_90():
     ctrl = FormationController(law_params())
-    east = ctrl.step(0.0, (-0.01, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0))
+    east = ctrl.step(0.0, (-0.01, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0))
     assert east.euler_d[1] > 0 and abs(east.euler_d[0]) < 1e-12    # pitch forward (east) at yaw 0
-    north = ctrl.step(0.01, (0, -0.01, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0))
+    north = ctrl.step(0.01, (0, -0.01, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0))
     assert north.euler_d[0] < 0 and abs(north.euler_d[1]) < 1e-12  # roll left (north) at yaw 0
-    ctrl.reset()
     # Facing north (ψ = 90°), a northward demand is a forward pitch.
-    north90 = ctrl.step(0.0, (0, -0.01, 0), (0, 0, 0), (0, 0, math.pi / 2), (0, 0, 0), (0, 0, 0), (0, 0, 0))
+    north90 = ctrl.step(0.0, (0, -0.01, 0), (0, 0, 0), (0, 0, math.pi / 2), (0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0))
     assert north90.euler_d[1] > 0 and abs(north90.euler_d[0]) < 1e-9
+
+
+def test_nominal_euler_rate_is_derivative_of_nominal_attitude():
+    # Along the Eq. 34 helix, the open-loop feed-forward equals d/dt of the Eq. 29 attitude that
+    # flies it exactly (computed here from Eq. 4 by finite differences).
+    from blf_companion.trajectory import Helix
+    helix = Helix((0, 0, 0), 4.0, 0.5, 0.0, -0.1)
+
+    def attitude(t, yaw):
+        a = helix.sample(t).acceleration_mps2
+        f = np.array([a[0], a[1], a[2] + G])
+        thrust = np.linalg.norm(f)
+        roll = math.asin((f[0] * math.sin(yaw) - f[1] * math.cos(yaw)) / thrust)
+        pitch = math.asin((f[0] * math.cos(yaw) + f[1] * math.sin(yaw)) / (thrust * math.cos(roll)))
+        return np.array([roll, pitch])
+
+    h = 1e-5
+    for t, yaw in ((0.0, 0.0), (1.7, 0.0), (4.2, 0.7)):
+        s = helix.sample(t)
+        rates = nominal_euler_rate(s.acceleration_mps2, s.jerk_mps3, yaw, G)
+        fd = (attitude(t + h, yaw) - attitude(t - h, yaw)) / (2 * h)
+        assert rates[:2] == pytest.approx(tuple(fd), rel=1e-6, abs=1e-9)
+        assert rates[2] == 0.0
+    assert nominal_euler_rate((0, 0, 0), (0, 0, 0), 0.3, G) == (0.0, 0.0, 0.0)
 
 
 def test_tilt_and_thrust_saturation_are_flagged_and_bounded():
     ctrl = FormationController(law_params(tilt_deg=20.0))
-    out = ctrl.step(0.0, (-0.4, 0, 0.09), (0, 0, 0.5), (0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0))
+    out = ctrl.step(0.0, (-0.4, 0, 0.09), (0, 0, 0.5), (0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0))
     assert out.sat_tilt and abs(out.euler_d[1]) == pytest.approx(math.radians(20.0))
     assert out.sat_thrust and out.thrust_n == 0.0  # far above target and climbing: thrust clipped at 0
 
@@ -123,12 +146,12 @@ def test_tilt_and_thrust_saturation_are_flagged_and_bounded():
 @pytest.mark.parametrize("variant", [REGULARIZED, PAPER])
 def test_breach_is_reported_and_outputs_stay_finite(variant):
     ctrl = FormationController(law_params(variant=variant))
-    out = ctrl.step(1.5, (0, 0, 0.2), (0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0))
+    out = ctrl.step(1.5, (0, 0, 0.2), (0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0))
     assert out.breach is not None and out.breach.kind == "track" and out.breach.axis == "z"
     assert out.breach.distance == pytest.approx(0.2) and out.breach.t_s == 1.5
     assert out.margin_min == pytest.approx((0.1 - 0.2) / 0.1)
     assert all(math.isfinite(v) for v in (out.thrust_n, *out.euler_d, *out.euler_rate_d))
-    pair = ctrl.step(1.6, (0, 0, 0.05), (0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0),
+    pair = ctrl.step(1.6, (0, 0, 0.05), (0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0),
                      [(7, (0.0, 0.0, -0.06), (0, 0, 0))])
     assert pair.breach.kind == "pair" and pair.breach.neighbour == 7 and pair.breach.axis == "z"
 
@@ -136,7 +159,7 @@ def test_breach_is_reported_and_outputs_stay_finite(variant):
 def test_non_finite_input_raises():
     ctrl = FormationController(law_params())
     with pytest.raises(ValueError, match="non-finite"):
-        ctrl.step(0.0, (float("nan"), 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0))
+        ctrl.step(0.0, (float("nan"), 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0))
 
 
 def blf(d, omega):
@@ -185,7 +208,7 @@ def test_lyapunov_v2_non_increasing(axis, variant, e0, de0):
                     ej, dej = [0.0] * 3, [0.0] * 3
                     ej[axis], dej[axis] = e[j], de[j]
                     nbs.append((j, ej, dej))
-            o = ctrls[i].step(0.0, pos, vel, (0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0), nbs)
+            o = ctrls[i].step(0.0, pos, vel, (0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0), nbs)
             if axis == 2:   # plant: z̈ = −g + u1/m (level attitude), Eq. 5
                 assert not o.sat_thrust  # the theorem is about the unsaturated law
                 out.append(o.thrust_n / MASS - G)
@@ -291,6 +314,18 @@ def test_command_filter_tracks_ramp():
     assert np.allclose(rate_ff, slope) and np.allclose(acc_ff, 0.0, atol=1e-9)
     assert np.allclose(rate, slope, rtol=1e-6)                         # rate estimate converges
     assert np.allclose(value, command - 2 * zeta / wn * slope, atol=1e-9)  # classic lag 2ζ/ω_n
+
+
+def test_command_filter_respects_rate_and_acceleration_limits():
+    f = CommandFilter(np.zeros(2), 80.0, 0.9, max_rate=np.array([2.0, np.inf]), max_acc=np.array([50.0, np.inf]))
+    rates, accs = [], []
+    for _ in range(500):
+        value, rate, acc = f.update(0.002, np.array([1.0, 1.0]))
+        rates.append(rate.copy()), accs.append(acc.copy())
+    rates, accs = np.array(rates), np.array(accs)
+    assert np.max(np.abs(rates[:, 0])) <= 2.0 + 1e-12 and np.max(np.abs(accs[:, 0])) <= 50.0
+    assert np.max(np.abs(rates[:, 1])) > 10.0           # the unlimited component is much faster
+    assert value[0] == pytest.approx(1.0, abs=1e-3)      # still arrives
 
 
 def test_command_filter_unwraps_yaw():

@@ -66,11 +66,14 @@ class InnerAttitudeLoop:
 
     A setpoint (η_sp, η̇_ff) arrives at the companion's rate and is held with first-order
     extrapolation η_r(t) = η_sp + η̇_ff (t − t_sp) (capped at ``max_extrapolation_s``); the command
-    filter (filters.py) turns η_r into the smooth η_d, η̇_d, η̈_d that Eq. 30 needs (erratum E6).
+    filter (filters.py) turns η_r into the smooth η_d, η̇_d, η̈_d that Eq. 30 needs (erratum E6),
+    within ``max_rate_rad_s`` and ``max_acc_rad_s2`` ((N,3) or scalar) so the reference stays
+    flyable when the torques saturate.
     """
 
     def __init__(self, inertia_kgm2, k_att: float, k_rate: float, omega_rad: float,
-                 filter_natural_freq_rad_s: float, filter_damping: float,
+                 filter_natural_freq_rad_s: float, filter_damping: float, *,
+                 max_rate_rad_s=np.inf, max_acc_rad_s2=np.inf,
                  initial_euler=None, max_extrapolation_s: float = 0.1):
         self.inertia = np.array(inertia_kgm2, dtype=float)
         n = self.inertia.shape[0]
@@ -81,6 +84,7 @@ class InnerAttitudeLoop:
         self.rate_ff = np.zeros((n, 3))         # η̇_ff [rad/s]
         self.setpoint_time = np.zeros(n)        # t_sp [s; plant time]
         self.filter = CommandFilter(start, filter_natural_freq_rad_s, filter_damping,
+                                    max_rate=max_rate_rad_s, max_acc=max_acc_rad_s2,
                                     angle_axes=[False, False, True])
         self.reference = start.copy()           # filtered η_d tracked at the last step [rad], (N,3)
         self.margin = np.ones(n)                # (Ω7 − ‖e7‖)/Ω7 at the last step

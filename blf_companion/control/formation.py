@@ -15,7 +15,6 @@ from dataclasses import dataclass
 from typing import NamedTuple, Sequence
 
 from .barrier import GAP_FLOOR, BarrierBreach
-from .filters import command_filter_step
 
 REGULARIZED = "regularized"
 PAPER = "paper"
@@ -94,6 +93,42 @@ def axis_law(e: float, e_dot: float, v_d: float, a_d: float,
     return AxisResult(alpha_dot - A - k_vel * z, alpha, A, b_track, margin, breached)
 
 
+def nominal_euler_rate(acc, jerk, yaw: float, gravity: float) -> tuple:
+    """η̇ of the attitude that flies the reference exactly (e ≡ 0), from its acceleration and jerk.
+
+    On the reference, Eq. 4 gives the specific thrust T = ‖a + g e_z‖ and Eq. 29 the attitude
+    sinφ = (a_x sinψ − a_y cosψ)/T, sinθ = (a_x cosψ + a_y sinψ)/(T cosφ); differentiating with
+    ȧ = jerk and ψ̇ = 0 gives the rates (E6, the analytic option: open loop, so it cannot feed the
+    closed-loop error back through the rate feed-forward).  Returns (φ̇, θ̇, ψ̇) [rad/s].
+    """
+    ax, ay, az = acc[0], acc[1], acc[2] + gravity
+    jx, jy, jz = jerk[0], jerk[1], jerk[2]
+    s_yaw, c_yaw = math.sin(yaw), math.cos(yaw)
+    thrust = math.sqrt(ax * ax + ay * ay + az * az)
+    thrust_dot = (ax * jx + ay * jy + az * jz) / thrust
+    n_roll = ax * s_yaw - ay * c_yaw                      # T sinφ
+    s_roll = n_roll / thrust
+    c_roll = math.sqrt(max(1.0 - s_roll * s_roll, 1e-12))
+    roll_dot = ((jx * s_yaw - jy * c_yaw) * thrust - n_roll * thrust_dot) / (thrust * thrust * c_roll)
+    n_pitch = ax * c_yaw + ay * s_yaw                     # T cosφ sinθ
+    d_pitch = thrust * c_roll
+    d_pitch_dot = thrust_dot * c_roll - thrust * s_roll * roll_dot
+    s_pitch = n_pitch / d_pitch
+    c_pitch = math.sqrt(max(1.0 - s_pitch * s_pitch, 1e-12))
+    pitch_dot = ((jx * c_yaw + jy * s_yaw) * d_pitch - n_pitch * d_pitch_dot) / (d_pitch * d_pitch * c_pitch)
+    return (roll_dot, pitch_dot, 0.0)
+
+
+def predict_neighbour_error(error, error_rate, age_s: float) -> tuple:
+    """A neighbour's (e, ė) sampled ``age_s`` [s] ago, carried to now at constant ė.
+
+    Neighbour samples arrive one control step late; the pair terms B_ij (e_i − e_j) of Eq. 17 are
+    differences of nearly equal errors, so comparing a fresh e_i with a stale e_j injects an error
+    of ė·age that the barrier weights amplify during transients.
+    """
+    return (tuple(error[i] + error_rate[i] * age_s for i in range(3)), tuple(error_rate))
+
+
 @dataclass(frozen=True)
 class AxisParams:
     """Gains and barrier bounds of one position axis (paper pairs (k1,k2) z, (k3,k4) x, (k5,k6) y)."""
@@ -115,9 +150,7 @@ class VehicleLawParams:
     gravity_mps2: float
     max_thrust_n: float              # thrust that normalised 1.0 stands for [N]
     tilt_max_rad: float              # limit on |φ_d| and |θ_d|
-    yaw_rad: float                   # desired yaw ψ_d [rad; ENU, 0 = east]
-    rate_filter_natural_freq_rad_s: float   # command filter estimating η̇_d (filters.py)
-    rate_filter_damping: float
+    yaw_rad: float                   # desired yaw ψ_d [rad; ENU, 0 = east], held constant
 
     def __post_init__(self):
         if self.variant not in VARIANTS:
@@ -130,7 +163,7 @@ class ControlOutput(NamedTuple):
     thrust_n: float                  # u1 after clipping [N]
     thrust_norm: float               # u1 / max thrust, in [0, 1]
     euler_d: tuple                   # (φ_d, θ_d, ψ_d) [rad] (Eq. 29, after tilt clipping)
-    euler_rate_d: tuple              # η̇_d estimate [rad/s] (command filter; convert to body rates at the link)
+    euler_rate_d: tuple              # η̇ of the nominal trajectory [rad/s] (feed-forward; body rates at the link)
     error: tuple                     # e = p − p_d (x, y, z) [m]
     error_rate: tuple                # ė = v − v_d [m/s]
     B: tuple                         # tracking barrier weights (x, y, z)
@@ -145,24 +178,20 @@ class ControlOutput(NamedTuple):
 class FormationController:
     """Per-vehicle step of the formation law; the companion calls :meth:`step` once per telemetry sample.
 
-    The only state is the command filter that estimates η̇_d for the body-rate feed-forward.
+    Stateless: the same inputs always give the same setpoint.
     """
 
     def __init__(self, params: VehicleLawParams):
         self.params = params
-        self._filter_state = None   # (t, [η], [η̇]) of the η̇_d estimator
-
-    def reset(self) -> None:
-        """Forget the η̇_d estimator (after a hold, a re-join, a gap in telemetry)."""
-        self._filter_state = None
 
     def step(self, t_s: float, position_m, velocity_mps, euler_rad,
-             ref_position_m, ref_velocity_mps, ref_acceleration_mps2,
+             ref_position_m, ref_velocity_mps, ref_acceleration_mps2, ref_jerk_mps3,
              neighbours: Sequence[tuple[int, Sequence[float], Sequence[float]]] = ()) -> ControlOutput:
         """Compute u1 and the attitude target from the vehicle's state and its neighbours' errors.
 
         position/velocity/euler: own state (3 floats each; ENU, ZYX); ref_*: the vehicle's reference
-        p_d, v_d, a_d; neighbours: ``(id, e_j (x,y,z) [m], ė_j (x,y,z) [m/s])`` for each live neighbour.
+        p_d, v_d, a_d, j_d; neighbours: ``(id, e_j (x,y,z) [m], ė_j (x,y,z) [m/s])`` for each live
+        neighbour.
         """
         p = self.params
         e = [position_m[i] - ref_position_m[i] for i in range(3)]
@@ -201,7 +230,7 @@ class FormationController:
         if not math.isfinite(u1 + roll_d + euler_d[1]):
             raise ValueError(f"vehicle {p.vehicle_id}: non-finite control input at t={t_s} "
                              f"(state {position_m}, {velocity_mps}, {euler_rad}; neighbours {neighbours})")
-        euler_rate_d = self._estimate_euler_rate(t_s, euler_d)
+        euler_rate_d = nominal_euler_rate(ref_acceleration_mps2, ref_jerk_mps3, p.yaw_rad, p.gravity_mps2)
         margin_min = min(rx.margin, ry.margin, rz.margin)
         breach = None
         if rx.breached or ry.breached or rz.breached:
@@ -209,26 +238,6 @@ class FormationController:
         return ControlOutput(u1, u1 / p.max_thrust_n, euler_d, euler_rate_d, tuple(e), tuple(e_dot),
                              (rx.B, ry.B, rz.B), (rx.A, ry.A, rz.A), (rx.alpha, ry.alpha, rz.alpha),
                              margin_min, sat_tilt, sat_thrust, breach)
-
-    def _estimate_euler_rate(self, t_s: float, euler_d) -> tuple:
-        """η̇_d by the command filter of filters.py (rate input 0), restarted after a gap > 0.1 s."""
-        p = self.params
-        state = self._filter_state
-        dt = None if state is None else t_s - state[0]
-        if dt is None or not (0.0 < dt <= 0.1):
-            self._filter_state = (t_s, list(euler_d), [0.0, 0.0, 0.0])
-            return (0.0, 0.0, 0.0)
-        values, rates = state[1], state[2]
-        for i in range(3):
-            command = euler_d[i]
-            if i == 2:  # yaw: unwrap the command relative to the filter state
-                command = values[2] + (command - values[2] + math.pi) % (2.0 * math.pi) - math.pi
-            # Advance the state from the previous sample to now with the command now.
-            _, values[i], rates[i] = command_filter_step(
-                values[i], rates[i], command, 0.0, dt,
-                p.rate_filter_natural_freq_rad_s, p.rate_filter_damping)
-        self._filter_state = (t_s, values, rates)
-        return (rates[0], rates[1], rates[2])
 
     def _first_breach(self, t_s, e, neighbours) -> BarrierBreach:
         """Name the barrier that was reached (rare path, only called on a breach)."""

@@ -1,0 +1,123 @@
+"""Console entry points: ``blf-fleet`` (simulate / validate / report) and ``blf-companion``.
+
+Thin shells over library functions; exit status 0 = success, 1 = the mission ran but failed
+(breach, abort), 2 = bad input (nothing ran).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from .control.formation import PAPER, REGULARIZED, VARIANTS
+from .mission import MissionError, load_mission
+
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
+
+
+def _fleet_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="blf-fleet",
+        description="Fly a quadcopter formation with the distributed BLF law "
+                    "(Sadeghzadeh-Nokhodberiz et al. 2024) and report on it.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    sim = sub.add_parser(
+        "simulate", help="closed loop offline (control core + dynamics, no networking)",
+        description="Run the mission offline in one process: the formation law at rates.control_hz, "
+                    "the attitude law (Eq. 30) at rates.attitude_hz, RK4 dynamics at rates.physics_hz. "
+                    "Writes a run folder (per-vehicle CSV logs, metrics.json, plots, report.md). "
+                    "By default the other controller variant is flown too, into RUN/variants/, "
+                    "and compared in the report.")
+    sim.add_argument("config", type=Path, help="mission YAML file")
+    sim.add_argument("--out", type=Path, default=None,
+                     help="run folder to write (default: runs/<fleet>-simulate-<UTC time>)")
+    sim.add_argument("--variant", choices=VARIANTS, default=None,
+                     help="controller variant to fly (default: the mission's controller.variant)")
+    sim.add_argument("--duration", type=float, default=None, metavar="S",
+                     help="mission duration [s] (default: the mission's duration_s)")
+    sim.add_argument("--no-compare", action="store_true",
+                     help="do not also fly the other variant for comparison")
+    sim.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    val = sub.add_parser("validate", help="check a mission file and exit",
+                         description="Load and validate a mission file (schema, graph, barrier "
+                                     "precondition); print one line per problem. Exit 0 if valid, 2 if not.")
+    val.add_argument("config", type=Path, help="mission YAML file")
+
+    rep = sub.add_parser("report", help="re-render the report of a run folder",
+                         description="Recompute metrics.json, the plots and report.md from the logs in RUN_DIR.")
+    rep.add_argument("run_dir", type=Path, help="a run folder written by simulate (or run)")
+    return parser
+
+
+def _load(path: Path):
+    """The mission, or None after printing the one-line reason."""
+    try:
+        return load_mission(path)
+    except MissionError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return None
+
+
+def _simulate(args) -> int:
+    from .report import write_report
+    from .simulate import progress_bar, simulate
+
+    mission = _load(args.config)
+    if mission is None:
+        return EXIT_BAD_INPUT
+    if args.duration is not None and not args.duration > 0:
+        print("error: --duration must be > 0", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    out = args.out or Path("runs") / f"{mission.fleet}-simulate-{time.strftime('%Y%m%d-%H%M%S', time.gmtime())}"
+    variant = args.variant or mission.controller.variant
+    runs = [(variant, out)]
+    if not args.no_compare:
+        other = PAPER if variant == REGULARIZED else REGULARIZED
+        runs.append((other, out / "variants" / other))
+    main_status = None
+    for name, run_dir in runs:
+        progress = None if args.quiet else progress_bar(f"{name:>11}")
+        result = simulate(mission, run_dir, variant=name, duration_s=args.duration, progress=progress)
+        for event in result.events:
+            print(f"{name}: {event['kind']} at t={event['t_s']:.3f} s: {event['detail']}", file=sys.stderr)
+        main_status = main_status or result.status
+    metrics = write_report(out)
+    print(f"variant {variant}: {metrics['status']}; rmse {metrics['rmse_m']} m, steady-state error "
+          f"{metrics['steady_state_error_m']} m, settling {metrics['settling_time_s']} s, "
+          f"min barrier margin {metrics['min_barrier_margin']}")
+    print(f"report: {out / 'report.md'}")
+    return EXIT_OK if main_status == "completed" else EXIT_FAILED
+
+
+def _validate(args) -> int:
+    mission = _load(args.config)
+    if mission is None:
+        return EXIT_BAD_INPUT
+    print(f"{args.config}: ok ({len(mission.vehicles)} vehicles, {len(mission.edges)} edges, "
+          f"variant {mission.controller.variant}, {mission.duration_s:g} s)")
+    return EXIT_OK
+
+
+def _report(args) -> int:
+    from .report import write_report
+    from .runlog import RUN_INFO_FILE
+
+    if not (args.run_dir / RUN_INFO_FILE).is_file():
+        print(f"error: {args.run_dir}: not a run folder (no {RUN_INFO_FILE})", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    write_report(args.run_dir)
+    print(f"report: {args.run_dir / 'report.md'}")
+    return EXIT_OK
+
+
+def fleet(argv: list[str] | None = None) -> int:
+    """``blf-fleet`` as a function (for tests): returns the exit status."""
+    args = _fleet_parser().parse_args(argv)
+    return {"simulate": _simulate, "validate": _validate, "report": _report}[args.command](args)
+
+
+def fleet_main() -> None:
+    sys.exit(fleet())
