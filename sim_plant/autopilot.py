@@ -1,0 +1,432 @@
+"""Simulated PX4-like autopilots for N vehicles: arming, flight modes, offboard attitude setpoints,
+fail-safes, a small position controller (takeoff / hold / land) and the inner attitude loop.
+
+Pure logic, no sockets: the plant hands it commands and setpoints (already decoded from MAVLink)
+and the measured state, and gets thrust and torques back. Everything is vectorised over the N
+vehicles; per-message work is scalar Python only (the quaternion maths of a batch of new
+setpoints is done once per control step).
+
+Frames: the state and all control code are ENU world / FLU body with ZYX Euler angles; offboard
+setpoints arrive as MAVLink has them (quaternion NED→FRD, body rates FRD) and are converted with
+blf_companion.frames. Times are plant (simulation) time [s].
+
+PX4 behaviour reproduced (DESIGN.md §3):
+
+* Modes (PX4 custom_mode, main mode in bits 16-23, sub mode in bits 24-31): POSCTL (3; without
+  sticks it holds position, like Hold), OFFBOARD (6), AUTO (4) with TAKEOFF (2), LOITER (3 = Hold)
+  and LAND (6). Boot mode is Hold.
+* OFFBOARD is DENIED unless a SET_ATTITUDE_TARGET stream faster than 2 Hz is already arriving:
+  the last three valid setpoints span less than 1 s and the newest is at most 0.5 s old.
+* Offboard setpoint loss: no valid setpoint for ``offboard_loss_timeout_s`` (COM_OF_LOSS_T) in
+  OFFBOARD → Hold at the current position; still in that fail-safe Hold after
+  ``failsafe_land_after_s`` → LAND. Landed in LAND for ``land_disarm_delay_s`` → disarmed.
+* Disarming in the air is DENIED unless forced (param2 = 21196, as PX4). NAV_TAKEOFF needs an
+  armed vehicle; it climbs to ``takeoff_altitude_m`` above its start point (or the requested
+  altitude) and then switches to Hold.
+* SET_ATTITUDE_TARGET (type_mask bits: 1/2/4 ignore body roll/pitch/yaw rate, 32 use thrust_body,
+  64 ignore thrust, 128 ignore attitude): attitude q is NED→FRD; body rates are a feed-forward;
+  thrust 0..1 is a fraction of the vehicle's max thrust (with bit 32: −thrust_body[z], the FRD z
+  axis pointing down). A setpoint with NaN/inf in a used field, or a quaternion whose norm is off
+  by more than ``quaternion_norm_tolerance``, is rejected and counted. With the attitude ignored
+  the setpoint attitude is the measured one and the body rates drive it (rate control).
+  Out-of-range thrust is clipped to 0..1.
+
+The inner attitude loop is the paper's attitude BLF (Theorem 3, Eq. 30) behind a command filter
+(blf_companion.control.attitude.InnerAttitudeLoop); the position controller only produces its
+attitude targets (via the paper's Eq. 29) and a collective thrust, as PX4's does.
+"""
+from __future__ import annotations
+
+import enum
+import logging
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+
+from blf_companion import frames
+from blf_companion.control.attitude import InnerAttitudeLoop
+
+log = logging.getLogger("sim_plant.autopilot")
+
+FORCE_MAGIC = 21196.0
+"""param2 of MAV_CMD_COMPONENT_ARM_DISARM that forces arming/disarming (PX4, MAVSDK)."""
+
+TYPEMASK_ROLL_RATE_IGNORE = 1
+TYPEMASK_PITCH_RATE_IGNORE = 2
+TYPEMASK_YAW_RATE_IGNORE = 4
+TYPEMASK_THRUST_BODY_SET = 32     # not in the installed pymavlink's common.xml, but in MAVLink's
+TYPEMASK_THROTTLE_IGNORE = 64
+TYPEMASK_ATTITUDE_IGNORE = 128
+
+STREAM_WINDOW = 3                 # setpoints kept to judge the stream rate (> 2 Hz: 3 within 1 s)
+STREAM_MAX_AGE_S = 0.5            # newest setpoint at most this old for the stream to count
+
+
+class FlightMode(enum.IntEnum):
+    """The PX4 flight modes the simulated autopilot supports."""
+
+    POSCTL = 0
+    OFFBOARD = 1
+    AUTO_TAKEOFF = 2
+    AUTO_LOITER = 3
+    AUTO_LAND = 4
+
+    @property
+    def px4_main_sub(self) -> tuple[int, int]:
+        """(main mode, sub mode) of PX4's custom_mode."""
+        return _PX4_MODES[self]
+
+    @property
+    def custom_mode(self) -> int:
+        """HEARTBEAT.custom_mode: main mode in bits 16-23, sub mode in bits 24-31."""
+        main, sub = _PX4_MODES[self]
+        return (main << 16) | (sub << 24)
+
+    @property
+    def label(self) -> str:
+        return _LABELS[self]
+
+    @classmethod
+    def from_px4(cls, main_mode: int, sub_mode: int) -> FlightMode | None:
+        """The mode of a DO_SET_MODE (param2 main, param3 sub); None when not supported."""
+        for mode, (main, sub) in _PX4_MODES.items():
+            # Only AUTO has sub modes we distinguish; PX4 ignores the sub mode of the others.
+            if main == main_mode and (main != _PX4_AUTO or sub == sub_mode):
+                return mode
+        return None
+
+
+_PX4_AUTO = 4
+_PX4_MODES = {
+    FlightMode.POSCTL: (3, 0),
+    FlightMode.OFFBOARD: (6, 0),
+    FlightMode.AUTO_TAKEOFF: (4, 2),
+    FlightMode.AUTO_LOITER: (4, 3),
+    FlightMode.AUTO_LAND: (4, 6),
+}
+_LABELS = {
+    FlightMode.POSCTL: "POSCTL",
+    FlightMode.OFFBOARD: "OFFBOARD",
+    FlightMode.AUTO_TAKEOFF: "TAKEOFF",
+    FlightMode.AUTO_LOITER: "HOLD",
+    FlightMode.AUTO_LAND: "LAND",
+}
+
+ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
+DENIED = mavlink.MAV_RESULT_DENIED
+
+
+@dataclass(frozen=True)
+class AutopilotParams:
+    """Autopilot settings shared by all vehicles (PX4 parameter names in brackets)."""
+
+    offboard_loss_timeout_s: float = 1.0
+    """setpoint silence in OFFBOARD that triggers the fail-safe Hold [s] (COM_OF_LOSS_T)"""
+    failsafe_land_after_s: float = 5.0
+    """time in the fail-safe Hold before it lands [s]"""
+    land_disarm_delay_s: float = 2.0
+    """time landed in LAND before the automatic disarm [s] (COM_DISARM_LAND)"""
+    takeoff_altitude_m: float = 2.5
+    """NAV_TAKEOFF without an altitude: climb this far above the start point [m] (MIS_TAKEOFF_ALT)"""
+    takeoff_tolerance_m: float = 0.15
+    """takeoff is complete (→ Hold) within this distance of the target altitude [m]"""
+    climb_speed_mps: float = 1.5
+    """maximum climb rate of the position controller [m/s] (MPC_TKO_SPEED)"""
+    land_speed_mps: float = 0.7
+    """descent rate in LAND, also the position controller's maximum sink rate [m/s] (MPC_LAND_SPEED)"""
+    max_horizontal_speed_mps: float = 3.0
+    """horizontal speed limit of the position controller [m/s]"""
+    tilt_max_rad: float = math.radians(35.0)
+    """tilt limit of the position controller [rad] (MPC_TILTMAX_AIR)"""
+    position_gain_1_s: float = 1.0
+    """position error → velocity setpoint gain [1/s] (MPC_XY_P, MPC_Z_P)"""
+    velocity_gain_1_s: float = 4.0
+    """velocity error → acceleration setpoint gain [1/s]"""
+    quaternion_norm_tolerance: float = 1e-3
+    """a setpoint quaternion with | ‖q‖ − 1 | above this is rejected [-]"""
+
+
+def position_control(position, velocity, yaw, target_position, descend, mass_kg, max_thrust_n,
+                     gravity_mps2: float, params: AutopilotParams):
+    """PX4-Hold-like cascade for N vehicles: position P → velocity setpoint → acceleration.
+
+    position, velocity, target_position (N,3) [m, m/s; ENU]; yaw (N,) [rad] held; descend (N,)
+    bool: vertical velocity setpoint −land_speed instead of the altitude loop (LAND).
+    Returns thrust (N,) [N; body +z] and the attitude target (N,3) [rad; ZYX, ENU/FLU]: the
+    acceleration a is turned into a thrust vector F = m (a + g ẑ) and the tilt that points body z
+    along F is the paper's Eq. 29 with u_v = F_xy / ‖F‖.
+    """
+    gain_p, gain_v = params.position_gain_1_s, params.velocity_gain_1_s
+    vel_sp = gain_p * (target_position - position)
+    speed_xy = np.hypot(vel_sp[:, 0], vel_sp[:, 1])
+    vel_sp[:, :2] *= np.minimum(1.0, params.max_horizontal_speed_mps / np.maximum(speed_xy, 1e-9))[:, None]
+    vel_sp[:, 2] = np.where(descend, -params.land_speed_mps,
+                            np.clip(vel_sp[:, 2], -params.land_speed_mps, params.climb_speed_mps))
+    acc = gain_v * (vel_sp - velocity)
+    acc[:, 2] = np.clip(acc[:, 2], -0.5 * gravity_mps2, gravity_mps2)
+    # Tilt limit: horizontal acceleration at most (g + a_z) tan(tilt_max).
+    acc_xy = np.hypot(acc[:, 0], acc[:, 1])
+    acc_xy_max = (gravity_mps2 + acc[:, 2]) * math.tan(params.tilt_max_rad)
+    acc[:, :2] *= np.minimum(1.0, acc_xy_max / np.maximum(acc_xy, 1e-9))[:, None]
+    force = mass_kg[:, None] * (acc + np.array([0.0, 0.0, gravity_mps2]))
+    force_norm = np.linalg.norm(force, axis=1)
+    u3, u5 = force[:, 0] / force_norm, force[:, 1] / force_norm
+    sin_psi, cos_psi = np.sin(yaw), np.cos(yaw)
+    roll = np.arcsin(np.clip(u3 * sin_psi - u5 * cos_psi, -1.0, 1.0))                 # Eq. 29
+    pitch = np.arcsin(np.clip((u3 * cos_psi + u5 * sin_psi) / np.cos(roll), -1.0, 1.0))
+    thrust = np.clip(force_norm, 0.0, max_thrust_n)
+    return thrust, np.stack([roll, pitch, yaw], axis=1)
+
+
+class FleetAutopilot:
+    """N simulated PX4 autopilots. Commands return (MAV_RESULT, reason); :meth:`step` flies.
+
+    ``attitude_loop``: the inner loop (Eq. 30) for the same N vehicles, e.g. from
+    blf_companion.assembly.inner_attitude_loop, so the SITL flies the offline simulator's numbers.
+
+    Public per-vehicle state (read it, don't write it): ``armed`` (N,) bool, ``mode`` (N,) int
+    (FlightMode values), ``thrust_n`` (N,) and ``torque_nm`` (N,3) last outputs [N, N·m; FLU],
+    ``rejected_setpoints`` (N,) count, ``failsafe`` (N,) bool (in a setpoint-loss fail-safe).
+    """
+
+    def __init__(self, mass_kg, max_thrust_n, gravity_mps2: float, home_position_m, initial_euler_rad,
+                 on_ground, attitude_loop: InnerAttitudeLoop, params: AutopilotParams = AutopilotParams(),
+                 vehicle_ids=None):
+        self.mass = np.asarray(mass_kg, dtype=float)
+        self.max_thrust = np.asarray(max_thrust_n, dtype=float)
+        self.gravity = float(gravity_mps2)
+        self.params = params
+        n = self.mass.shape[0]
+        self.n = n
+        self.home = np.array(home_position_m, dtype=float)       # start point [m; ENU]
+        self.ids = list(range(n)) if vehicle_ids is None else list(vehicle_ids)   # names in logs
+        self.loop = attitude_loop
+        self.armed = np.zeros(n, dtype=bool)
+        self.mode = np.full(n, int(FlightMode.AUTO_LOITER))
+        self.failsafe = np.zeros(n, dtype=bool)
+        self.failsafe_since = np.full(n, np.nan)                 # [s] fail-safe Hold entered
+        self.landed_since = np.full(n, np.nan)                   # [s] touched down in LAND
+        self.target_position = self.home.copy()                  # position-controller target [m; ENU]
+        self.target_yaw = np.array(initial_euler_rad, dtype=float)[:, 2].copy()   # [rad; ENU]
+        self.thrust_n = np.zeros(n)
+        self.torque_nm = np.zeros((n, 3))
+        self.rejected_setpoints = np.zeros(n, dtype=np.int64)
+        # Offboard setpoints: raw as received (MAVLink frames), converted once per step.
+        self._sp_times = [deque(maxlen=STREAM_WINDOW) for _ in range(n)]
+        self.last_setpoint_s = np.full(n, -np.inf)               # [s] newest valid setpoint
+        self._sp_quat = np.tile([1.0, 0.0, 0.0, 0.0], (n, 1))    # (w,x,y,z) NED→FRD
+        self._sp_rate_frd = np.zeros((n, 3))                     # body rates [rad/s; FRD]
+        self._sp_attitude_ignored = np.zeros(n, dtype=bool)
+        self._sp_pending = np.zeros(n, dtype=bool)
+        self.offboard_euler = np.array(initial_euler_rad, dtype=float)   # [rad; ENU/FLU ZYX]
+        self.offboard_rate_ff = np.zeros((n, 3))                 # Euler-rate feed-forward [rad/s]
+        self.offboard_thrust_n = np.zeros(n)                     # [N]
+        self.offboard_time = np.zeros(n)                         # [s] setpoint receipt time
+        # Latest measured state (ENU/FLU), set by step().
+        self.position = self.home.copy()
+        self.velocity = np.zeros((n, 3))
+        self.euler = np.array(initial_euler_rad, dtype=float)
+        self.on_ground = np.array(on_ground, dtype=bool)
+
+    # ---- queries ------------------------------------------------------------------------
+    def flight_mode(self, i: int) -> FlightMode:
+        return FlightMode(int(self.mode[i]))
+
+    def stream_alive(self, i: int, t: float) -> bool:
+        """A setpoint stream faster than 2 Hz is arriving at vehicle i (see module docstring)."""
+        times = self._sp_times[i]
+        return (len(times) == STREAM_WINDOW and t - times[-1] <= STREAM_MAX_AGE_S
+                and times[-1] - times[0] < 1.0)
+
+    def landed_state(self) -> np.ndarray:
+        """(N,) MAV_LANDED_STATE for EXTENDED_SYS_STATE."""
+        state = np.where(self.on_ground, mavlink.MAV_LANDED_STATE_ON_GROUND,
+                         mavlink.MAV_LANDED_STATE_IN_AIR)
+        airborne = ~self.on_ground
+        state[airborne & (self.mode == FlightMode.AUTO_TAKEOFF)] = mavlink.MAV_LANDED_STATE_TAKEOFF
+        state[airborne & (self.mode == FlightMode.AUTO_LAND)] = mavlink.MAV_LANDED_STATE_LANDING
+        return state
+
+    # ---- commands (each returns (MAV_RESULT, reason)) -------------------------------------
+    def arm(self, i: int, t: float, arm: bool, force: bool = False) -> tuple[int, str]:
+        """MAV_CMD_COMPONENT_ARM_DISARM for vehicle i."""
+        if arm == bool(self.armed[i]):
+            return ACCEPTED, ""
+        if not arm and not self.on_ground[i] and not force:
+            return DENIED, "disarm denied: not landed (force with param2=21196)"
+        self.armed[i] = arm
+        self.landed_since[i] = np.nan
+        if arm:
+            self.loop.reset(i, self.euler[i])
+            self._hold_here(i)
+        log.info("vehicle %d: %s%s (mode %s, t=%.3f s)", self.ids[i], "armed" if arm else "disarmed",
+                 " (forced)" if force else "", self.flight_mode(i).label, t)
+        return ACCEPTED, ""
+
+    def set_mode(self, i: int, t: float, mode: FlightMode | None) -> tuple[int, str]:
+        """MAV_CMD_DO_SET_MODE for vehicle i (mode None: a PX4 mode this simulator lacks)."""
+        if mode is None:
+            return DENIED, "mode not supported by sim_plant"
+        if mode == FlightMode.OFFBOARD and not self.stream_alive(i, t):
+            return DENIED, "offboard denied: no setpoint stream (> 2 Hz) arriving"
+        if mode == FlightMode.AUTO_TAKEOFF:
+            return self.takeoff(i, t, None)
+        self._enter(i, t, mode, "commanded")
+        return ACCEPTED, ""
+
+    def takeoff(self, i: int, t: float, altitude_m: float | None) -> tuple[int, str]:
+        """MAV_CMD_NAV_TAKEOFF: climb to ``altitude_m`` [m; ENU z] (None: start + takeoff_altitude_m)."""
+        if not self.armed[i]:
+            return DENIED, "takeoff denied: disarmed"
+        if altitude_m is None or not math.isfinite(altitude_m):
+            altitude_m = self.home[i, 2] + self.params.takeoff_altitude_m
+        self._enter(i, t, FlightMode.AUTO_TAKEOFF, "commanded")
+        self.target_position[i, 2] = altitude_m
+        return ACCEPTED, ""
+
+    def land(self, i: int, t: float) -> tuple[int, str]:
+        """MAV_CMD_NAV_LAND: descend where it is, then disarm once landed."""
+        self._enter(i, t, FlightMode.AUTO_LAND, "commanded")
+        return ACCEPTED, ""
+
+    def _hold_here(self, i: int) -> None:
+        self.target_position[i] = self.position[i]
+        self.target_yaw[i] = self.euler[i, 2]
+
+    def _enter(self, i: int, t: float, mode: FlightMode, why: str, hold_here: bool = True) -> None:
+        """Switch vehicle i to ``mode``; the position controller's target becomes the current
+        position unless ``hold_here`` is False (Hold after takeoff keeps the takeoff target)."""
+        previous = self.flight_mode(i)
+        self.failsafe[i] = False
+        self.failsafe_since[i] = np.nan
+        if mode != previous:
+            if hold_here and mode != FlightMode.OFFBOARD:
+                self._hold_here(i)
+            self.mode[i] = int(mode)
+            log.info("vehicle %d: mode %s -> %s (%s, t=%.3f s)", self.ids[i], previous.label, mode.label, why, t)
+
+    # ---- offboard setpoints -------------------------------------------------------------
+    def attitude_target(self, i: int, t: float, type_mask: int, q, body_rate_frd, thrust: float,
+                        thrust_body_frd) -> str | None:
+        """Take a SET_ATTITUDE_TARGET for vehicle i (fields as in MAVLink); returns the reason
+        it was rejected (a fixed phrase), or None. Scalar checks only; the maths happens in :meth:`step`."""
+        use_attitude = not type_mask & TYPEMASK_ATTITUDE_IGNORE
+        use_thrust_body = bool(type_mask & TYPEMASK_THRUST_BODY_SET)
+        use_thrust = not type_mask & TYPEMASK_THROTTLE_IGNORE and not use_thrust_body
+        rates = [0.0 if type_mask & bit else float(w) for bit, w in
+                 zip((TYPEMASK_ROLL_RATE_IGNORE, TYPEMASK_PITCH_RATE_IGNORE,
+                      TYPEMASK_YAW_RATE_IGNORE), body_rate_frd)]
+        used = list(rates)
+        if use_attitude:
+            used += q
+        if use_thrust:
+            used.append(thrust)
+        if use_thrust_body:
+            used += thrust_body_frd
+        if not all(math.isfinite(v) for v in used):
+            return self.reject_setpoint(i, "NaN or inf in a used field")
+        if use_attitude:
+            norm = math.sqrt(sum(c * c for c in q))
+            if abs(norm - 1.0) > self.params.quaternion_norm_tolerance:
+                return self.reject_setpoint(i, "non-unit quaternion")
+            self._sp_quat[i] = q
+        self._sp_attitude_ignored[i] = not use_attitude
+        self._sp_rate_frd[i] = rates
+        if use_thrust:
+            self.offboard_thrust_n[i] = min(max(thrust, 0.0), 1.0) * self.max_thrust[i]
+        elif use_thrust_body:
+            self.offboard_thrust_n[i] = min(max(-thrust_body_frd[2], 0.0), 1.0) * self.max_thrust[i]
+        self._sp_pending[i] = True
+        self.offboard_time[i] = t
+        self.last_setpoint_s[i] = t
+        self._sp_times[i].append(t)
+        return None
+
+    def reject_setpoint(self, i: int, reason: str) -> str:
+        """Count a setpoint for vehicle i that was not acted on; returns ``reason``."""
+        self.rejected_setpoints[i] += 1
+        return reason
+
+    def _convert_pending_setpoints(self) -> None:
+        """Turn the setpoints received since the last step into ENU/FLU Euler targets."""
+        idx = np.flatnonzero(self._sp_pending)
+        self._sp_pending[idx] = False
+        euler = frames.quat_ned_frd_to_euler_enu_flu(self._sp_quat[idx])
+        ignored = self._sp_attitude_ignored[idx]
+        euler[ignored] = self.euler[idx[ignored]]
+        rate_flu = frames.frd_to_flu(self._sp_rate_frd[idx])
+        self.offboard_euler[idx] = euler
+        self.offboard_rate_ff[idx] = frames.body_rates_to_euler_rates(euler, rate_flu)
+
+    # ---- the control step -----------------------------------------------------------------
+    def step(self, dt: float, t: float, position, velocity, euler, euler_rate, on_ground):
+        """One attitude-loop period: fail-safes, setpoint selection, Eq. 30.
+
+        Measured state (N,3) [m, m/s, rad, rad/s; ENU/FLU, Euler rates]; on_ground (N,) bool.
+        Returns (thrust (N,) [N], torque (N,3) [N·m; FLU body]) to apply for dt [s].
+        """
+        self.position, self.velocity, self.euler = position, velocity, euler
+        self.on_ground = on_ground
+        if self._sp_pending.any():
+            self._convert_pending_setpoints()
+        self._run_failsafes(t)
+
+        offboard = self.armed & (self.mode == FlightMode.OFFBOARD)
+        guided = self.armed & ~offboard
+        # On the ground and not taking off: motors idle, like PX4 after landing or before takeoff.
+        idle = guided & on_ground & (self.mode != FlightMode.AUTO_TAKEOFF)
+        guided &= ~idle
+        thrust = np.zeros(self.n)
+        if offboard.any():
+            thrust[offboard] = self.offboard_thrust_n[offboard]
+            self.loop.set_target(offboard, self.offboard_euler[offboard],
+                                 self.offboard_rate_ff[offboard], self.offboard_time[offboard])
+        if guided.any():
+            pc_thrust, pc_euler = position_control(
+                position[guided], velocity[guided], self.target_yaw[guided],
+                self.target_position[guided], self.mode[guided] == FlightMode.AUTO_LAND,
+                self.mass[guided], self.max_thrust[guided], self.gravity, self.params)
+            thrust[guided] = pc_thrust
+            self.loop.set_target(guided, pc_euler, 0.0, t)
+        resting = ~(offboard | guided)
+        if resting.any():
+            self.loop.reset(resting, euler[resting])
+        torque = self.loop.step(dt, t, euler, euler_rate)
+        torque[resting] = 0.0
+        self.thrust_n, self.torque_nm = thrust, torque
+        return thrust, torque
+
+    def _run_failsafes(self, t: float) -> None:
+        p = self.params
+        mode = self.mode
+        lost = (mode == FlightMode.OFFBOARD) & (t - self.last_setpoint_s > p.offboard_loss_timeout_s)
+        for i in np.flatnonzero(lost):
+            log.warning("vehicle %d: offboard setpoints lost for %.2f s -> HOLD (fail-safe, t=%.3f s)",
+                        self.ids[i], t - self.last_setpoint_s[i], t)
+            self._enter(i, t, FlightMode.AUTO_LOITER, "setpoint loss")
+            self.failsafe[i] = True
+            self.failsafe_since[i] = t
+        give_up = self.failsafe & (mode == FlightMode.AUTO_LOITER) & (t - self.failsafe_since >= p.failsafe_land_after_s)
+        for i in np.flatnonzero(give_up):
+            log.warning("vehicle %d: still no setpoints after %.1f s of fail-safe HOLD -> LAND",
+                        self.ids[i], p.failsafe_land_after_s)
+            self._enter(i, t, FlightMode.AUTO_LAND, "fail-safe")
+            self.failsafe[i] = True
+        reached = (mode == FlightMode.AUTO_TAKEOFF) & (
+            np.abs(self.position[:, 2] - self.target_position[:, 2]) < p.takeoff_tolerance_m)
+        for i in np.flatnonzero(reached):
+            self._enter(i, t, FlightMode.AUTO_LOITER, "takeoff complete", hold_here=False)
+        landing = self.armed & (mode == FlightMode.AUTO_LAND) & self.on_ground
+        self.landed_since[~landing] = np.nan
+        self.landed_since[landing & np.isnan(self.landed_since)] = t
+        for i in np.flatnonzero(landing & (t - self.landed_since >= p.land_disarm_delay_s)):
+            log.info("vehicle %d: landed -> disarming (t=%.3f s)", self.ids[i], t)
+            self.armed[i] = False
+            self.landed_since[i] = np.nan
+
+    def reset_attitude(self, mask) -> None:
+        """Restart the inner loop of vehicles ``mask`` at their measured attitude (e.g. on release)."""
+        self.loop.reset(mask, self.euler[mask])

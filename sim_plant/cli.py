@@ -1,0 +1,255 @@
+"""``sim-plant``: the bundled multi-vehicle SITL (N quadcopters + PX4-like autopilots, MAVLink 2/UDP).
+
+    sim-plant --vehicles 3                      # 3 vehicles on the ground, 2 m apart (east)
+    sim-plant --config configs/paper_3quads.yaml --speed 2 --log-dir runs/x
+
+Vehicle i (0-based, file order) is MAVLink system i+1 (or the mission's mavlink_system_id),
+listens on UDP 14580+i and sends to 14540+i (the companion / MAVSDK ``udpin://:14540``) and to
+the GCS port 14550, PX4-style (HEARTBEAT, ATTITUDE[_QUATERNION], LOCAL_POSITION_NED, ...).
+
+Vehicles placed in the air are frozen until the release: the instant every vehicle is armed and
+in OFFBOARD, or a COMMAND_LONG MAV_CMD_USER_1 (31010) with param1 = 1 to any vehicle. That
+instant is mission time zero; each vehicle then sends NAMED_VALUE_INT "REL_MS" (value = the
+release time in the time_boot_ms clock) at 1 Hz. Details: sim_plant/plant.py.
+
+Signing: the 32-byte key comes from ``--signing-key-file PATH`` (32 raw bytes or 64 hex digits),
+else from the file named by $BLF_MAVLINK_KEY_FILE, else from $BLF_MAVLINK_KEY (64 hex digits);
+never from the command line itself. Exit codes: 0 clean stop (Ctrl-C / SIGTERM / --duration),
+2 bad arguments, mission or key.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import math
+import os
+import signal
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+
+from blf_companion.control.attitude import InnerAttitudeLoop
+from sim_plant.autopilot import AutopilotParams
+from sim_plant.dynamics import FleetParams, FleetState, QuadcopterFleet
+from sim_plant.plant import NetworkConfig, Plant, PlantConfig, VehicleIdentity
+from sim_plant.telemetry import Home
+
+log = logging.getLogger("sim_plant")
+
+KEY_FILE_ENV = "BLF_MAVLINK_KEY_FILE"
+KEY_HEX_ENV = "BLF_MAVLINK_KEY"
+GROUND_SPACING_M = 2.0
+
+# --vehicles N: the paper's quadcopter (m = 1.47 kg, Ixx = Iyy = 0.01152, Izz = 0.0218 kg m²) with
+# the limits and inner-loop settings of configs/paper_3quads.yaml (and the mission defaults): a
+# well-damped ~20 rad/s attitude response (near e7 = 0 the loop is s² + (k7 + k8) s + 1 + k7 k8).
+DEFAULT_VEHICLE = dict(mass_kg=1.47, inertia_kgm2=(0.01152, 0.01152, 0.0218), max_thrust_n=30.0,
+                       max_torque_nm=(2.0, 2.0, 0.5))
+DEFAULT_ATTITUDE = dict(k_att=20.0, k_rate=20.0, omega_rad=1.5, filter_natural_freq_rad_s=40.0,
+                        filter_damping=0.9, filter_max_rate_rad_s=math.radians(200.0),
+                        filter_max_acc_fraction=0.7)
+
+
+class UsageError(Exception):
+    """Bad input; printed as one line, exit code 2."""
+
+
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """Shows defaults, except the None ones (those are explained in the help text)."""
+
+    def _get_help_string(self, action):
+        if action.default is None:
+            return action.help
+        return super()._get_help_string(action)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="sim-plant", description=__doc__.replace("``", ""),
+                                formatter_class=_HelpFormatter)
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--config", type=Path, metavar="MISSION.yaml",
+                     help="mission file: vehicles, initial states (in flight: frozen until release), "
+                          "attitude gains, rates, simulation options")
+    src.add_argument("--vehicles", type=int, metavar="N",
+                     help="N default vehicles on the ground (z = 0), 2 m apart along east")
+    p.add_argument("--speed", type=float, default=1.0,
+                   help="plant time per wall time; above 1 runs faster than real time where the CPU allows. "
+                        "Every rate and timeout (telemetry, HEARTBEAT, the > 2 Hz offboard rule, "
+                        "COM_OF_LOSS_T) is in plant time: at speed X a companion sending at R Hz is seen at R/X Hz")
+    p.add_argument("--seed", type=int, default=None, help="random seed for wind and sensor noise "
+                   "(default: the mission's simulation.seed, else 0)")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="stop after S seconds of plant time (default: run until Ctrl-C / SIGTERM)")
+    rates = p.add_argument_group("rates (default: the mission's, else 1000/500)")
+    rates.add_argument("--physics-hz", type=float, default=None, help="RK4 integration rate")
+    rates.add_argument("--attitude-hz", type=float, default=None,
+                       help="inner attitude loop (Eq. 30) rate; physics-hz must be a multiple of it")
+    rates.add_argument("--telemetry-hz", type=float, default=100.0,
+                       help="rate of ATTITUDE, ATTITUDE_QUATERNION and LOCAL_POSITION_NED")
+    gains = p.add_argument_group("inner attitude loop (default: the mission's controller section)")
+    gains.add_argument("--k-att", type=float, default=None, help="Eq. 30 gain k7 [1/s]")
+    gains.add_argument("--k-rate", type=float, default=None, help="Eq. 30 gain k8 [1/s]")
+    gains.add_argument("--omega7", type=float, default=None, help="attitude barrier bound Omega7 [rad]")
+    fs = p.add_argument_group("fail-safes and automatic modes")
+    fs.add_argument("--offboard-loss-timeout", type=float, default=1.0, metavar="S",
+                    help="COM_OF_LOSS_T: no setpoint for S s in OFFBOARD -> HOLD")
+    fs.add_argument("--failsafe-land-after", type=float, default=5.0, metavar="S",
+                    help="fail-safe HOLD lasting S s -> LAND (then disarm once landed)")
+    fs.add_argument("--takeoff-alt", type=float, default=2.5, metavar="M",
+                    help="NAV_TAKEOFF without altitude climbs M metres above the start point")
+    net = p.add_argument_group("network (vehicle i uses base + i)")
+    net.add_argument("--bind-host", default="127.0.0.1", help="address the vehicles listen on")
+    net.add_argument("--listen-port-base", type=int, default=14580,
+                     help="vehicle i listens on this + i (0: OS-assigned ports, logged at start)")
+    net.add_argument("--companion-host", default="127.0.0.1", help="where companions / MAVSDK listen")
+    net.add_argument("--companion-port-base", type=int, default=14540, help="vehicle i sends to this + i")
+    net.add_argument("--gcs-host", default="127.0.0.1", help="ground station host")
+    net.add_argument("--gcs-port", type=int, default=14550, help="ground station port (0: none)")
+    net.add_argument("--home", default="47.397742,8.545594,488.0", metavar="LAT,LON,ALT",
+                     help="geodetic origin of the local frame [deg, deg, m AMSL] for GLOBAL_POSITION_INT")
+    p.add_argument("--signing-key-file", type=Path, default=None, metavar="PATH",
+                   help=f"MAVLink 2 signing key (32 raw bytes or 64 hex digits); else ${KEY_FILE_ENV} "
+                        f"(a path) or ${KEY_HEX_ENV} (hex). With a key, only correctly signed "
+                        "messages are acted on and everything sent is signed")
+    p.add_argument("--log-dir", type=Path, default=None, metavar="DIR",
+                   help="write DIR/plant_<vehicle id>.csv (true state, from the release on)")
+    p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"],
+                   help="INFO tells the story: arming, modes, release, fail-safes, denials with reasons, "
+                        "and every 5 s the real-time factor and dropped-frame counters")
+    return p
+
+
+def load_signing_key(path: Path | None, environ=os.environ) -> bytes | None:
+    """The signing key from ``path``, $BLF_MAVLINK_KEY_FILE or $BLF_MAVLINK_KEY, or None."""
+    if path is None and environ.get(KEY_FILE_ENV):
+        path = Path(environ[KEY_FILE_ENV])
+    if path is not None:
+        try:
+            data = path.read_bytes()
+        except OSError as exc:
+            raise UsageError(f"signing key file {path}: {exc.strerror}") from None
+        if len(data) == 32:
+            return data
+        return _key_from_hex(data.decode("ascii", "replace").strip(), f"signing key file {path}")
+    if environ.get(KEY_HEX_ENV):
+        return _key_from_hex(environ[KEY_HEX_ENV].strip(), f"${KEY_HEX_ENV}")
+    return None
+
+
+def _key_from_hex(text: str, where: str) -> bytes:
+    try:
+        key = bytes.fromhex(text)
+    except ValueError:
+        key = b""
+    if len(key) != 32:
+        raise UsageError(f"{where}: need 32 raw bytes or 64 hex digits")
+    return key
+
+
+def ground_fleet(n: int, seed: int, attitude: dict):
+    """--vehicles N: N default vehicles at z = 0 on a ground plane, 2 m apart along ENU x (east),
+    system ids 1..N, with inner attitude loops configured by ``attitude`` (DEFAULT_ATTITUDE keys)."""
+    if not 1 <= n <= 254:
+        raise UsageError("--vehicles: need 1..254")
+    v = DEFAULT_VEHICLE
+    params = FleetParams.uniform(n, gravity_mps2=9.81, ground_z_m=0.0, **v)
+    start = FleetState.at_rest(np.column_stack([GROUND_SPACING_M * np.arange(n), np.zeros(n), np.zeros(n)]))
+    loop = InnerAttitudeLoop(
+        params.inertia_kgm2, attitude["k_att"], attitude["k_rate"], attitude["omega_rad"],
+        attitude["filter_natural_freq_rad_s"], attitude["filter_damping"],
+        max_rate_rad_s=attitude["filter_max_rate_rad_s"],
+        max_acc_rad_s2=attitude["filter_max_acc_fraction"] * params.max_torque_nm / params.inertia_kgm2,
+        initial_euler=start.euler)
+    identities = [VehicleIdentity(vehicle_id=i + 1, system_id=i + 1) for i in range(n)]
+    return QuadcopterFleet(params, start, seed=seed), loop, identities
+
+
+def mission_fleet(path: Path, seed: int | None, gains: dict):
+    """--config: the mission's vehicles (file order: vehicle i gets ports base + i), built by
+    blf_companion.assembly like the offline simulator; ``gains`` overrides the attitude law."""
+    from blf_companion import assembly
+    from blf_companion.mission import MissionError, load_mission
+    try:
+        mission = load_mission(path)
+    except MissionError as exc:
+        raise UsageError(str(exc)) from None
+    attitude = dataclasses.replace(mission.controller.attitude, **gains)
+    simulation = mission.simulation if seed is None else dataclasses.replace(mission.simulation, seed=seed)
+    mission = dataclasses.replace(mission, simulation=simulation, controller=dataclasses.replace(
+        mission.controller, attitude=attitude))
+    identities = [VehicleIdentity(vehicle_id=v.id, system_id=v.mavlink_system_id) for v in mission.vehicles]
+    return (assembly.quadcopter_fleet(mission), assembly.inner_attitude_loop(mission), identities,
+            mission.rates)
+
+
+def _home(text: str) -> Home:
+    try:
+        lat, lon, alt = (float(x) for x in text.split(","))
+    except ValueError:
+        raise UsageError(f"--home: need LAT,LON,ALT, got {text!r}") from None
+    if not (abs(lat) < 90 and abs(lon) <= 180 and math.isfinite(alt)):
+        raise UsageError(f"--home: out of range: {text!r}")
+    return Home(lat, lon, alt)
+
+
+def build_plant(args: argparse.Namespace) -> Plant:
+    """Vehicles and configuration from the arguments (and the mission, with --config)."""
+    for name in ("offboard_loss_timeout", "failsafe_land_after", "takeoff_alt", "speed", "telemetry_hz",
+                 "k_att", "k_rate", "omega7", "physics_hz", "attitude_hz", "duration"):
+        value = getattr(args, name)
+        if value is not None and not (math.isfinite(value) and value > 0):
+            raise UsageError(f"--{name.replace('_', '-')}: must be a number > 0")
+    gains = {key: value for key, value in (("k_att", args.k_att), ("k_rate", args.k_rate),
+                                           ("omega_rad", args.omega7)) if value is not None}
+    physics_hz, attitude_hz = 1000.0, 500.0
+    try:
+        if args.config is not None:
+            fleet, loop, identities, rates = mission_fleet(args.config, args.seed, gains)
+            physics_hz, attitude_hz = rates.physics_hz, rates.attitude_hz
+        else:
+            fleet, loop, identities = ground_fleet(args.vehicles, args.seed or 0, {**DEFAULT_ATTITUDE, **gains})
+        network = NetworkConfig(bind_host=args.bind_host, listen_port_base=args.listen_port_base,
+                                companion_host=args.companion_host, companion_port_base=args.companion_port_base,
+                                gcs_host=args.gcs_host, gcs_port=args.gcs_port or None)
+        autopilot = AutopilotParams(offboard_loss_timeout_s=args.offboard_loss_timeout,
+                                    failsafe_land_after_s=args.failsafe_land_after,
+                                    takeoff_altitude_m=args.takeoff_alt)
+        config = PlantConfig(physics_hz=args.physics_hz or physics_hz, attitude_hz=args.attitude_hz or attitude_hz,
+                             telemetry_hz=args.telemetry_hz, speed=args.speed, home=_home(args.home),
+                             autopilot=autopilot, network=network,
+                             signing_key=load_signing_key(args.signing_key_file), log_dir=args.log_dir)
+        return Plant(fleet, loop, identities, config)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    except OSError as exc:   # a port in use
+        raise UsageError(f"cannot open the MAVLink sockets: {exc}") from None
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        plant = build_plant(args)
+    except UsageError as exc:
+        print(f"sim-plant: {exc}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+
+    def request_stop(signum, _frame):
+        log.info("%s: stopping", signal.Signals(signum).name)
+        stop.set()
+
+    signal.signal(signal.SIGINT, request_stop)
+    signal.signal(signal.SIGTERM, request_stop)
+    try:
+        plant.run(stop, until_s=args.duration)
+    finally:
+        plant.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

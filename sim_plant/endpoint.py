@@ -1,0 +1,260 @@
+"""One simulated vehicle's MAVLink 2 link over UDP (PX4 SITL port convention).
+
+Like PX4, the vehicle sends from the socket it listens on (e.g. local 14580+i → remote 14540+i
+and → the GCS port 14550), so a client's replies come back to it. Any other address that sends
+an accepted message becomes a peer too (at most ``MAX_LEARNED_PEERS``), so ``udpout:`` clients
+also get telemetry and their COMMAND_ACKs.
+
+Receive path, per datagram (a datagram holds whole frames; nothing is carried over to the next):
+find each MAVLink 2 frame, decode it with pymavlink (CRC with crc_extra, payload), and, with
+signing on, verify it. Every failure is counted by reason (:class:`LinkCounters`) and the bytes
+after it are searched for the next frame; nothing raises out of :meth:`Endpoint.receive`. Junk,
+truncated frames, bad CRCs, MAVLink 1 frames and unknown message ids are all dropped.
+
+Send path: :meth:`Endpoint.queue` packs a message (one pymavlink MAVLink object per vehicle
+keeps the sequence number and the signing state; message objects may be shared by all
+vehicles) and :meth:`Endpoint.flush` sends everything queued as few datagrams as possible
+(≤ ``MAX_DATAGRAM_BYTES`` each, well below MAVSDK's 2048-byte receive buffer) to every peer.
+
+Signing (https://mavlink.io/en/guide/message_signing.html): outgoing frames are signed by
+pymavlink with the link's 32-byte key and a timestamp kept at or above the wall clock (10 µs
+units since 2015-01-01). Incoming frames are verified by :class:`MessageSigning` rather than by
+pymavlink's ``check_signature``, because that one records a stream's timestamp *before*
+checking the signature, so one forged frame with a far-future timestamp would make every later
+genuine frame look like a replay.
+"""
+from __future__ import annotations
+
+import errno
+import hashlib
+import logging
+import socket
+import time
+from dataclasses import dataclass, fields
+
+from pymavlink.dialects.v20 import common as mavlink
+
+log = logging.getLogger("sim_plant.endpoint")
+
+MAGIC_V2 = 0xFD
+HEADER_LEN = 10
+CRC_LEN = 2
+SIGNATURE_LEN = 13
+IFLAG_SIGNED = 0x01
+MAX_DATAGRAM_BYTES = 1200
+MAX_LEARNED_PEERS = 4
+SIGNING_EPOCH_S = 1420070400                # 2015-01-01T00:00:00Z
+SIGNING_NEW_STREAM_WINDOW = 6000 * 1000     # a new stream may lag our clock by 1 min [10 µs]
+
+
+def signing_clock_now() -> int:
+    """The MAVLink signing timestamp of the current wall time [10 µs since 2015-01-01]."""
+    return int((time.time() - SIGNING_EPOCH_S) * 100_000)
+
+
+@dataclass
+class LinkCounters:
+    """What one endpoint received and dropped, by reason (cumulative counts)."""
+
+    datagrams: int = 0
+    accepted: int = 0          # frames decoded, verified and handed on
+    bad_frames: int = 0        # junk, truncated frame, bad CRC/length, unknown incompat flag
+    mavlink1: int = 0          # MAVLink 1 frames (this autopilot speaks MAVLink 2 only)
+    unknown_ids: int = 0       # message ids the dialect does not know
+    unsigned: int = 0          # unsigned frame while signing is required
+    bad_signature: int = 0     # signature does not match the key (forged or corrupted)
+    replayed: int = 0          # signature timestamp not newer than the stream's last one
+    handler_errors: int = 0    # accepted messages whose handling failed (a bug; logged)
+    send_errors: int = 0
+
+    @property
+    def dropped(self) -> int:
+        """All frames dropped for being malformed, unknown or failing signing."""
+        return (self.bad_frames + self.mavlink1 + self.unknown_ids + self.unsigned
+                + self.bad_signature + self.replayed)
+
+    def as_dict(self) -> dict[str, int]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+class MessageSigning:
+    """MAVLink 2 signing of one link: verifies incoming frames, configures outgoing signing."""
+
+    def __init__(self, key: bytes, link_id: int = 0):
+        if len(key) != 32:
+            raise ValueError("a MAVLink signing key is 32 bytes")
+        self.key = bytes(key)
+        self.link_id = link_id
+        self._last_timestamp: dict[tuple[int, int, int], int] = {}   # per (link, sys, comp)
+
+    def configure_sender(self, mav: mavlink.MAVLink) -> None:
+        """Make pymavlink sign everything ``mav`` packs."""
+        mav.signing.secret_key = self.key
+        mav.signing.link_id = self.link_id
+        mav.signing.sign_outgoing = True
+        mav.signing.timestamp = signing_clock_now()
+
+    def verify(self, frame: bytes, src_system: int, src_component: int, now: int) -> str | None:
+        """None if ``frame`` is correctly signed and new, else the counter name of the failure.
+
+        ``now``: our signing clock [10 µs]; a stream seen for the first time may be at most one
+        minute behind it (the spec's rule against replaying old captures to a fresh receiver).
+        """
+        if not frame[2] & IFLAG_SIGNED:
+            return "unsigned"
+        link_id = frame[-13]
+        timestamp = int.from_bytes(frame[-12:-6], "little")
+        digest = hashlib.sha256(self.key + frame[:-6]).digest()[:6]
+        if digest != frame[-6:]:
+            return "bad_signature"
+        stream = (link_id, src_system, src_component)
+        last = self._last_timestamp.get(stream)
+        if (timestamp <= last) if last is not None else (timestamp + SIGNING_NEW_STREAM_WINDOW < now):
+            return "replayed"
+        self._last_timestamp[stream] = timestamp
+        return None
+
+
+class Endpoint:
+    """The UDP socket, MAVLink codec and peers of one vehicle (system id ``system_id``, comp 1)."""
+
+    def __init__(self, system_id: int, listen_address: tuple[str, int],
+                 destinations: list[tuple[str, int]], signing: MessageSigning | None = None):
+        self.system_id = system_id
+        self.component_id = mavlink.MAV_COMP_ID_AUTOPILOT1
+        self.counters = LinkCounters()
+        self.signing = signing
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        self.sock.bind(listen_address)
+        self.sock.setblocking(False)
+        self.listen_address = self.sock.getsockname()
+        self.fixed_peers = list(destinations)
+        self.learned_peers: list[tuple[str, int]] = []
+        self._tx = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=self.component_id)
+        self._rx = mavlink.MAVLink(None)      # decoder only: no key, signatures checked here
+        if signing is not None:
+            signing.configure_sender(self._tx)
+        self._queued: list[bytes] = []
+
+    # ---- sending --------------------------------------------------------------------------
+    def queue(self, message: mavlink.MAVLink_message) -> None:
+        """Pack ``message`` as this vehicle (next sequence number; signed if signing is on)."""
+        tx = self._tx
+        self._queued.append(message.pack(tx))
+        tx.seq = (tx.seq + 1) & 0xFF
+
+    def flush(self) -> None:
+        """Send everything queued to every peer, packed into as few datagrams as fit."""
+        queued = self._queued
+        if not queued:
+            return
+        self._queued = []
+        if self.signing is not None:
+            # Keep the signing timestamp at or above the wall clock (it also advances by one per
+            # frame), so a receiver that joins late does not take our stream for an old replay.
+            tx_signing = self._tx.signing
+            tx_signing.timestamp = max(tx_signing.timestamp, signing_clock_now())
+        for datagram in _datagrams(queued):
+            for peer in self.fixed_peers + self.learned_peers:
+                try:
+                    self.sock.sendto(datagram, peer)
+                except OSError as exc:   # e.g. ENOBUFS, or ECONNREFUSED reported by a late ICMP
+                    self.counters.send_errors += 1
+                    if exc.errno not in (errno.ECONNREFUSED, errno.ENOBUFS, errno.EAGAIN):
+                        log.warning("vehicle sysid %d: send to %s failed: %s", self.system_id, peer, exc)
+
+    # ---- receiving ------------------------------------------------------------------------
+    def receive(self, max_datagrams: int = 64) -> list[tuple[mavlink.MAVLink_message, bytes]]:
+        """Read up to ``max_datagrams`` pending datagrams; returns the accepted (message, frame)
+        pairs in order. The bound keeps one flooded vehicle from starving the others."""
+        accepted = []
+        for _ in range(max_datagrams):
+            try:
+                data, address = self.sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:          # ICMP errors from earlier sends surface here; not fatal
+                continue
+            self.counters.datagrams += 1
+            messages = self._decode_datagram(data)
+            if messages:
+                self._learn_peer(address)
+                accepted.extend(messages)
+        return accepted
+
+    def _decode_datagram(self, data: bytes) -> list[tuple[mavlink.MAVLink_message, bytes]]:
+        counters = self.counters
+        out = []
+        n = len(data)
+        i = 0
+        now = signing_clock_now() if self.signing is not None else 0
+        resyncing = False          # skipping the rest of a candidate frame already counted as bad
+        while i < n:
+            start = data.find(MAGIC_V2, i)
+            if start < 0:
+                start = n
+            if start > i:                           # bytes that are not a MAVLink 2 frame
+                if data[i] == mavlink.PROTOCOL_MARKER_V1:
+                    counters.mavlink1 += 1
+                elif not resyncing:
+                    counters.bad_frames += 1
+                i = start
+                continue
+            resyncing = True
+            if n - start < HEADER_LEN + CRC_LEN:
+                counters.bad_frames += 1             # truncated header
+                break
+            flags = data[start + 2]
+            length = HEADER_LEN + data[start + 1] + CRC_LEN + (SIGNATURE_LEN if flags & IFLAG_SIGNED else 0)
+            if flags & ~IFLAG_SIGNED or start + length > n:
+                counters.bad_frames += 1             # unknown incompat flag or truncated frame
+                i = start + 1
+                continue
+            frame = data[start:start + length]
+            try:
+                message = self._rx.decode(bytearray(frame))
+            except Exception:                       # noqa: BLE001 - untrusted input, never fatal
+                counters.bad_frames += 1
+                i = start + 1
+                continue
+            resyncing = False
+            i = start + length
+            if isinstance(message, mavlink.MAVLink_unknown):
+                counters.unknown_ids += 1
+                continue
+            if self.signing is not None:
+                failure = self.signing.verify(frame, message._header.srcSystem,
+                                              message._header.srcComponent, now)
+                if failure is not None:
+                    setattr(counters, failure, getattr(counters, failure) + 1)
+                    continue
+            counters.accepted += 1
+            out.append((message, frame))
+        return out
+
+    def _learn_peer(self, address: tuple[str, int]) -> None:
+        if address in self.fixed_peers or address in self.learned_peers:
+            return
+        if len(self.learned_peers) >= MAX_LEARNED_PEERS:
+            self.learned_peers.pop(0)
+        self.learned_peers.append(address)
+        log.info("vehicle sysid %d: new peer %s:%d", self.system_id, *address)
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def _datagrams(frames: list[bytes]):
+    """Concatenate frames into datagrams of at most MAX_DATAGRAM_BYTES (a frame is never split)."""
+    chunk: list[bytes] = []
+    size = 0
+    for frame in frames:
+        if chunk and size + len(frame) > MAX_DATAGRAM_BYTES:
+            yield b"".join(chunk)
+            chunk, size = [], 0
+        chunk.append(frame)
+        size += len(frame)
+    if chunk:
+        yield b"".join(chunk)
+

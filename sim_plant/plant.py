@@ -1,0 +1,525 @@
+"""The sim_plant process: N quadcopters, their autopilots and MAVLink endpoints in one paced loop.
+
+One thread, one event loop over non-blocking UDP sockets (selectors). Each iteration is one
+attitude-loop period (default 2 ms of plant time):
+
+    wait until wall time catches up with plant time / speed, handling datagrams as they arrive
+    → measure → send the telemetry that is due → autopilot step (fail-safes, Eq. 30)
+    → k physics steps (RK4, default 2 × 1 ms) with thrust and torques held.
+
+When the CPU cannot keep up, the loop stops waiting and runs as fast as it can; the achieved
+real-time factor is logged every ``status_interval_s`` of wall time.
+
+Mission time and release
+------------------------
+Vehicles that start in the air (no ground plane, or above it) are frozen: the physics holds
+their configured position and velocity until release. The plant releases all vehicles at one
+instant, once every vehicle is armed and in OFFBOARD, or on a release command:
+
+    COMMAND_LONG MAV_CMD_USER_1 (31010) with param1 = 1, to any vehicle: release the whole fleet now.
+
+That instant is mission time zero. Companions learn it from NAMED_VALUE_INT name "REL_MS" whose
+``value`` is the release instant in the time_boot_ms clock; every vehicle sends it at 1 Hz from
+the release on, and on MAV_CMD_REQUEST_MESSAGE with param1 = 252 (NAMED_VALUE_INT), which is
+TEMPORARILY_REJECTED before the release. time_boot_ms itself counts from plant start and never
+jumps. Mission time = (time_boot_ms − REL_MS) / 1000 s.
+
+Commands handled (COMMAND_LONG or COMMAND_INT, each answered by a COMMAND_ACK addressed to its
+sender): COMPONENT_ARM_DISARM, DO_SET_MODE, NAV_TAKEOFF, NAV_LAND, SET_MESSAGE_INTERVAL,
+GET_MESSAGE_INTERVAL, REQUEST_MESSAGE (AUTOPILOT_VERSION, HOME_POSITION, any streamed message,
+REL_MS), REQUEST_AUTOPILOT_CAPABILITIES, USER_1 (release). Anything else: UNSUPPORTED. Denials
+also go out as a STATUSTEXT with the reason, as PX4 does. TIMESYNC requests are answered with
+the plant clock [ns].
+
+Counters: SYS_STATUS.errors_comm = frames dropped by the link (malformed, unknown, signing),
+errors_count1 = setpoints rejected, errors_count2 = signing failures.
+
+With ``log_dir`` set, ``log_dir/plant_<vehicle id>.csv`` (blf_companion.runlog.PLANT_COLUMNS,
+true state, ENU/FLU) gets one row per telemetry period from the release (t_s = 0) on.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import selectors
+import struct
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+
+from blf_companion import frames
+from blf_companion.runlog import PLANT_COLUMNS, CsvLog, plant_log_path
+from blf_companion.control.attitude import InnerAttitudeLoop
+from sim_plant.autopilot import (ACCEPTED, DENIED, FORCE_MAGIC, TYPEMASK_THRUST_BODY_SET, AutopilotParams,
+                                 FleetAutopilot, FlightMode)
+from sim_plant.dynamics import FleetState, QuadcopterFleet
+from sim_plant.endpoint import HEADER_LEN, Endpoint, MessageSigning
+from sim_plant.telemetry import RELEASE_INTERVAL_S, Home, MessageBuilder, Snapshot, StreamSchedule
+
+log = logging.getLogger("sim_plant")
+M = mavlink
+
+RELEASE_COMMAND = M.MAV_CMD_USER_1
+MAX_LAG_S = 0.1            # behind wall time by more than this: stop trying to catch up
+LOG_WINDOW_S = 10.0        # per vehicle, at most LOG_LINES_PER_WINDOW command/rejection lines per
+LOG_LINES_PER_WINDOW = 20  # window of wall time, so a flood of bad commands cannot flood the log
+_THRUST_BODY = struct.Struct("<3f")
+_THRUST_BODY_OFFSET = 39    # SET_ATTITUDE_TARGET extension field thrust_body (MAVLink 2 only)
+_SET_ATTITUDE_TARGET_FULL_LEN = _THRUST_BODY_OFFSET + _THRUST_BODY.size
+
+
+@dataclass(frozen=True)
+class VehicleIdentity:
+    """Who vehicle i of the fleet is on MAVLink and in logs."""
+
+    vehicle_id: int
+    """id used in logs and file names (the mission's vehicle id)"""
+    system_id: int
+    """MAVLink system id (the component is always 1, the autopilot)"""
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    """UDP addresses. Vehicle i listens on listen_port_base + i (0: an OS-assigned port) and
+    sends to companion_port_base + i and to the GCS port (None: no GCS output)."""
+
+    bind_host: str = "127.0.0.1"
+    listen_port_base: int = 14580
+    companion_host: str = "127.0.0.1"
+    companion_port_base: int = 14540
+    gcs_host: str = "127.0.0.1"
+    gcs_port: int | None = 14550
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    """How the plant runs (the vehicles themselves come as a QuadcopterFleet + attitude loop)."""
+
+    physics_hz: float = 1000.0
+    attitude_hz: float = 500.0
+    telemetry_hz: float = 100.0
+    speed: float = 1.0
+    """plant time per wall time"""
+    home: Home = Home()
+    autopilot: AutopilotParams = AutopilotParams()
+    network: NetworkConfig = NetworkConfig()
+    signing_key: bytes | None = field(default=None, repr=False)
+    log_dir: Path | None = None
+    status_interval_s: float = 5.0
+    """wall time between status log lines (real-time factor, drop counters)"""
+
+    def __post_init__(self):
+        ratio = self.physics_hz / self.attitude_hz
+        if not (self.speed > 0 and math.isfinite(self.speed)):
+            raise ValueError("speed must be a positive number")
+        if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+            raise ValueError("physics_hz must be a whole multiple of attitude_hz")
+        if not 0 < self.telemetry_hz <= self.attitude_hz:
+            raise ValueError("telemetry_hz must be in (0, attitude_hz]")
+
+
+class Plant:
+    """N simulated vehicles behind N MAVLink endpoints. Build it, then :meth:`run`, then :meth:`close`."""
+
+    def __init__(self, fleet: QuadcopterFleet, attitude_loop: InnerAttitudeLoop,
+                 vehicles: Sequence[VehicleIdentity], config: PlantConfig):
+        """``fleet`` at its start state and ``attitude_loop`` for the same N vehicles (see
+        blf_companion.assembly); vehicles that start off the ground are frozen until release."""
+        n = self.n = fleet.n_vehicles
+        if len(vehicles) != n or attitude_loop.inertia.shape[0] != n:
+            raise ValueError("fleet, attitude loop and vehicle list must have the same length")
+        self.config = config
+        self.vehicles = list(vehicles)
+        self.fleet = fleet
+        params = fleet.params
+        start = fleet.state
+        self.fleet.frozen = ~self.fleet.on_ground          # spawned in the air: frozen until release
+        self.autopilot = FleetAutopilot(params.mass_kg, params.max_thrust_n, params.gravity_mps2,
+                                        start.position, start.euler, fleet.on_ground, attitude_loop,
+                                        config.autopilot, [v.vehicle_id for v in vehicles])
+        self.max_torque = params.max_torque_nm
+        self.schedule = StreamSchedule(n, 1.0 / config.telemetry_hz, 1.0 / config.attitude_hz)
+        self.builder = MessageBuilder(config.home, frames.enu_to_ned(start.position))
+        self.endpoints: list[Endpoint] = []
+        try:
+            for i, vehicle in enumerate(vehicles):
+                self.endpoints.append(self._make_endpoint(i, vehicle))
+        except OSError:                                     # e.g. a port in use: release the others
+            for endpoint in self.endpoints:
+                endpoint.close()
+            raise
+        self.selector = selectors.DefaultSelector()
+        for i, endpoint in enumerate(self.endpoints):
+            self.selector.register(endpoint.sock, selectors.EVENT_READ, i)
+        self.release_time_s: float | None = None
+        self.t = 0.0                                        # plant time [s]
+        self.real_time_factor = math.nan                    # over the last status interval
+        self._load_permille = 0
+        self._warned: set[tuple[int, str]] = set()
+        self._log_budget = [[-math.inf, 0] for _ in range(n)]    # per vehicle: window start, lines
+        self._suppressed_lines = 0
+        self._heard: set[tuple[int, int, int]] = set()
+        self._csv_logs: list[CsvLog] = []
+        self._next_log_s = math.inf
+        self._snapshot: Snapshot | None = None
+        self._handlers = {
+            M.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET: self._on_set_attitude_target,
+            M.MAVLINK_MSG_ID_COMMAND_LONG: self._on_command_long,
+            M.MAVLINK_MSG_ID_COMMAND_INT: self._on_command_int,
+            M.MAVLINK_MSG_ID_TIMESYNC: self._on_timesync,
+            M.MAVLINK_MSG_ID_HEARTBEAT: self._on_heartbeat,
+            M.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED: self._on_unsupported_setpoint,
+            M.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT: self._on_unsupported_setpoint,
+        }
+        frozen = int(self.fleet.frozen.sum())
+        log.info("%d vehicle(s), %d spawned in flight (frozen until release); physics %g Hz, "
+                 "attitude %g Hz, telemetry %g Hz, speed x%g, signing %s",
+                 n, frozen, config.physics_hz, config.attitude_hz, config.telemetry_hz, config.speed,
+                 "on" if config.signing_key else "off")
+
+    def _make_endpoint(self, i: int, vehicle: VehicleIdentity) -> Endpoint:
+        net = self.config.network
+        listen = (net.bind_host, net.listen_port_base + i if net.listen_port_base else 0)
+        destinations = [(net.companion_host, net.companion_port_base + i)]
+        if net.gcs_port:
+            destinations.append((net.gcs_host, net.gcs_port))
+        signing = MessageSigning(self.config.signing_key) if self.config.signing_key else None
+        endpoint = Endpoint(vehicle.system_id, listen, destinations, signing)
+        log.info("vehicle %d (sysid %d): listening on %s:%d, sending to %s", vehicle.vehicle_id,
+                 vehicle.system_id, *endpoint.listen_address,
+                 ", ".join(f"{h}:{p}" for h, p in destinations))
+        return endpoint
+
+    # ---- the loop ---------------------------------------------------------------------------
+    def run(self, stop: threading.Event, until_s: float | None = None) -> None:
+        """Run until ``stop`` is set (or plant time reaches ``until_s``), paced to wall × speed."""
+        cfg = self.config
+        dt_att = 1.0 / cfg.attitude_hz
+        substeps = round(cfg.physics_hz / cfg.attitude_hz)
+        dt_phys = 1.0 / cfg.physics_hz
+        fleet, autopilot = self.fleet, self.autopilot
+        wall0, sim0 = time.monotonic(), self.t
+        status_wall, status_sim, idle = wall0, self.t, 0.0
+        while not stop.is_set() and (until_s is None or self.t < until_s):
+            target = wall0 + (self.t - sim0) / cfg.speed
+            now = time.monotonic()
+            if now < target:
+                idle += self._serve_until(target)
+            else:
+                self._serve(0.0)
+                if now - target > MAX_LAG_S:               # CPU-bound: run as fast as we can
+                    wall0, sim0 = now, self.t
+            t = self.t
+            # Released before the control step, so the first step after the release starts
+            # from re-seated attitude loops.
+            if self.release_time_s is None and np.all(autopilot.armed & (autopilot.mode == FlightMode.OFFBOARD)):
+                self.release(t, "all vehicles armed and in OFFBOARD")
+            measured = fleet.measure()
+            on_ground = fleet.on_ground
+            self._send_telemetry(t, measured)
+            thrust, torque = autopilot.step(dt_att, t, measured.position, measured.velocity,
+                                            measured.euler, measured.euler_rate, on_ground)
+            if self._csv_logs and t >= self._next_log_s - 1e-9:
+                self._write_csv_rows(t)                     # state at t, inputs applied from t on
+            for _ in range(substeps):
+                fleet.step(dt_phys, thrust, torque)
+            self.t = fleet.time()
+            now = time.monotonic()
+            if now - status_wall >= cfg.status_interval_s:
+                self.real_time_factor = (self.t - status_sim) / (now - status_wall)
+                self._load_permille = int(1000 * (1.0 - idle / (now - status_wall)))
+                self._log_status()
+                status_wall, status_sim, idle = now, self.t, 0.0
+
+    def _serve_until(self, deadline: float) -> float:
+        """Handle datagrams until wall time ``deadline``; returns the time spent idle [s]."""
+        idle = 0.0
+        while True:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return idle
+            idle += self._serve(remaining)
+
+    def _serve(self, timeout: float) -> float:
+        """Wait up to ``timeout`` s for datagrams and handle them; returns the time spent waiting."""
+        start = time.monotonic()
+        ready = self.selector.select(timeout)
+        waited = time.monotonic() - start
+        for key, _ in ready:
+            i = key.data
+            endpoint = self.endpoints[i]
+            for message, frame in endpoint.receive():
+                handler = self._handlers.get(message.id)
+                if handler is None:
+                    continue
+                try:
+                    handler(i, message, frame)
+                except Exception:      # noqa: BLE001 - one bad message must not stop the fleet
+                    endpoint.counters.handler_errors += 1
+                    log.exception("vehicle %d: error handling %s (dropped)", self.vehicles[i].vehicle_id,
+                                  message.get_type())
+            endpoint.flush()
+        return waited
+
+    # ---- release -----------------------------------------------------------------------------
+    def release(self, t: float, why: str) -> None:
+        """Unfreeze every vehicle now; this instant becomes mission time zero (REL_MS)."""
+        if self.release_time_s is not None:
+            return
+        frozen = self.fleet.frozen
+        self.fleet.frozen = np.zeros(self.n, dtype=bool)
+        self.autopilot.reset_attitude(frozen)
+        self.release_time_s = t
+        for i in np.flatnonzero(frozen & ~self.autopilot.armed):
+            log.warning("vehicle %d released while disarmed: it will fall", self.vehicles[i].vehicle_id)
+        self.schedule.set_interval(slice(None), M.MAVLINK_MSG_ID_NAMED_VALUE_INT, RELEASE_INTERVAL_S * 1e6, t)
+        log.info("release at t=%.3f s (REL_MS=%d): %s; %d vehicle(s) unfrozen", t, self.release_ms,
+                 why, int(frozen.sum()))
+        if self.config.log_dir is not None:
+            self._open_csv_logs()
+
+    @property
+    def release_ms(self) -> int | None:
+        """Release instant in the time_boot_ms clock, or None before the release."""
+        return None if self.release_time_s is None else int(round(self.release_time_s * 1000))
+
+    # ---- telemetry -----------------------------------------------------------------------------
+    def _send_telemetry(self, t: float, measured: FleetState) -> None:
+        due = self.schedule.pop_due(t)
+        if not due.any():
+            return
+        rows = self.schedule.row
+        if due[self.schedule.state_rows].any():
+            self._snapshot = Snapshot(measured.position, measured.velocity, measured.euler,
+                                      measured.euler_rate, self.config.home)
+        snapshot = self._snapshot
+        time_ms, time_us = round(t * 1000), round(t * 1e6)
+        builder, ap = self.builder, self.autopilot
+        r_hb, r_sys, r_ext, r_home = (rows[M.MAVLINK_MSG_ID_HEARTBEAT], rows[M.MAVLINK_MSG_ID_SYS_STATUS],
+                                      rows[M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE], rows[M.MAVLINK_MSG_ID_HOME_POSITION])
+        r_att, r_quat, r_local, r_global, r_rel = (
+            rows[M.MAVLINK_MSG_ID_ATTITUDE], rows[M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION],
+            rows[M.MAVLINK_MSG_ID_LOCAL_POSITION_NED], rows[M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT],
+            rows[M.MAVLINK_MSG_ID_NAMED_VALUE_INT])
+        landed = ap.landed_state() if due[r_ext].any() else None
+        due_t = due.T.tolist()
+        for i in np.flatnonzero(due.any(axis=0)).tolist():
+            d = due_t[i]
+            endpoint = self.endpoints[i]
+            queue = endpoint.queue
+            if d[r_att]:
+                queue(builder.fill_attitude(i, time_ms, snapshot))
+            if d[r_quat]:
+                queue(builder.fill_attitude_quaternion(i, time_ms, snapshot))
+            if d[r_local]:
+                queue(builder.fill_local_position(i, time_ms, snapshot))
+            if d[r_global]:
+                queue(builder.fill_global_position(i, time_ms, snapshot))
+            if d[r_hb]:
+                queue(self._heartbeat(i))
+            if d[r_ext]:
+                queue(builder.fill_extended_sys_state(landed[i]))
+            if d[r_sys]:
+                queue(self._sys_status(i))
+            if d[r_home]:
+                queue(builder.fill_home_position(i, time_us))
+            if d[r_rel] and self.release_time_s is not None:
+                queue(builder.fill_release(time_ms, self.release_ms))
+            endpoint.flush()
+
+    def _heartbeat(self, i: int):
+        mode = self.autopilot.flight_mode(i)
+        return self.builder.fill_heartbeat(bool(self.autopilot.armed[i]), mode.custom_mode,
+                                           mode.px4_main_sub[0], bool(self.autopilot.failsafe[i]))
+
+    def _sys_status(self, i: int):
+        c = self.endpoints[i].counters
+        return self.builder.fill_sys_status(self._load_permille, c.dropped,
+                                            self.autopilot.rejected_setpoints[i],
+                                            c.unsigned + c.bad_signature + c.replayed)
+
+    def _requested_message(self, i: int, msg_id: int) -> tuple[int, list]:
+        """MAV_CMD_REQUEST_MESSAGE for message ``msg_id``: (MAV_RESULT, messages to send after the ACK)."""
+        t = self.t
+        if msg_id == M.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+            return ACCEPTED, [MessageBuilder.autopilot_version(self.vehicles[i].system_id)]
+        if msg_id == M.MAVLINK_MSG_ID_HOME_POSITION:
+            return ACCEPTED, [self.builder.fill_home_position(i, round(t * 1e6))]
+        if msg_id == M.MAVLINK_MSG_ID_NAMED_VALUE_INT:
+            if self.release_time_s is None:
+                return M.MAV_RESULT_TEMPORARILY_REJECTED, []
+            return ACCEPTED, [self.builder.fill_release(round(t * 1000), self.release_ms)]
+        if msg_id == M.MAVLINK_MSG_ID_HEARTBEAT:
+            return ACCEPTED, [self._heartbeat(i)]
+        if msg_id == M.MAVLINK_MSG_ID_SYS_STATUS:
+            return ACCEPTED, [self._sys_status(i)]
+        if msg_id == M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
+            return ACCEPTED, [self.builder.fill_extended_sys_state(self.autopilot.landed_state()[i])]
+        if msg_id in self.schedule.row:   # a state stream: it goes out with the next telemetry
+            self.schedule.next_due_s[self.schedule.row[msg_id], i] = t
+            return ACCEPTED, []
+        return M.MAV_RESULT_UNSUPPORTED, []
+
+    # ---- incoming messages ----------------------------------------------------------------------
+    def _for_us(self, i: int, target_system: int, target_component: int) -> bool:
+        return (target_system in (0, self.vehicles[i].system_id)
+                and target_component in (0, M.MAV_COMP_ID_AUTOPILOT1))
+
+    def _on_set_attitude_target(self, i: int, msg, frame: bytes) -> None:
+        if not self._for_us(i, msg.target_system, msg.target_component):
+            reason = self.autopilot.reject_setpoint(i, "addressed to another system")
+        else:
+            thrust_body = (0.0, 0.0, 0.0)
+            if msg.type_mask & TYPEMASK_THRUST_BODY_SET:
+                payload = frame[HEADER_LEN:HEADER_LEN + frame[1]].ljust(_SET_ATTITUDE_TARGET_FULL_LEN, b"\0")
+                thrust_body = _THRUST_BODY.unpack_from(payload, _THRUST_BODY_OFFSET)
+            reason = self.autopilot.attitude_target(
+                i, self.t, msg.type_mask, msg.q, (msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate),
+                msg.thrust, thrust_body)
+        if reason is not None:
+            self._warn_once(i, f"SET_ATTITUDE_TARGET rejected: {reason}")
+
+    def _on_command_long(self, i: int, msg, frame: bytes) -> None:
+        params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
+        self._on_command(i, msg, msg.command, params)
+
+    def _on_command_int(self, i: int, msg, frame: bytes) -> None:
+        params = (msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x), float(msg.y), msg.z)
+        self._on_command(i, msg, msg.command, params)
+
+    def _on_command(self, i: int, msg, command: int, params) -> None:
+        if not self._for_us(i, msg.target_system, msg.target_component):
+            return
+        result, reason, replies = self._execute(i, command, params)
+        header = msg._header
+        queue = self.endpoints[i].queue
+        queue(M.MAVLink_command_ack_message(command, result, 0, 0, header.srcSystem, header.srcComponent))
+        if result != ACCEPTED:
+            self._log_limited(i, logging.DEBUG if result == M.MAV_RESULT_UNSUPPORTED else logging.INFO,
+                              "vehicle %d: command %d from %d/%d -> result %d%s", self.vehicles[i].vehicle_id,
+                              command, header.srcSystem, header.srcComponent, result,
+                              f": {reason}" if reason else "")
+            if reason:
+                queue(MessageBuilder.statustext(M.MAV_SEVERITY_WARNING, reason))
+        for reply in replies:          # what the command asked for follows its ACK
+            queue(reply)
+
+    def _execute(self, i: int, command: int, p) -> tuple[int, str, list]:
+        """Run one command for vehicle i; returns (MAV_RESULT, reason, messages to send after the ACK)."""
+        ap, t = self.autopilot, self.t
+        if command == M.MAV_CMD_COMPONENT_ARM_DISARM:
+            return (*ap.arm(i, t, arm=p[0] >= 0.5, force=abs(p[1] - FORCE_MAGIC) < 0.5), [])
+        if command == M.MAV_CMD_DO_SET_MODE:
+            if not _finite(p[0], p[1], p[2]) or not int(p[0]) & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+                return DENIED, "only PX4 custom modes are supported", []
+            return (*ap.set_mode(i, t, FlightMode.from_px4(int(p[1]), int(p[2]))), [])
+        if command == M.MAV_CMD_NAV_TAKEOFF:
+            altitude = p[6] - self.config.home.alt_m if _finite(p[6]) else None   # AMSL -> ENU z
+            return (*ap.takeoff(i, t, altitude), [])
+        if command == M.MAV_CMD_NAV_LAND:
+            return (*ap.land(i, t), [])
+        if not _finite(p[0]):
+            return DENIED, "param1 must be finite", []
+        if command == M.MAV_CMD_SET_MESSAGE_INTERVAL:
+            ok = self.schedule.set_interval(i, int(p[0]), p[1], t)
+            return (ACCEPTED if ok else M.MAV_RESULT_UNSUPPORTED), "", []
+        if command == M.MAV_CMD_GET_MESSAGE_INTERVAL:
+            if not 0 <= p[0] <= 0xFFFF:
+                return DENIED, "message id out of range", []
+            interval = self.schedule.interval_us(i, int(p[0]))
+            return ACCEPTED, "", [M.MAVLink_message_interval_message(int(p[0]), 0 if interval is None else interval)]
+        if command in (M.MAV_CMD_REQUEST_MESSAGE, M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES):
+            wanted = int(p[0]) if command == M.MAV_CMD_REQUEST_MESSAGE else M.MAVLINK_MSG_ID_AUTOPILOT_VERSION
+            result, replies = self._requested_message(i, wanted)
+            return result, "", replies
+        if command == RELEASE_COMMAND:
+            if p[0] != 1:
+                return DENIED, "release: param1 must be 1", []
+            self.release(t, f"release command to vehicle {self.vehicles[i].vehicle_id}")
+            return ACCEPTED, "", []
+        return M.MAV_RESULT_UNSUPPORTED, "", []
+
+    def _on_timesync(self, i: int, msg, frame: bytes) -> None:
+        if msg.tc1 == 0:   # a request: answer with our clock [ns]
+            self.endpoints[i].queue(M.MAVLink_timesync_message(round(self.t * 1e9), msg.ts1))
+
+    def _on_heartbeat(self, i: int, msg, frame: bytes) -> None:
+        key = (i, msg._header.srcSystem, msg._header.srcComponent)
+        if key not in self._heard:
+            self._heard.add(key)
+            self._log_limited(i, logging.INFO, "vehicle %d: heartbeat from system %d component %d",
+                              self.vehicles[i].vehicle_id, *key[1:])
+
+    def _on_unsupported_setpoint(self, i: int, msg, frame: bytes) -> None:
+        self.autopilot.reject_setpoint(i, "unsupported")
+        self._warn_once(i, f"{msg.get_type()} is not supported (offboard takes SET_ATTITUDE_TARGET only)")
+
+    def _warn_once(self, i: int, text: str) -> None:
+        """Log ``text`` (a fixed phrase) the first time it happens to vehicle i."""
+        if (i, text) not in self._warned:
+            self._warned.add((i, text))
+            self._log_limited(i, logging.WARNING, "vehicle %d: %s (further ones only counted)",
+                              self.vehicles[i].vehicle_id, text)
+
+    def _log_limited(self, i: int, level: int, fmt: str, *args) -> None:
+        budget = self._log_budget[i]
+        now = time.monotonic()
+        if now - budget[0] > LOG_WINDOW_S:
+            budget[0], budget[1] = now, 0
+        budget[1] += 1
+        if budget[1] <= LOG_LINES_PER_WINDOW:
+            log.log(level, fmt, *args)
+        else:
+            self._suppressed_lines += 1
+
+    # ---- status and logs --------------------------------------------------------------------------
+    def _log_status(self) -> None:
+        dropped = {self.vehicles[i].vehicle_id: e.counters.dropped
+                   for i, e in enumerate(self.endpoints) if e.counters.dropped}
+        rejected = {self.vehicles[i].vehicle_id: int(r)
+                    for i, r in enumerate(self.autopilot.rejected_setpoints) if r}
+        log.info("t=%.1f s, real-time factor %.2f (target %.2f), loop load %.0f%%, released %s%s%s%s",
+                 self.t, self.real_time_factor, self.config.speed, self._load_permille / 10,
+                 "no" if self.release_time_s is None else f"at t={self.release_time_s:.3f} s",
+                 f", dropped frames by vehicle {dropped}" if dropped else "",
+                 f", rejected setpoints by vehicle {rejected}" if rejected else "",
+                 f", {self._suppressed_lines} repetitive log lines suppressed" if self._suppressed_lines else "")
+
+    def _open_csv_logs(self) -> None:
+        self.config.log_dir.mkdir(parents=True, exist_ok=True)
+        self._csv_logs = [CsvLog(plant_log_path(self.config.log_dir, v.vehicle_id), PLANT_COLUMNS)
+                          for v in self.vehicles]
+        self._next_log_s = self.release_time_s
+
+    def _write_csv_rows(self, t: float) -> None:
+        self._next_log_s += 1.0 / self.config.telemetry_hz
+        state, ap = self.fleet.state, self.autopilot
+        thrust = np.clip(ap.thrust_n, 0.0, self.fleet.params.max_thrust_n)
+        saturated = np.any(np.abs(ap.torque_nm) > self.max_torque, axis=1)
+        table = np.column_stack([
+            np.full(self.n, t - self.release_time_s), state.position, state.velocity, state.euler,
+            ap.loop.reference, thrust, ap.torque_nm, ap.loop.margin, saturated.astype(float)])
+        for csv_log, row in zip(self._csv_logs, table.tolist()):
+            csv_log.write(row)
+
+    def close(self) -> None:
+        """Close sockets and logs (idempotent)."""
+        for endpoint in self.endpoints:
+            try:
+                self.selector.unregister(endpoint.sock)
+            except (KeyError, ValueError):
+                pass
+            endpoint.close()
+        for csv_log in self._csv_logs:
+            csv_log.close()
+        self.fleet.shutdown()
+        log.info("stopped at t=%.3f s", self.t)
+
+
+def _finite(*values: float) -> bool:
+    return all(math.isfinite(v) for v in values)

@@ -1,0 +1,250 @@
+"""What the simulated autopilots send: the per-vehicle message schedule and the message builders.
+
+Streams (default rates; MAV_CMD_SET_MESSAGE_INTERVAL changes them per vehicle and message):
+
+    HEARTBEAT 1 Hz, SYS_STATUS 1 Hz, EXTENDED_SYS_STATE 5 Hz, HOME_POSITION 0.5 Hz,
+    ATTITUDE, ATTITUDE_QUATERNION, LOCAL_POSITION_NED at the telemetry rate (100 Hz),
+    GLOBAL_POSITION_INT 10 Hz, NAMED_VALUE_INT "REL_MS" 1 Hz once the mission is released.
+
+Intervals are in plant (simulation) time, like every time stamp: time_boot_ms / time_usec count
+from plant start, so a plant running faster than real time speeds its clients up consistently.
+
+Frames: LOCAL_POSITION_NED is the mission's world frame converted to NED (its origin is the
+configured home, shared by all vehicles, so positions of different vehicles are comparable);
+GLOBAL_POSITION_INT maps it to latitude/longitude/altitude around that home (flat earth).
+HOME_POSITION is each vehicle's start point. Attitude is NED/FRD; body rates are FRD.
+
+The builders fill one shared pymavlink message object per message type and return it; the
+caller packs it at once (Endpoint.queue), so no message object is created per send.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+
+from blf_companion import frames
+
+EARTH_RADIUS_M = 6_378_137.0
+REL_MS_NAME = "REL_MS"
+"""NAMED_VALUE_INT carrying the release instant (mission time zero) in time_boot_ms."""
+
+M = mavlink
+DEFAULT_INTERVALS_S = {
+    M.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
+    M.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
+    M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 0.2,
+    M.MAVLINK_MSG_ID_HOME_POSITION: 2.0,
+    M.MAVLINK_MSG_ID_ATTITUDE: None,               # None: the telemetry rate
+    M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: None,
+    M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: None,
+    M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 0.1,
+    M.MAVLINK_MSG_ID_NAMED_VALUE_INT: math.inf,    # switched to 1 s at release
+}
+RELEASE_INTERVAL_S = 1.0
+_STATE_STREAMS = (M.MAVLINK_MSG_ID_ATTITUDE, M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
+                  M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT)
+
+PX4_FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255    # "1.15.0 release"
+CAPABILITIES = (M.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                | M.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET)
+_SENSORS = (M.MAV_SYS_STATUS_SENSOR_3D_GYRO | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+            | M.MAV_SYS_STATUS_SENSOR_3D_MAG | M.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+            | M.MAV_SYS_STATUS_SENSOR_GPS | M.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+            | M.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION | M.MAV_SYS_STATUS_SENSOR_YAW_POSITION
+            | M.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL | M.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
+            | M.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS)
+# PX4's base_mode flags per mode family (besides CUSTOM_MODE_ENABLED and SAFETY_ARMED).
+_BASE_FLAGS_AUTO = M.MAV_MODE_FLAG_AUTO_ENABLED | M.MAV_MODE_FLAG_STABILIZE_ENABLED | M.MAV_MODE_FLAG_GUIDED_ENABLED
+_BASE_FLAGS_POSCTL = (M.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED | M.MAV_MODE_FLAG_STABILIZE_ENABLED
+                      | M.MAV_MODE_FLAG_GUIDED_ENABLED)
+
+
+@dataclass(frozen=True)
+class Home:
+    """Geodetic position of the local (mission) frame's origin."""
+
+    lat_deg: float = 47.397742    # PX4 SITL's default home (Zurich)
+    lon_deg: float = 8.545594
+    alt_m: float = 488.0          # AMSL
+
+
+class StreamSchedule:
+    """Per vehicle and streamed message: interval and next due time [s; plant time]."""
+
+    def __init__(self, n_vehicles: int, telemetry_interval_s: float, min_interval_s: float):
+        defaults = [telemetry_interval_s if v is None else v for v in DEFAULT_INTERVALS_S.values()]
+        self.message_ids = tuple(DEFAULT_INTERVALS_S)
+        self.row = {msg_id: k for k, msg_id in enumerate(self.message_ids)}
+        self.default_s = np.array(defaults)
+        self.min_interval_s = min_interval_s
+        self.interval_s = np.repeat(self.default_s[:, None], n_vehicles, axis=1)
+        self.next_due_s = np.where(np.isfinite(self.interval_s), 0.0, np.inf)
+        self.state_rows = [self.row[m] for m in _STATE_STREAMS]
+
+    def set_interval(self, i, msg_id: int, interval_us: float, t: float) -> bool:
+        """MAV_CMD_SET_MESSAGE_INTERVAL semantics: −1 off, 0 default, > 0 interval [µs].
+        ``i``: vehicle index or mask. False when ``msg_id`` is not a stream of this autopilot."""
+        row = self.row.get(msg_id)
+        if row is None or not math.isfinite(interval_us):
+            return False
+        if interval_us < 0:
+            interval = math.inf
+        elif interval_us == 0:
+            interval = self.default_s[row]
+        else:
+            interval = max(interval_us * 1e-6, self.min_interval_s)
+        self.interval_s[row, i] = interval
+        self.next_due_s[row, i] = t if math.isfinite(interval) else math.inf
+        return True
+
+    def interval_us(self, i: int, msg_id: int) -> int | None:
+        """Current interval [µs] (−1: off) or None for a message that is not streamed."""
+        row = self.row.get(msg_id)
+        if row is None:
+            return None
+        interval = self.interval_s[row, i]
+        return -1 if not math.isfinite(interval) else int(round(interval * 1e6))
+
+    def pop_due(self, t: float) -> np.ndarray:
+        """(S,N) mask of the streams due at ``t``; their next due times move one interval on."""
+        due = self.next_due_s <= t + 1e-9
+        if due.any():
+            following = self.next_due_s[due] + self.interval_s[due]
+            self.next_due_s[due] = np.where(following <= t, t + self.interval_s[due], following)
+        return due
+
+
+class Snapshot:
+    """Telemetry quantities of all vehicles at one instant, as Python lists for cheap indexing."""
+
+    def __init__(self, position_enu, velocity_enu, euler_enu, euler_rate, home: Home):
+        pos_ned = frames.enu_to_ned(position_enu)
+        vel_ned = frames.enu_to_ned(velocity_enu)
+        euler_ned = frames.euler_enu_flu_to_euler_ned_frd(euler_enu)
+        rates_frd = frames.flu_to_frd(frames.euler_rates_to_body_rates(euler_enu, euler_rate))
+        self.pos_ned = pos_ned.tolist()
+        self.vel_ned = vel_ned.tolist()
+        self.euler_ned = euler_ned.tolist()
+        self.quat = frames.euler_to_quat(euler_ned).tolist()
+        self.rates_frd = rates_frd.tolist()
+        lat, lon, alt = geodetic(pos_ned, home)
+        self.lat_e7 = np.round(lat * 1e7).astype(np.int64).tolist()
+        self.lon_e7 = np.round(lon * 1e7).astype(np.int64).tolist()
+        self.alt_mm = np.round(alt * 1e3).astype(np.int64).tolist()
+        self.vel_cm_s = np.clip(np.round(vel_ned * 100.0), -32767, 32767).astype(np.int64).tolist()
+        self.heading_cdeg = (np.round(np.degrees(euler_ned[:, 2]) * 100.0).astype(np.int64) % 36000).tolist()
+
+
+def geodetic(pos_ned, home: Home):
+    """NED position(s) [m] around ``home`` → (lat [deg], lon [deg], alt [m AMSL]) (flat earth)."""
+    pos_ned = np.asarray(pos_ned, dtype=float)
+    lat = home.lat_deg + np.degrees(pos_ned[..., 0] / EARTH_RADIUS_M)
+    lon = home.lon_deg + np.degrees(pos_ned[..., 1] / (EARTH_RADIUS_M * math.cos(math.radians(home.lat_deg))))
+    return lat, lon, home.alt_m - pos_ned[..., 2]
+
+
+def base_mode(armed: bool, mode_main: int) -> int:
+    """HEARTBEAT.base_mode as PX4 reports it."""
+    flags = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (_BASE_FLAGS_POSCTL if mode_main == 3 else _BASE_FLAGS_AUTO)
+    return flags | (M.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
+
+
+class MessageBuilder:
+    """Fills the shared message objects for vehicle i from a :class:`Snapshot` and plant status."""
+
+    def __init__(self, home: Home, home_position_ned):
+        self.home = home
+        self.home_ned = np.asarray(home_position_ned, dtype=float).tolist()
+        h_lat, h_lon, h_alt = geodetic(home_position_ned, home)
+        self.home_lat_e7 = np.round(h_lat * 1e7).astype(np.int64).tolist()
+        self.home_lon_e7 = np.round(h_lon * 1e7).astype(np.int64).tolist()
+        self.home_alt_mm = np.round(h_alt * 1e3).astype(np.int64).tolist()
+        self.heartbeat = M.MAVLink_heartbeat_message(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, 0, 0,
+                                                     M.MAV_STATE_STANDBY, 3)
+        self.attitude = M.MAVLink_attitude_message(0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        self.attitude_quaternion = M.MAVLink_attitude_quaternion_message(0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        self.local_position = M.MAVLink_local_position_ned_message(0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        self.global_position = M.MAVLink_global_position_int_message(0, 0, 0, 0, 0, 0, 0, 0, 0)
+        self.sys_status = M.MAVLink_sys_status_message(_SENSORS, _SENSORS, _SENSORS, 0, 16000, -1, 100,
+                                                       0, 0, 0, 0, 0, 0)
+        self.extended_sys_state = M.MAVLink_extended_sys_state_message(M.MAV_VTOL_STATE_UNDEFINED, 0)
+        self.home_position = M.MAVLink_home_position_message(0, 0, 0, 0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0],
+                                                             0.0, 0.0, 0.0, 0)
+        self.release = M.MAVLink_named_value_int_message(0, REL_MS_NAME.encode(), 0)
+
+    def fill_heartbeat(self, armed: bool, custom_mode: int, mode_main: int, failsafe: bool):
+        msg = self.heartbeat
+        msg.base_mode = base_mode(armed, mode_main)
+        msg.custom_mode = custom_mode
+        msg.system_status = (M.MAV_STATE_CRITICAL if failsafe else
+                             M.MAV_STATE_ACTIVE if armed else M.MAV_STATE_STANDBY)
+        return msg
+
+    def fill_attitude(self, i: int, time_ms: int, s: Snapshot):
+        msg = self.attitude
+        msg.time_boot_ms = time_ms
+        msg.roll, msg.pitch, msg.yaw = s.euler_ned[i]
+        msg.rollspeed, msg.pitchspeed, msg.yawspeed = s.rates_frd[i]
+        return msg
+
+    def fill_attitude_quaternion(self, i: int, time_ms: int, s: Snapshot):
+        msg = self.attitude_quaternion
+        msg.time_boot_ms = time_ms
+        msg.q1, msg.q2, msg.q3, msg.q4 = s.quat[i]
+        msg.rollspeed, msg.pitchspeed, msg.yawspeed = s.rates_frd[i]
+        return msg
+
+    def fill_local_position(self, i: int, time_ms: int, s: Snapshot):
+        msg = self.local_position
+        msg.time_boot_ms = time_ms
+        msg.x, msg.y, msg.z = s.pos_ned[i]
+        msg.vx, msg.vy, msg.vz = s.vel_ned[i]
+        return msg
+
+    def fill_global_position(self, i: int, time_ms: int, s: Snapshot):
+        msg = self.global_position
+        msg.time_boot_ms = time_ms
+        msg.lat, msg.lon, msg.alt = s.lat_e7[i], s.lon_e7[i], s.alt_mm[i]
+        msg.relative_alt = s.alt_mm[i] - self.home_alt_mm[i]
+        msg.vx, msg.vy, msg.vz = s.vel_cm_s[i]
+        msg.hdg = s.heading_cdeg[i]
+        return msg
+
+    def fill_sys_status(self, load_permille: int, errors_comm: int, rejected_setpoints: int,
+                        signing_failures: int):
+        msg = self.sys_status
+        msg.load = min(int(load_permille), 1000)
+        msg.errors_comm = min(int(errors_comm), 0xFFFF)
+        msg.errors_count1 = min(int(rejected_setpoints), 0xFFFF)
+        msg.errors_count2 = min(int(signing_failures), 0xFFFF)
+        return msg
+
+    def fill_extended_sys_state(self, landed_state: int):
+        msg = self.extended_sys_state
+        msg.landed_state = int(landed_state)
+        return msg
+
+    def fill_home_position(self, i: int, time_us: int):
+        msg = self.home_position
+        msg.latitude, msg.longitude, msg.altitude = self.home_lat_e7[i], self.home_lon_e7[i], self.home_alt_mm[i]
+        msg.x, msg.y, msg.z = self.home_ned[i]
+        msg.time_usec = time_us
+        return msg
+
+    def fill_release(self, time_ms: int, release_ms: int):
+        msg = self.release
+        msg.time_boot_ms = time_ms
+        msg.value = release_ms
+        return msg
+
+    @staticmethod
+    def autopilot_version(system_id: int):
+        return M.MAVLink_autopilot_version_message(
+            CAPABILITIES, PX4_FLIGHT_SW_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, system_id)
+
+    @staticmethod
+    def statustext(severity: int, text: str):
+        return M.MAVLink_statustext_message(severity, text[:50].encode("ascii", "replace"))

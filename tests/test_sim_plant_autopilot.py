@@ -1,0 +1,216 @@
+"""Unit tests of sim_plant.autopilot: PX4 modes, offboard rules, setpoint checks, fail-safes,
+the position controller. Pure logic, no sockets: the measured state is given directly."""
+import math
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mavlink
+
+from sim_plant.autopilot import (FleetAutopilot, FlightMode, AutopilotParams, position_control,
+                                 TYPEMASK_THRUST_BODY_SET, TYPEMASK_THROTTLE_IGNORE, TYPEMASK_ATTITUDE_IGNORE)
+from sim_plant.cli import DEFAULT_ATTITUDE, ground_fleet
+
+ACCEPTED, DENIED = mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_DENIED
+LEVEL_Q = (1.0, 0.0, 0.0, 0.0)
+DT = 0.002
+
+
+def make_autopilot(n=1, **params):
+    fleet, loop, _ = ground_fleet(n, 0, DEFAULT_ATTITUDE)
+    p = fleet.params
+    start = fleet.state
+    return FleetAutopilot(p.mass_kg, p.max_thrust_n, p.gravity_mps2, start.position, start.euler,
+                          fleet.on_ground, loop, AutopilotParams(**params))
+
+
+def step(ap, t, z=0.0, on_ground=True):
+    """One control step with every vehicle at rest at height z."""
+    pos = ap.home.copy()
+    pos[:, 2] = z
+    zeros = np.zeros((ap.n, 3))
+    return ap.step(DT, t, pos, zeros, zeros, zeros, np.full(ap.n, on_ground))
+
+
+def test_px4_custom_mode_encoding_matches_px4_union():
+    # PX4 custom_mode: uint16 reserved, uint8 main_mode (bits 16-23), uint8 sub_mode (bits 24-31).
+    assert FlightMode.OFFBOARD.custom_mode == 6 << 16
+    assert FlightMode.POSCTL.custom_mode == 3 << 16
+    assert FlightMode.AUTO_LOITER.custom_mode == (4 << 16) | (3 << 24)
+    assert FlightMode.AUTO_LAND.custom_mode == (4 << 16) | (6 << 24)
+    assert FlightMode.AUTO_TAKEOFF.custom_mode == (4 << 16) | (2 << 24)
+    for mode in FlightMode:
+        assert FlightMode.from_px4(*mode.px4_main_sub) == mode
+    assert FlightMode.from_px4(1, 0) is None           # MANUAL: not simulated
+    assert FlightMode.from_px4(4, 4) is None           # AUTO MISSION: not simulated
+
+
+def test_offboard_denied_until_stream_faster_than_2hz():
+    ap = make_autopilot()
+    step(ap, 0.0)
+    assert ap.set_mode(0, 0.0, FlightMode.OFFBOARD)[0] == DENIED
+    for k in range(2):                                   # 2 setpoints: no rate can be judged yet
+        assert ap.attitude_target(0, 0.1 * k, 7, LEVEL_Q, (0, 0, 0), 0.0, (0, 0, 0)) is None
+    assert ap.set_mode(0, 0.15, FlightMode.OFFBOARD)[0] == DENIED
+    ap.attitude_target(0, 0.2, 7, LEVEL_Q, (0, 0, 0), 0.0, (0, 0, 0))   # 3 within 0.2 s: 10 Hz
+    assert ap.set_mode(0, 0.25, FlightMode.OFFBOARD) == (ACCEPTED, "")
+    assert ap.flight_mode(0) == FlightMode.OFFBOARD
+
+
+def test_slow_or_stale_stream_does_not_count():
+    ap = make_autopilot()
+    for t in (0.0, 0.6, 1.2):                            # 1.67 Hz: three setpoints span 1.2 s
+        ap.attitude_target(0, t, 7, LEVEL_Q, (0, 0, 0), 0.0, (0, 0, 0))
+    assert ap.set_mode(0, 1.2, FlightMode.OFFBOARD)[0] == DENIED
+    for t in (2.0, 2.1, 2.2):                            # fast, but the newest is 0.6 s old
+        ap.attitude_target(0, t, 7, LEVEL_Q, (0, 0, 0), 0.0, (0, 0, 0))
+    assert ap.set_mode(0, 2.8, FlightMode.OFFBOARD)[0] == DENIED
+
+
+@pytest.mark.parametrize("q, thrust, mask, why", [
+    ((math.nan, 0, 0, 0), 0.5, 7, "NaN"),
+    ((1, 0, 0, 0), math.inf, 7, "NaN or inf"),
+    ((0.9, 0, 0, 0), 0.5, 7, "non-unit"),
+    ((1, 0, 0, 0.1), 0.5, 7, "non-unit"),
+])
+def test_bad_setpoints_rejected_and_counted(q, thrust, mask, why):
+    ap = make_autopilot()
+    reason = ap.attitude_target(0, 0.0, mask, q, (0, 0, 0), thrust, (0, 0, 0))
+    assert why in reason
+    assert ap.rejected_setpoints[0] == 1
+    assert ap.last_setpoint_s[0] == -math.inf          # a rejected setpoint does not feed the stream
+
+
+def test_ignored_fields_may_hold_nan():
+    ap = make_autopilot()
+    mask = TYPEMASK_ATTITUDE_IGNORE | TYPEMASK_THROTTLE_IGNORE | 7
+    assert ap.attitude_target(0, 0.0, mask, (math.nan,) * 4, (math.nan,) * 3, math.nan, (0, 0, 0)) is None
+    assert ap.rejected_setpoints[0] == 0
+
+
+def test_thrust_mapping():
+    ap = make_autopilot()
+    max_thrust = ap.max_thrust[0]
+    ap.attitude_target(0, 0.0, 7, LEVEL_Q, (0, 0, 0), 0.25, (0, 0, 0))
+    assert ap.offboard_thrust_n[0] == pytest.approx(0.25 * max_thrust)
+    ap.attitude_target(0, 0.0, 7 | TYPEMASK_THROTTLE_IGNORE, LEVEL_Q, (0, 0, 0), 0.9, (0, 0, 0))
+    assert ap.offboard_thrust_n[0] == pytest.approx(0.25 * max_thrust)   # kept
+    # thrust_body is FRD: upward thrust is negative z.
+    ap.attitude_target(0, 0.0, 7 | TYPEMASK_THRUST_BODY_SET, LEVEL_Q, (0, 0, 0), 0.9, (0.0, 0.0, -0.6))
+    assert ap.offboard_thrust_n[0] == pytest.approx(0.6 * max_thrust)
+    ap.attitude_target(0, 0.0, 7, LEVEL_Q, (0, 0, 0), 1.7, (0, 0, 0))
+    assert ap.offboard_thrust_n[0] == pytest.approx(max_thrust)         # clipped to 1
+
+
+def test_setpoint_quaternion_and_rates_converted_to_enu_flu():
+    ap = make_autopilot()
+    # NED/FRD yaw 0 (facing north) pitched nose-down 0.2 rad, body yaw rate 0.3 rad/s (FRD z down).
+    half = -0.1
+    q = (math.cos(half), 0.0, math.sin(half), 0.0)
+    ap.attitude_target(0, 0.0, 0, q, (0.0, 0.0, 0.3), 0.5, (0, 0, 0))
+    step(ap, 0.0)
+    roll, pitch, yaw = ap.offboard_euler[0]
+    # ENU/FLU: facing north is yaw +pi/2; FLU pitch is the negative of FRD pitch.
+    assert (roll, pitch, yaw) == pytest.approx((0.0, 0.2, math.pi / 2), abs=1e-9)
+    # A yaw rate of +0.3 about FRD z (down) is -0.3 about FLU z (up); near level the Euler yaw
+    # rate equals the body rate divided by cos(pitch).
+    assert ap.offboard_rate_ff[0, 2] == pytest.approx(-0.3 / math.cos(0.2), rel=1e-9)
+
+
+def test_disarm_in_air_needs_force():
+    ap = make_autopilot()
+    step(ap, 0.0)
+    assert ap.arm(0, 0.0, True) == (ACCEPTED, "")
+    step(ap, 0.002, z=3.0, on_ground=False)
+    assert ap.arm(0, 0.004, False)[0] == DENIED
+    assert ap.armed[0]
+    assert ap.arm(0, 0.004, False, force=True) == (ACCEPTED, "")
+    assert not ap.armed[0]
+
+
+def test_takeoff_denied_when_disarmed_and_climbs_when_armed():
+    ap = make_autopilot()
+    step(ap, 0.0)
+    assert ap.takeoff(0, 0.0, None)[0] == DENIED
+    ap.arm(0, 0.0, True)
+    assert ap.takeoff(0, 0.0, None) == (ACCEPTED, "")
+    assert ap.target_position[0, 2] == pytest.approx(2.5)           # MIS_TAKEOFF_ALT above start
+    thrust, _ = step(ap, 0.002)
+    assert thrust[0] > ap.mass[0] * ap.gravity                      # lifts off
+    step(ap, 1.0, z=2.45, on_ground=False)                          # within tolerance
+    assert ap.flight_mode(0) == FlightMode.AUTO_LOITER
+    assert ap.target_position[0, 2] == pytest.approx(2.5)           # holds the takeoff altitude
+
+
+def test_setpoint_loss_holds_then_lands_then_disarms():
+    ap = make_autopilot(offboard_loss_timeout_s=1.0, failsafe_land_after_s=3.0, land_disarm_delay_s=2.0)
+    step(ap, 0.0, z=5.0, on_ground=False)
+    ap.arm(0, 0.0, True)
+    for k in range(3):
+        ap.attitude_target(0, 0.05 * k, 7, LEVEL_Q, (0, 0, 0), 0.48, (0, 0, 0))
+    assert ap.set_mode(0, 0.1, FlightMode.OFFBOARD)[0] == ACCEPTED
+    last = 0.1
+    step(ap, last + 0.99, z=5.0, on_ground=False)
+    assert ap.flight_mode(0) == FlightMode.OFFBOARD
+    step(ap, last + 1.01, z=5.0, on_ground=False)
+    assert ap.flight_mode(0) == FlightMode.AUTO_LOITER and ap.failsafe[0]
+    assert ap.target_position[0] == pytest.approx([0.0, 0.0, 5.0])  # holds where it was
+    step(ap, last + 1.01 + 2.9, z=5.0, on_ground=False)
+    assert ap.flight_mode(0) == FlightMode.AUTO_LOITER
+    step(ap, last + 1.01 + 3.01, z=5.0, on_ground=False)
+    assert ap.flight_mode(0) == FlightMode.AUTO_LAND
+    touchdown = 10.0
+    step(ap, touchdown, z=0.0, on_ground=True)
+    step(ap, touchdown + 1.9, z=0.0, on_ground=True)
+    assert ap.armed[0]
+    step(ap, touchdown + 2.01, z=0.0, on_ground=True)
+    assert not ap.armed[0]
+
+
+def test_commanded_mode_clears_failsafe():
+    ap = make_autopilot()
+    step(ap, 0.0, z=5.0, on_ground=False)
+    ap.arm(0, 0.0, True)
+    for k in range(3):
+        ap.attitude_target(0, 0.05 * k, 7, LEVEL_Q, (0, 0, 0), 0.48, (0, 0, 0))
+    ap.set_mode(0, 0.1, FlightMode.OFFBOARD)
+    step(ap, 1.5, z=5.0, on_ground=False)
+    assert ap.failsafe[0]
+    ap.set_mode(0, 1.6, FlightMode.POSCTL)
+    assert not ap.failsafe[0]
+    step(ap, 20.0, z=5.0, on_ground=False)
+    assert ap.flight_mode(0) == FlightMode.POSCTL                  # no fail-safe landing
+
+
+def test_landed_state_reporting():
+    ap = make_autopilot(n=3)
+    step(ap, 0.0)
+    assert list(ap.landed_state()) == [mavlink.MAV_LANDED_STATE_ON_GROUND] * 3
+    ap.arm(1, 0.0, True)
+    ap.arm(2, 0.0, True)
+    ap.takeoff(1, 0.0, None)
+    ap.land(2, 0.0)
+    step(ap, 0.1, z=1.0, on_ground=False)
+    assert list(ap.landed_state()) == [mavlink.MAV_LANDED_STATE_IN_AIR, mavlink.MAV_LANDED_STATE_TAKEOFF,
+                                       mavlink.MAV_LANDED_STATE_LANDING]
+
+
+def test_position_control_hover_and_tilt_direction():
+    params = AutopilotParams()
+    mass, g = np.array([1.5, 1.5]), 9.81
+    pos = np.zeros((2, 3))
+    target = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])           # vehicle 1 must go east
+    yaw = np.array([0.0, math.pi / 2])                               # facing east / facing north
+    thrust, euler = position_control(pos, np.zeros((2, 3)), yaw, target, np.array([False, False]),
+                                     mass, np.array([30.0, 30.0]), g, params)
+    assert thrust[0] == pytest.approx(mass[0] * g)
+    assert euler[0] == pytest.approx([0.0, 0.0, 0.0])
+    # The thrust axis R(euler) e3 (Eq. 4) must point along the commanded force: east and up.
+    roll, pitch, psi = euler[1]
+    axis = np.array([math.cos(psi) * math.sin(pitch) * math.cos(roll) + math.sin(psi) * math.sin(roll),
+                     math.sin(psi) * math.sin(pitch) * math.cos(roll) - math.cos(psi) * math.sin(roll),
+                     math.cos(pitch) * math.cos(roll)])
+    acc = params.velocity_gain_1_s * params.position_gain_1_s * 1.0       # unsaturated: kv * kp * error
+    force = mass[1] * np.array([acc, 0.0, g])
+    assert axis == pytest.approx(force / np.linalg.norm(force), abs=1e-9)
+    assert thrust[1] == pytest.approx(np.linalg.norm(force))
+    assert psi == pytest.approx(math.pi / 2)
