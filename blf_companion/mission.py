@@ -17,7 +17,8 @@ How it works, in three steps:
    unique vehicle ids, the graph (unknown vehicles, self-loops, duplicates, connectivity), the
    reference, hover thrust.
 3. The typed objects are built and the BLF precondition (Theorems 1 and 2: the initial errors must
-   lie inside the barrier sets) is checked for the configured initial state.
+   lie inside the barrier sets) is checked for the configured initial state (unless
+   ``companion.join_s`` > 0: then the reference starts where each vehicle hovers).
 
 Frames: positions and velocities ENU world, body quantities FLU body, Euler angles ZYX (roll about
 x, pitch about y, yaw about z). Angles are degrees in the YAML, radians in the typed objects.
@@ -41,6 +42,9 @@ from blf_companion.trajectory import Helix, Hover, Line, Offset, Trajectory, Way
 
 AXES = ("x", "y", "z")
 """Position axes in ENU array order (paper indices 3, 5, 1)."""
+
+DEFAULT_AUTOPILOT_PORT = 14540
+"""vehicle i's companion link listens on UDP 14540 + i by default (PX4 SITL convention)"""
 
 
 class MissionError(ValueError):
@@ -139,6 +143,20 @@ class InitialState:
     """angular velocity (3,) [rad/s; FLU body]"""
 
 
+@dataclass(frozen=True)
+class ZenohConfig:
+    """How one vehicle's companion opens its zenoh session (blf_companion.bus.BusConfig)."""
+
+    listen: tuple[str, ...]
+    """endpoints to listen on, e.g. ('tcp/127.0.0.1:7447',); empty: none (or the config file's)"""
+    connect: tuple[str, ...]
+    """endpoints to connect to (other vehicles, or a router)"""
+    config_file: str | None
+    """zenoh JSON5 config (TLS, user/password, access control) passed through as is; None: none"""
+    mode: str | None
+    """'peer' | 'client' | 'router'; None: the config file's, else zenoh's default (peer)"""
+
+
 @dataclass(frozen=True, eq=False)
 class VehicleConfig:
     """One quadcopter of the fleet."""
@@ -158,6 +176,51 @@ class VehicleConfig:
     """maximum collective thrust [N]; maps newtons to MAVLink's normalised thrust"""
     max_torque_nm: np.ndarray
     """torque limits about body x, y, z (3,) [N m; FLU body]"""
+    autopilot_url: str
+    """pymavlink connection string of its autopilot; default udpin:127.0.0.1:<14540 + index>"""
+    zenoh: ZenohConfig
+    signing_key_file: str | None
+    """MAVLink 2 signing key (32 raw bytes or 64 hex digits); None: $BLF_MAVLINK_KEY_FILE or
+    $BLF_MAVLINK_KEY if set, else no signing"""
+
+
+@dataclass(frozen=True)
+class CompanionConfig:
+    """How each blf-companion flies the mission (phases, fail-safes, logs)."""
+
+    log_dir: str | None
+    """run folder for logs; None: runs/<fleet>"""
+    neighbour_timeout_s: float
+    """a neighbour silent this long [s; wall clock] counts as lost"""
+    neighbour_loss_policy: str
+    """on a lost (or stopped) neighbour: 'hold' (autopilot Hold), 'land', or 'continue' (drop
+    that neighbour's barrier terms)"""
+    start: str
+    """mission time zero: 'plant' (the autopilot's REL_MS release, sim_plant), 'bus' (agreed on
+    blf/<fleet>/mission/start), 'auto' (plant if the autopilot announces releases, else bus)"""
+    start_delay_s: float
+    """bus start: time zero is announced this far in the future [s] so every vehicle hears it"""
+    takeoff_altitude_m: float | None
+    """climb this far above the start point (MAV_CMD_NAV_TAKEOFF) before offboard [m]; None: no
+    takeoff (the vehicle is already in the air, e.g. a sim_plant in-flight spawn)"""
+    join_s: float
+    """blend the reference from the hover point into the formation over this time [s]; 0: none"""
+    end_action: str
+    """after duration_s: 'land' (then wait for the disarm) or 'hold'"""
+    stop_action: str
+    """on SIGINT / SIGTERM in flight: 'hold' or 'land'"""
+    link_timeout_s: float
+    """autopilot silent this long [s] -> stop streaming, wait for it or exit (link_loss)"""
+    link_loss: str
+    """'wait' (re-establish the link when heartbeats return) or 'exit'"""
+    connect_timeout_s: float
+    """give up if no autopilot heartbeat arrives within this time [s]"""
+    fleet_timeout_s: float
+    """give up if the fleet is not ready and started within this time [s]"""
+    land_timeout_s: float
+    """end_action land: stop waiting for the disarm after this time [s]"""
+    margin_warning: float
+    """warn when the smallest barrier margin (Omega - d)/Omega falls below this [-]"""
 
 
 @dataclass(frozen=True, eq=False)
@@ -214,6 +277,9 @@ class Mission:
     """gravitational acceleration g [m/s^2]"""
     compare_with_paper: bool
     """the paper's own scenario: reports put the paper's Table 1 beside the run"""
+    autopilots: str
+    """'sitl': ``blf-fleet run`` starts the bundled sim-plant; 'external': the vehicles'
+    ``autopilot_url`` point at autopilots already running (PX4 SITL, real vehicles)"""
     controller: ControllerConfig
     rates: RatesConfig
     edges: tuple[tuple[int, int], ...]
@@ -222,6 +288,7 @@ class Mission:
     """the formation's virtual centre p_c(t) [m; ENU world], t = mission time [s]"""
     vehicles: tuple[VehicleConfig, ...]
     simulation: SimulationConfig
+    companion: CompanionConfig
     raw: dict = field(repr=False)
     """the resolved config as plain data (defaults filled in), e.g. to write a run's config.yaml"""
 
@@ -412,6 +479,11 @@ _VEHICLE_BODY = {  # the keys ``vehicle_defaults`` may give for every vehicle
     "inertia_kgm2": Key(positive_vector3),
     "max_thrust_n": Key(positive),
     "max_torque_nm": Key(positive_vector3),
+    "zenoh": Section({"listen": Key(list_of(text(r"\S+")), []),
+                      "connect": Key(list_of(text(r"\S+")), []),
+                      "config_file": Key(nullable(text(r".+")), None),
+                      "mode": Key(nullable(choice("peer", "client", "router")), None)}),
+    "signing_key_file": Key(nullable(text(r".+")), None),
 }
 
 SCHEMA = Section({
@@ -419,6 +491,7 @@ SCHEMA = Section({
     "duration_s": Key(positive),
     "gravity_mps2": Key(positive, 9.81),
     "compare_with_paper": Key(boolean, False),   # report shows the paper's Table 1 beside the run
+    "autopilots": Key(choice("sitl", "external"), "sitl"),  # blf-fleet run: start sim-plant, or not
     "controller": Section({
         "variant": Key(choice("regularized", "paper"), "regularized"),
         "yaw_deg": Key(finite, 0.0),
@@ -449,6 +522,7 @@ SCHEMA = Section({
     "vehicles": ListOf(Section({
         "id": Key(integer(ge=1)),
         "mavlink_system_id": Key(nullable(integer(ge=1, le=255)), None),  # None: same as id
+        "autopilot_url": Key(nullable(text(r"\S+")), None),  # None: udpin:127.0.0.1:<14540+index>
         **_VEHICLE_BODY,
     })),
     "simulation": Section({
@@ -461,6 +535,23 @@ SCHEMA = Section({
                                  "velocity_std_mps": Key(non_negative, 0.0),
                                  "attitude_std_rad": Key(non_negative, 0.0),
                                  "rate_std_rad_s": Key(non_negative, 0.0)}),
+    }),
+    "companion": Section({
+        "log_dir": Key(nullable(text(r".+")), None),
+        "neighbour_timeout_s": Key(positive, 0.2),
+        "neighbour_loss_policy": Key(choice("hold", "land", "continue"), "hold"),
+        "start": Key(choice("auto", "plant", "bus"), "auto"),
+        "start_delay_s": Key(non_negative, 1.0),
+        "takeoff_altitude_m": Key(nullable(positive), None),
+        "join_s": Key(non_negative, 0.0),
+        "end_action": Key(choice("land", "hold"), "land"),
+        "stop_action": Key(choice("hold", "land"), "hold"),
+        "link_timeout_s": Key(positive, 1.0),
+        "link_loss": Key(choice("wait", "exit"), "wait"),
+        "connect_timeout_s": Key(positive, 30.0),
+        "fleet_timeout_s": Key(positive, 60.0),
+        "land_timeout_s": Key(positive, 60.0),
+        "margin_warning": Key(number(gt=0, lt=1), 0.05),
     }),
 })
 """Every key of a mission file. A key with no default is required."""
@@ -613,15 +704,26 @@ def load_mission(path: str | Path) -> Mission:
     _check_vehicles(raw, source)
     edges = _graph_edges(raw, source)
     mission = _build_mission(raw, edges, source)
+    _check_companion(raw["companion"], source)
     index_of = {vehicle.id: index for index, vehicle in enumerate(mission.vehicles)}
     initial = {vehicle.id: vehicle.initial.position_m for vehicle in mission.vehicles}
-    violations = _barrier_violations(mission, initial, 0.0)
+    # With a join the reference starts at each vehicle's hover point, so every error starts at 0.
+    violations = [] if mission.companion.join_s > 0 else _barrier_violations(mission, initial, 0.0)
     if violations:
         vehicle_id, message = violations[0]
         more = f" (and {len(violations) - 1} more)" if len(violations) > 1 else ""
         raise MissionError(source, f"vehicles[{index_of[vehicle_id]}].initial.position_m",
                            f"barrier precondition violated at t = 0: {message}{more}")
     return mission
+
+
+def _check_companion(companion: dict, source: str) -> None:
+    """A takeoff ends at a hover point that is not the formation's: it needs a join."""
+    if companion["takeoff_altitude_m"] is not None and not companion["join_s"] > 0:
+        raise MissionError(source, "companion.join_s",
+                           "must be > 0 with takeoff_altitude_m: the join blends the reference from "
+                           "the hover point into the formation so the errors start inside their "
+                           "barriers")
 
 
 def _check_rates(rates: dict, source: str) -> None:
@@ -635,7 +737,8 @@ def _check_rates(rates: dict, source: str) -> None:
 
 
 def _check_vehicles(raw: dict, source: str) -> None:
-    """Unique ids and MAVLink ids, and enough thrust to hover. Fills in ``mavlink_system_id``."""
+    """Unique ids and MAVLink ids, and enough thrust to hover. Fills in ``mavlink_system_id``
+    and ``autopilot_url``."""
     first_index: dict[tuple[str, int], int] = {}
     for index, vehicle in enumerate(raw["vehicles"]):
         path = f"vehicles[{index}]"
@@ -644,6 +747,8 @@ def _check_vehicles(raw: dict, source: str) -> None:
                 raise MissionError(source, f"{path}.mavlink_system_id",
                                    f"required when id > 255 (id is {vehicle['id']})")
             vehicle["mavlink_system_id"] = vehicle["id"]
+        if vehicle["autopilot_url"] is None:  # PX4 SITL convention: vehicle i on 14540 + i
+            vehicle["autopilot_url"] = f"udpin:127.0.0.1:{DEFAULT_AUTOPILOT_PORT + index}"
         for key in ("id", "mavlink_system_id"):
             seen = first_index.setdefault((key, vehicle[key]), index)
             if seen != index:
@@ -736,7 +841,12 @@ def _build_mission(raw: dict, edges: tuple[tuple[int, int], ...], source: str) -
                 euler_rad=_frozen_array(np.radians(v["initial"]["euler_deg"])),
                 body_rate_rad_s=_frozen_array(np.radians(v["initial"]["body_rate_deg_s"]))),
             mass_kg=v["mass_kg"], inertia_kgm2=_frozen_array(v["inertia_kgm2"]),
-            max_thrust_n=v["max_thrust_n"], max_torque_nm=_frozen_array(v["max_torque_nm"]))
+            max_thrust_n=v["max_thrust_n"], max_torque_nm=_frozen_array(v["max_torque_nm"]),
+            autopilot_url=v["autopilot_url"],
+            zenoh=ZenohConfig(listen=tuple(v["zenoh"]["listen"]),
+                              connect=tuple(v["zenoh"]["connect"]),
+                              config_file=v["zenoh"]["config_file"], mode=v["zenoh"]["mode"]),
+            signing_key_file=v["signing_key_file"])
         for v in raw["vehicles"])
     sim = raw["simulation"]
     simulation = SimulationConfig(
@@ -750,9 +860,10 @@ def _build_mission(raw: dict, edges: tuple[tuple[int, int], ...], source: str) -
     return Mission(
         source=source, fleet=raw["fleet"], duration_s=raw["duration_s"],
         gravity_mps2=raw["gravity_mps2"], compare_with_paper=raw["compare_with_paper"],
+        autopilots=raw["autopilots"],
         controller=controller,
         rates=RatesConfig(**raw["rates"]), edges=edges, reference=reference, vehicles=vehicles,
-        simulation=simulation, raw=raw,
+        simulation=simulation, companion=CompanionConfig(**raw["companion"]), raw=raw,
     )
 
 

@@ -1,0 +1,750 @@
+"""The companion's MAVLink 2 link to its autopilot (pymavlink), and the offboard state machine.
+
+Layers, from small to large:
+
+- :func:`load_signing_key`: the MAVLink 2 signing key from a file or an environment variable
+  (never from the command line).
+- :class:`Tlog`: the link recorded as a ``.tlog`` (8-byte big-endian UNIX time [µs] + one raw
+  frame, both directions), which pymavlink's ``mavlogdump.py`` and MAVProxy read.
+- :class:`Telemetry`: one control sample, already in the control frames (ENU world, FLU body).
+- :class:`Command`: one COMMAND_LONG, retried like MAVSDK (0.5 s timeout, 3 tries, the
+  ``confirmation`` field counting retransmissions); commands with the same id are sent one at a
+  time (a COMMAND_ACK names only the command id).
+- :class:`Link`: transport by pymavlink URL (``udpin:``, ``udpout:``, ``tcp:``, serial), codec,
+  signing, autopilot status from HEARTBEAT, telemetry pairing, setpoints, silence detection.
+- :class:`Offboard`: the sequence that hands the vehicle to the companion (stream setpoints →
+  arm → optional takeoff → OFFBOARD, each confirmed from HEARTBEAT) and takes it back (Hold,
+  Land).
+
+Conventions (DESIGN.md §3): MAVLink 2 only, PX4 custom modes (main mode in bits 16-23, sub mode in
+bits 24-31). The companion is component MAV_COMP_ID_ONBOARD_COMPUTER (191) of its vehicle's
+system (PX4's onboard convention); it only listens to the autopilot (the target system,
+component 1) and accepts a COMMAND_ACK only from it and addressed to us (or to 0/0), like MAVSDK.
+Every frame conversion goes through :mod:`blf_companion.frames`.
+
+Nothing here blocks: :meth:`Link.poll` waits at most its timeout for data, and commands,
+retries, the 1 Hz companion HEARTBEAT and silence detection all advance inside it.
+"""
+from __future__ import annotations
+
+import collections
+import enum
+import logging
+import math
+import os
+import select
+import struct
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mavlink
+
+from sim_plant.endpoint import MessageSigning, signing_clock_now
+from sim_plant.telemetry import REL_MS_NAME
+
+from . import frames
+
+log = logging.getLogger("blf_companion.link")
+M = mavlink
+
+KEY_FILE_ENV = "BLF_MAVLINK_KEY_FILE"
+"""environment variable naming a signing key file"""
+KEY_HEX_ENV = "BLF_MAVLINK_KEY"
+"""environment variable holding the signing key as 64 hex digits"""
+
+COMMAND_TIMEOUT_S = 0.5      # MAVSDK's default command timeout
+COMMAND_TRIES = 3            # sends per command, the first included
+HEARTBEAT_INTERVAL_S = 1.0   # the companion's own HEARTBEAT
+AUTOPILOT_COMPONENT = M.MAV_COMP_ID_AUTOPILOT1
+COMPANION_COMPONENT = M.MAV_COMP_ID_ONBOARD_COMPUTER
+
+# PX4 main modes and AUTO sub modes (px4_custom_mode.h).
+PX4_POSCTL, PX4_AUTO, PX4_OFFBOARD = 3, 4, 6
+PX4_AUTO_TAKEOFF, PX4_AUTO_LOITER, PX4_AUTO_LAND = 2, 3, 6
+
+
+def px4_mode(custom_mode: int) -> tuple[int, int]:
+    """(main mode, sub mode) of a PX4 HEARTBEAT.custom_mode."""
+    return (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+
+
+def px4_mode_name(main: int, sub: int) -> str:
+    """A readable PX4 mode name, e.g. 'OFFBOARD', 'AUTO.LOITER' (Hold), 'AUTO.LAND'."""
+    mains = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD",
+             7: "STABILIZED", 8: "RATTITUDE"}
+    subs = {1: "READY", 2: "TAKEOFF", 3: "LOITER", 4: "MISSION", 5: "RTL", 6: "LAND"}
+    name = mains.get(main, f"main{main}")
+    return f"{name}.{subs.get(sub, sub)}" if main == PX4_AUTO else name
+
+
+# ---------------------------------------------------------------------------------------------
+# Signing key and tlog
+# ---------------------------------------------------------------------------------------------
+
+
+class SigningKeyError(ValueError):
+    """A signing key that cannot be read or has the wrong length."""
+
+
+def load_signing_key(path: str | os.PathLike | None, environ=os.environ) -> bytes | None:
+    """The 32-byte MAVLink 2 signing key, or None for no signing.
+
+    From ``path`` if given (32 raw bytes or 64 hex digits), else from the file named by
+    $BLF_MAVLINK_KEY_FILE, else from $BLF_MAVLINK_KEY (64 hex digits). Same rules as sim-plant.
+    """
+    if path is None and environ.get(KEY_FILE_ENV):
+        path = environ[KEY_FILE_ENV]
+    if path is not None:
+        try:
+            data = Path(path).read_bytes()
+        except OSError as error:
+            raise SigningKeyError(f"signing key file {path}: {error.strerror or error}") from None
+        if len(data) == 32:
+            return data
+        return _key_from_hex(data.decode("ascii", "replace").strip(), f"signing key file {path}")
+    if environ.get(KEY_HEX_ENV):
+        return _key_from_hex(environ[KEY_HEX_ENV].strip(), f"${KEY_HEX_ENV}")
+    return None
+
+
+def _key_from_hex(text: str, where: str) -> bytes:
+    try:
+        key = bytes.fromhex(text)
+    except ValueError:
+        key = b""
+    if len(key) != 32:
+        raise SigningKeyError(f"{where}: need 32 raw bytes or 64 hex digits")
+    return key
+
+
+class Tlog:
+    """A ``.tlog`` file: per frame, the UNIX time [µs] as a big-endian u64, then the raw frame.
+
+    Buffered; flushed when a write finds the last flush ``flush_interval_s`` old (so a crash
+    loses at most that much) and on :meth:`close`.
+    """
+
+    def __init__(self, path: str | os.PathLike, flush_interval_s: float = 1.0):
+        self.path = Path(path)
+        self._file = open(self.path, "wb", buffering=1 << 16)
+        self._flush_interval_s = flush_interval_s
+        self._last_flush = time.monotonic()
+
+    def write(self, frame: bytes, unix_time_s: float) -> None:
+        self._file.write(struct.pack(">Q", int(unix_time_s * 1e6)) + frame)
+        now = time.monotonic()
+        if now - self._last_flush >= self._flush_interval_s:
+            self._file.flush()
+            self._last_flush = now
+
+    def close(self) -> None:
+        if not self._file.closed:
+            self._file.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# Telemetry, autopilot status, commands
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class Telemetry:
+    """One fresh sample of the vehicle's state, in the control frames."""
+
+    time_s: float
+    """autopilot clock: time_boot_ms of the attitude and position messages / 1000 [s]"""
+    position_m: tuple
+    """position (x, y, z) [m; ENU world, LOCAL_POSITION_NED's origin]"""
+    velocity_mps: tuple
+    """velocity [m/s; ENU world]"""
+    euler_rad: tuple
+    """(roll, pitch, yaw) [rad; ZYX, ENU world / FLU body]"""
+    received_s: float
+    """time.perf_counter() when the datagram completing this sample was read [s]"""
+
+
+@dataclass
+class AutopilotStatus:
+    """What the autopilot last said about itself."""
+
+    armed: bool = False
+    """HEARTBEAT base_mode has MAV_MODE_FLAG_SAFETY_ARMED"""
+    main_mode: int = 0
+    """PX4 main mode (custom_mode bits 16-23)"""
+    sub_mode: int = 0
+    """PX4 sub mode (bits 24-31)"""
+    system_status: int = 0
+    """MAV_STATE"""
+    heartbeats: int = 0
+    """HEARTBEATs received (cumulative)"""
+    landed_state: int = M.MAV_LANDED_STATE_UNDEFINED
+    """EXTENDED_SYS_STATE.landed_state"""
+    altitude_amsl_m: float = math.nan
+    """GLOBAL_POSITION_INT.alt [m above mean sea level]"""
+
+    @property
+    def mode_name(self) -> str:
+        return px4_mode_name(self.main_mode, self.sub_mode)
+
+    def in_mode(self, main: int, sub: int | None = None) -> bool:
+        """In PX4 main mode ``main`` (and sub mode ``sub`` when given)."""
+        return self.main_mode == main and (sub is None or self.sub_mode == sub)
+
+
+class CommandResult(enum.Enum):
+    """How a command ended."""
+
+    ACCEPTED = "accepted"
+    REJECTED = "rejected"      # any MAV_RESULT other than ACCEPTED / IN_PROGRESS
+    TIMEOUT = "timeout"        # no COMMAND_ACK after COMMAND_TRIES sends
+
+
+@dataclass
+class Command:
+    """One COMMAND_LONG and its progress. Read ``done``, ``result``, ``mav_result``."""
+
+    command: int
+    """MAV_CMD id"""
+    params: tuple
+    """param1..param7"""
+    label: str
+    """for the log, e.g. 'arm'"""
+    result: CommandResult | None = None
+    """None while pending"""
+    mav_result: int | None = None
+    """MAV_RESULT of the final COMMAND_ACK, None if none came"""
+    sends: int = 0
+    """COMMAND_LONGs sent so far (confirmation = sends - 1)"""
+    deadline_s: float = math.inf
+    """[s; link clock] when the current send times out"""
+    sent_at_s: float = math.nan
+    """[s; link clock] of the first send"""
+    done_at_s: float = math.nan
+    """[s; link clock] when the result was known"""
+
+    @property
+    def done(self) -> bool:
+        return self.result is not None
+
+    @property
+    def accepted(self) -> bool:
+        return self.result is CommandResult.ACCEPTED
+
+
+@dataclass
+class LinkCounters:
+    """Frames received and dropped, by reason (cumulative)."""
+
+    accepted: int = 0
+    """frames from the autopilot, decoded and (with signing) verified"""
+    bad_data: int = 0
+    """bytes that are not a valid frame (CRC, length, junk)"""
+    mavlink1: int = 0
+    """MAVLink 1 frames (dropped: MAVLink 2 only)"""
+    unsigned: int = 0
+    """unsigned frames while signing is on"""
+    bad_signature: int = 0
+    """wrong key or corrupted"""
+    replayed: int = 0
+    """signature timestamp not newer than the stream's last"""
+    other_source: int = 0
+    """valid frames from a system/component other than the autopilot"""
+    setpoints_sent: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        return dict(self.__dict__)
+
+
+# ---------------------------------------------------------------------------------------------
+# The link
+# ---------------------------------------------------------------------------------------------
+
+
+class Link:
+    """The companion's MAVLink 2 connection to one autopilot (system ``target_system``, comp 1).
+
+    ``url`` is a pymavlink connection string (``udpin:127.0.0.1:14540``, ``udpout:host:port``,
+    ``tcp:host:port``, ``/dev/ttyACM0,921600``); tests may pass ``transport`` (anything with
+    ``recv(n)``, ``write(bytes)``, ``fd`` and ``close()``) instead. ``clock`` (monotonic seconds)
+    drives every timeout; tests inject a fake one and poll with timeout 0.
+
+    Telemetry: a :class:`Telemetry` is emitted once both an attitude (ATTITUDE, or
+    ATTITUDE_QUATERNION) and a LOCAL_POSITION_NED have arrived since the last one; its time is
+    the later time_boot_ms.
+    ``connected`` turns False when nothing arrives from the autopilot for ``silence_timeout_s``
+    and True again on its next HEARTBEAT; the configured stream rates are (re)sent on every
+    connect.
+    """
+
+    def __init__(self, url: str | None, target_system: int, *, source_system: int,
+                 source_component: int = COMPANION_COMPONENT, signing_key: bytes | None = None,
+                 tlog_path: str | os.PathLike | None = None, silence_timeout_s: float = 1.0,
+                 stream_intervals_us: dict[int, float] | None = None,
+                 clock: Callable[[], float] = time.monotonic, transport=None):
+        self.url = url
+        self.target_system = target_system
+        self.source_system, self.source_component = source_system, source_component
+        self.silence_timeout_s = silence_timeout_s
+        self.stream_intervals_us = dict(stream_intervals_us or {})
+        self._clock = clock
+        self._transport = transport if transport is not None else mavutil.mavlink_connection(
+            url, source_system=source_system, source_component=source_component)
+        self._tx = M.MAVLink(None, srcSystem=source_system, srcComponent=source_component)
+        self._rx = M.MAVLink(None)           # decoder only: signatures are checked below
+        self._rx.robust_parsing = True
+        self.signing = MessageSigning(signing_key) if signing_key is not None else None
+        if self.signing is not None:
+            self.signing.configure_sender(self._tx)
+        self.tlog = Tlog(tlog_path) if tlog_path is not None else None
+        self.counters = LinkCounters()
+        self.status = AutopilotStatus()
+        self.connected = False
+        self.connects = 0
+        """times the link was (re-)established"""
+        self.release_ms: int | None = None
+        """sim_plant's release instant (mission time zero) in time_boot_ms, once announced"""
+        self.latest: Telemetry | None = None
+        """the newest complete sample"""
+        self.last_heard_s = -math.inf
+        """[s; link clock] last frame from the autopilot"""
+        self._attitude: tuple | None = None   # (time_boot_ms, NED/FRD Euler (3) or quaternion (4))
+        self._position: tuple | None = None   # (time_boot_ms, pos_ned, vel_ned)
+        self._commands: dict[int, collections.deque[Command]] = collections.defaultdict(collections.deque)
+        self._next_heartbeat_s = -math.inf
+        self._boot_s = clock()
+        self._setpoint = M.MAVLink_set_attitude_target_message(
+            0, target_system, AUTOPILOT_COMPONENT, 0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, 0.0)
+        log.info("MAVLink link %s to system %d (we are %d/%d), signing %s%s", url or "(injected)",
+                 target_system, source_system, source_component,
+                 "on" if self.signing else "off", f", tlog {tlog_path}" if tlog_path else "")
+
+    # ---- receiving ----------------------------------------------------------------------------
+    def fileno(self) -> int:
+        return self._transport.fd
+
+    def poll(self, timeout_s: float = 0.0) -> Telemetry | None:
+        """Wait up to ``timeout_s`` for data, handle everything pending, run timers.
+
+        Returns the newest Telemetry completed during this call, or None.
+        """
+        sample = None
+        if timeout_s > 0:
+            select.select([self._transport.fd], [], [], timeout_s)
+        while True:
+            try:
+                data = self._transport.recv(65535)
+            except OSError as error:           # e.g. ECONNREFUSED surfacing from an ICMP error
+                log.debug("receive: %s", error)
+                data = b""
+            if not data:
+                break
+            received_s = time.perf_counter()
+            for message in self._rx.parse_buffer(data) or ():
+                completed = self._handle(message, received_s)
+                if completed is not None:
+                    sample = completed
+        self._run_timers()
+        return sample
+
+    def _handle(self, message, received_s: float) -> Telemetry | None:
+        counters = self.counters
+        if message.get_type() == "BAD_DATA":
+            counters.bad_data += 1
+            return None
+        frame = bytes(message.get_msgbuf())
+        if frame[0] != M.PROTOCOL_MARKER_V2:
+            counters.mavlink1 += 1
+            return None
+        header = message._header
+        if self.signing is not None:
+            failure = self.signing.verify(frame, header.srcSystem, header.srcComponent,
+                                          signing_clock_now())
+            if failure is not None:
+                setattr(counters, failure, getattr(counters, failure) + 1)
+                return None
+        if header.srcSystem != self.target_system or header.srcComponent != AUTOPILOT_COMPONENT:
+            counters.other_source += 1
+            return None
+        counters.accepted += 1
+        self.last_heard_s = self._clock()
+        if self.tlog is not None:
+            self.tlog.write(frame, time.time())
+        msg_id = message.id
+        if msg_id == M.MAVLINK_MSG_ID_ATTITUDE:
+            self._attitude = (message.time_boot_ms, (message.roll, message.pitch, message.yaw))
+            return self._complete(received_s)
+        if msg_id == M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION:
+            self._attitude = (message.time_boot_ms, (message.q1, message.q2, message.q3, message.q4))
+            return self._complete(received_s)
+        if msg_id == M.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+            self._position = (message.time_boot_ms, (message.x, message.y, message.z),
+                              (message.vx, message.vy, message.vz))
+            return self._complete(received_s)
+        if msg_id == M.MAVLINK_MSG_ID_HEARTBEAT:
+            self._on_heartbeat(message)
+        elif msg_id == M.MAVLINK_MSG_ID_COMMAND_ACK:
+            self._on_command_ack(message)
+        elif msg_id == M.MAVLINK_MSG_ID_NAMED_VALUE_INT:
+            if message.name == REL_MS_NAME and self.release_ms != message.value:
+                self.release_ms = int(message.value)
+                log.info("autopilot release (mission time zero) at time_boot_ms %d", self.release_ms)
+        elif msg_id == M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
+            self.status.landed_state = message.landed_state
+        elif msg_id == M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
+            self.status.altitude_amsl_m = message.alt / 1000.0
+        elif msg_id == M.MAVLINK_MSG_ID_STATUSTEXT:
+            log.info("autopilot says: %s", message.text)
+        return None
+
+    def _complete(self, received_s: float) -> Telemetry | None:
+        attitude, position = self._attitude, self._position
+        if attitude is None or position is None:
+            return None
+        self._attitude = self._position = None
+        euler = (frames.euler_ned_frd_to_euler_enu_flu(attitude[1]) if len(attitude[1]) == 3
+                 else frames.quat_ned_frd_to_euler_enu_flu(attitude[1]))
+        position_enu, velocity_enu = frames.ned_to_enu(position[1:]).tolist()
+        sample = Telemetry(
+            time_s=max(attitude[0], position[0]) / 1000.0, position_m=tuple(position_enu),
+            velocity_mps=tuple(velocity_enu), euler_rad=tuple(euler.tolist()), received_s=received_s)
+        self.latest = sample
+        return sample
+
+    def _on_heartbeat(self, message) -> None:
+        status = self.status
+        armed = bool(message.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
+        main, sub = px4_mode(message.custom_mode)
+        if (armed, main, sub) != (status.armed, status.main_mode, status.sub_mode) or not status.heartbeats:
+            log.info("autopilot: %s, mode %s", "armed" if armed else "disarmed", px4_mode_name(main, sub))
+        status.armed, status.main_mode, status.sub_mode = armed, main, sub
+        status.system_status = message.system_status
+        status.heartbeats += 1
+        if not self.connected:
+            self.connected = True
+            self.connects += 1
+            log.info("autopilot system %d %s (heartbeat)", self.target_system,
+                     "connected" if self.connects == 1 else "is back: link re-established")
+            for msg_id, interval_us in self.stream_intervals_us.items():
+                self.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, interval_us,
+                             label=f"stream {M.mavlink_map[msg_id].msgname} every {interval_us:g} us"
+                             if msg_id in M.mavlink_map else f"stream {msg_id}")
+
+    def _on_command_ack(self, message) -> None:
+        if (message.target_system, message.target_component) not in (
+                (self.source_system, self.source_component), (0, 0)):
+            return
+        queue = self._commands.get(message.command)
+        if not queue:
+            return
+        command = queue[0]
+        if message.result == M.MAV_RESULT_IN_PROGRESS:
+            command.deadline_s = self._clock() + COMMAND_TIMEOUT_S
+            return
+        command.mav_result = message.result
+        self._finish(command, CommandResult.ACCEPTED if message.result == M.MAV_RESULT_ACCEPTED
+                     else CommandResult.REJECTED)
+
+    # ---- timers -------------------------------------------------------------------------------
+    def _run_timers(self) -> None:
+        now = self._clock()
+        if self.connected and now - self.last_heard_s > self.silence_timeout_s:
+            self.connected = False
+            self._attitude = self._position = None
+            log.warning("autopilot silent for %.1f s: link lost, setpoint stream stopped; "
+                        "waiting for its heartbeat", now - self.last_heard_s)
+        if now >= self._next_heartbeat_s:
+            self._next_heartbeat_s = now + HEARTBEAT_INTERVAL_S
+            self.send(M.MAVLink_heartbeat_message(M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID,
+                                                  0, 0, M.MAV_STATE_ACTIVE, 3))
+        for queue in self._commands.values():
+            if not queue:
+                continue
+            command = queue[0]
+            if command.sends == 0 or now >= command.deadline_s:
+                if command.sends >= COMMAND_TRIES:
+                    self._finish(command, CommandResult.TIMEOUT)
+                else:
+                    self._send_command(command, now)
+
+    # ---- commands -----------------------------------------------------------------------------
+    def command(self, command_id: int, *params: float, label: str | None = None) -> Command:
+        """Queue a COMMAND_LONG to the autopilot; it is sent at once unless one with the same
+        id is in flight. Returns the Command to watch."""
+        padded = tuple(float(p) for p in params) + (0.0,) * (7 - len(params))
+        command = Command(command_id, padded, label or f"command {command_id}")
+        queue = self._commands[command_id]
+        queue.append(command)
+        if len(queue) == 1:
+            self._send_command(command, self._clock())
+        return command
+
+    def _send_command(self, command: Command, now: float) -> None:
+        if command.sends == 0:
+            command.sent_at_s = now
+        else:
+            log.info("%s: no COMMAND_ACK within %.1f s, retrying (%d/%d)", command.label,
+                     COMMAND_TIMEOUT_S, command.sends + 1, COMMAND_TRIES)
+        self.send(M.MAVLink_command_long_message(self.target_system, AUTOPILOT_COMPONENT,
+                                                 command.command, command.sends, *command.params))
+        command.sends += 1
+        command.deadline_s = now + COMMAND_TIMEOUT_S
+
+    def _finish(self, command: Command, result: CommandResult) -> None:
+        command.result, command.done_at_s = result, self._clock()
+        queue = self._commands[command.command]
+        queue.popleft()
+        level = logging.INFO if result is CommandResult.ACCEPTED else logging.WARNING
+        log.log(level, "%s: %s%s", command.label, result.value,
+                f" (MAV_RESULT {command.mav_result})" if result is CommandResult.REJECTED else "")
+        if queue:
+            self._send_command(queue[0], self._clock())
+
+    def set_mode(self, main: int, sub: int = 0, label: str | None = None) -> Command:
+        """MAV_CMD_DO_SET_MODE with a PX4 custom mode."""
+        return self.command(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub,
+                            label=label or f"mode {px4_mode_name(main, sub)}")
+
+    def request_message(self, msg_id: int, label: str | None = None) -> Command:
+        """MAV_CMD_REQUEST_MESSAGE: ask for one message now."""
+        return self.command(M.MAV_CMD_REQUEST_MESSAGE, msg_id, label=label or f"request message {msg_id}")
+
+    # ---- sending ------------------------------------------------------------------------------
+    def send(self, message) -> None:
+        """Pack (sign, with signing on) and send one message to the autopilot; record it."""
+        tx = self._tx
+        if self.signing is not None:
+            # Keep the signing timestamp at or above the wall clock (see sim_plant.endpoint).
+            tx.signing.timestamp = max(tx.signing.timestamp, signing_clock_now())
+        frame = message.pack(tx)
+        tx.seq = (tx.seq + 1) & 0xFF
+        try:
+            self._transport.write(frame)
+        except OSError as error:
+            log.debug("send: %s", error)
+        if self.tlog is not None:
+            self.tlog.write(frame, time.time())
+
+    def send_attitude_target(self, euler_rad, body_rate_flu_rad_s, thrust_norm: float,
+                             sample_time_s: float | None = None) -> None:
+        """SET_ATTITUDE_TARGET: attitude (roll, pitch, yaw) [rad; ZYX, ENU/FLU], body-rate
+        feed-forward [rad/s; FLU body], normalised thrust [0..1]; all fields used (type_mask 0).
+
+        ``sample_time_s``: the autopilot-clock time of the telemetry sample the setpoint answers;
+        it goes into time_boot_ms so the autopilot side can measure the loop latency (sim_plant
+        does; PX4 ignores the field).  None: this link's own clock.
+        """
+        message = self._setpoint
+        stamp_s = self._clock() - self._boot_s if sample_time_s is None else sample_time_s
+        message.time_boot_ms = int(round(stamp_s * 1000)) & 0xFFFFFFFF
+        message.q = frames.euler_enu_flu_to_quat_ned_frd(euler_rad).tolist()
+        message.body_roll_rate, message.body_pitch_rate, message.body_yaw_rate = (
+            frames.flu_to_frd(body_rate_flu_rad_s).tolist())
+        message.thrust = thrust_norm
+        self.send(message)
+        self.counters.setpoints_sent += 1
+
+    def close(self) -> None:
+        if self.tlog is not None:
+            self.tlog.close()
+        self._transport.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# Offboard state machine
+# ---------------------------------------------------------------------------------------------
+
+
+class OffboardState(enum.Enum):
+    """Where the hand-over of the vehicle to the companion stands."""
+
+    IDLE = "idle"
+    ARMING = "arming"              # arm command sent, waiting for an armed HEARTBEAT
+    TAKING_OFF = "taking off"      # NAV_TAKEOFF accepted, climbing
+    STREAMING = "streaming"        # setpoints flowing, before asking for OFFBOARD
+    ENGAGING = "engaging"          # OFFBOARD requested, waiting for its HEARTBEAT
+    ENGAGED = "engaged"            # in OFFBOARD, armed: the companion flies
+    HOLDING = "holding"            # Hold requested
+    HELD = "held"                  # Hold confirmed
+    LANDING = "landing"            # Land requested / landing
+    LANDED = "landed"              # disarmed after landing
+    FAILED = "failed"              # see ``failure``
+
+
+STREAM_WARMUP_S = 0.5          # setpoints streamed this long before the OFFBOARD request (> 2 Hz)
+STREAM_WARMUP_SETPOINTS = 5
+CONFIRM_TIMEOUT_S = 3.0        # a HEARTBEAT must confirm an accepted arm / mode change by then
+OFFBOARD_REQUESTS = 3          # OFFBOARD denials tolerated (the stream may not be seen yet)
+TAKEOFF_TOLERANCE_M = 0.3      # takeoff done within this height of the target ...
+TAKEOFF_SETTLED_MPS = 0.3      # ... and this slow vertically
+TAKEOFF_TIMEOUT_S = 30.0
+
+
+@dataclass
+class Offboard:
+    """Hands the vehicle to the companion and back; call :meth:`update` every loop iteration.
+
+    :meth:`engage`: (no takeoff) stream → arm → OFFBOARD, or (takeoff) arm → NAV_TAKEOFF to
+    ``takeoff_height_m`` above the current position → stream → OFFBOARD. ``streaming`` tells the
+    companion when to send setpoints. Arm and mode changes count only once a HEARTBEAT shows
+    them. Once ENGAGED, leaving OFFBOARD or disarming (autopilot fail-safe, pilot) is FAILED.
+    :meth:`hold` / :meth:`land` take the vehicle back (Hold confirmed from HEARTBEAT; Land
+    ends LANDED on the disarm).
+    """
+
+    link: Link
+    clock: Callable[[], float] = time.monotonic
+    state: OffboardState = OffboardState.IDLE
+    failure: str = ""
+    """why the state is FAILED"""
+    streaming: bool = False
+    """the companion should stream setpoints now"""
+    takeoff_target_z_m: float = math.nan
+    """[m; ENU z] height the takeoff climbs to"""
+    _since_s: float = 0.0
+    _command: Command | None = None
+    _offboard_requests: int = 0
+    _stream_started_s: float = 0.0
+    _setpoints_at_stream_start: int = 0
+    _takeoff_height_m: float | None = None
+    _confirm_requested: bool = False
+
+    def engage(self, takeoff_height_m: float | None = None) -> None:
+        """Start the hand-over (from IDLE)."""
+        self._takeoff_height_m = takeoff_height_m
+        if takeoff_height_m is None:
+            self._start_streaming()
+        else:
+            self._arm()
+
+    def hold(self) -> Command:
+        """Give the vehicle to the autopilot's Hold (PX4 AUTO.LOITER); returns the command."""
+        self.streaming = False
+        self._command = self.link.set_mode(PX4_AUTO, PX4_AUTO_LOITER, "hold")
+        self._enter(OffboardState.HOLDING)
+        return self._command
+
+    def land(self) -> Command:
+        """Land where the vehicle is (PX4 AUTO.LAND); returns the command."""
+        self.streaming = False
+        self._command = self.link.set_mode(PX4_AUTO, PX4_AUTO_LAND, "land")
+        self._enter(OffboardState.LANDING)
+        return self._command
+
+    @property
+    def handed_back(self) -> bool:
+        """The autopilot flies the vehicle by itself (Hold/Land confirmed, or landed)."""
+        return self.state in (OffboardState.HELD, OffboardState.LANDED)
+
+    def update(self) -> OffboardState:
+        """Advance on the link's latest status; returns the state."""
+        status, now = self.link.status, self.clock()
+        age = now - self._since_s
+        state = self.state
+        command = self._command
+        if (state in (OffboardState.ARMING, OffboardState.ENGAGING, OffboardState.HOLDING)
+                and command.accepted and not self._confirm_requested):
+            # Ask for a HEARTBEAT now rather than waiting up to 1 s for the periodic one.
+            self._confirm_requested = True
+            self.link.request_message(M.MAVLINK_MSG_ID_HEARTBEAT, "request heartbeat")
+        if state is OffboardState.ARMING:
+            if command.done and not command.accepted:
+                self._fail(f"arm {command.result.value} (MAV_RESULT {command.mav_result})")
+            elif command.accepted and status.armed:
+                if self._takeoff_height_m is None:
+                    self._request_offboard()
+                else:
+                    self._take_off()
+            elif command.accepted and age > CONFIRM_TIMEOUT_S:
+                self._fail("arm accepted but no HEARTBEAT shows the vehicle armed")
+        elif state is OffboardState.TAKING_OFF:
+            sample = self.link.latest
+            if command.done and not command.accepted:
+                self._fail(f"takeoff {command.result.value} (MAV_RESULT {command.mav_result})")
+            elif (sample is not None and abs(sample.position_m[2] - self.takeoff_target_z_m) < TAKEOFF_TOLERANCE_M
+                  and abs(sample.velocity_mps[2]) < TAKEOFF_SETTLED_MPS):
+                log.info("takeoff complete at z = %.2f m", sample.position_m[2])
+                self._start_streaming()
+            elif age > TAKEOFF_TIMEOUT_S:
+                self._fail(f"takeoff did not reach z = {self.takeoff_target_z_m:.2f} m "
+                           f"within {TAKEOFF_TIMEOUT_S:g} s")
+        elif state is OffboardState.STREAMING:
+            sent = self.link.counters.setpoints_sent - self._setpoints_at_stream_start
+            if age >= STREAM_WARMUP_S and sent >= STREAM_WARMUP_SETPOINTS:
+                if status.armed:
+                    self._request_offboard()
+                else:
+                    self._arm()
+        elif state is OffboardState.ENGAGING:
+            if command.done and not command.accepted:
+                if self._offboard_requests < OFFBOARD_REQUESTS and command.result is CommandResult.REJECTED:
+                    log.info("OFFBOARD denied (%d/%d): streaming on and asking again",
+                             self._offboard_requests, OFFBOARD_REQUESTS)
+                    self._start_streaming()
+                else:
+                    self._fail(f"OFFBOARD {command.result.value} (MAV_RESULT {command.mav_result})")
+            elif command.accepted and status.in_mode(PX4_OFFBOARD) and status.armed:
+                log.info("OFFBOARD confirmed by heartbeat: the companion flies the vehicle")
+                self._enter(OffboardState.ENGAGED)
+            elif command.accepted and age > CONFIRM_TIMEOUT_S:
+                self._fail("OFFBOARD accepted but no HEARTBEAT shows it")
+        elif state is OffboardState.ENGAGED:
+            if not status.armed or not status.in_mode(PX4_OFFBOARD):
+                self._fail(f"the autopilot left OFFBOARD ({'armed' if status.armed else 'disarmed'}, "
+                           f"mode {status.mode_name})")
+        elif state is OffboardState.HOLDING:
+            if command.done and not command.accepted:
+                self._fail(f"hold {command.result.value} (MAV_RESULT {command.mav_result})")
+            elif command.accepted and status.in_mode(PX4_AUTO, PX4_AUTO_LOITER):
+                log.info("Hold confirmed by heartbeat")
+                self._enter(OffboardState.HELD)
+            elif command.accepted and age > CONFIRM_TIMEOUT_S:
+                self._fail("hold accepted but no HEARTBEAT shows it")
+        elif state is OffboardState.LANDING:
+            if command.done and not command.accepted:
+                self._fail(f"land {command.result.value} (MAV_RESULT {command.mav_result})")
+            elif command.accepted and not status.armed:
+                log.info("landed and disarmed")
+                self._enter(OffboardState.LANDED)
+        return self.state
+
+    # ---- transitions ------------------------------------------------------------------------
+    def _enter(self, state: OffboardState) -> None:
+        if state is not self.state:
+            log.info("offboard: %s -> %s", self.state.value, state.value)
+        self.state, self._since_s = state, self.clock()
+        self._confirm_requested = False
+
+    def _fail(self, why: str) -> None:
+        self.failure = why
+        self.streaming = False
+        log.error("offboard: %s", why)
+        self._enter(OffboardState.FAILED)
+
+    def _arm(self) -> None:
+        self._command = self.link.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, label="arm")
+        self._enter(OffboardState.ARMING)
+
+    def _take_off(self) -> None:
+        sample, status = self.link.latest, self.link.status
+        if sample is None or not math.isfinite(status.altitude_amsl_m):
+            self._fail("takeoff needs position and GLOBAL_POSITION_INT altitude telemetry")
+            return
+        self.takeoff_target_z_m = sample.position_m[2] + self._takeoff_height_m
+        target_amsl = status.altitude_amsl_m + self._takeoff_height_m
+        self._command = self.link.command(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan,
+                                          target_amsl, label=f"takeoff to {target_amsl:.2f} m AMSL")
+        self._enter(OffboardState.TAKING_OFF)
+
+    def _start_streaming(self) -> None:
+        self.streaming = True
+        self._setpoints_at_stream_start = self.link.counters.setpoints_sent
+        self._enter(OffboardState.STREAMING)
+
+    def _request_offboard(self) -> None:
+        self._offboard_requests += 1
+        self.streaming = True
+        self._command = self.link.set_mode(PX4_OFFBOARD, 0, "OFFBOARD")
+        self._enter(OffboardState.ENGAGING)
