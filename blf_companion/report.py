@@ -24,7 +24,8 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure
 
-from blf_companion.runlog import RunLogs, load_run, variant_dirs
+from blf_companion.runlog import (PLANT_SUMMARY_FILE, SETPOINT_COLUMNS, RunLogs, empty_log, load_log, load_run,
+                                  setpoint_log_path, variant_dirs)
 
 SETTLING_BAND_M = 0.01          # settling band on |p - p_d| [m] (the paper's Fig. 9 / Table 1)
 STEADY_STATE_WINDOW_S = 10.0    # steady-state error: max |p - p_d| over the last 10 s [s]
@@ -322,6 +323,75 @@ def _saturation_events(run: RunLogs) -> int:
     controller = sum(((log["sat_tilt"] > 0) | (log["sat_thrust"] > 0)).sum() for log in _controller_logs(run))
     plant = sum((log["sat_torque"] > 0).sum() for log in _plant_logs(run))
     return int(controller + plant)
+
+
+# ---- SITL-only metrics: the loop as the plant saw it, the links, the bus -------------------------
+
+def _setpoint_logs(run: RunLogs) -> list[np.ndarray]:
+    """Each vehicle's setpoints_<id>.csv (plant side: loop latency per setpoint)."""
+    return [load_log(p) if p.is_file() else empty_log(SETPOINT_COLUMNS)
+            for p in (setpoint_log_path(run.run_dir, v) for v in run.vehicle_ids)]
+
+
+def _latency_percentile(run: RunLogs, q: float) -> float | None:
+    values = _pooled(_setpoint_logs(run), "latency_ms")
+    return float(np.percentile(values, q)) if len(values) else None
+
+
+@metric("loop_latency_ms_p50", modes=("sitl",))
+def _loop_latency_p50(run: RunLogs) -> float | None:
+    """Wall time from the plant sending a telemetry sample to it receiving the setpoint [ms]."""
+    return _latency_percentile(run, 50)
+
+
+@metric("loop_latency_ms_p99", modes=("sitl",))
+def _loop_latency_p99(run: RunLogs) -> float | None:
+    return _latency_percentile(run, 99)
+
+
+@metric("setpoint_rate_hz", modes=("sitl",))
+def _setpoint_rate(run: RunLogs) -> list[float | None]:
+    """Per vehicle: setpoints answering a telemetry sample, per second of mission time."""
+    rates = []
+    for log in _setpoint_logs(run):
+        span = float(log["t_s"][-1] - log["t_s"][0]) if len(log) > 1 else 0.0
+        rates.append((len(log) - 1) / span if span > 0 else None)
+    return rates
+
+
+@metric("deadline_miss_ratio", modes=("sitl",))
+def _deadline_miss_ratio(run: RunLogs) -> float | None:
+    """Share of setpoints that reached the plant after the next telemetry sample had gone out."""
+    late = _pooled(_setpoint_logs(run), "late")
+    return float(late.mean()) if len(late) else None
+
+
+def _companion_summaries(run: RunLogs) -> list[dict]:
+    paths = (run.run_dir / f"companion_{v}.json" for v in run.vehicle_ids)
+    return [json.loads(p.read_text()) for p in paths if p.is_file()]
+
+
+@metric("neighbour_drop_ratio", modes=("sitl",))
+def _neighbour_drop_ratio(run: RunLogs) -> float | None:
+    """Neighbour samples dropped by the receivers' filters / all received, over the fleet."""
+    accepted = dropped = 0
+    for summary in _companion_summaries(run):
+        counts = dict(summary.get("bus", {}))
+        counts.pop("rejected_starts", None)
+        accepted += counts.pop("accepted", 0)
+        dropped += sum(counts.values())
+    total = accepted + dropped
+    return dropped / total if total else None
+
+
+@metric("mavlink_bad_packets", modes=("sitl",))
+def _mavlink_bad_packets(run: RunLogs) -> int | None:
+    """Frames the plant dropped as malformed, unknown or failing signing, over every vehicle."""
+    path = run.run_dir / PLANT_SUMMARY_FILE
+    if not path.is_file():
+        return None
+    vehicles = json.loads(path.read_text())["vehicles"].values()
+    return int(sum(v["mavlink_bad_packets"] for v in vehicles))
 
 
 def metrics_of(run: RunLogs) -> dict:

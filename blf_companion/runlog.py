@@ -89,6 +89,14 @@ def controller_row(t_s: float, position_m, velocity_mps, euler_rad, ref_position
             out.breach is not None, compute_us, sample_age_ms, neighbour_age_max_ms)
 
 
+SETPOINT_COLUMNS: tuple[str, ...] = (
+    "t_s",                                   # mission time of the telemetry sample answered [s]
+    "latency_ms",                            # wall time, plant sent that sample -> plant received
+                                             #   the setpoint computed from it [ms]
+    "late",                                  # 1 if a newer sample had been sent before it arrived
+)
+
+
 # ----------------------------------------------------------------------------------------
 # Folder layout
 # ----------------------------------------------------------------------------------------
@@ -118,6 +126,15 @@ def controller_log_path(run_dir: str | os.PathLike, vehicle_id: int) -> Path:
 def plant_log_path(run_dir: str | os.PathLike, vehicle_id: int) -> Path:
     """Path of vehicle ``vehicle_id``'s plant (autopilot side) log inside ``run_dir``."""
     return Path(run_dir) / f"plant_{vehicle_id}.csv"
+
+
+def setpoint_log_path(run_dir: str | os.PathLike, vehicle_id: int) -> Path:
+    """Path of the plant's per-setpoint loop-latency log of ``vehicle_id`` (SITL runs only)."""
+    return Path(run_dir) / f"setpoints_{vehicle_id}.csv"
+
+
+PLANT_SUMMARY_FILE = "plant_summary.json"
+"""Written by sim_plant on shutdown: per-vehicle link counters and setpoint counts."""
 
 
 def make_event(t_s: float, kind: str, vehicle: int | None = None, detail: str = "") -> dict:

@@ -4,7 +4,8 @@ It runs the loops at the rates the SITL runs them, so its figures predict a SITL
 
 * every 1/control_hz: each vehicle's formation step (the function the companion calls) on the
   measured state, with its neighbours' (e, ė) from the previous control step (what arrives over
-  the bus in time for a step), then the setpoint goes to the vehicle's inner loop;
+  the bus in time for a step); the setpoint reaches the vehicle's inner loop one attitude period
+  later, as in sim_plant, which reads the answer to a telemetry sample on its next iteration;
 * every 1/attitude_hz: the inner attitude loop (Eq. 30 behind its command filter);
 * every 1/physics_hz: one RK4 step of the dynamics.
 
@@ -15,6 +16,7 @@ from __future__ import annotations
 
 import sys
 import time
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -29,6 +31,7 @@ from .runlog import (CONFIG_FILE, CONTROLLER_COLUMNS, PLANT_COLUMNS, CsvLog, con
                      make_event, plant_log_path, write_run_info)
 
 NEIGHBOUR_DELAY_STEPS = 1  # neighbour samples are one control step old, as over the bus
+SETPOINT_DELAY_ATTITUDE_STEPS = 1  # a setpoint reaches the inner loop one attitude period late
 
 
 @dataclass
@@ -77,6 +80,8 @@ def simulate(mission: Mission, run_dir: str | Path, *, variant: str | None = Non
     max_thrust = np.array([v.max_thrust_n for v in mission.vehicles])
     thrust = np.array([v.mass_kg * mission.gravity_mps2 for v in mission.vehicles])
     torque = np.zeros((n, 3))
+    pending: list = []          # setpoints computed this attitude period: (k, thrust, η_d, η̇_d)
+    in_flight: deque = deque()  # such lists, one per attitude period, oldest first
     errors_history: list = []   # [(e, ė)] per vehicle, for the last NEIGHBOUR_DELAY_STEPS + 1 steps
     events: list = []
     status = "completed"
@@ -107,8 +112,7 @@ def simulate(mission: Mission, run_dir: str | Path, *, variant: str | None = Non
                     t0 = time.perf_counter()
                     out = controllers[k].step(t, pos, vel, eul, ref_p, ref_v, ref_a, ref_j, nbs)
                     compute_us = (time.perf_counter() - t0) * 1e6
-                    thrust[k] = out.thrust_norm * max_thrust[k]
-                    loop.set_target(k, out.euler_d, out.euler_rate_d, t)
+                    pending.append((k, out.thrust_norm * max_thrust[k], out.euler_d, out.euler_rate_d))
                     rate_ff = frames.euler_rates_to_body_rates(out.euler_d, out.euler_rate_d)
                     ctrl_logs[k].write(controller_row(t, pos, vel, eul, ref_p, ref_v, out, rate_ff, compute_us,
                                                       0.0, NEIGHBOUR_DELAY_STEPS * per_control * dt * 1e3))
@@ -126,6 +130,12 @@ def simulate(mission: Mission, run_dir: str | Path, *, variant: str | None = Non
             if step == n_steps:
                 break
             if step % per_attitude == 0:
+                in_flight.append(pending)
+                pending = []
+                if len(in_flight) > SETPOINT_DELAY_ATTITUDE_STEPS:
+                    for k, thrust_k, euler_d, euler_rate_d in in_flight.popleft():
+                        thrust[k] = thrust_k
+                        loop.set_target(k, euler_d, euler_rate_d, t)
                 truth = fleet.state
                 torque = loop.step(dt_attitude, t, truth.euler, truth.euler_rate)
                 if loop.breach.any():

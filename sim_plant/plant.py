@@ -39,12 +39,14 @@ true state, ENU/FLU) gets one row per telemetry period from the release (t_s = 0
 """
 from __future__ import annotations
 
+import json
 import logging
 import math
 import selectors
 import struct
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
@@ -53,7 +55,8 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from blf_companion import frames
-from blf_companion.runlog import PLANT_COLUMNS, CsvLog, plant_log_path
+from blf_companion.runlog import (PLANT_COLUMNS, PLANT_SUMMARY_FILE, SETPOINT_COLUMNS, CsvLog, plant_log_path,
+                                  setpoint_log_path)
 from blf_companion.control.attitude import InnerAttitudeLoop
 from sim_plant.autopilot import (ACCEPTED, DENIED, FORCE_MAGIC, TYPEMASK_THRUST_BODY_SET, AutopilotParams,
                                  FleetAutopilot, FlightMode)
@@ -165,6 +168,12 @@ class Plant:
         self._suppressed_lines = 0
         self._heard: set[tuple[int, int, int]] = set()
         self._csv_logs: list[CsvLog] = []
+        self._setpoint_logs: list[CsvLog] = []
+        # Per vehicle: (time_boot_ms, wall time) of the last telemetry samples sent, newest last,
+        # so a SET_ATTITUDE_TARGET stamped with a sample's time_boot_ms gives the loop latency.
+        self._samples_sent = [deque(maxlen=8) for _ in range(n)]
+        self.setpoints_received = np.zeros(n, dtype=int)
+        self.setpoints_late = np.zeros(n, dtype=int)
         self._next_log_s = math.inf
         self._snapshot: Snapshot | None = None
         self._handlers = {
@@ -278,6 +287,7 @@ class Plant:
         for i in np.flatnonzero(frozen & ~self.autopilot.armed):
             log.warning("vehicle %d released while disarmed: it will fall", self.vehicles[i].vehicle_id)
         self.schedule.set_interval(slice(None), M.MAVLINK_MSG_ID_NAMED_VALUE_INT, RELEASE_INTERVAL_S * 1e6, t)
+        self.schedule.send_now(slice(None), M.MAVLINK_MSG_ID_NAMED_VALUE_INT, t)   # companions start now
         log.info("release at t=%.3f s (REL_MS=%d): %s; %d vehicle(s) unfrozen", t, self.release_ms,
                  why, int(frozen.sum()))
         if self.config.log_dir is not None:
@@ -314,6 +324,7 @@ class Plant:
             queue = endpoint.queue
             if d[r_att]:
                 queue(builder.fill_attitude(i, time_ms, snapshot))
+                self._samples_sent[i].append((time_ms, time.monotonic()))
             if d[r_quat]:
                 queue(builder.fill_attitude_quaternion(i, time_ms, snapshot))
             if d[r_local]:
@@ -381,8 +392,23 @@ class Plant:
             reason = self.autopilot.attitude_target(
                 i, self.t, msg.type_mask, msg.q, (msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate),
                 msg.thrust, thrust_body)
+            if reason is None:
+                self._record_loop_latency(i, msg.time_boot_ms)
         if reason is not None:
             self._warn_once(i, f"SET_ATTITUDE_TARGET rejected: {reason}")
+
+    def _record_loop_latency(self, i: int, sample_ms: int) -> None:
+        """Count a setpoint; if it names a recent telemetry sample, log how long the loop took."""
+        self.setpoints_received[i] += 1
+        sent = self._samples_sent[i]
+        for k in range(len(sent) - 1, -1, -1):
+            if sent[k][0] == sample_ms:
+                late = k != len(sent) - 1          # a newer sample went out before this answer
+                self.setpoints_late[i] += late
+                if self._setpoint_logs and self.release_time_s is not None:
+                    self._setpoint_logs[i].write((sample_ms / 1000 - self.release_time_s,
+                                                  (time.monotonic() - sent[k][1]) * 1e3, late))
+                return
 
     def _on_command_long(self, i: int, msg, frame: bytes) -> None:
         params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
@@ -494,6 +520,8 @@ class Plant:
         self.config.log_dir.mkdir(parents=True, exist_ok=True)
         self._csv_logs = [CsvLog(plant_log_path(self.config.log_dir, v.vehicle_id), PLANT_COLUMNS)
                           for v in self.vehicles]
+        self._setpoint_logs = [CsvLog(setpoint_log_path(self.config.log_dir, v.vehicle_id), SETPOINT_COLUMNS)
+                               for v in self.vehicles]
         self._next_log_s = self.release_time_s
 
     def _write_csv_rows(self, t: float) -> None:
@@ -515,10 +543,28 @@ class Plant:
             except (KeyError, ValueError):
                 pass
             endpoint.close()
-        for csv_log in self._csv_logs:
+        for csv_log in self._csv_logs + self._setpoint_logs:
             csv_log.close()
+        if self.config.log_dir is not None:
+            self._write_summary()
         self.fleet.shutdown()
         log.info("stopped at t=%.3f s", self.t)
+
+
+    def _write_summary(self) -> None:
+        """PLANT_SUMMARY_FILE: per-vehicle link counters and setpoint counts, for the fleet report."""
+        summary = {"release_time_s": self.release_time_s, "end_time_s": self.t, "vehicles": {
+            str(v.vehicle_id): {"link": self.endpoints[i].counters.as_dict(),
+                                "mavlink_bad_packets": self.endpoints[i].counters.dropped,
+                                "setpoints_received": int(self.setpoints_received[i]),
+                                "setpoints_late": int(self.setpoints_late[i]),
+                                "setpoints_rejected": int(self.autopilot.rejected_setpoints[i])}
+            for i, v in enumerate(self.vehicles)}}
+        self.config.log_dir.mkdir(parents=True, exist_ok=True)
+        path = self.config.log_dir / PLANT_SUMMARY_FILE
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(summary, indent=2) + "\n")
+        tmp.replace(path)
 
 
 def _finite(*values: float) -> bool:

@@ -97,8 +97,14 @@ class StreamSchedule:
         else:
             interval = max(interval_us * 1e-6, self.min_interval_s)
         self.interval_s[row, i] = interval
-        self.next_due_s[row, i] = t if math.isfinite(interval) else math.inf
+        # On the grid of whole intervals from t = 0, so streams of one rate (ATTITUDE and
+        # LOCAL_POSITION_NED at 100 Hz) go out together and carry one time_boot_ms.
+        self.next_due_s[row, i] = math.ceil(t / interval - 1e-9) * interval if math.isfinite(interval) else math.inf
         return True
+
+    def send_now(self, i, msg_id: int, t: float) -> None:
+        """Make stream ``msg_id`` of vehicle(s) ``i`` due at ``t`` (then on its own period)."""
+        self.next_due_s[self.row[msg_id], i] = t
 
     def interval_us(self, i: int, msg_id: int) -> int | None:
         """Current interval [µs] (−1: off) or None for a message that is not streamed."""
@@ -112,8 +118,10 @@ class StreamSchedule:
         """(S,N) mask of the streams due at ``t``; their next due times move one interval on."""
         due = self.next_due_s <= t + 1e-9
         if due.any():
-            following = self.next_due_s[due] + self.interval_s[due]
-            self.next_due_s[due] = np.where(following <= t, t + self.interval_s[due], following)
+            interval = self.interval_s[due]
+            following = self.next_due_s[due] + interval
+            behind = following <= t                  # skipped a period: back onto the grid
+            self.next_due_s[due] = np.where(behind, (np.floor(t / interval + 1e-9) + 1) * interval, following)
         return due
 
 
