@@ -13,13 +13,19 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(VENV)/bin/blf-fleet simulate configs/paper_3quads.yaml --out runs/demo
+	rm -rf runs/demo
+	$(VENV)/bin/blf-fleet run configs/paper_3quads.yaml --out runs/demo
 
 test: $(STAMP)
 	$(PY) -m pytest -q
 
 bench: $(STAMP)
 	$(PY) bench/control_step.py
+	$(PY) bench/dynamics_step.py
+	$(PY) bench/bus_roundtrip.py
+	$(PY) bench/companion_latency.py
+	$(PY) bench/plant_scale.py
+	$(PY) bench/fleet_scale.py
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

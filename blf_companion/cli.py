@@ -1,4 +1,4 @@
-"""Console entry points: ``blf-fleet`` (simulate / validate / report) and ``blf-companion``.
+"""Console entry points: ``blf-fleet`` (run / simulate / validate / report) and ``blf-companion``.
 
 Thin shells over library functions; exit status 0 = success, 1 = the mission ran but failed
 (breach, abort), 2 = bad input (nothing ran).
@@ -22,6 +22,25 @@ def _fleet_parser() -> argparse.ArgumentParser:
         description="Fly a quadcopter formation with the distributed BLF law "
                     "(Sadeghzadeh-Nokhodberiz et al. 2024) and report on it.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    run = sub.add_parser(
+        "run", help="fly the mission with real processes through the SITL (or external autopilots)",
+        description="Start the Zenoh side (a mesh of loopback peers, or a router for fleets of more than "
+                    "5 vehicles), sim-plant (unless the mission's autopilots is external) and one "
+                    "blf-companion per vehicle; show a live status; stop everything cleanly at the end "
+                    "or on Ctrl-C; write the run folder and the report (with the offline simulation of "
+                    "the same file beside it). Exit 0 if every vehicle completed the mission.")
+    run.add_argument("config", type=Path, help="mission YAML file")
+    run.add_argument("--out", type=Path, default=None,
+                     help="run folder to write (default: runs/<fleet>-run-<UTC time>)")
+    run.add_argument("--speed", type=float, default=1.0, metavar="X",
+                     help="plant time per wall time (default 1; >1 runs faster than real time)")
+    run.add_argument("--port-base", type=int, default=14540, metavar="PORT",
+                     help="UDP port of vehicle 0's companion link (PX4 SITL convention, default 14540); "
+                          "the plant listens on PORT+40+i (PORT+N+i above 40 vehicles)")
+    run.add_argument("--no-compare", action="store_true",
+                     help="do not also run the offline simulation for comparison")
+    run.add_argument("--quiet", action="store_true", help="no live status")
 
     sim = sub.add_parser(
         "simulate", help="closed loop offline (control core + dynamics, no networking)",
@@ -92,6 +111,20 @@ def _simulate(args) -> int:
     return EXIT_OK if main_status == "completed" else EXIT_FAILED
 
 
+def _run(args) -> int:
+    from .fleet import run_fleet
+
+    mission = _load(args.config)
+    if mission is None:
+        return EXIT_BAD_INPUT
+    if not (args.speed > 0 and args.speed < 1000):
+        print("error: --speed must be in (0, 1000)", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    out = args.out or Path("runs") / f"{mission.fleet}-run-{time.strftime('%Y%m%d-%H%M%S', time.gmtime())}"
+    return run_fleet(mission, args.config, out, speed=args.speed, port_base=args.port_base,
+                     compare_offline=not args.no_compare, quiet=args.quiet)
+
+
 def _validate(args) -> int:
     mission = _load(args.config)
     if mission is None:
@@ -116,8 +149,19 @@ def _report(args) -> int:
 def fleet(argv: list[str] | None = None) -> int:
     """``blf-fleet`` as a function (for tests): returns the exit status."""
     args = _fleet_parser().parse_args(argv)
-    return {"simulate": _simulate, "validate": _validate, "report": _report}[args.command](args)
+    commands = {"run": _run, "simulate": _simulate, "validate": _validate, "report": _report}
+    return commands[args.command](args)
 
 
 def fleet_main() -> None:
     sys.exit(fleet())
+
+
+def companion_main() -> None:
+    from .companion import main
+
+    sys.exit(main(sys.argv[1:]))
+
+
+if __name__ == "__main__":
+    fleet_main()

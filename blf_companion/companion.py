@@ -65,10 +65,10 @@ from pymavlink.dialects.v20 import common as mavlink
 from . import assembly, frames
 from .bus import BusConfig, NeighbourBus, StatusFlags
 from .control.formation import ControlOutput, predict_neighbour_error
-from .link import (COMPANION_COMPONENT, PX4_AUTO, PX4_AUTO_LOITER, Link, Offboard, OffboardState,
-                   SigningKeyError, load_signing_key)
+from .link import COMPANION_COMPONENT, PX4_AUTO, PX4_AUTO_LOITER, Link, Offboard, OffboardState
 from .mission import Mission, MissionError, check_barrier_precondition, load_mission
 from .runlog import CONTROLLER_COLUMNS, CsvLog, controller_log_path, controller_row, make_event
+from .signing import SigningKeyError, load_signing_key
 from .trajectory import septic_smoothstep
 
 log = logging.getLogger("blf_companion.companion")
@@ -171,7 +171,7 @@ class Options:
 
 def resolve_options(mission: Mission, vehicle_id: int, *, autopilot_url: str | None = None,
                     zenoh_listen=None, zenoh_connect=None, zenoh_config: str | None = None,
-                    log_dir: str | Path | None = None, duration_s: float | None = None,
+                    zenoh_mode: str | None = None, log_dir: str | Path | None = None, duration_s: float | None = None,
                     signing_key_file: str | None = None, environ=None) -> Options:
     """Options from the mission file, overridden where an argument is given.
 
@@ -183,7 +183,7 @@ def resolve_options(mission: Mission, vehicle_id: int, *, autopilot_url: str | N
     bus = BusConfig(listen=tuple(zenoh_listen if zenoh_listen else zenoh.listen),
                     connect=tuple(zenoh_connect if zenoh_connect else zenoh.connect),
                     multicast_scouting=None if config_file else False,
-                    zenoh_config_file=config_file, mode=zenoh.mode)
+                    zenoh_config_file=config_file, mode=zenoh_mode or zenoh.mode)
     key = load_signing_key(signing_key_file or vehicle.signing_key_file,
                            os.environ if environ is None else environ)
     return Options(
@@ -700,6 +700,10 @@ def build_parser() -> argparse.ArgumentParser:
                         help="zenoh JSON5 config file (TLS, user/password, access control), passed "
                              "through; listen/connect endpoints override its own "
                              "(default: the vehicle's zenoh.config_file)")
+    parser.add_argument("--zenoh-mode", choices=["peer", "client"], default=None,
+                        help="zenoh session mode: peer (a mesh of companions) or client (behind a "
+                             "router) (default: the vehicle's zenoh.mode, else the config file's, "
+                             "else peer)")
     parser.add_argument("--log-dir", type=Path, default=None, metavar="DIR",
                         help="run folder for controller_<id>.csv, mavlink_<id>.tlog, "
                              "companion_<id>.log/.json (default: companion.log_dir, else runs/<fleet>)")
@@ -731,7 +735,8 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError("--duration must be a number > 0")
         options = resolve_options(
             mission, args.vehicle, autopilot_url=args.autopilot_url, zenoh_listen=args.zenoh_listen,
-            zenoh_connect=args.zenoh_connect, zenoh_config=args.zenoh_config, log_dir=args.log_dir,
+            zenoh_connect=args.zenoh_connect, zenoh_config=args.zenoh_config, zenoh_mode=args.zenoh_mode,
+            log_dir=args.log_dir,
             duration_s=args.duration, signing_key_file=args.signing_key_file)
     except (MissionError, SigningKeyError, ValueError) as error:
         print(f"blf-companion: {error}", file=sys.stderr)

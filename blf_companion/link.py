@@ -2,8 +2,7 @@
 
 Layers, from small to large:
 
-- :func:`load_signing_key`: the MAVLink 2 signing key from a file or an environment variable
-  (never from the command line).
+- signing keys and verification: :mod:`blf_companion.signing` (keys never from the command line).
 - :class:`Tlog`: the link recorded as a ``.tlog`` (8-byte big-endian UNIX time [µs] + one raw
   frame, both directions), which pymavlink's ``mavlogdump.py`` and MAVProxy read.
 - :class:`Telemetry`: one control sample, already in the control frames (ENU world, FLU body).
@@ -42,17 +41,15 @@ from typing import Callable
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
-from sim_plant.endpoint import MessageSigning, signing_clock_now
 from sim_plant.telemetry import REL_MS_NAME
 
 from . import frames
+from .signing import MessageSigning, signing_clock_now
 
 log = logging.getLogger("blf_companion.link")
 M = mavlink
 
-KEY_FILE_ENV = "BLF_MAVLINK_KEY_FILE"
 """environment variable naming a signing key file"""
-KEY_HEX_ENV = "BLF_MAVLINK_KEY"
 """environment variable holding the signing key as 64 hex digits"""
 
 COMMAND_TIMEOUT_S = 0.5      # MAVSDK's default command timeout
@@ -83,41 +80,6 @@ def px4_mode_name(main: int, sub: int) -> str:
 # ---------------------------------------------------------------------------------------------
 # Signing key and tlog
 # ---------------------------------------------------------------------------------------------
-
-
-class SigningKeyError(ValueError):
-    """A signing key that cannot be read or has the wrong length."""
-
-
-def load_signing_key(path: str | os.PathLike | None, environ=os.environ) -> bytes | None:
-    """The 32-byte MAVLink 2 signing key, or None for no signing.
-
-    From ``path`` if given (32 raw bytes or 64 hex digits), else from the file named by
-    $BLF_MAVLINK_KEY_FILE, else from $BLF_MAVLINK_KEY (64 hex digits). Same rules as sim-plant.
-    """
-    if path is None and environ.get(KEY_FILE_ENV):
-        path = environ[KEY_FILE_ENV]
-    if path is not None:
-        try:
-            data = Path(path).read_bytes()
-        except OSError as error:
-            raise SigningKeyError(f"signing key file {path}: {error.strerror or error}") from None
-        if len(data) == 32:
-            return data
-        return _key_from_hex(data.decode("ascii", "replace").strip(), f"signing key file {path}")
-    if environ.get(KEY_HEX_ENV):
-        return _key_from_hex(environ[KEY_HEX_ENV].strip(), f"${KEY_HEX_ENV}")
-    return None
-
-
-def _key_from_hex(text: str, where: str) -> bytes:
-    try:
-        key = bytes.fromhex(text)
-    except ValueError:
-        key = b""
-    if len(key) != 32:
-        raise SigningKeyError(f"{where}: need 32 raw bytes or 64 hex digits")
-    return key
 
 
 class Tlog:

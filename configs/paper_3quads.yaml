@@ -87,6 +87,9 @@ vehicles:                          # offsets [m; ENU]; initial state [m, m/s, de
     offset_m: [0, 0, 1.0]
     initial: {position_m: [0, 3.9, 1.0], velocity_mps: [1.5, 0, -0.08], euler_deg: [0, 0, 0]}
 
+companion:
+  end_action: hold                 # there is no ground to land on in this scenario: hold at the end
+
 simulation:                        # the paper's simulation is noise- and wind-free
   seed: 1
   ground_z_m: null                 # no ground: the reference descends below the start height

@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from blf_companion.control.attitude import InnerAttitudeLoop
+from blf_companion.signing import KEY_FILE_ENV, KEY_HEX_ENV, load_signing_key
 from sim_plant.autopilot import AutopilotParams
 from sim_plant.dynamics import FleetParams, FleetState, QuadcopterFleet
 from sim_plant.plant import NetworkConfig, Plant, PlantConfig, VehicleIdentity
@@ -39,8 +40,6 @@ from sim_plant.telemetry import Home
 
 log = logging.getLogger("sim_plant")
 
-KEY_FILE_ENV = "BLF_MAVLINK_KEY_FILE"
-KEY_HEX_ENV = "BLF_MAVLINK_KEY"
 GROUND_SPACING_M = 2.0
 
 # --vehicles N: the paper's quadcopter (m = 1.47 kg, Ixx = Iyy = 0.01152, Izz = 0.0218 kg m²) with
@@ -120,33 +119,6 @@ def build_parser() -> argparse.ArgumentParser:
                    help="INFO tells the story: arming, modes, release, fail-safes, denials with reasons, "
                         "and every 5 s the real-time factor and dropped-frame counters")
     return p
-
-
-def load_signing_key(path: Path | None, environ=os.environ) -> bytes | None:
-    """The signing key from ``path``, $BLF_MAVLINK_KEY_FILE or $BLF_MAVLINK_KEY, or None."""
-    if path is None and environ.get(KEY_FILE_ENV):
-        path = Path(environ[KEY_FILE_ENV])
-    if path is not None:
-        try:
-            data = path.read_bytes()
-        except OSError as exc:
-            raise UsageError(f"signing key file {path}: {exc.strerror}") from None
-        if len(data) == 32:
-            return data
-        return _key_from_hex(data.decode("ascii", "replace").strip(), f"signing key file {path}")
-    if environ.get(KEY_HEX_ENV):
-        return _key_from_hex(environ[KEY_HEX_ENV].strip(), f"${KEY_HEX_ENV}")
-    return None
-
-
-def _key_from_hex(text: str, where: str) -> bytes:
-    try:
-        key = bytes.fromhex(text)
-    except ValueError:
-        key = b""
-    if len(key) != 32:
-        raise UsageError(f"{where}: need 32 raw bytes or 64 hex digits")
-    return key
 
 
 def ground_fleet(n: int, seed: int, attitude: dict):

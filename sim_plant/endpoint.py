@@ -26,7 +26,6 @@ genuine frame look like a replay.
 from __future__ import annotations
 
 import errno
-import hashlib
 import logging
 import socket
 import time
@@ -34,22 +33,16 @@ from dataclasses import dataclass, fields
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from blf_companion.signing import IFLAG_SIGNED, MessageSigning, signing_clock_now
+
 log = logging.getLogger("sim_plant.endpoint")
 
 MAGIC_V2 = 0xFD
 HEADER_LEN = 10
 CRC_LEN = 2
 SIGNATURE_LEN = 13
-IFLAG_SIGNED = 0x01
 MAX_DATAGRAM_BYTES = 1200
 MAX_LEARNED_PEERS = 4
-SIGNING_EPOCH_S = 1420070400                # 2015-01-01T00:00:00Z
-SIGNING_NEW_STREAM_WINDOW = 6000 * 1000     # a new stream may lag our clock by 1 min [10 µs]
-
-
-def signing_clock_now() -> int:
-    """The MAVLink signing timestamp of the current wall time [10 µs since 2015-01-01]."""
-    return int((time.time() - SIGNING_EPOCH_S) * 100_000)
 
 
 @dataclass
@@ -75,44 +68,6 @@ class LinkCounters:
 
     def as_dict(self) -> dict[str, int]:
         return {f.name: getattr(self, f.name) for f in fields(self)}
-
-
-class MessageSigning:
-    """MAVLink 2 signing of one link: verifies incoming frames, configures outgoing signing."""
-
-    def __init__(self, key: bytes, link_id: int = 0):
-        if len(key) != 32:
-            raise ValueError("a MAVLink signing key is 32 bytes")
-        self.key = bytes(key)
-        self.link_id = link_id
-        self._last_timestamp: dict[tuple[int, int, int], int] = {}   # per (link, sys, comp)
-
-    def configure_sender(self, mav: mavlink.MAVLink) -> None:
-        """Make pymavlink sign everything ``mav`` packs."""
-        mav.signing.secret_key = self.key
-        mav.signing.link_id = self.link_id
-        mav.signing.sign_outgoing = True
-        mav.signing.timestamp = signing_clock_now()
-
-    def verify(self, frame: bytes, src_system: int, src_component: int, now: int) -> str | None:
-        """None if ``frame`` is correctly signed and new, else the counter name of the failure.
-
-        ``now``: our signing clock [10 µs]; a stream seen for the first time may be at most one
-        minute behind it (the spec's rule against replaying old captures to a fresh receiver).
-        """
-        if not frame[2] & IFLAG_SIGNED:
-            return "unsigned"
-        link_id = frame[-13]
-        timestamp = int.from_bytes(frame[-12:-6], "little")
-        digest = hashlib.sha256(self.key + frame[:-6]).digest()[:6]
-        if digest != frame[-6:]:
-            return "bad_signature"
-        stream = (link_id, src_system, src_component)
-        last = self._last_timestamp.get(stream)
-        if (timestamp <= last) if last is not None else (timestamp + SIGNING_NEW_STREAM_WINDOW < now):
-            return "replayed"
-        self._last_timestamp[stream] = timestamp
-        return None
 
 
 class Endpoint:

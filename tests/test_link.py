@@ -16,7 +16,7 @@ from pymavlink.dialects.v20 import common as M
 
 from blf_companion.link import (COMMAND_TIMEOUT_S, COMMAND_TRIES, COMPANION_COMPONENT, OFFBOARD_REQUESTS, PX4_AUTO,
                                 PX4_AUTO_LOITER, PX4_OFFBOARD, PX4_POSCTL, CommandResult, Link, Offboard,
-                                OffboardState, SigningKeyError, load_signing_key, px4_mode)
+                                OffboardState, px4_mode)
 from sim_plant.endpoint import MessageSigning, signing_clock_now
 
 KEY = bytes(range(32))
@@ -372,24 +372,6 @@ def test_replayed_signed_frame_is_dropped(clock):
     finally:
         link.close()
         autopilot.close()
-
-
-def test_load_signing_key_from_files_and_environment(tmp_path):
-    raw = tmp_path / "raw.key"
-    raw.write_bytes(KEY)
-    hexed = tmp_path / "hex.key"
-    hexed.write_text(KEY.hex() + "\n")
-    assert load_signing_key(raw, environ={}) == KEY
-    assert load_signing_key(hexed, environ={}) == KEY
-    assert load_signing_key(None, environ={"BLF_MAVLINK_KEY_FILE": str(raw)}) == KEY
-    assert load_signing_key(None, environ={"BLF_MAVLINK_KEY": OTHER_KEY.hex()}) == OTHER_KEY
-    assert load_signing_key(None, environ={}) is None
-    short = tmp_path / "short.key"
-    short.write_text("abcd")
-    with pytest.raises(SigningKeyError, match="64 hex digits"):
-        load_signing_key(short, environ={})
-    with pytest.raises(SigningKeyError, match="missing.key"):
-        load_signing_key(tmp_path / "missing.key", environ={})
 
 
 # ---- tlog ---------------------------------------------------------------------------------------

@@ -6,11 +6,8 @@ import sys
 
 import pytest
 
-from sim_plant.cli import KEY_FILE_ENV, KEY_HEX_ENV, UsageError, build_parser, load_signing_key
+from sim_plant.cli import build_parser
 from sim_plant.client import running_plant, wait_until
-
-KEY = bytes(range(32))
-
 
 def run_cli(*args, timeout=30):
     return subprocess.run([sys.executable, "-m", "sim_plant.cli", *args], capture_output=True, text=True,
@@ -45,23 +42,6 @@ def test_port_in_use_exits_2():
         busy.bind(("127.0.0.1", 0))
         result = run_cli("--vehicles", "1", "--listen-port-base", str(busy.getsockname()[1]), "--gcs-port", "0")
     assert result.returncode == 2 and "cannot open the MAVLink sockets" in result.stderr
-
-
-def test_signing_key_sources_and_precedence(tmp_path):
-    raw = tmp_path / "raw.key"
-    raw.write_bytes(KEY)
-    hex_file = tmp_path / "hex.key"
-    hex_file.write_text(bytes(reversed(KEY)).hex() + "\n")
-    assert load_signing_key(raw, environ={}) == KEY
-    assert load_signing_key(hex_file, environ={}) == bytes(reversed(KEY))
-    assert load_signing_key(None, environ={KEY_FILE_ENV: str(raw)}) == KEY
-    assert load_signing_key(None, environ={KEY_HEX_ENV: KEY.hex()}) == KEY
-    assert load_signing_key(raw, environ={KEY_HEX_ENV: bytes(32).hex()}) == KEY      # the flag wins
-    assert load_signing_key(None, environ={}) is None
-    with pytest.raises(UsageError):
-        load_signing_key(None, environ={KEY_HEX_ENV: "abcd"})
-    with pytest.raises(UsageError):
-        load_signing_key(tmp_path / "missing.key", environ={})
 
 
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])

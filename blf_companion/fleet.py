@@ -1,0 +1,345 @@
+"""``blf-fleet run``: one command flies a whole fleet through the SITL (or external autopilots).
+
+It starts, in this order, each as its own process with its log in the run folder:
+
+1. the Zenoh side: for up to ``MESH_MAX_VEHICLES`` vehicles every companion listens on its own
+   loopback endpoint and connects to the others (a full mesh of peers); larger fleets get a Zenoh
+   router process (``blf_companion.router``) that every companion joins as a client;
+2. ``sim-plant --config MISSION`` (unless the mission's ``autopilots`` is ``external``);
+3. one ``blf-companion`` per vehicle.
+
+While they fly it shows a live status built from the vehicles' own Zenoh state records (phase,
+position error, smallest barrier margin, state age, neighbours heard), and stops everything
+cleanly at the end or on Ctrl-C: companions first (they hold or land, flush their logs and exit),
+then the plant, then the router; a child that does not stop in time is killed, and children are
+tied to this process (PR_SET_PDEATHSIG) so none outlives it.  Then it writes run.json and the
+report (plus, by default, the offline simulation of the same file in ``variants/offline`` for
+comparison).  Exit status: 0 when every companion completed the mission, 1 otherwise, 2 for bad
+input, 130 when interrupted.
+"""
+from __future__ import annotations
+
+import ctypes
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+import zenoh
+
+from . import assembly
+from .bus import BusConfig, NeighbourState, StatusFlags, build_zenoh_config, state_key
+from .mission import Mission
+from .runlog import CONFIG_FILE, make_event, write_run_info
+
+MESH_MAX_VEHICLES = 5          # above this, a router instead of a full mesh of peers
+STOP_GRACE_S = 20.0            # wall time a companion gets to hold/land and exit after SIGINT
+STATUS_PERIOD_S = 1.0          # live status refresh [s; wall]
+EXIT_OK, EXIT_FAILED, EXIT_INTERRUPTED = 0, 1, 130
+
+
+def free_tcp_ports(count: int) -> list[int]:
+    """``count`` distinct TCP ports on 127.0.0.1 that were free a moment ago."""
+    sockets = [socket.socket() for _ in range(count)]
+    try:
+        for s in sockets:
+            s.bind(("127.0.0.1", 0))
+        return [s.getsockname()[1] for s in sockets]
+    finally:
+        for s in sockets:
+            s.close()
+
+
+def _die_with_parent() -> None:
+    """In the child, before exec: get SIGTERM if the launcher dies (Linux), so nothing is orphaned."""
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)   # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
+@dataclass
+class Child:
+    """One child process with its output in ``log_path``."""
+
+    name: str
+    argv: list[str]
+    log_path: Path
+    process: subprocess.Popen | None = None
+
+    def start(self) -> None:
+        with open(self.log_path, "ab") as log:
+            self.process = subprocess.Popen(self.argv, stdout=log, stderr=subprocess.STDOUT,
+                                            stdin=subprocess.DEVNULL, start_new_session=True,
+                                            preexec_fn=_die_with_parent)
+
+    @property
+    def returncode(self) -> int | None:
+        return None if self.process is None else self.process.poll()
+
+    def signal(self, sig: int) -> None:
+        """Send ``sig`` if the child is still running."""
+        if self.process is not None and self.process.poll() is None:
+            self.process.send_signal(sig)
+
+    def wait_or_kill(self, timeout_s: float) -> int | None:
+        """Wait up to ``timeout_s`` for the child to exit, then kill it; returns the exit code."""
+        if self.process is None:
+            return None
+        try:
+            self.process.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            self.process.kill()
+            self.process.wait()
+        return self.process.returncode
+
+
+@dataclass
+class FleetPlan:
+    """Every process of a fleet run, and how the launcher itself joins the bus."""
+
+    router: Child | None
+    plant: Child | None
+    companions: dict[int, Child]
+    watch_bus: BusConfig
+
+
+def plan_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: float,
+               port_base: int) -> FleetPlan:
+    """The processes of a run: Zenoh layout, the plant (SITL missions) and the companions."""
+    python = sys.executable
+    ids = mission.vehicle_ids
+    ports = free_tcp_ports(len(ids) + 1)
+    router = None
+    if len(ids) > MESH_MAX_VEHICLES:
+        router_endpoint = f"tcp/127.0.0.1:{ports[-1]}"
+        router = Child("router", [python, "-m", "blf_companion.router", "--listen", router_endpoint],
+                       run_dir / "router.log")
+        zenoh_args = {vid: ["--zenoh-connect", router_endpoint, "--zenoh-mode", "client"] for vid in ids}
+        watch = BusConfig(connect=[router_endpoint], mode="client")
+    else:
+        endpoints = {vid: f"tcp/127.0.0.1:{port}" for vid, port in zip(ids, ports)}
+        zenoh_args = {vid: ["--zenoh-listen", endpoints[vid]]
+                      + [a for j in ids if j != vid for a in ("--zenoh-connect", endpoints[j])] for vid in ids}
+        watch = BusConfig(connect=list(endpoints.values()), mode="peer")
+    plant = None
+    urls = {v.id: v.autopilot_url for v in mission.vehicles}
+    if mission.autopilots == "sitl":
+        # PX4 SITL layout: companions on port_base+i, the plant on port_base+40+i (above 40
+        # vehicles the two ranges would overlap, so the plant's moves up).
+        listen_base = port_base + max(40, len(ids))
+        plant = Child("plant", [python, "-m", "sim_plant.cli", "--config", str(mission_path),
+                                "--speed", repr(speed), "--companion-port-base", str(port_base),
+                                "--listen-port-base", str(listen_base), "--log-dir", str(run_dir)],
+                      run_dir / "plant.log")
+        urls = {vid: f"udpin:127.0.0.1:{port_base + i}" for i, vid in enumerate(ids)}
+    companions = {
+        vid: Child(f"companion {vid}", [python, "-m", "blf_companion.companion", "--config", str(mission_path),
+                                        "--vehicle", str(vid), "--autopilot-url", urls[vid],
+                                        "--log-dir", str(run_dir), *zenoh_args[vid]],
+                   run_dir / f"companion_{vid}.out")
+        for vid in ids}
+    return FleetPlan(router, plant, companions, watch)
+
+
+@dataclass
+class VehicleView:
+    """What the launcher last heard from one vehicle."""
+
+    state: NeighbourState | None = None
+    received_wall_s: float = math.nan
+
+
+@dataclass
+class StatusBoard:
+    """Live fleet status from the vehicles' Zenoh state records (no extra traffic)."""
+
+    mission: Mission
+    views: dict[int, VehicleView] = field(default_factory=dict)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def __post_init__(self):
+        self.views = {vid: VehicleView() for vid in self.mission.vehicle_ids}
+
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            state = NeighbourState.decode(bytes(sample.payload))
+        except ValueError:
+            return
+        with self.lock:
+            view = self.views.get(state.vehicle_id)
+            if view is not None and (view.state is None or state.sequence > view.state.sequence):
+                view.state, view.received_wall_s = state, time.monotonic()
+
+    def mission_time(self) -> float:
+        """Latest mission time any vehicle reported [s] (0 before the first record)."""
+        with self.lock:
+            times = [v.state.sample_time for v in self.views.values() if v.state is not None]
+        return max(times, default=0.0)
+
+    def margins(self) -> dict[int, float]:
+        """Smallest (Ω − d)/Ω per vehicle over its tracking and pair barriers (position axes)."""
+        axes = [self.mission.controller.axes[a] for a in ("x", "y", "z")]
+        with self.lock:
+            errors = {vid: v.state.error for vid, v in self.views.items() if v.state is not None}
+        margins = {vid: min((ax.omega_track_m - abs(e[k])) / ax.omega_track_m for k, ax in enumerate(axes))
+                   for vid, e in errors.items()}
+        for i, j in self.mission.edges:
+            if i in errors and j in errors:
+                pair = min((ax.omega_pair_m - abs(errors[i][k] - errors[j][k])) / ax.omega_pair_m
+                           for k, ax in enumerate(axes))
+                margins[i], margins[j] = min(margins[i], pair), min(margins[j], pair)
+        return margins
+
+    def lines(self, plan: FleetPlan, stale_after_s: float) -> list[str]:
+        now = time.monotonic()
+        margins = self.margins()
+        duration = self.mission.duration_s
+        rows = [f"{'vehicle':>7} {'phase':<10} {'|e| [m]':>9} {'margin':>7} {'state age':>10} "
+                f"{'neighbours':>10}  process"]
+        t_max = -math.inf
+        with self.lock:
+            for vid, view in self.views.items():
+                child = plan.companions[vid]
+                rc = child.returncode
+                process = "running" if rc is None else f"exited {rc}"
+                if view.state is None:
+                    rows.append(f"{vid:>7} {'starting':<10} {'-':>9} {'-':>7} {'-':>10} {'-':>10}  {process}")
+                    continue
+                s = view.state
+                t_max = max(t_max, s.sample_time)
+                age = now - view.received_wall_s
+                heard = sum(1 for j in self.mission.neighbours(vid)
+                            if self.views[j].state is not None and now - self.views[j].received_wall_s < stale_after_s)
+                err = math.sqrt(sum(e * e for e in s.error))
+                rows.append(f"{vid:>7} {_phase(s.flags):<10} {err:9.4f} {margins.get(vid, math.nan):7.3f} "
+                            f"{age * 1e3:8.0f}ms {heard:>4}/{len(self.mission.neighbours(vid)):<5}  {process}")
+        progress = 0.0 if t_max == -math.inf else min(max(t_max / duration, 0.0), 1.0)
+        rows.append(f"mission time {max(t_max, 0.0):6.1f} / {duration:g} s  [{'#' * int(progress * 30):<30}]")
+        return rows
+
+
+def _phase(flags: StatusFlags) -> str:
+    for flag, name in ((StatusFlags.LANDING, "landing"), (StatusFlags.HOLD, "hold"),
+                       (StatusFlags.BREACH, "BREACH"), (StatusFlags.TRACKING, "tracking")):
+        if flags & flag:
+            return name
+    return "waiting"
+
+
+def _show(lines: list[str], previous: int, tty: bool) -> int:
+    """Print the status block (in place on a terminal); returns how many lines it took."""
+    if tty and previous:
+        sys.stdout.write(f"\x1b[{previous}F\x1b[J")
+    sys.stdout.write("\n".join(lines) + "\n")
+    sys.stdout.flush()
+    return len(lines)
+
+
+def _wall_budget_s(mission: Mission, speed: float) -> float:
+    """Upper bound on a run's wall time: the companions' own timeouts plus the mission, scaled."""
+    c = mission.companion
+    mission_s = mission.duration_s + c.join_s + c.land_timeout_s + 30.0
+    return c.connect_timeout_s + c.fleet_timeout_s + mission_s / speed + STOP_GRACE_S
+
+
+def run_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: float = 1.0,
+              port_base: int = 14540, compare_offline: bool = True, quiet: bool = False) -> int:
+    """Fly ``mission`` with real processes; write the run folder and the report; return the exit status."""
+    from .report import write_report
+    from .simulate import simulate
+
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / CONFIG_FILE).write_text(yaml.safe_dump(mission.raw, sort_keys=False))
+    plan = plan_fleet(mission, mission_path.resolve(), run_dir.resolve(), speed=speed, port_base=port_base)
+    board = StatusBoard(mission)
+    events: list = []
+    interrupted = False
+    tty = sys.stdout.isatty() and not quiet
+    children = [c for c in (plan.router, plan.plant) if c is not None] + list(plan.companions.values())
+    session = None
+    try:
+        for child in children:
+            child.start()
+        session = zenoh.open(build_zenoh_config(plan.watch_bus))
+        subscriber = session.declare_subscriber(state_key(mission.fleet, "*"), board.on_sample)
+        deadline = time.monotonic() + _wall_budget_s(mission, speed)
+        shown, next_line = 0, 0.0
+        while True:
+            running = [c for c in plan.companions.values() if c.returncode is None]
+            if not running:
+                break
+            if plan.plant is not None and plan.plant.returncode is not None:
+                events.append(make_event(board.mission_time(), "aborted", None,
+                                         f"sim-plant exited with {plan.plant.returncode} (see plant.log)"))
+                break
+            if time.monotonic() > deadline:
+                events.append(make_event(board.mission_time(), "aborted", None,
+                                         "the run exceeded its wall-time budget"))
+                break
+            now = time.monotonic()
+            if not quiet and (tty or now >= next_line):
+                shown = _show(board.lines(plan, mission.companion.neighbour_timeout_s * 5), shown, tty)
+                next_line = now + 10.0
+            try:                                 # wait for a companion to end, refreshing the display
+                running[0].process.wait(STATUS_PERIOD_S)
+            except subprocess.TimeoutExpired:
+                pass
+        subscriber.undeclare()
+    except KeyboardInterrupt:
+        interrupted = True
+        events.append(make_event(board.mission_time(), "aborted", None,
+                                 "interrupted (Ctrl-C): companions told to stop"))
+    finally:
+        # Every companion at once: one that stops first would look like a lost neighbour
+        # (holding) to the others and turn their clean stop into a fail-safe.
+        for child in plan.companions.values():
+            child.signal(signal.SIGINT)
+        for child in plan.companions.values():
+            child.wait_or_kill(STOP_GRACE_S)
+        for child in (plan.plant, plan.router):
+            if child is not None:
+                child.signal(signal.SIGTERM)
+                child.wait_or_kill(10.0)
+        if session is not None:
+            session.close()
+    status = _fleet_status(plan, run_dir, events)
+    write_run_info(run_dir, assembly.run_info(mission, mode="sitl", variant=mission.controller.variant,
+                                              status=status, events=events))
+    if compare_offline:
+        simulate(mission, run_dir / "variants" / "offline")
+    metrics = write_report(run_dir)
+    if not quiet:
+        print(f"fleet run: {status}; rmse {metrics.get('rmse_m')} m, loop latency p99 "
+              f"{metrics.get('loop_latency_ms_p99')} ms, min barrier margin {metrics.get('min_barrier_margin')}")
+        print(f"report: {run_dir / 'report.md'}")
+    if interrupted:
+        return EXIT_INTERRUPTED
+    return EXIT_OK if status == "completed" else EXIT_FAILED
+
+
+def _fleet_status(plan: FleetPlan, run_dir: Path, events: list) -> str:
+    """completed only if every companion exited 0 reporting a completed mission; gathers events."""
+    status = "completed"
+    for vid, child in plan.companions.items():
+        path = run_dir / f"companion_{vid}.json"
+        summary = json.loads(path.read_text()) if path.is_file() else {}
+        for event in summary.get("events", []):
+            events.append(make_event(event.get("t_s") or 0.0, event.get("kind", "event"), vid,
+                                     event.get("detail", "")))
+        if child.returncode != 0 or summary.get("status") != "completed":
+            status = summary.get("status") if summary.get("status") in ("breach", "aborted") else "aborted"
+            if not summary:
+                events.append(make_event(0.0, "aborted", vid, f"companion exited {child.returncode} "
+                                                              f"without a summary (see companion_{vid}.log)"))
+    if any(e["kind"] == "breach" for e in events):
+        status = "breach"
+    return status

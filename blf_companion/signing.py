@@ -1,0 +1,101 @@
+"""MAVLink 2 message signing, shared by the companion's link and sim_plant's endpoints.
+
+The key (32 bytes) comes from a file (32 raw bytes or 64 hex digits), from the file named by
+$BLF_MAVLINK_KEY_FILE, or from $BLF_MAVLINK_KEY (64 hex digits) - never from a command line,
+where every user of the machine could read it.  Outgoing frames are signed by pymavlink;
+incoming ones are verified here (:class:`MessageSigning`), because pymavlink's own check records
+a stream's timestamp before checking the signature, so a single forged frame with a far-future
+timestamp would lock the real sender out.
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+import time
+from pathlib import Path
+
+from pymavlink.dialects.v20 import common as mavlink
+
+KEY_FILE_ENV = "BLF_MAVLINK_KEY_FILE"
+KEY_HEX_ENV = "BLF_MAVLINK_KEY"
+IFLAG_SIGNED = 0x01
+SIGNING_EPOCH_S = 1420070400                # 2015-01-01T00:00:00Z
+SIGNING_NEW_STREAM_WINDOW = 6000 * 1000     # a new stream may lag our clock by 1 min [10 µs]
+
+
+def signing_clock_now() -> int:
+    """The MAVLink signing timestamp of the current wall time [10 µs since 2015-01-01]."""
+    return int((time.time() - SIGNING_EPOCH_S) * 100_000)
+
+
+class SigningKeyError(ValueError):
+    """A signing key that cannot be read or has the wrong length."""
+
+
+def load_signing_key(path: str | os.PathLike | None, environ=os.environ) -> bytes | None:
+    """The 32-byte MAVLink 2 signing key, or None for no signing.
+
+    From ``path`` if given (32 raw bytes or 64 hex digits), else from the file named by
+    $BLF_MAVLINK_KEY_FILE, else from $BLF_MAVLINK_KEY (64 hex digits). Same rules as sim-plant.
+    """
+    if path is None and environ.get(KEY_FILE_ENV):
+        path = environ[KEY_FILE_ENV]
+    if path is not None:
+        try:
+            data = Path(path).read_bytes()
+        except OSError as error:
+            raise SigningKeyError(f"signing key file {path}: {error.strerror or error}") from None
+        if len(data) == 32:
+            return data
+        return _key_from_hex(data.decode("ascii", "replace").strip(), f"signing key file {path}")
+    if environ.get(KEY_HEX_ENV):
+        return _key_from_hex(environ[KEY_HEX_ENV].strip(), f"${KEY_HEX_ENV}")
+    return None
+
+
+def _key_from_hex(text: str, where: str) -> bytes:
+    try:
+        key = bytes.fromhex(text)
+    except ValueError:
+        key = b""
+    if len(key) != 32:
+        raise SigningKeyError(f"{where}: need 32 raw bytes or 64 hex digits")
+    return key
+
+
+class MessageSigning:
+    """MAVLink 2 signing of one link: verifies incoming frames, configures outgoing signing."""
+
+    def __init__(self, key: bytes, link_id: int = 0):
+        if len(key) != 32:
+            raise ValueError("a MAVLink signing key is 32 bytes")
+        self.key = bytes(key)
+        self.link_id = link_id
+        self._last_timestamp: dict[tuple[int, int, int], int] = {}   # per (link, sys, comp)
+
+    def configure_sender(self, mav: mavlink.MAVLink) -> None:
+        """Make pymavlink sign everything ``mav`` packs."""
+        mav.signing.secret_key = self.key
+        mav.signing.link_id = self.link_id
+        mav.signing.sign_outgoing = True
+        mav.signing.timestamp = signing_clock_now()
+
+    def verify(self, frame: bytes, src_system: int, src_component: int, now: int) -> str | None:
+        """None if ``frame`` is correctly signed and new, else the counter name of the failure.
+
+        ``now``: our signing clock [10 µs]; a stream seen for the first time may be at most one
+        minute behind it (the spec's rule against replaying old captures to a fresh receiver).
+        """
+        if not frame[2] & IFLAG_SIGNED:
+            return "unsigned"
+        link_id = frame[-13]
+        timestamp = int.from_bytes(frame[-12:-6], "little")
+        digest = hashlib.sha256(self.key + frame[:-6]).digest()[:6]
+        if digest != frame[-6:]:
+            return "bad_signature"
+        stream = (link_id, src_system, src_component)
+        last = self._last_timestamp.get(stream)
+        if (timestamp <= last) if last is not None else (timestamp + SIGNING_NEW_STREAM_WINDOW < now):
+            return "replayed"
+        self._last_timestamp[stream] = timestamp
+        return None

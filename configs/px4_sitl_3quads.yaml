@@ -1,0 +1,84 @@
+# Three companions flying three EXTERNAL PX4 SITL instances (no sim-plant): the same processes
+# that fly the bundled SITL, pointed at PX4 by its URLs.
+#
+# Start the autopilots first, e.g. from a PX4-Autopilot checkout (multi-vehicle SITL):
+#     Tools/simulation/gazebo-classic/sitl_multiple_run.sh -n 3 -m iris
+# Instance i (0-based) then serves the offboard API on UDP 14540+i with MAV_SYS_ID i+1 (the
+# PX4 SITL convention this file's autopilot_url and mavlink_system_id follow), then run
+#     blf-fleet run configs/px4_sitl_3quads.yaml
+# which starts only the Zenoh side and the companions ("autopilots: external").
+#
+# Differences from sim-plant that matter:
+#   * max_thrust_n maps newtons to PX4's normalised thrust: set it to mass * g / MPC_THR_HOVER
+#     of your airframe (iris: 1.5 kg, hover thrust ~0.6 -> ~24.5 N); a wrong value shows up as a
+#     steady altitude error, not as a crash;
+#   * PX4 publishes no release (REL_MS): mission time zero is agreed on the Zenoh bus
+#     (companion.start: bus) once every vehicle is airborne in OFFBOARD;
+#   * PX4's own attitude controller replaces the paper's Eq. 30 (our attitude gains are unused);
+#   * the vehicles' local frames must share one origin (same home) for the formation offsets to
+#     mean what they say; PX4 SITL instances spawn apart, so their LOCAL_POSITION_NED origins
+#     differ by the spawn offsets: give each vehicle's offset_m relative to its own spawn point.
+# Only the loopback addresses below are used; nothing leaves the machine.
+
+fleet: px4sitl
+autopilots: external
+duration_s: 40
+gravity_mps2: 9.81
+
+controller:
+  variant: regularized
+  yaw_deg: 90                      # ENU 90 deg = north, PX4's yaw 0
+  tilt_max_deg: 25
+  gains:
+    z: {k_pos: 1.5, k_vel: 3.0}
+    x: {k_pos: 1.5, k_vel: 3.0}
+    y: {k_pos: 1.5, k_vel: 3.0}
+    attitude: {k_att: 20.0, k_rate: 20.0}   # unused on PX4 (its own attitude loop flies)
+  omega:
+    z: {track_m: 0.6, pair_m: 0.6}
+    x: {track_m: 0.6, pair_m: 0.6}
+    y: {track_m: 0.6, pair_m: 0.6}
+    attitude_rad: 1.5
+
+graph:
+  complete: true
+
+reference:
+  type: helix
+  centre_m: [0.0, 0.0, 3.0]
+  radius_m: 2.0
+  angular_rate_rad_s: 0.2
+  climb_rate_mps: 0.0
+
+vehicle_defaults:
+  mass_kg: 1.5
+  inertia_kgm2: [0.029, 0.029, 0.055]
+  max_thrust_n: 24.5
+  max_torque_nm: [2.0, 2.0, 0.5]
+
+vehicles:
+  - id: 1
+    mavlink_system_id: 1
+    autopilot_url: udpin:127.0.0.1:14540
+    offset_m: [1.0, 0.0, 0.0]
+    initial: {position_m: [0.0, 0.0, 0.0]}
+  - id: 2
+    mavlink_system_id: 2
+    autopilot_url: udpin:127.0.0.1:14541
+    offset_m: [-0.5, 0.866, 0.0]
+    initial: {position_m: [0.0, 1.0, 0.0]}
+  - id: 3
+    mavlink_system_id: 3
+    autopilot_url: udpin:127.0.0.1:14542
+    offset_m: [-0.5, -0.866, 0.0]
+    initial: {position_m: [0.0, -1.0, 0.0]}
+
+companion:
+  start: bus                       # PX4 has no release message: agree on time zero over Zenoh
+  takeoff_altitude_m: 2.5
+  join_s: 8.0
+  end_action: land
+  connect_timeout_s: 60
+
+simulation:
+  ground_z_m: 0.0

@@ -1,0 +1,105 @@
+"""blf-fleet run end to end: real sim-plant, companions and Zenoh on loopback."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+from blf_companion.cli import fleet
+from blf_companion.runlog import load_log
+
+ROOT = Path(__file__).resolve().parent.parent
+GROUND = ROOT / "configs" / "ground_helix_3quads.yaml"
+
+
+def short_mission(tmp_path, duration_s, **companion):
+    raw = yaml.safe_load(GROUND.read_text())
+    raw["duration_s"] = duration_s
+    raw["companion"].update(companion)
+    path = tmp_path / "mission.yaml"
+    path.write_text(yaml.safe_dump(raw))
+    return path
+
+
+def processes_mentioning(text):
+    """PIDs of live processes whose command line contains ``text``."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            except OSError:
+                continue
+            if text in cmdline and int(entry.name) != os.getpid():
+                found.append(int(entry.name))
+    return found
+
+
+def wait_until(predicate, timeout_s, what):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        time.sleep(0.1)   # polling interval of a bounded wait on the condition
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+
+
+def test_ground_start_mission_flies_lands_and_reports(tmp_path):
+    mission = short_mission(tmp_path, 6.0, join_s=3.0)
+    out = tmp_path / "run"
+    status = fleet(["run", str(mission), "--out", str(out), "--speed", "2", "--port-base", "25540",
+                    "--quiet", "--no-compare"])
+    assert status == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["mode"] == "sitl" and m["status"] == "completed"
+    assert m["min_barrier_margin"] > 0                      # the safe sets held
+    assert m["min_separation_m"] > 1.0                     # 1.73 m slots, pair barriers 0.5 m
+    assert m["steady_state_error_m"] < 0.05
+    assert len(m["setpoint_rate_hz"]) == 3
+    for rate in m["setpoint_rate_hz"]:
+        assert rate == pytest.approx(100.0, rel=0.05)       # one setpoint per telemetry sample
+    assert m["mavlink_bad_packets"] == 0 and m["neighbour_drop_ratio"] == 0.0
+    assert 0.0 <= m["deadline_miss_ratio"] <= 1.0 and m["loop_latency_ms_p50"] > 0
+    for vid in (1, 2, 3):
+        summary = json.loads((out / f"companion_{vid}.json").read_text())
+        assert summary["status"] == "completed"
+        assert any("landed" in e["detail"] for e in summary["events"])   # landed and disarmed
+        assert len(load_log(out / f"controller_{vid}.csv")) > 500
+        assert (out / f"mavlink_{vid}.tlog").stat().st_size > 0
+    info = json.loads((out / "run.json").read_text())
+    assert info["mode"] == "sitl" and info["status"] == "completed"
+    assert "report.md" in os.listdir(out) and not processes_mentioning(str(out))
+
+
+def test_ctrl_c_stops_every_process_and_leaves_the_logs(tmp_path):
+    mission = short_mission(tmp_path, 60.0, join_s=3.0)
+    out = tmp_path / "run"
+    launcher = subprocess.Popen(
+        [sys.executable, "-m", "blf_companion.cli", "run", str(mission), "--out", str(out),
+         "--speed", "2", "--port-base", "25640", "--quiet", "--no-compare"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        def tracking():
+            path = out / "controller_1.csv"
+            return path.is_file() and path.stat().st_size > 20_000
+        wait_until(tracking, 60, "vehicle 1 to log its tracking")
+        launcher.send_signal(signal.SIGINT)
+        assert launcher.wait(60) == 130
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+    assert not processes_mentioning(str(out))               # no orphans
+    info = json.loads((out / "run.json").read_text())
+    assert info["status"] != "completed"
+    assert any("interrupted" in e["detail"] for e in info["events"])
+    for vid in (1, 2, 3):
+        summary = json.loads((out / f"companion_{vid}.json").read_text())   # flushed on the way out
+        assert summary["exit_code"] == 0
+        log = load_log(out / f"controller_{vid}.csv")
+        assert len(log) > 100 and (log["margin_min"] > 0).all()
+    assert (out / "report.md").is_file()
