@@ -4,8 +4,9 @@ It runs the loops at the rates the SITL runs them, so its figures predict a SITL
 
 * every 1/control_hz: each vehicle's formation step (the function the companion calls) on the
   measured state, with its neighbours' (e, ė) from the previous control step (what arrives over
-  the bus in time for a step); the setpoint reaches the vehicle's inner loop one attitude period
-  later, as in sim_plant, which reads the answer to a telemetry sample on its next iteration;
+  the bus in time for a step); the setpoint reaches the vehicle's inner loop at the same
+  instant (SETPOINT_DELAY_ATTITUDE_STEPS = 0), as in sim_plant, which sends a sample before
+  waiting for its wall time and applies the answer that arrives meanwhile;
 * every 1/attitude_hz: the inner attitude loop (Eq. 30 behind its command filter);
 * every 1/physics_hz: one RK4 step of the dynamics.
 
@@ -31,7 +32,7 @@ from .runlog import (CONFIG_FILE, CONTROLLER_COLUMNS, PLANT_COLUMNS, CsvLog, con
                      make_event, plant_log_path, write_run_info)
 
 NEIGHBOUR_DELAY_STEPS = 1  # neighbour samples are one control step old, as over the bus
-SETPOINT_DELAY_ATTITUDE_STEPS = 1  # a setpoint reaches the inner loop one attitude period late
+SETPOINT_DELAY_ATTITUDE_STEPS = 0  # attitude periods a setpoint takes to reach the inner loop
 
 
 @dataclass

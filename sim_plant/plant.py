@@ -4,8 +4,11 @@ One thread, one event loop over non-blocking UDP sockets (selectors). Each itera
 attitude-loop period (default 2 ms of plant time):
 
     wait until wall time catches up with plant time / speed, handling datagrams as they arrive
-    → measure → send the telemetry that is due → autopilot step (fail-safes, Eq. 30)
-    → k physics steps (RK4, default 2 × 1 ms) with thrust and torques held.
+    → autopilot step (fail-safes, Eq. 30) on the state at t → k physics steps (RK4, default
+    2 × 1 ms) with thrust and torques held → measure at t + dt → send the telemetry that is due.
+
+Telemetry for t + dt leaves as soon as that state is known, before the wait for its wall time,
+so a companion's answer arrives during the wait and is applied at t + dt itself.
 
 When the CPU cannot keep up, the loop stops waiting and runs as fast as it can; the achieved
 real-time factor is logged every ``status_interval_s`` of wall time.
@@ -214,7 +217,12 @@ class Plant:
         fleet, autopilot = self.fleet, self.autopilot
         wall0, sim0 = time.monotonic(), self.t
         status_wall, status_sim, idle = wall0, self.t, 0.0
+        measured = fleet.measure()
+        self._send_telemetry(self.t, measured)
         while not stop.is_set() and (until_s is None or self.t < until_s):
+            # Telemetry for plant time t went out as soon as the state at t was known (end of the
+            # previous iteration), so the answers to it arrive while we wait for t's wall time and
+            # are applied at t itself.
             target = wall0 + (self.t - sim0) / cfg.speed
             now = time.monotonic()
             if now < target:
@@ -228,16 +236,15 @@ class Plant:
             # from re-seated attitude loops.
             if self.release_time_s is None and np.all(autopilot.armed & (autopilot.mode == FlightMode.OFFBOARD)):
                 self.release(t, "all vehicles armed and in OFFBOARD")
-            measured = fleet.measure()
-            on_ground = fleet.on_ground
-            self._send_telemetry(t, measured)
             thrust, torque = autopilot.step(dt_att, t, measured.position, measured.velocity,
-                                            measured.euler, measured.euler_rate, on_ground)
+                                            measured.euler, measured.euler_rate, fleet.on_ground)
             if self._csv_logs and t >= self._next_log_s - 1e-9:
                 self._write_csv_rows(t)                     # state at t, inputs applied from t on
             for _ in range(substeps):
                 fleet.step(dt_phys, thrust, torque)
             self.t = fleet.time()
+            measured = fleet.measure()
+            self._send_telemetry(self.t, measured)
             now = time.monotonic()
             if now - status_wall >= cfg.status_interval_s:
                 self.real_time_factor = (self.t - status_sim) / (now - status_wall)
