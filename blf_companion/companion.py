@@ -754,7 +754,13 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGINT, request_stop)
     signal.signal(signal.SIGTERM, request_stop)
-    return run(mission, args.vehicle, options, stop=stop)
+    try:
+        return run(mission, args.vehicle, options, stop=stop)
+    except OSError as error:        # e.g. the autopilot URL's port is taken: nothing has flown
+        log.error("cannot open the autopilot link %s: %s", options.autopilot_url, error)
+        print(f"blf-companion: cannot open the autopilot link {options.autopilot_url}: {error}",
+              file=sys.stderr)
+        return EXIT_BAD_INPUT
 
 
 if __name__ == "__main__":

@@ -463,3 +463,15 @@ def test_no_autopilot_exits_1_after_the_connect_timeout(tmp_path):
     assert time.monotonic() - started < 30
     summary = (tmp_path / "run" / "companion_1.json").read_text()
     assert '"status": "aborted"' in summary
+
+
+def test_autopilot_port_in_use_exits_2_without_a_traceback(tmp_path):
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as busy:
+        busy.bind(("127.0.0.1", 0))
+        port = busy.getsockname()[1]
+        config = write_mission(tmp_path)
+        result = subprocess.run([sys.executable, "-m", "blf_companion.companion", "--config", str(config),
+                                 "--vehicle", "1", "--autopilot-url", f"udpin:127.0.0.1:{port}",
+                                 "--log-dir", str(tmp_path / "run")], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2
+    assert "cannot open the autopilot link" in result.stderr and "Traceback" not in result.stderr

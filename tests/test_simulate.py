@@ -115,3 +115,8 @@ def test_paper_scenario_meets_the_acceptance_figures(tmp_path):
     assert len(m["u1_final_n"]) == 3
     for u1 in m["u1_final_n"]:
         assert abs(u1 - expected_u1) <= 0.002 * expected_u1
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in (ROOT / "configs").glob("*.yaml")))
+def test_every_shipped_mission_validates(name):
+    assert fleet(["validate", str(ROOT / "configs" / name)]) == 0
