@@ -11,7 +11,6 @@ Goal (issue 4): p50 <= 0.2 ms, p99 <= 1 ms on the development machine with three
 from __future__ import annotations
 
 import argparse
-import socket
 import subprocess
 import sys
 import tempfile
@@ -21,21 +20,12 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from blf_companion.fleet import free_tcp_ports
 from blf_companion.runlog import controller_log_path, load_log
 from sim_plant.client import bind_consecutive, start_plant
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "configs" / "paper_3quads.yaml"
-
-
-def free_tcp_ports(n: int) -> list[int]:
-    sockets = [socket.socket() for _ in range(n)]
-    for s in sockets:
-        s.bind(("127.0.0.1", 0))
-    ports = [s.getsockname()[1] for s in sockets]
-    for s in sockets:
-        s.close()
-    return ports
 
 
 def main() -> int:

@@ -22,7 +22,6 @@ from __future__ import annotations
 import ctypes
 import json
 import math
-import os
 import signal
 import socket
 import subprocess

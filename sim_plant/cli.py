@@ -23,7 +23,6 @@ import argparse
 import dataclasses
 import logging
 import math
-import os
 import signal
 import sys
 import threading

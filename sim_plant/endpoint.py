@@ -28,7 +28,6 @@ from __future__ import annotations
 import errno
 import logging
 import socket
-import time
 from dataclasses import dataclass, fields
 
 from pymavlink.dialects.v20 import common as mavlink

@@ -25,33 +25,13 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as M
 
 from blf_companion.bus import NeighbourState, StatusFlags, state_key
+from blf_companion.fleet import free_tcp_ports
 from blf_companion.runlog import controller_log_path, load_log, plant_log_path
 from sim_plant.client import bind_consecutive, start_plant
+from waiting import wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = yaml.safe_load((ROOT / "configs" / "paper_3quads.yaml").read_text())
-
-
-def wait_for(condition, timeout, what):
-    """Poll ``condition`` until truthy (returned) or fail after ``timeout`` s."""
-    deadline = time.monotonic() + timeout
-    while True:
-        value = condition()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(0.02)
-
-
-def free_tcp_ports(n):
-    sockets = [socket.socket() for _ in range(n)]
-    for s in sockets:
-        s.bind(("127.0.0.1", 0))
-    ports = [s.getsockname()[1] for s in sockets]
-    for s in sockets:
-        s.close()
-    return ports
 
 
 class Sitl:
@@ -230,7 +210,9 @@ def test_one_companion_takes_off_hovers_and_tracks_a_step(sitl_factory):
 
 def test_three_companions_fly_the_paper_formation_with_the_safe_sets_held(sitl_factory):
     duration = 10.0
-    sitl = sitl_factory(paper(duration=duration), speed=2.5, companion={"end_action": "hold"})
+    # Speed 1: the paper's transient (e_y(0) at 40 % of its barrier) saturates the tilt, and the
+    # setpoint timing jitter of a faster plant on two shared cores can tip it over (README).
+    sitl = sitl_factory(paper(duration=duration), speed=1.0, companion={"end_action": "hold"})
     sitl.start_all()
     assert sitl.wait_companions(timeout=90) == {1: 0, 2: 0, 3: 0}
     assert_safe_and_converged(sitl, duration)
@@ -249,7 +231,7 @@ def test_three_companions_fly_the_paper_formation_with_the_safe_sets_held(sitl_f
 
 
 def test_killed_neighbour_makes_the_others_hold_within_half_a_second(sitl_factory):
-    sitl = sitl_factory(paper(duration=6.0), speed=1.5,
+    sitl = sitl_factory(paper(duration=6.0), speed=1.0,
                         companion={"end_action": "hold", "neighbour_loss_policy": "hold"})
     sitl.start_all()
     wait_for(lambda: all(sitl.tracking(i) for i in sitl.ids), 40, "all three tracking")
@@ -310,7 +292,7 @@ def test_plant_killed_the_companion_stops_streaming_within_a_second(sitl_factory
 
 def test_hostile_publisher_on_the_neighbour_key_changes_nothing(sitl_factory):
     duration = 6.0
-    sitl = sitl_factory(paper(vehicle_ids=(1, 2), duration=duration), speed=2.0,
+    sitl = sitl_factory(paper(vehicle_ids=(1, 2), duration=duration), speed=1.0,
                         companion={"end_action": "hold"})
     config = zenoh.Config()
     config.insert_json5("connect/endpoints", json.dumps(sitl.zenoh_endpoints))
@@ -348,7 +330,7 @@ def test_unsigned_setpoints_are_ignored_when_signing_is_on(sitl_factory, tmp_pat
     duration = 5.0
     mission = paper(vehicle_ids=(1,), duration=duration)
     mission["vehicles"][0]["signing_key_file"] = str(key_file)
-    sitl = sitl_factory(mission, speed=1.5, companion={"end_action": "hold"})
+    sitl = sitl_factory(mission, speed=1.0, companion={"end_action": "hold"})
     sitl.start_plant("--signing-key-file", str(key_file))
     sitl.start_companion(1)
     plant_port = sitl.plant_port()

@@ -4,7 +4,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -12,6 +11,7 @@ import yaml
 
 from blf_companion.cli import fleet
 from blf_companion.runlog import load_log
+from waiting import wait_for
 
 ROOT = Path(__file__).resolve().parent.parent
 GROUND = ROOT / "configs" / "ground_helix_3quads.yaml"
@@ -38,15 +38,6 @@ def processes_mentioning(text):
             if text in cmdline and int(entry.name) != os.getpid():
                 found.append(int(entry.name))
     return found
-
-
-def wait_until(predicate, timeout_s, what):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return
-        time.sleep(0.1)   # polling interval of a bounded wait on the condition
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
 def test_ground_start_mission_flies_lands_and_reports(tmp_path):
@@ -87,7 +78,7 @@ def test_ctrl_c_stops_every_process_and_leaves_the_logs(tmp_path):
         def tracking():
             path = out / "controller_1.csv"
             return path.is_file() and path.stat().st_size > 20_000
-        wait_until(tracking, 60, "vehicle 1 to log its tracking")
+        wait_for(tracking, 60, "vehicle 1 to log its tracking")
         launcher.send_signal(signal.SIGINT)
         assert launcher.wait(60) == 130
     finally:

@@ -8,7 +8,6 @@ hover, descends with thrust below it, then lands and disarms through ``action``.
 """
 import math
 import socket
-import time
 
 import pytest
 
@@ -19,6 +18,7 @@ from mavsdk.plugins.offboard import Attitude, Offboard, OffboardError  # noqa: E
 from mavsdk.plugins.telemetry import FlightMode, LandedState, Telemetry  # noqa: E402
 
 from sim_plant.client import start_plant  # noqa: E402
+from waiting import wait_for  # noqa: E402
 
 HOVER = 1.47 * 9.81 / 30.0     # the default vehicle of `sim-plant --vehicles N`
 SPEED = 2.0                    # MAVSDK's 20 Hz setpoints are 10 Hz of plant time
@@ -28,18 +28,6 @@ def free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def wait_for(condition, timeout: float, what: str):
-    """Poll ``condition`` (MAVSDK getters are cheap reads of cached state) until truthy."""
-    deadline = time.monotonic() + timeout
-    while True:
-        value = condition()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise TimeoutError(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(0.02)
 
 
 @pytest.fixture
