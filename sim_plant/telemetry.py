@@ -74,14 +74,20 @@ class Home:
 class StreamSchedule:
     """Per vehicle and streamed message: interval and next due time [s; plant time]."""
 
-    def __init__(self, n_vehicles: int, telemetry_interval_s: float, min_interval_s: float):
+    def __init__(self, n_vehicles: int, telemetry_interval_s: float, min_interval_s: float,
+                 stagger: bool = True):
+        """``stagger``: vehicle i's streams run on a grid offset by (i mod k)·min_interval_s
+        (k periods of the loop per telemetry period), as unsynchronised autopilots would, so
+        a fleet's companions do not all wake at the same instant."""
         defaults = [telemetry_interval_s if v is None else v for v in DEFAULT_INTERVALS_S.values()]
+        periods = max(int(round(telemetry_interval_s / min_interval_s)), 1) if stagger else 1
+        self.phase_s = (np.arange(n_vehicles) % periods) * min_interval_s
         self.message_ids = tuple(DEFAULT_INTERVALS_S)
         self.row = {msg_id: k for k, msg_id in enumerate(self.message_ids)}
         self.default_s = np.array(defaults)
         self.min_interval_s = min_interval_s
         self.interval_s = np.repeat(self.default_s[:, None], n_vehicles, axis=1)
-        self.next_due_s = np.where(np.isfinite(self.interval_s), 0.0, np.inf)
+        self.next_due_s = np.where(np.isfinite(self.interval_s), self.phase_s[None, :], np.inf)
         self.state_rows = [self.row[m] for m in _STATE_STREAMS]
 
     def set_interval(self, i, msg_id: int, interval_us: float, t: float) -> bool:
@@ -97,9 +103,11 @@ class StreamSchedule:
         else:
             interval = max(interval_us * 1e-6, self.min_interval_s)
         self.interval_s[row, i] = interval
-        # On the grid of whole intervals from t = 0, so streams of one rate (ATTITUDE and
+        # On the vehicle's grid of whole intervals, so streams of one rate (ATTITUDE and
         # LOCAL_POSITION_NED at 100 Hz) go out together and carry one time_boot_ms.
-        self.next_due_s[row, i] = math.ceil(t / interval - 1e-9) * interval if math.isfinite(interval) else math.inf
+        phase = self.phase_s[i]
+        self.next_due_s[row, i] = (phase + np.ceil((t - phase) / interval - 1e-9) * interval
+                                   if math.isfinite(interval) else math.inf)
         return True
 
     def send_now(self, i, msg_id: int, t: float) -> None:
@@ -119,9 +127,11 @@ class StreamSchedule:
         due = self.next_due_s <= t + 1e-9
         if due.any():
             interval = self.interval_s[due]
+            phase = np.broadcast_to(self.phase_s, due.shape)[due]
             following = self.next_due_s[due] + interval
             behind = following <= t                  # skipped a period: back onto the grid
-            self.next_due_s[due] = np.where(behind, (np.floor(t / interval + 1e-9) + 1) * interval, following)
+            grid = phase + (np.floor((t - phase) / interval + 1e-9) + 1) * interval
+            self.next_due_s[due] = np.where(behind, grid, following)
         return due
 
 
