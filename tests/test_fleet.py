@@ -94,3 +94,30 @@ def test_ctrl_c_stops_every_process_and_leaves_the_logs(tmp_path):
         log = load_log(out / f"controller_{vid}.csv")
         assert len(log) > 100 and (log["margin_min"] > 0).all()
     assert (out / "report.md").is_file()
+
+
+def test_status_board_margins_and_lines_from_state_records():
+    from types import SimpleNamespace
+
+    from blf_companion.bus import NeighbourState, StatusFlags
+    from blf_companion.fleet import Child, FleetPlan, StatusBoard
+    from blf_companion.mission import load_mission
+
+    mission = load_mission(ROOT / "configs" / "paper_3quads.yaml")   # Ω: z 0.1, x 0.49, y 0.25
+    board = StatusBoard(mission)
+
+    def record(vid, error, flags=StatusFlags.TRACKING, seq=1, t=2.0):
+        state = NeighbourState(vid, seq, t, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), error, (0.0, 0.0, 0.0), flags)
+        board.on_sample(SimpleNamespace(payload=state.encode()))
+
+    record(1, (0.0, -0.1, 0.0))                    # y tracking margin (0.25 − 0.1)/0.25 = 0.6
+    record(2, (0.0, 0.05, 0.02))                   # y pair with 1: (0.25 − 0.15)/0.25 = 0.4
+    record(2, (0.0, 0.0, 0.0), seq=0)              # an older sequence changes nothing
+    board.on_sample(SimpleNamespace(payload=b"junk"))
+    margins = board.margins()
+    assert margins[1] == pytest.approx(0.4) and margins[2] == pytest.approx(0.4)
+    assert 3 not in margins and board.mission_time() == 2.0
+    plan = FleetPlan(None, None, {vid: Child(f"c{vid}", [], Path("/dev/null")) for vid in (1, 2, 3)}, None)
+    lines = board.lines(plan, stale_after_s=1.0)
+    assert len(lines) == 5 and "starting" in lines[3] and "tracking" in lines[1]
+    assert "2.0 / 60 s" in lines[-1]
