@@ -636,7 +636,8 @@ _FORMATTED = {
     "settling_time_s", "rmse_m", "controller_step_us_mean", "steady_state_error_m",
     "min_separation_m", "min_barrier_margin", "min_barrier_margin_by_kind", "u1_final_n",
     "saturation_events", "saturation_events_by_kind", "controller_step_us_p50",
-    "controller_step_us_p99", "first_breach_t_s",
+    "controller_step_us_p99", "first_breach_t_s", "loop_latency_ms_p50", "loop_latency_ms_p99",
+    "setpoint_rate_hz", "deadline_miss_ratio", "neighbour_drop_ratio", "mavlink_bad_packets",
 }
 
 
@@ -696,6 +697,19 @@ def render_markdown(run: RunLogs, metrics: dict, variants: dict[str, dict]) -> s
         f"mean {_fmt(metrics['controller_step_us_mean'], 'µs')}",
         f"- First breach-flagged step: {_fmt(metrics['first_breach_t_s'], 's', missing='none')}",
     ]
+    if metrics.get("mode") == "sitl":
+        rates = ", ".join(_fmt(r, "Hz") for r in metrics["setpoint_rate_hz"])
+        lines += [
+            "", "## The loop through MAVLink and Zenoh (SITL)", "",
+            f"- Loop latency (plant sends a telemetry sample → plant receives its setpoint): "
+            f"p50 {_fmt(metrics['loop_latency_ms_p50'], 'ms')}, p99 {_fmt(metrics['loop_latency_ms_p99'], 'ms')}",
+            f"- Setpoint rate per vehicle: {rates}",
+            f"- Setpoints after the next telemetry sample (missed deadlines): "
+            f"{_fmt(None if metrics['deadline_miss_ratio'] is None else 100 * metrics['deadline_miss_ratio'], '%')}",
+            f"- Neighbour samples dropped by the receivers: "
+            f"{_fmt(None if metrics['neighbour_drop_ratio'] is None else 100 * metrics['neighbour_drop_ratio'], '%')}",
+            f"- Bad MAVLink packets at the plant: {_fmt(metrics['mavlink_bad_packets'])}",
+        ]
     further = {k: v for k, v in metrics.items() if k not in _FORMATTED and k != "variants"}
     if further:
         lines += ["", "## Further metrics", ""]

@@ -64,7 +64,9 @@ def test_ground_start_mission_flies_lands_and_reports(tmp_path):
         assert (out / f"mavlink_{vid}.tlog").stat().st_size > 0
     info = json.loads((out / "run.json").read_text())
     assert info["mode"] == "sitl" and info["status"] == "completed"
-    assert "report.md" in os.listdir(out) and not processes_mentioning(str(out))
+    report = (out / "report.md").read_text()
+    assert "Loop latency" in report and "Status: **completed**" in report
+    assert not processes_mentioning(str(out))
 
 
 def test_ctrl_c_stops_every_process_and_leaves_the_logs(tmp_path):
