@@ -9,17 +9,15 @@ figure is the Python work per sample (decode + filter), timed without the networ
 """
 
 import argparse
-import socket
 import statistics
 import time
 
 from blf_companion.bus import BusConfig, NeighbourBus, NeighbourFilter, NeighbourState
+from blf_companion.fleet import free_tcp_ports
 
 
 def free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
+    return free_tcp_ports(1)[0]
 
 
 def percentiles_us(samples_s):

@@ -71,6 +71,11 @@ def _fleet_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _default_run_dir(mission, kind: str) -> Path:
+    """runs/<fleet>-<kind>-<UTC time>: a new folder per run."""
+    return Path("runs") / f"{mission.fleet}-{kind}-{time.strftime('%Y%m%d-%H%M%S', time.gmtime())}"
+
+
 def _load(path: Path):
     """The mission, or None after printing the one-line reason."""
     try:
@@ -90,7 +95,7 @@ def _simulate(args) -> int:
     if args.duration is not None and not args.duration > 0:
         print("error: --duration must be > 0", file=sys.stderr)
         return EXIT_BAD_INPUT
-    out = args.out or Path("runs") / f"{mission.fleet}-simulate-{time.strftime('%Y%m%d-%H%M%S', time.gmtime())}"
+    out = args.out or _default_run_dir(mission, "simulate")
     variant = args.variant or mission.controller.variant
     runs = [(variant, out)]
     if not args.no_compare:
@@ -120,7 +125,7 @@ def _run(args) -> int:
     if not (args.speed > 0 and args.speed < 1000):
         print("error: --speed must be in (0, 1000)", file=sys.stderr)
         return EXIT_BAD_INPUT
-    out = args.out or Path("runs") / f"{mission.fleet}-run-{time.strftime('%Y%m%d-%H%M%S', time.gmtime())}"
+    out = args.out or _default_run_dir(mission, "run")
     return run_fleet(mission, args.config, out, speed=args.speed, port_base=args.port_base,
                      compare_offline=not args.no_compare, quiet=args.quiet)
 

@@ -46,14 +46,9 @@ class SimulationResult:
 
 
 def _rates(mission: Mission) -> tuple[int, int]:
-    """Physics steps per control step and per attitude step (the rates must divide evenly)."""
+    """Physics steps per control step and per attitude step (whole numbers: load_mission checks)."""
     r = mission.rates
-    per_control = r.physics_hz / r.control_hz
-    per_attitude = r.physics_hz / r.attitude_hz
-    for name, ratio in (("control_hz", per_control), ("attitude_hz", per_attitude)):
-        if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
-            raise ValueError(f"{mission.source}: rates.physics_hz must be a multiple of rates.{name}")
-    return int(round(per_control)), int(round(per_attitude))
+    return int(round(r.physics_hz / r.control_hz)), int(round(r.physics_hz / r.attitude_hz))
 
 
 def simulate(mission: Mission, run_dir: str | Path, *, variant: str | None = None,

@@ -8,7 +8,6 @@ import dataclasses
 import json
 import math
 import shutil
-import socket
 import struct
 import subprocess
 import threading
@@ -36,6 +35,7 @@ from blf_companion.bus import (
     mission_start_key,
     state_key,
 )
+from blf_companion.fleet import free_tcp_ports
 
 SECURE_EXAMPLE = Path(__file__).resolve().parents[1] / "configs" / "zenoh_secure_example.json5"
 WAIT_S = 5.0  # upper bound on any network wait; on a healthy loopback they take milliseconds
@@ -241,9 +241,7 @@ def test_secure_example_is_passed_through():
 # Real sessions on loopback
 
 def free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
+    return free_tcp_ports(1)[0]
 
 
 def open_bus(vehicle_id, neighbour_ids, connect_ports=(), scheme="tcp", config_file=None, fleet="test"):
