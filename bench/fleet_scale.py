@@ -1,10 +1,13 @@
 """Benchmark: whole fleets through `blf-fleet run` at speed 1 (sim-plant + one companion per vehicle).
 
 For each fleet size N it writes a mission (N vehicles spawned in flight on a 2 m grid, hovering
-in formation, ring graph: two neighbours each), flies it for --duration seconds and prints
-loop_latency_ms_p99, deadline_miss_ratio, the mission status and the CPU the whole run used
-(all processes, cores = CPU seconds / wall seconds).  Goal: 50 vehicles in real time on the
-2-core machine with p99 <= 5 ms and < 1 % missed deadlines.
+in formation, ring graph: two neighbours each), flies it for --duration seconds and prints the
+mission status, loop_latency_ms_p99/p50, deadline_miss_ratio, real_time_factor (plant seconds per
+wall second in flight: "real time" means 1.00; below it the machine could not keep up and the
+latencies are those of a slowed-down fleet), the companions' mean CPU per control step, the
+plant's CPU in flight, and the CPU the whole run used (all processes, start-up included,
+cores = CPU seconds / wall seconds).  Goal: 50 vehicles in real time on the 2-core machine with
+p99 <= 5 ms and < 1 % missed deadlines.
 Usage:  .venv/bin/python bench/fleet_scale.py [--sizes 3 10 25 50] [--duration 10]
 """
 import argparse
@@ -45,7 +48,8 @@ def main() -> None:
     parser.add_argument("--sizes", type=int, nargs="+", default=[3, 10, 25, 50])
     parser.add_argument("--duration", type=float, default=10.0, help="mission length [s] (default 10)")
     args = parser.parse_args()
-    print(f"{'N':>4} {'status':>10} {'p99 [ms]':>9} {'p50 [ms]':>9} {'missed':>8} {'CPU [cores]':>11} {'wall [s]':>9}")
+    print(f"{'N':>4} {'status':>10} {'p99 [ms]':>9} {'p50 [ms]':>9} {'missed':>8} {'real time':>9} "
+          f"{'comp. CPU/step [ms]':>19} {'plant CPU':>9} {'run CPU [cores]':>15} {'wall [s]':>9}")
     with tempfile.TemporaryDirectory() as tmp:
         for n in args.sizes:
             path = Path(tmp) / f"scale{n}.yaml"
@@ -65,9 +69,12 @@ def main() -> None:
                 value = m.get(key)
                 return format(value, spec) if isinstance(value, (int, float)) else "-"
 
+            per_step = [c for c in m.get("companion_cpu_per_step_ms") or [] if c is not None]
+            m["companion_cpu_mean"] = sum(per_step) / len(per_step) if per_step else None
             print(f"{n:>4} {m.get('status', 'no run'):>10} {fmt('loop_latency_ms_p99', '9.2f')} "
                   f"{fmt('loop_latency_ms_p50', '9.2f')} {fmt('deadline_miss_ratio', '8.4f')} "
-                  f"{cpu / wall:11.2f} {wall:9.1f}", flush=True)
+                  f"{fmt('real_time_factor', '9.2f')} {fmt('companion_cpu_mean', '19.3f')} "
+                  f"{fmt('plant_cpu_cores', '9.2f')} {cpu / wall:15.2f} {wall:9.1f}", flush=True)
 
 
 if __name__ == "__main__":

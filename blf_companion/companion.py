@@ -263,6 +263,8 @@ class Companion:
         self._policy_command = None
         self._flags = StatusFlags(0)
         self._connects_seen = 0
+        self._track_clocks: tuple | None = None         # (wall, CPU, steps) when TRACK began
+        self.track_cpu: dict = {}                       # see _measure_track_cpu
 
     # ---- bookkeeping ---------------------------------------------------------------------------
     def event(self, kind: str, detail: str = "", level: int = logging.INFO) -> None:
@@ -275,7 +277,22 @@ class Companion:
     def enter(self, phase: Phase) -> None:
         if phase is not self.phase:
             log.info("phase: %s -> %s", self.phase.value, phase.value)
+            if phase is Phase.TRACK:
+                self._track_clocks = (time.monotonic(), time.process_time(), self.steps)
+            elif self.phase is Phase.TRACK:
+                self._measure_track_cpu()
             self.phase, self.phase_since_s = phase, self.clock()
+
+    def _measure_track_cpu(self) -> None:
+        """What TRACK cost this process (every thread: control loop, MAVLink, Zenoh): steps,
+        wall [s], CPU [s], CPU per step [ms] and CPU cores (CPU s per wall s)."""
+        wall0, cpu0, steps0 = self._track_clocks
+        wall_s, cpu_s, steps = time.monotonic() - wall0, time.process_time() - cpu0, self.steps - steps0
+        self.track_cpu = {"steps": steps, "wall_s": wall_s, "cpu_s": cpu_s,
+                          "cpu_per_step_ms": 1e3 * cpu_s / steps if steps else math.nan,
+                          "cpu_cores": cpu_s / wall_s if wall_s > 0 else math.nan}
+        log.info("TRACK: %d steps in %.1f s, %.3f ms CPU per step (%.2f cores)", steps, wall_s,
+                 self.track_cpu["cpu_per_step_ms"], self.track_cpu["cpu_cores"])
 
     def finish(self, status: str, exit_code: int, detail: str = "") -> None:
         """End the run (the loop stops at its next iteration)."""
@@ -312,7 +329,8 @@ class Companion:
         summary = {
             "vehicle": self.vehicle_id, "fleet": self.mission.fleet, "status": self.status,
             "exit_code": self.exit_code, "start": self.start_mode, "steps": self.steps,
-            "latency": latency_summary(self.latencies_ms), "events": self.events,
+            "latency": latency_summary(self.latencies_ms), "track_cpu": self.track_cpu,
+            "events": self.events,
             "link": self.link.counters.as_dict(), "bus": self.bus.counts(),
             "neighbours_used_at_end": sorted(self.neighbours),
         }

@@ -384,14 +384,39 @@ def _neighbour_drop_ratio(run: RunLogs) -> float | None:
     return dropped / total if total else None
 
 
+def _plant_summary(run: RunLogs) -> dict | None:
+    path = run.run_dir / PLANT_SUMMARY_FILE
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
 @metric("mavlink_bad_packets", modes=("sitl",))
 def _mavlink_bad_packets(run: RunLogs) -> int | None:
     """Frames the plant dropped as malformed, unknown or failing signing, over every vehicle."""
-    path = run.run_dir / PLANT_SUMMARY_FILE
-    if not path.is_file():
-        return None
-    vehicles = json.loads(path.read_text())["vehicles"].values()
-    return int(sum(v["mavlink_bad_packets"] for v in vehicles))
+    summary = _plant_summary(run)
+    return None if summary is None else int(sum(v["mavlink_bad_packets"] for v in summary["vehicles"].values()))
+
+
+@metric("real_time_factor", modes=("sitl",))
+def _real_time_factor(run: RunLogs) -> float | None:
+    """Plant seconds per wall second from the release to the end (the target is the run's
+    --speed); below it, the machine could not keep up and every wall-time figure is stretched."""
+    summary = _plant_summary(run)
+    return None if summary is None else _finite_or_none(summary.get("real_time_factor", math.nan))
+
+
+@metric("plant_cpu_cores", modes=("sitl",))
+def _plant_cpu_cores(run: RunLogs) -> float | None:
+    """sim_plant's CPU seconds per wall second from the release to the end."""
+    summary = _plant_summary(run)
+    return None if summary is None else _finite_or_none(summary.get("cpu_cores", math.nan))
+
+
+@metric("companion_cpu_per_step_ms", modes=("sitl",))
+def _companion_cpu_per_step(run: RunLogs) -> list[float | None]:
+    """Per vehicle: the companion process's CPU time per control step in TRACK [ms] (all its
+    threads: control loop, MAVLink, Zenoh)."""
+    return [_finite_or_none(s.get("track_cpu", {}).get("cpu_per_step_ms", math.nan))
+            for s in _companion_summaries(run)]
 
 
 def metrics_of(run: RunLogs) -> dict:
@@ -638,7 +663,10 @@ _FORMATTED = {
     "saturation_events", "saturation_events_by_kind", "controller_step_us_p50",
     "controller_step_us_p99", "first_breach_t_s", "loop_latency_ms_p50", "loop_latency_ms_p99",
     "setpoint_rate_hz", "deadline_miss_ratio", "neighbour_drop_ratio", "mavlink_bad_packets",
+    "real_time_factor", "plant_cpu_cores", "companion_cpu_per_step_ms",
 }
+REAL_TIME_TOLERANCE = 0.95
+"""below this share of its target speed, report.md says the SITL did not keep up"""
 
 
 def render_markdown(run: RunLogs, metrics: dict, variants: dict[str, dict]) -> str:
@@ -699,6 +727,9 @@ def render_markdown(run: RunLogs, metrics: dict, variants: dict[str, dict]) -> s
     ]
     if metrics.get("mode") == "sitl":
         rates = ", ".join(_fmt(r, "Hz") for r in metrics["setpoint_rate_hz"])
+        per_step = [c for c in metrics["companion_cpu_per_step_ms"] if c is not None]
+        cpu = (f"mean {_fmt(float(np.mean(per_step)))} / max {_fmt(max(per_step))}" if per_step else "n/a")
+        speed = (_plant_summary(run) or {}).get("speed")
         lines += [
             "", "## The loop through MAVLink and Zenoh (SITL)", "",
             f"- Loop latency (plant sends a telemetry sample → plant receives its setpoint): "
@@ -709,7 +740,14 @@ def render_markdown(run: RunLogs, metrics: dict, variants: dict[str, dict]) -> s
             f"- Neighbour samples dropped by the receivers: "
             f"{_fmt(None if metrics['neighbour_drop_ratio'] is None else 100 * metrics['neighbour_drop_ratio'], '%')}",
             f"- Bad MAVLink packets at the plant: {_fmt(metrics['mavlink_bad_packets'])}",
+            f"- Pace: real-time factor {_fmt(metrics['real_time_factor'])} (target {_fmt(speed)}); "
+            f"CPU: sim_plant {_fmt(metrics['plant_cpu_cores'], 'cores')}, companions {cpu} ms per step",
         ]
+        rtf = metrics["real_time_factor"]
+        if rtf is not None and speed is not None and rtf < REAL_TIME_TOLERANCE * speed:
+            lines += [f"- **The SITL fell behind:** it ran at {rtf:.2f}x wall time instead of "
+                      f"{speed:g}x, so this machine could not fly the fleet at this speed; the "
+                      f"latencies above are from a slowed-down loop."]
     further = {k: v for k, v in metrics.items() if k not in _FORMATTED and k != "variants"}
     if further:
         lines += ["", "## Further metrics", ""]

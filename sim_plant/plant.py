@@ -163,6 +163,8 @@ class Plant:
         for i, endpoint in enumerate(self.endpoints):
             self.selector.register(endpoint.sock, selectors.EVENT_READ, i)
         self.release_time_s: float | None = None
+        self._release_clocks: tuple[float, float] | None = None   # (wall [s; monotonic], process CPU [s])
+        self._last_step_wall_s = math.nan                       # wall time of the last step [s; monotonic]
         self.t = 0.0                                        # plant time [s]
         self.real_time_factor = math.nan                    # over the last status interval
         self._load_permille = 0
@@ -245,7 +247,7 @@ class Plant:
             self.t = fleet.time()
             measured = fleet.measure()
             self._send_telemetry(self.t, measured)
-            now = time.monotonic()
+            now = self._last_step_wall_s = time.monotonic()
             if now - status_wall >= cfg.status_interval_s:
                 self.real_time_factor = (self.t - status_sim) / (now - status_wall)
                 self._load_permille = int(1000 * (1.0 - idle / (now - status_wall)))
@@ -291,6 +293,7 @@ class Plant:
         self.fleet.frozen = np.zeros(self.n, dtype=bool)
         self.autopilot.reset_attitude(frozen)
         self.release_time_s = t
+        self._release_clocks = (time.monotonic(), time.process_time())
         for i in np.flatnonzero(frozen & ~self.autopilot.armed):
             log.warning("vehicle %d released while disarmed: it will fall", self.vehicles[i].vehicle_id)
         self.schedule.set_interval(slice(None), M.MAVLINK_MSG_ID_NAMED_VALUE_INT, RELEASE_INTERVAL_S * 1e6, t)
@@ -555,12 +558,27 @@ class Plant:
         if self.config.log_dir is not None:
             self._write_summary()
         self.fleet.shutdown()
-        log.info("stopped at t=%.3f s", self.t)
+        pace = self.pace()
+        log.info("stopped at t=%.3f s; since the release: real-time factor %.2f (target %.2f), "
+                 "%.2f CPU cores", self.t, pace["real_time_factor"], pace["speed"], pace["cpu_cores"])
 
+
+    def pace(self) -> dict:
+        """How the plant kept time from the release to its last step: ``real_time_factor`` (plant
+        seconds per wall second; the target is ``speed``) and ``cpu_cores`` (this process's CPU
+        seconds per wall second). NaN before the release."""
+        figures = {"speed": self.config.speed, "real_time_factor": math.nan, "cpu_cores": math.nan}
+        if self._release_clocks is not None:
+            wall0, cpu0 = self._release_clocks
+            wall_s = self._last_step_wall_s - wall0
+            if wall_s > 0:
+                figures["real_time_factor"] = (self.t - self.release_time_s) / wall_s
+                figures["cpu_cores"] = (time.process_time() - cpu0) / wall_s
+        return figures
 
     def _write_summary(self) -> None:
-        """PLANT_SUMMARY_FILE: per-vehicle link counters and setpoint counts, for the fleet report."""
-        summary = {"release_time_s": self.release_time_s, "end_time_s": self.t, "vehicles": {
+        """PLANT_SUMMARY_FILE: pace, per-vehicle link counters and setpoint counts, for the fleet report."""
+        summary = {"release_time_s": self.release_time_s, "end_time_s": self.t, **self.pace(), "vehicles": {
             str(v.vehicle_id): {"link": self.endpoints[i].counters.as_dict(),
                                 "mavlink_bad_packets": self.endpoints[i].counters.dropped,
                                 "setpoints_received": int(self.setpoints_received[i]),
@@ -570,7 +588,7 @@ class Plant:
         self.config.log_dir.mkdir(parents=True, exist_ok=True)
         path = self.config.log_dir / PLANT_SUMMARY_FILE
         tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(summary, indent=2) + "\n")
+        tmp.write_text(json.dumps(summary, indent=2, default=float) + "\n")
         tmp.replace(path)
 
 

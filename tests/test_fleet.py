@@ -56,11 +56,15 @@ def test_ground_start_mission_flies_lands_and_reports(tmp_path):
         assert rate == pytest.approx(100.0, rel=0.05)       # one setpoint per telemetry sample
     assert m["mavlink_bad_packets"] == 0 and m["neighbour_drop_ratio"] == 0.0
     assert 0.0 <= m["deadline_miss_ratio"] <= 1.0 and m["loop_latency_ms_p50"] > 0
+    assert 0.0 < m["real_time_factor"] <= 2.0 * 1.02        # paced to --speed, never faster
+    assert 0.0 < m["plant_cpu_cores"] and len(m["companion_cpu_per_step_ms"]) == 3
     for vid in (1, 2, 3):
         summary = json.loads((out / f"companion_{vid}.json").read_text())
         assert summary["status"] == "completed"
         assert any("landed" in e["detail"] for e in summary["events"])   # landed and disarmed
-        assert len(load_log(out / f"controller_{vid}.csv")) > 500
+        rows = len(load_log(out / f"controller_{vid}.csv"))
+        assert rows > 500
+        assert summary["track_cpu"]["steps"] >= rows and summary["track_cpu"]["cpu_per_step_ms"] > 0
         assert (out / f"mavlink_{vid}.tlog").stat().st_size > 0
     info = json.loads((out / "run.json").read_text())
     assert info["mode"] == "sitl" and info["status"] == "completed"

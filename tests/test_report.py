@@ -296,3 +296,22 @@ def test_run_that_never_logged_a_row(tmp_path):
     assert m["rmse_m"] is None and m["min_separation_m"] is None and m["u1_final_n"] == [None, None]
     assert m["status_detail"] == "aborted at t=0.000 s (initial error outside barrier)"
     assert "no samples" in (run / "report.md").read_text()
+
+
+@pytest.mark.parametrize("rtf, behind", [(0.99, False), (0.30, True)])
+def test_sitl_pace_and_cpu_reported_and_a_slow_sitl_flagged(tmp_path, rtf, behind):
+    t = times(2.0)
+    run = make_run(tmp_path / "sitl", {1: (t, {}, {}), 2: (t, {}, {})}, mode="sitl")
+    (run / "plant_summary.json").write_text(json.dumps(
+        {"speed": 1.0, "real_time_factor": rtf, "cpu_cores": 0.25, "vehicles": {
+            "1": {"mavlink_bad_packets": 0}, "2": {"mavlink_bad_packets": 1}}}))
+    for vid, per_step in ((1, 0.2), (2, 0.4)):
+        (run / f"companion_{vid}.json").write_text(json.dumps(
+            {"bus": {}, "track_cpu": {"cpu_per_step_ms": per_step}}))
+    m = report.write_report(run)
+    assert m["real_time_factor"] == rtf and m["plant_cpu_cores"] == 0.25
+    assert m["companion_cpu_per_step_ms"] == [0.2, 0.4] and m["mavlink_bad_packets"] == 1
+    text = (run / "report.md").read_text()
+    assert f"real-time factor {rtf:.5g} (target 1)" in text
+    assert "companions mean 0.3 / max 0.4 ms per step" in text
+    assert ("The SITL fell behind" in text) == behind
