@@ -13,7 +13,8 @@ Three layers, from pure to I/O:
   neighbour and drops (and counts per ``DropReason``) anything malformed, foreign, replayed or
   stale. ``lost_neighbours()`` is the pure loss decision (timeout vs token gone).
 - ``NeighbourBus``: one zenoh session. Publisher on the own state key, one subscriber per
-  neighbour feeding the filter, liveliness token + liveliness watch, mission start.
+  neighbour (a ring of its newest samples, read into the filter by whoever reads the bus),
+  liveliness token + liveliness watch, mission start.
 
 The bus reports; it does not decide. What to do with a lost neighbour (hold, land, continue) is
 the companion's policy.
@@ -36,7 +37,6 @@ import time
 import weakref
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from functools import partial
 from pathlib import Path
 
 import zenoh
@@ -47,6 +47,8 @@ MAX_VEHICLE_ID = 0xFFFF
 DEFAULT_NEIGHBOUR_TIMEOUT_S = 0.2
 DEFAULT_STALE_AFTER_S = 0.5
 START_QUERY_PERIOD_S = 0.1  # late joiners re-ask for the mission start this often
+STATE_RING_CAPACITY = 16  # per neighbour: newest samples zenoh keeps between two reads of the bus
+STATE_POLL_S = 0.005  # wait_for re-reads the state rings this often [s]
 
 _FLEET_NAME = re.compile(r"[A-Za-z0-9_-]+")  # no '/', '*', '$', '?', '#': one plain key chunk
 
@@ -384,8 +386,11 @@ def _check_vehicle_id(vehicle_id: int) -> int:
 class NeighbourBus:
     """One vehicle's zenoh session for neighbour states, liveliness and mission start.
 
-    Thread model: zenoh calls the subscriber callbacks on its own threads; they decode, filter
-    and notify under one lock and return (a few microseconds). Every public method is
+    Thread model: neighbour states wait in zenoh-side rings (no Python on zenoh's threads, so the
+    control loop never waits for the GIL to come back from a network thread); every reading
+    method first moves what has arrived into the filter, so a sample's receive time is when the
+    bus was next read (the control loop reads it every step). Liveliness and mission-start
+    callbacks run on zenoh's threads and notify under one lock. Every public method is
     thread-safe. ``publish`` is meant to run every control step.
     """
 
@@ -428,12 +433,11 @@ class NeighbourBus:
     def _declare(self) -> None:
         # Everything we listen to is declared before the token announcing us.
         session = self._session
-        self._subscribers = [
-            session.declare_subscriber(
-                state_key(self.fleet, j), _on_network_thread(partial(self._on_state, j))
-            )
+        self._state_rings = {
+            j: session.declare_subscriber(state_key(self.fleet, j), zenoh.handlers.RingChannel(STATE_RING_CAPACITY))
             for j in sorted(self.neighbour_ids)
-        ]
+        }
+        self._subscribers = list(self._state_rings.values())
         self._subscribers.append(
             session.liveliness().declare_subscriber(
                 alive_key(self.fleet, "*"), _on_network_thread(self._on_liveliness), history=True
@@ -454,13 +458,15 @@ class NeighbourBus:
         )
         self._token = session.liveliness().declare_token(alive_key(self.fleet, self.vehicle_id))
 
-    # -- zenoh callbacks (zenoh threads) ------------------------------------------------------
+    def _read_states(self) -> None:
+        """Move every neighbour sample that has arrived into the filter (call under the lock)."""
+        now = None
+        for sender_id, ring in self._state_rings.items():
+            while (sample := ring.try_recv()) is not None:
+                now = self._clock() if now is None else now
+                self._filter.offer(sender_id, sample.payload.to_bytes(), now)
 
-    def _on_state(self, sender_id: int, sample: zenoh.Sample) -> None:
-        payload = sample.payload.to_bytes()
-        with self._changed:
-            self._filter.offer(sender_id, payload, self._clock())
-            self._changed.notify_all()
+    # -- zenoh callbacks (zenoh threads) ------------------------------------------------------
 
     def _on_liveliness(self, sample: zenoh.Sample) -> None:
         # key: blf/<fleet>/<id>/alive
@@ -473,6 +479,7 @@ class NeighbourBus:
                 self._alive.add(vehicle_id)
             else:
                 self._alive.discard(vehicle_id)
+                self._read_states()              # what its ended session sent goes first
                 self._filter.forget(vehicle_id)
             self._changed.notify_all()
 
@@ -545,7 +552,14 @@ class NeighbourBus:
     def latest(self, vehicle_id: int) -> NeighbourState | None:
         """A neighbour's latest accepted state, or None."""
         with self._changed:
+            self._read_states()
             return self._filter.latest(vehicle_id)
+
+    def latest_states(self) -> dict[int, NeighbourState | None]:
+        """Every neighbour's latest accepted state (None if none yet), read in one go."""
+        with self._changed:
+            self._read_states()
+            return {j: self._filter.latest(j) for j in self.neighbour_ids}
 
     def alive(self, vehicle_id: int) -> bool:
         """Is the neighbour's liveliness token present?"""
@@ -556,11 +570,13 @@ class NeighbourBus:
         """Seconds since each neighbour's latest accepted sample (inf if never); ``now`` on the
         bus clock (default: now)."""
         with self._changed:
+            self._read_states()
             return self._filter.ages(self._clock() if now is None else now)
 
     def lost(self, now: float | None = None) -> dict[int, LossReason]:
         """Lost neighbours and why (see lost_neighbours), with this bus' neighbour_timeout_s."""
         with self._changed:
+            self._read_states()
             ages = self._filter.ages(self._clock() if now is None else now)
             alive = {j: j in self._alive for j in self.neighbour_ids}
         return lost_neighbours(ages, alive, self.neighbour_timeout_s)
@@ -568,6 +584,7 @@ class NeighbourBus:
     def counts(self) -> dict[str, int]:
         """Received NeighbourStates per DropReason and ACCEPTED, plus ``rejected_starts``."""
         with self._changed:
+            self._read_states()
             return dict(self._filter.counts, rejected_starts=self._rejected_starts)
 
     def neighbours_ready(self) -> bool:
@@ -576,15 +593,25 @@ class NeighbourBus:
             return self._ready()
 
     def _ready(self) -> bool:
+        self._read_states()
         return self._alive >= self.neighbour_ids and all(
             self._filter.latest(j) is not None for j in self.neighbour_ids
         )
 
     def wait_for(self, predicate: Callable[[], bool], timeout_s: float) -> bool:
-        """Block until ``predicate()`` is true (re-checked on every bus change) or the timeout;
-        returns its last value. ``predicate`` runs under the bus lock and may call bus methods."""
+        """Block until ``predicate()`` is true (re-checked on every liveliness or start change,
+        and every STATE_POLL_S for neighbour states) or the timeout; returns its last value.
+        ``predicate`` runs under the bus lock and may call bus methods."""
+        deadline = time.monotonic() + timeout_s
         with self._changed:
-            return self._changed.wait_for(predicate, timeout_s)
+            while True:
+                self._read_states()
+                if predicate():
+                    return True
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return False
+                self._changed.wait(min(remaining, STATE_POLL_S))
 
     def wait_for_neighbours(self, timeout_s: float) -> bool:
         """Block until every neighbour is alive and has sent a sample; False on timeout.

@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import argparse
 import enum
+import gc
 import json
 import logging
 import math
@@ -95,6 +96,7 @@ class Phase(enum.Enum):
 
 FLYING_PHASES = (Phase.ENGAGE, Phase.WAIT_START, Phase.TRACK)
 """phases in which the companion may be streaming setpoints"""
+_STOPPED = StatusFlags.HOLD | StatusFlags.LANDING
 
 
 # ---------------------------------------------------------------------------------------------
@@ -134,7 +136,7 @@ def stopped_neighbours(latest: dict, own_started: bool) -> dict[int, str]:
         return {}
     out = {}
     for vehicle_id, state in latest.items():
-        if state is not None and state.sample_time > 0.0 and state.flags & (StatusFlags.HOLD | StatusFlags.LANDING):
+        if state is not None and state.sample_time > 0.0 and state.flags & _STOPPED:
             out[vehicle_id] = "holding" if state.flags & StatusFlags.HOLD else "landing"
     return out
 
@@ -263,6 +265,12 @@ class Companion:
         self._policy_command = None
         self._flags = StatusFlags(0)
         self._connects_seen = 0
+        self._phase_handlers = {
+            Phase.PREFLIGHT: self._preflight, Phase.WAIT_FLEET: self._wait_fleet,
+            Phase.ENGAGE: self._engage, Phase.WAIT_START: self._wait_start, Phase.TRACK: self._track,
+            Phase.END: self._end, Phase.FAILSAFE: self._failsafe, Phase.HANDED_BACK: self._handed_back,
+            Phase.STOPPING: self._stopping,
+        }
         self._track_clocks: tuple | None = None         # (wall, CPU, steps) when TRACK began
         self.track_cpu: dict = {}                       # see _measure_track_cpu
 
@@ -309,6 +317,9 @@ class Companion:
                  "logs in %s", self.vehicle_id, self.mission.fleet, len(self.neighbours),
                  sorted(self.neighbours), self.settings.neighbour_loss_policy, self.settings.start,
                  self.options.duration_s, self.options.log_dir)
+        # Start-up's objects (modules, zenoh, pymavlink tables) never die: keep them out of the
+        # cyclic collector, so a full collection costs microseconds instead of ~5 ms mid-flight.
+        gc.freeze()
         try:
             while self.phase is not Phase.DONE:
                 sample = self.link.poll(LOOP_PERIOD_S)
@@ -353,8 +364,9 @@ class Companion:
             p_d, v_d, a_d, j_d = join_reference(p_d, v_d, a_d, j_d, self.hover_point, t,
                                                 self.settings.join_s)
         neighbours, age_max_s = [], -math.inf
+        states = self.bus.latest_states()
         for j in self.neighbours:
-            state = self.bus.latest(j)
+            state = states[j]
             if state is not None:
                 age_s = t - state.sample_time
                 e_j, de_j = predict_neighbour_error(state.error, state.error_rate, age_s)
@@ -369,14 +381,14 @@ class Companion:
                 self.fault = ("aborted", f"control step refused its input: {error}")
             return
         compute_us = (time.perf_counter() - step_start) * 1e6
-        rate_ff = frames.euler_rates_to_body_rates(out.euler_d, out.euler_rate_d).tolist()
+        rate_ff = frames.euler_rates_to_body_rates_tuple(out.euler_d, out.euler_rate_d)
         sent = self.offboard.streaming and self.fault is None
         if sent:
             self.link.send_attitude_target(out.euler_d, rate_ff, out.thrust_norm, sample.time_s)
             latency_ms = (time.perf_counter() - sample.received_s) * 1e3
             self.latencies_ms.append(latency_ms)
         self.steps += 1
-        flags = self._flags | (StatusFlags.BREACH if out.breach is not None else StatusFlags(0))
+        flags = self._flags if out.breach is None else self._flags | StatusFlags.BREACH
         self.bus.publish(t if started else 0.0, sample.position_m, sample.velocity_mps, out.error,
                          out.error_rate, flags)
         if tracking and sent:
@@ -432,12 +444,7 @@ class Companion:
         if self.fault is not None and self.phase in FLYING_PHASES:
             kind, detail = self.fault
             self._fault_now(kind, detail)
-        handler = {
-            Phase.PREFLIGHT: self._preflight, Phase.WAIT_FLEET: self._wait_fleet,
-            Phase.ENGAGE: self._engage, Phase.WAIT_START: self._wait_start, Phase.TRACK: self._track,
-            Phase.END: self._end, Phase.FAILSAFE: self._failsafe, Phase.HANDED_BACK: self._handed_back,
-            Phase.STOPPING: self._stopping,
-        }.get(self.phase)
+        handler = self._phase_handlers.get(self.phase)
         if handler is not None:
             handler(now)
         if (self.settings.join_s > 0 and self.hover_point is None and self.offboard.streaming
@@ -545,8 +552,8 @@ class Companion:
 
     def _fleet_waiting(self) -> bool:
         """Every neighbour is engaged and waiting (publishes HOLD before its start)."""
-        return all((s := self.bus.latest(j)) is not None and s.flags & StatusFlags.HOLD
-                   for j in self.neighbours)
+        states = self.bus.latest_states()
+        return all((s := states[j]) is not None and s.flags & StatusFlags.HOLD for j in self.neighbours)
 
     def _start(self, t0_autopilot_s: float) -> None:
         self.t0_autopilot_s = t0_autopilot_s
@@ -579,8 +586,8 @@ class Companion:
             return False    # neighbours ending first (they hold, then exit) are not losses
         lost = {j: reason.value for j, reason in self.bus.lost().items() if j in self.neighbours}
         lost.update({j: reason for j, reason in stopped_neighbours(
-            {j: self.bus.latest(j) for j in self.neighbours}, self.t0_autopilot_s is not None).items()
-            if j not in lost})
+            self.bus.latest_states(), self.t0_autopilot_s is not None).items()
+            if j in self.neighbours and j not in lost})
         if not lost:
             return False
         detail = ", ".join(f"vehicle {j} ({reason})" for j, reason in sorted(lost.items()))

@@ -42,6 +42,7 @@ from .runlog import CONFIG_FILE, make_event, write_run_info
 MESH_MAX_VEHICLES = 5          # above this, a router instead of a full mesh of peers
 STOP_GRACE_S = 20.0            # wall time a companion gets to hold/land and exit after SIGINT
 STATUS_PERIOD_S = 1.0          # live status refresh [s; wall]
+ROUTER_START_TIMEOUT_S = 15.0  # the router must accept connections within this [s; wall]
 EXIT_OK, EXIT_FAILED, EXIT_INTERRUPTED = 0, 1, 130
 
 
@@ -109,6 +110,31 @@ class FleetPlan:
     plant: Child | None
     companions: dict[int, Child]
     watch_bus: BusConfig
+    router_port: int | None = None
+    """the router's TCP port on 127.0.0.1 (None: a mesh of peers)"""
+
+
+class FleetStartError(RuntimeError):
+    """A part of the fleet did not come up; nothing has flown."""
+
+
+def _wait_for_router(plan: FleetPlan, timeout_s: float = ROUTER_START_TIMEOUT_S) -> None:
+    """Return once the router accepts TCP connections (companions in client mode cannot open
+    their sessions before that); raise FleetStartError if it exits or the timeout passes."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            socket.create_connection(("127.0.0.1", plan.router_port), timeout=0.5).close()
+            return
+        except OSError:
+            pass
+        if time.monotonic() > deadline:
+            raise FleetStartError(f"the Zenoh router did not accept connections within {timeout_s:g} s")
+        try:                                  # between two tries, watch the router for an early exit
+            code = plan.router.process.wait(0.05)
+            raise FleetStartError(f"the Zenoh router exited with {code} (see router.log)")
+        except subprocess.TimeoutExpired:
+            pass
 
 
 def plan_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: float,
@@ -146,7 +172,7 @@ def plan_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: fl
                                         "--log-dir", str(run_dir), *zenoh_args[vid]],
                    run_dir / f"companion_{vid}.out")
         for vid in ids}
-    return FleetPlan(router, plant, companions, watch)
+    return FleetPlan(router, plant, companions, watch, router_port=ports[-1] if router else None)
 
 
 @dataclass
@@ -268,6 +294,8 @@ def run_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: flo
     try:
         for child in children:
             child.start()
+            if child is plan.router:
+                _wait_for_router(plan)
         session = zenoh.open(build_zenoh_config(plan.watch_bus))
         subscriber = session.declare_subscriber(state_key(mission.fleet, "*"), board.on_sample)
         deadline = time.monotonic() + _wall_budget_s(mission, speed)
@@ -293,6 +321,8 @@ def run_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: flo
             except subprocess.TimeoutExpired:
                 pass
         subscriber.undeclare()
+    except FleetStartError as error:
+        events.append(make_event(0.0, "aborted", None, str(error)))
     except KeyboardInterrupt:
         interrupted = True
         events.append(make_event(board.mission_time(), "aborted", None,

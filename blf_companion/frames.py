@@ -13,11 +13,22 @@ Both worlds and both bodies are related by fixed axis permutations, so
 ``R_ned_frd = P_ned_enu · R_enu_flu · P_flu_frd``.  In Euler terms that is
 ``(φ, θ, ψ)_NED/FRD = (φ, −θ, π/2 − ψ)`` (yaw wrapped to (−π, π]).
 
-All functions accept arrays with any leading shape (``(..., 3)`` or ``(..., 4)``).
+All functions accept arrays with any leading shape (``(..., 3)`` or ``(..., 4)``). The ``*_tuple``
+variants do the same for one vehicle with plain floats (tuples in, tuples out, no numpy): they
+serve the companion's per-step path, where numpy's per-call cost on 3-vectors dominates. Each
+formula is written once (the ``_`` cores below, given a math namespace) and serves both.
 """
 from __future__ import annotations
 
+import math
+from types import SimpleNamespace
+
 import numpy as np
+
+_ARRAYS = SimpleNamespace(sin=np.sin, cos=np.cos, atan2=np.arctan2, asin=np.arcsin,
+                          sqrt=np.sqrt, clip=np.clip)
+_FLOATS = SimpleNamespace(sin=math.sin, cos=math.cos, atan2=math.atan2, asin=math.asin,
+                          sqrt=math.sqrt, clip=lambda x, lo, hi: min(max(x, lo), hi))
 
 # ENU <-> NED: swap x/y, negate z (the map is its own inverse).
 _ENU_NED = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
@@ -69,10 +80,39 @@ def matrix_to_euler_zyx(m):
     return np.stack([roll, pitch, yaw], axis=-1)
 
 
+def _euler_flip(roll, pitch, yaw):
+    # ENU/FLU <-> NED/FRD Euler angles: (φ, −θ, π/2 − ψ), yaw wrapped to [−π, π).
+    return roll, -pitch, (math.pi / 2 - yaw + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def _euler_to_quat(m, roll, pitch, yaw):
+    cr, sr, cp, sp = m.cos(roll / 2), m.sin(roll / 2), m.cos(pitch / 2), m.sin(pitch / 2)
+    cy, sy = m.cos(yaw / 2), m.sin(yaw / 2)
+    return (cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy)
+
+
+def _quat_to_euler(m, w, x, y, z):
+    n = m.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w / n, x / n, y / n, z / n
+    return (m.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y)),
+            m.asin(m.clip(2 * (w * y - z * x), -1.0, 1.0)),
+            m.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
+
+
+def _body_rates(m, roll, pitch, droll, dpitch, dyaw):
+    sr, cr, sp, cp = m.sin(roll), m.cos(roll), m.sin(pitch), m.cos(pitch)
+    return droll - sp * dyaw, cr * dpitch + sr * cp * dyaw, -sr * dpitch + cr * cp * dyaw
+
+
+def _components(a, n: int = 3) -> list:
+    a = np.asarray(a, dtype=float)
+    return [a[..., k] for k in range(n)]
+
+
 def euler_enu_flu_to_euler_ned_frd(euler):
     """Attitude as ZYX Euler [rad; ENU world / FLU body] -> ZYX Euler [rad; NED / FRD]."""
-    euler = np.asarray(euler, dtype=float)
-    return np.stack([euler[..., 0], -euler[..., 1], wrap_angle(np.pi / 2 - euler[..., 2])], axis=-1)
+    return np.stack(_euler_flip(*_components(euler)), axis=-1)
 
 
 def euler_ned_frd_to_euler_enu_flu(euler):
@@ -82,26 +122,12 @@ def euler_ned_frd_to_euler_enu_flu(euler):
 
 def euler_to_quat(euler):
     """ZYX Euler (roll, pitch, yaw) [rad] -> unit quaternion (w, x, y, z) of the same rotation (Hamilton)."""
-    euler = np.asarray(euler, dtype=float)
-    hr, hp, hy = euler[..., 0] / 2, euler[..., 1] / 2, euler[..., 2] / 2
-    cr, sr, cp, sp, cy, sy = np.cos(hr), np.sin(hr), np.cos(hp), np.sin(hp), np.cos(hy), np.sin(hy)
-    return np.stack([
-        cr * cp * cy + sr * sp * sy,
-        sr * cp * cy - cr * sp * sy,
-        cr * sp * cy + sr * cp * sy,
-        cr * cp * sy - sr * sp * cy,
-    ], axis=-1)
+    return np.stack(_euler_to_quat(_ARRAYS, *_components(euler)), axis=-1)
 
 
 def quat_to_euler(q):
     """Quaternion (w, x, y, z) (need not be unit) -> ZYX Euler (roll, pitch, yaw) [rad]."""
-    q = np.asarray(q, dtype=float)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
-    pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
-    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-    return np.stack([roll, pitch, yaw], axis=-1)
+    return np.stack(_quat_to_euler(_ARRAYS, *_components(q, 4)), axis=-1)
 
 
 def euler_enu_flu_to_quat_ned_frd(euler):
@@ -120,12 +146,40 @@ def euler_rates_to_body_rates(euler, euler_rate):
     p = φ̇ − sinθ ψ̇,  q = cosφ θ̇ + sinφ cosθ ψ̇,  r = −sinφ θ̇ + cosφ cosθ ψ̇.
     Valid in either convention as long as ``euler`` and the rates are in the same one.
     """
-    euler = np.asarray(euler, dtype=float)
-    rate = np.asarray(euler_rate, dtype=float)
-    sr, cr = np.sin(euler[..., 0]), np.cos(euler[..., 0])
-    sp, cp = np.sin(euler[..., 1]), np.cos(euler[..., 1])
-    dr, dp, dy = rate[..., 0], rate[..., 1], rate[..., 2]
-    return np.stack([dr - sp * dy, cr * dp + sr * cp * dy, -sr * dp + cr * cp * dy], axis=-1)
+    roll, pitch, _ = _components(euler)
+    return np.stack(_body_rates(_ARRAYS, roll, pitch, *_components(euler_rate)), axis=-1)
+
+
+# ---- one vehicle, plain floats (tuples in, tuples out) ---------------------------------------
+
+def ned_to_enu_tuple(v) -> tuple:
+    """As :func:`ned_to_enu` (also ENU -> NED) for one 3-vector."""
+    return v[1], v[0], -v[2]
+
+
+def flu_to_frd_tuple(w) -> tuple:
+    """As :func:`flu_to_frd` (also FRD -> FLU) for one 3-vector."""
+    return w[0], -w[1], -w[2]
+
+
+def euler_ned_frd_to_euler_enu_flu_tuple(euler) -> tuple:
+    """As :func:`euler_ned_frd_to_euler_enu_flu` (an involution) for one attitude."""
+    return _euler_flip(*euler)
+
+
+def euler_enu_flu_to_quat_ned_frd_tuple(euler) -> tuple:
+    """As :func:`euler_enu_flu_to_quat_ned_frd` for one attitude."""
+    return _euler_to_quat(_FLOATS, *_euler_flip(*euler))
+
+
+def quat_ned_frd_to_euler_enu_flu_tuple(q) -> tuple:
+    """As :func:`quat_ned_frd_to_euler_enu_flu` for one quaternion."""
+    return _euler_flip(*_quat_to_euler(_FLOATS, *q))
+
+
+def euler_rates_to_body_rates_tuple(euler, euler_rate) -> tuple:
+    """As :func:`euler_rates_to_body_rates` for one attitude."""
+    return _body_rates(_FLOATS, euler[0], euler[1], *euler_rate)
 
 
 def body_rates_to_euler_rates(euler, body_rate):

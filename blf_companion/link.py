@@ -366,12 +366,11 @@ class Link:
         if attitude is None or position is None:
             return None
         self._attitude = self._position = None
-        euler = (frames.euler_ned_frd_to_euler_enu_flu(attitude[1]) if len(attitude[1]) == 3
-                 else frames.quat_ned_frd_to_euler_enu_flu(attitude[1]))
-        position_enu, velocity_enu = frames.ned_to_enu(position[1:]).tolist()
+        euler = (frames.euler_ned_frd_to_euler_enu_flu_tuple(attitude[1]) if len(attitude[1]) == 3
+                 else frames.quat_ned_frd_to_euler_enu_flu_tuple(attitude[1]))
         sample = Telemetry(
-            time_s=max(attitude[0], position[0]) / 1000.0, position_m=tuple(position_enu),
-            velocity_mps=tuple(velocity_enu), euler_rad=tuple(euler.tolist()), received_s=received_s)
+            time_s=max(attitude[0], position[0]) / 1000.0, position_m=frames.ned_to_enu_tuple(position[1]),
+            velocity_mps=frames.ned_to_enu_tuple(position[2]), euler_rad=euler, received_s=received_s)
         self.latest = sample
         return sample
 
@@ -501,9 +500,9 @@ class Link:
         message = self._setpoint
         stamp_s = self._clock() - self._boot_s if sample_time_s is None else sample_time_s
         message.time_boot_ms = int(round(stamp_s * 1000)) & 0xFFFFFFFF
-        message.q = frames.euler_enu_flu_to_quat_ned_frd(euler_rad).tolist()
+        message.q = list(frames.euler_enu_flu_to_quat_ned_frd_tuple(euler_rad))
         message.body_roll_rate, message.body_pitch_rate, message.body_yaw_rate = (
-            frames.flu_to_frd(body_rate_flu_rad_s).tolist())
+            frames.flu_to_frd_tuple(body_rate_flu_rad_s))
         message.thrust = thrust_norm
         self.send(message)
         self.counters.setpoints_sent += 1

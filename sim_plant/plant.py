@@ -42,6 +42,7 @@ true state, ENU/FLU) gets one row per telemetry period from the release (t_s = 0
 """
 from __future__ import annotations
 
+import gc
 import json
 import logging
 import math
@@ -220,6 +221,7 @@ class Plant:
         wall0, sim0 = time.monotonic(), self.t
         status_wall, status_sim, idle = wall0, self.t, 0.0
         measured = fleet.measure()
+        gc.freeze()      # start-up's objects never die: keep full collections to microseconds
         self._send_telemetry(self.t, measured)
         while not stop.is_set() and (until_s is None or self.t < until_s):
             # Telemetry for plant time t went out as soon as the state at t was known (end of the

@@ -163,6 +163,9 @@ class FakeBus:
     def latest(self, vehicle_id):
         return self.states.get(vehicle_id)
 
+    def latest_states(self):
+        return {j: self.states.get(j) for j in self.neighbour_ids}
+
     def alive(self, vehicle_id):
         return vehicle_id in self.alive_ids
 

@@ -2,6 +2,7 @@
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -127,3 +128,26 @@ def test_status_board_margins_and_lines_from_state_records():
     lines = board.lines(plan, stale_after_s=1.0)
     assert len(lines) == 5 and "starting" in lines[3] and "tracking" in lines[1]
     assert "2.0 / 60 s" in lines[-1]
+
+
+def _router_plan(tmp_path, script, port):
+    from blf_companion.fleet import Child, FleetPlan
+    from blf_companion.bus import BusConfig
+    router = Child("router", [sys.executable, "-c", script], tmp_path / "router.log")
+    router.start()
+    return FleetPlan(router, None, {}, BusConfig(), router_port=port)
+
+
+def test_launcher_waits_for_a_slow_router_and_reports_one_that_dies(tmp_path):
+    from blf_companion.fleet import FleetStartError, _wait_for_router, free_tcp_ports
+    port = free_tcp_ports(1)[0]
+    slow = _router_plan(tmp_path, "import socket, time; time.sleep(0.5); s = socket.socket(); "
+                                  f"s.bind(('127.0.0.1', {port})); s.listen(); time.sleep(30)", port)
+    try:
+        _wait_for_router(slow, timeout_s=10.0)       # returns once it listens
+        socket.create_connection(("127.0.0.1", port), timeout=1.0).close()
+    finally:
+        slow.router.wait_or_kill(0.0)
+    dead = _router_plan(tmp_path, "import sys; sys.exit(3)", free_tcp_ports(1)[0])
+    with pytest.raises(FleetStartError, match="exited with 3"):
+        _wait_for_router(dead, timeout_s=10.0)

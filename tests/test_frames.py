@@ -99,3 +99,22 @@ def test_euler_rate_body_rate_round_trip():
     rdot = (frames.euler_zyx_to_matrix(e + h * de) - frames.euler_zyx_to_matrix(e - h * de)) / (2 * h)
     skew = frames.euler_zyx_to_matrix(e).T @ rdot
     assert np.allclose([skew[2, 1], skew[0, 2], skew[1, 0]], body[0], atol=1e-6)
+
+
+def test_one_vehicle_tuple_paths_match_the_array_functions():
+    rng = np.random.default_rng(7)
+    eulers = np.vstack([rng.uniform([-1.5, -1.5, -math.pi], [1.5, 1.5, math.pi], (200, 3)),
+                        [[0, 0, math.pi], [0, 0, -math.pi], [0, 0, math.pi / 2], [0.3, -0.2, -math.pi / 2]]])
+    for e, rate, v in zip(eulers, rng.normal(size=(len(eulers), 3)), rng.normal(size=(len(eulers), 3))):
+        e3, rate3, v3 = tuple(e), tuple(rate), tuple(v)
+        assert np.allclose(frames.ned_to_enu_tuple(v3), frames.ned_to_enu(v), atol=0)
+        assert np.allclose(frames.flu_to_frd_tuple(v3), frames.flu_to_frd(v), atol=0)
+        assert np.allclose(frames.euler_ned_frd_to_euler_enu_flu_tuple(e3),
+                           frames.euler_ned_frd_to_euler_enu_flu(e), atol=1e-15)
+        q = frames.euler_enu_flu_to_quat_ned_frd(e)
+        assert np.allclose(frames.euler_enu_flu_to_quat_ned_frd_tuple(e3), q, atol=1e-15)
+        assert np.allclose(frames.quat_ned_frd_to_euler_enu_flu_tuple(tuple(2.0 * q)),
+                           frames.quat_ned_frd_to_euler_enu_flu(2.0 * q), atol=1e-12)
+        assert np.allclose(frames.euler_rates_to_body_rates_tuple(e3, rate3),
+                           frames.euler_rates_to_body_rates(e, rate), atol=1e-15)
+        assert all(type(x) is float for x in frames.euler_enu_flu_to_quat_ned_frd_tuple(e3))
