@@ -279,7 +279,7 @@ def _wall_budget_s(mission: Mission, speed: float) -> float:
 def run_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: float = 1.0,
               port_base: int = 14540, compare_offline: bool = True, quiet: bool = False) -> int:
     """Fly ``mission`` with real processes; write the run folder and the report; return the exit status."""
-    from .report import write_report
+    from .report import REAL_TIME_TOLERANCE, write_report
     from .simulate import simulate
 
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -346,6 +346,12 @@ def run_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: flo
     if compare_offline:
         simulate(mission, run_dir / "variants" / "offline")
     metrics = write_report(run_dir)
+    rtf = metrics.get("real_time_factor")
+    if rtf is not None and rtf < REAL_TIME_TOLERANCE * speed:
+        print(f"warning: the SITL ran at {rtf:.2f}x wall time instead of {speed:g}x: this machine "
+              f"could not keep up with {len(mission.vehicles)} vehicles, so the loop figures are those "
+              f"of a slowed-down fleet (try --speed {max(rtf * 0.8, 0.01):.2g} or fewer vehicles)",
+              file=sys.stderr)
     if not quiet:
         print(f"fleet run: {status}; rmse {metrics.get('rmse_m')} m, loop latency p99 "
               f"{metrics.get('loop_latency_ms_p99')} ms, min barrier margin {metrics.get('min_barrier_margin')}")
