@@ -47,6 +47,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sizes", type=int, nargs="+", default=[3, 10, 25, 50])
     parser.add_argument("--duration", type=float, default=10.0, help="mission length [s] (default 10)")
+    parser.add_argument("--vehicles-per-process", type=int, default=1, metavar="K",
+                        help="blf-fleet run --vehicles-per-process (default 1: a process per vehicle)")
     args = parser.parse_args()
     print(f"{'N':>4} {'status':>10} {'p99 [ms]':>9} {'p50 [ms]':>9} {'missed':>8} {'real time':>9} "
           f"{'comp. CPU/step [ms]':>19} {'plant CPU':>9} {'run CPU [cores]':>15} {'wall [s]':>9}")
@@ -58,7 +60,8 @@ def main() -> None:
             before = resource.getrusage(resource.RUSAGE_CHILDREN)
             start = time.monotonic()
             subprocess.run([sys.executable, "-m", "blf_companion.cli", "run", str(path), "--out", str(out),
-                            "--quiet", "--no-compare", "--port-base", "34540"], check=False,
+                            "--quiet", "--no-compare", "--port-base", "34540",
+                            "--vehicles-per-process", str(args.vehicles_per_process)], check=False,
                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
             wall = time.monotonic() - start
             after = resource.getrusage(resource.RUSAGE_CHILDREN)

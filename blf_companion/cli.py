@@ -40,6 +40,11 @@ def _fleet_parser() -> argparse.ArgumentParser:
                           "the plant listens on PORT+40+i (PORT+N+i above 40 vehicles)")
     run.add_argument("--no-compare", action="store_true",
                      help="do not also run the offline simulation for comparison")
+    run.add_argument("--vehicles-per-process", type=int, default=1, metavar="K",
+                     help="SITL fleets on one machine: fly up to K vehicles from each companion "
+                          "process (each keeps its own link, bus, logs and fail-safes; one event "
+                          "loop serves them). Needs the router, so applies above 5 vehicles. "
+                          "Default 1: one process per vehicle, as on real vehicles")
     run.add_argument("--quiet", action="store_true", help="no live status")
 
     sim = sub.add_parser(
@@ -125,9 +130,13 @@ def _run(args) -> int:
     if not (args.speed > 0 and args.speed < 1000):
         print("error: --speed must be in (0, 1000)", file=sys.stderr)
         return EXIT_BAD_INPUT
+    if args.vehicles_per_process < 1:
+        print("error: --vehicles-per-process must be >= 1", file=sys.stderr)
+        return EXIT_BAD_INPUT
     out = args.out or _default_run_dir(mission, "run")
     return run_fleet(mission, args.config, out, speed=args.speed, port_base=args.port_base,
-                     compare_offline=not args.no_compare, quiet=args.quiet)
+                     compare_offline=not args.no_compare, quiet=args.quiet,
+                     vehicles_per_process=args.vehicles_per_process)
 
 
 def _validate(args) -> int:

@@ -2,6 +2,9 @@
 
     blf-companion --config MISSION.yaml --vehicle ID [--autopilot-url URL] [--log-dir DIR] ...
 
+(``--vehicle`` repeated flies several vehicles from one process, each exactly as it would fly
+alone: see :func:`run_several`; meant for SITL fleets too large for a process per vehicle.)
+
 It reads its autopilot over MAVLink (:mod:`blf_companion.link`), trades state with its graph
 neighbours over Zenoh (:mod:`blf_companion.bus`), runs the control core's per-vehicle step
 (:class:`blf_companion.control.formation.FormationController`, Theorems 1 and 2 of the paper)
@@ -46,12 +49,15 @@ timeout, link lost), 2 bad input (mission file, vehicle id, key, barrier precond
 from __future__ import annotations
 
 import argparse
+import contextlib
+import contextvars
 import enum
 import gc
 import json
 import logging
 import math
 import os
+import selectors
 import signal
 import sys
 import threading
@@ -271,6 +277,8 @@ class Companion:
             Phase.END: self._end, Phase.FAILSAFE: self._failsafe, Phase.HANDED_BACK: self._handed_back,
             Phase.STOPPING: self._stopping,
         }
+        self.vehicles_in_process = 1
+        """vehicles this process flies (run_several): its CPU is shared among them"""
         self._track_clocks: tuple | None = None         # (wall, CPU, steps) when TRACK began
         self.track_cpu: dict = {}                       # see _measure_track_cpu
 
@@ -292,11 +300,14 @@ class Companion:
             self.phase, self.phase_since_s = phase, self.clock()
 
     def _measure_track_cpu(self) -> None:
-        """What TRACK cost this process (every thread: control loop, MAVLink, Zenoh): steps,
-        wall [s], CPU [s], CPU per step [ms] and CPU cores (CPU s per wall s)."""
+        """What TRACK cost (every thread of the process: control loop, MAVLink, Zenoh; shared
+        evenly when the process flies several vehicles): steps, wall [s], this vehicle's share of
+        the CPU [s], CPU per step [ms] and CPU cores (CPU s per wall s)."""
         wall0, cpu0, steps0 = self._track_clocks
-        wall_s, cpu_s, steps = time.monotonic() - wall0, time.process_time() - cpu0, self.steps - steps0
+        wall_s, steps = time.monotonic() - wall0, self.steps - steps0
+        cpu_s = (time.process_time() - cpu0) / self.vehicles_in_process
         self.track_cpu = {"steps": steps, "wall_s": wall_s, "cpu_s": cpu_s,
+                          "vehicles_in_process": self.vehicles_in_process,
                           "cpu_per_step_ms": 1e3 * cpu_s / steps if steps else math.nan,
                           "cpu_cores": cpu_s / wall_s if wall_s > 0 else math.nan}
         log.info("TRACK: %d steps in %.1f s, %.3f ms CPU per step (%.2f cores)", steps, wall_s,
@@ -313,6 +324,19 @@ class Companion:
     # ---- main loop -----------------------------------------------------------------------------
     def run(self) -> int:
         """Fly the mission; returns the exit status."""
+        self.begin()
+        try:
+            while self.phase is not Phase.DONE:
+                self.run_once(LOOP_PERIOD_S)
+        except BaseException as error:          # a crash still leaves its logs and reason
+            self.crashed(error)
+            raise
+        finally:
+            self.close()
+        return self.exit_code
+
+    def begin(self) -> None:
+        """Log what is about to fly (call once, before the first :meth:`run_once`)."""
         log.info("vehicle %d of fleet %r: %d neighbour(s) %s, policy %s, start %s, duration %g s, "
                  "logs in %s", self.vehicle_id, self.mission.fleet, len(self.neighbours),
                  sorted(self.neighbours), self.settings.neighbour_loss_policy, self.settings.start,
@@ -320,20 +344,20 @@ class Companion:
         # Start-up's objects (modules, zenoh, pymavlink tables) never die: keep them out of the
         # cyclic collector, so a full collection costs microseconds instead of ~5 ms mid-flight.
         gc.freeze()
-        try:
-            while self.phase is not Phase.DONE:
-                sample = self.link.poll(LOOP_PERIOD_S)
-                if sample is not None:
-                    self.on_sample(sample)
-                self.advance()
-        except BaseException as error:          # a crash still leaves its logs and reason
-            self.finish("aborted", EXIT_FAILED, f"{type(error).__name__}: {error}")
-            if self.offboard.streaming or self.offboard.state is OffboardState.ENGAGED:
-                self.link.set_mode(PX4_AUTO, PX4_AUTO_LOITER, "hold (companion crashed)")   # one try
-            raise
-        finally:
-            self.close()
-        return self.exit_code
+
+    def run_once(self, timeout_s: float) -> None:
+        """One loop iteration: wait up to ``timeout_s`` for telemetry, step on a fresh sample,
+        then the phase logic."""
+        sample = self.link.poll(timeout_s)
+        if sample is not None:
+            self.on_sample(sample)
+        self.advance()
+
+    def crashed(self, error: BaseException) -> None:
+        """The loop raised: record why and hand the vehicle to Hold (one try); close() follows."""
+        self.finish("aborted", EXIT_FAILED, f"{type(error).__name__}: {error}")
+        if self.offboard.streaming or self.offboard.state is OffboardState.ENGAGED:
+            self.link.set_mode(PX4_AUTO, PX4_AUTO_LOITER, "hold (companion crashed)")
 
     def close(self) -> None:
         self.csv.close()
@@ -694,6 +718,100 @@ def run(mission: Mission, vehicle_id: int, options: Options, *,
     return Companion(mission, vehicle_id, options, link, bus, stop).run()
 
 
+def run_several(mission: Mission, options: dict[int, Options], *,
+                link_factory: Callable[[Mission, int, Options], Link] = default_link,
+                bus_factory: Callable[[Mission, int, Options], NeighbourBus] = default_bus,
+                stop: threading.Event | None = None) -> int:
+    """Fly the vehicles ``options`` names (id -> Options) from this one process; returns the
+    worst exit status.
+
+    For SITL fleets too large for a process per vehicle on one machine: each vehicle still has
+    its own Companion, link, bus, logs and fail-safes, exactly as with :func:`run`; one event
+    loop serves them all (a vehicle steps when its telemetry arrives, and runs its phase logic at
+    least every LOOP_PERIOD_S). A vehicle whose loop raises is aborted, handed to Hold and closed;
+    the others fly on. Log records are tagged with the vehicle being served (:func:`serving`).
+    """
+    stop = stop or threading.Event()
+    companions: list[Companion] = []
+    try:
+        for vehicle_id, vehicle_options in options.items():
+            with serving(vehicle_id):
+                vehicle_options.log_dir.mkdir(parents=True, exist_ok=True)
+                bus = bus_factory(mission, vehicle_id, vehicle_options)
+                try:
+                    link = link_factory(mission, vehicle_id, vehicle_options)
+                except BaseException:
+                    bus.close()
+                    raise
+                companions.append(Companion(mission, vehicle_id, vehicle_options, link, bus, stop))
+                companions[-1].vehicles_in_process = len(options)
+    except BaseException:
+        for companion in companions:
+            companion.bus.close()
+            companion.link.close()
+        raise
+    selector = selectors.DefaultSelector()
+    last_run_s = {}
+    for companion in companions:
+        selector.register(companion.link.fileno(), selectors.EVENT_READ, companion)
+        last_run_s[companion.vehicle_id] = -math.inf
+        with serving(companion.vehicle_id):
+            companion.begin()
+    active = list(companions)
+    try:
+        while active:
+            ready = {key.data.vehicle_id for key, _ in selector.select(LOOP_PERIOD_S)}
+            now = time.monotonic()
+            for companion in list(active):
+                vehicle_id = companion.vehicle_id
+                if vehicle_id not in ready and now - last_run_s[vehicle_id] < LOOP_PERIOD_S:
+                    continue
+                last_run_s[vehicle_id] = now
+                with serving(vehicle_id):
+                    try:
+                        companion.run_once(0.0)
+                    except Exception as error:     # noqa: BLE001 - this vehicle only
+                        log.exception("vehicle %d: the companion loop failed", vehicle_id)
+                        companion.crashed(error)
+                    if companion.phase is Phase.DONE:
+                        selector.unregister(companion.link.fileno())
+                        companion.close()
+                        active.remove(companion)
+    finally:
+        for companion in active:                   # only on an exception escaping the loop
+            with serving(companion.vehicle_id):
+                companion.finish("aborted", EXIT_FAILED, "the process stopped")
+                companion.close()
+    return max(c.exit_code for c in companions)
+
+
+_SERVING: contextvars.ContextVar[int | None] = contextvars.ContextVar("serving", default=None)
+
+
+@contextlib.contextmanager
+def serving(vehicle_id: int):
+    """Tag this thread's log records with ``vehicle_id`` while the block runs (run_several)."""
+    token = _SERVING.set(vehicle_id)
+    try:
+        yield
+    finally:
+        _SERVING.reset(token)
+
+
+class _VehicleTag(logging.Filter):
+    """Stamps ``record.vehicle`` (the vehicle being served, else ``default``); with ``only``,
+    passes only that vehicle's records."""
+
+    def __init__(self, default, only: int | None = None):
+        super().__init__()
+        self.default, self.only = default, only
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        serving_id = _SERVING.get()
+        record.vehicle = self.default if serving_id is None else serving_id
+        return self.only is None or serving_id == self.only
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="blf-companion",
@@ -709,11 +827,14 @@ def build_parser() -> argparse.ArgumentParser:
                "link lost), 2 bad input.")
     parser.add_argument("--config", type=Path, required=True, metavar="MISSION.yaml",
                         help="mission file (vehicles, graph, gains, reference, companion settings)")
-    parser.add_argument("--vehicle", type=int, required=True, metavar="ID",
-                        help="id of the vehicle to fly (vehicles[].id in the mission)")
-    parser.add_argument("--autopilot-url", metavar="URL", default=None,
+    parser.add_argument("--vehicle", type=int, required=True, action="append", metavar="ID",
+                        help="id of the vehicle to fly (vehicles[].id in the mission); repeat it to "
+                             "fly several vehicles from one process, for SITL fleets too large for "
+                             "a process each (they need a Zenoh router)")
+    parser.add_argument("--autopilot-url", metavar="URL", action="append", default=None,
                         help="pymavlink connection to the autopilot, e.g. udpin:127.0.0.1:14540 or "
-                             "/dev/ttyACM0,921600 (default: the vehicle's autopilot_url, else "
+                             "/dev/ttyACM0,921600; with several --vehicle, ID=URL, repeated "
+                             "(default: the vehicle's autopilot_url, else "
                              "udpin:127.0.0.1:<14540 + its index>)")
     parser.add_argument("--zenoh-listen", action="append", metavar="ENDPOINT", default=None,
                         help="zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447; repeat for more "
@@ -742,35 +863,67 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _configure_logging(level: str, vehicle_id: int, log_file: Path) -> None:
-    formatter = logging.Formatter(f"%(asctime)s %(levelname)s companion {vehicle_id} %(name)s: %(message)s")
+def _configure_logging(level: str, vehicle_ids: list[int], log_dir: Path) -> None:
+    """stderr gets every record; companion_<id>.log its vehicle's (all records with one vehicle)."""
+    formatter = logging.Formatter("%(asctime)s %(levelname)s companion %(vehicle)s %(name)s: %(message)s")
     root = logging.getLogger()
     root.setLevel(level)
-    for handler in (logging.StreamHandler(sys.stderr), logging.FileHandler(log_file, mode="w")):
+    single = vehicle_ids[0] if len(vehicle_ids) == 1 else None
+    handlers = [(logging.StreamHandler(sys.stderr), _VehicleTag(single if single is not None else "-"))]
+    handlers += [(logging.FileHandler(log_dir / f"companion_{vid}.log", mode="w"),
+                  _VehicleTag(vid, only=None if single is not None else vid)) for vid in vehicle_ids]
+    for handler, tag in handlers:
+        handler.addFilter(tag)
         handler.setFormatter(formatter)
         root.addHandler(handler)
+
+
+def autopilot_urls(values: list[str] | None, vehicle_ids: list[int]) -> dict[int, str | None]:
+    """``--autopilot-url`` values -> id -> URL (None: the mission's). One vehicle takes a plain
+    URL; several take ``ID=URL`` entries. Raises ValueError naming the problem."""
+    urls: dict[int, str | None] = dict.fromkeys(vehicle_ids)
+    for value in values or []:
+        head, sep, tail = value.partition("=")
+        if not sep or not head.strip().isdigit():
+            if len(vehicle_ids) != 1 or len(values) != 1:
+                raise ValueError(f"--autopilot-url {value!r}: with several --vehicle, give ID=URL")
+            urls[vehicle_ids[0]] = value
+            continue
+        vehicle_id = int(head)
+        if vehicle_id not in urls:
+            raise ValueError(f"--autopilot-url {value!r}: vehicle {vehicle_id} is not one of --vehicle")
+        urls[vehicle_id] = tail
+    return urls
 
 
 def main(argv: list[str] | None = None) -> int:
     """``blf-companion`` as a function: parse, load, install signal handlers, run."""
     args = build_parser().parse_args(argv)
+    vehicle_ids = args.vehicle
     try:
         mission = load_mission(args.config)
         if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
             raise ValueError("--duration must be a number > 0")
-        options = resolve_options(
-            mission, args.vehicle, autopilot_url=args.autopilot_url, zenoh_listen=args.zenoh_listen,
+        if len(set(vehicle_ids)) != len(vehicle_ids):
+            raise ValueError(f"--vehicle: an id is given twice ({vehicle_ids})")
+        if len(vehicle_ids) > 1 and args.zenoh_listen:
+            raise ValueError("--zenoh-listen takes one --vehicle: vehicles sharing a process reach "
+                             "the fleet through a router (--zenoh-connect, --zenoh-mode client)")
+        urls = autopilot_urls(args.autopilot_url, vehicle_ids)
+        options = {vid: resolve_options(
+            mission, vid, autopilot_url=urls[vid], zenoh_listen=args.zenoh_listen,
             zenoh_connect=args.zenoh_connect, zenoh_config=args.zenoh_config, zenoh_mode=args.zenoh_mode,
-            log_dir=args.log_dir,
-            duration_s=args.duration, signing_key_file=args.signing_key_file)
+            log_dir=args.log_dir, duration_s=args.duration, signing_key_file=args.signing_key_file)
+            for vid in vehicle_ids}
     except (MissionError, SigningKeyError, ValueError) as error:
         print(f"blf-companion: {error}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyError as error:
         print(f"blf-companion: --vehicle: {error.args[0]}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    options.log_dir.mkdir(parents=True, exist_ok=True)
-    _configure_logging(args.log_level, args.vehicle, options.log_dir / f"companion_{args.vehicle}.log")
+    log_dir = options[vehicle_ids[0]].log_dir
+    log_dir.mkdir(parents=True, exist_ok=True)
+    _configure_logging(args.log_level, vehicle_ids, log_dir)
     stop = threading.Event()
 
     def request_stop(signum, _frame):
@@ -780,11 +933,13 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, request_stop)
     signal.signal(signal.SIGTERM, request_stop)
     try:
-        return run(mission, args.vehicle, options, stop=stop)
-    except OSError as error:        # e.g. the autopilot URL's port is taken: nothing has flown
-        log.error("cannot open the autopilot link %s: %s", options.autopilot_url, error)
-        print(f"blf-companion: cannot open the autopilot link {options.autopilot_url}: {error}",
-              file=sys.stderr)
+        if len(vehicle_ids) == 1:
+            return run(mission, vehicle_ids[0], options[vehicle_ids[0]], stop=stop)
+        return run_several(mission, options, stop=stop)
+    except OSError as error:        # e.g. an autopilot URL's port is taken: nothing has flown
+        urls = ", ".join(o.autopilot_url for o in options.values())
+        log.error("cannot open the autopilot link(s) %s: %s", urls, error)
+        print(f"blf-companion: cannot open the autopilot link(s) {urls}: {error}", file=sys.stderr)
         return EXIT_BAD_INPUT
 
 

@@ -66,7 +66,7 @@ def _die_with_parent() -> None:
         pass
 
 
-@dataclass
+@dataclass(eq=False)
 class Child:
     """One child process with its output in ``log_path``."""
 
@@ -109,9 +109,16 @@ class FleetPlan:
     router: Child | None
     plant: Child | None
     companions: dict[int, Child]
+    """vehicle id -> the process flying it (vehicles may share one)"""
     watch_bus: BusConfig
     router_port: int | None = None
     """the router's TCP port on 127.0.0.1 (None: a mesh of peers)"""
+
+
+    @property
+    def companion_processes(self) -> list[Child]:
+        """Each companion process once, in vehicle order."""
+        return list(dict.fromkeys(self.companions.values()))
 
 
 class FleetStartError(RuntimeError):
@@ -138,8 +145,9 @@ def _wait_for_router(plan: FleetPlan, timeout_s: float = ROUTER_START_TIMEOUT_S)
 
 
 def plan_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: float,
-               port_base: int) -> FleetPlan:
-    """The processes of a run: Zenoh layout, the plant (SITL missions) and the companions."""
+               port_base: int, vehicles_per_process: int = 1) -> FleetPlan:
+    """The processes of a run: Zenoh layout, the plant (SITL missions) and the companions (one
+    process per vehicle; with a router, up to ``vehicles_per_process`` vehicles per process)."""
     python = sys.executable
     ids = mission.vehicle_ids
     ports = free_tcp_ports(len(ids) + 1)
@@ -166,12 +174,18 @@ def plan_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: fl
                                 "--listen-port-base", str(listen_base), "--log-dir", str(run_dir)],
                       run_dir / "plant.log")
         urls = {vid: f"udpin:127.0.0.1:{port_base + i}" for i, vid in enumerate(ids)}
-    companions = {
-        vid: Child(f"companion {vid}", [python, "-m", "blf_companion.companion", "--config", str(mission_path),
-                                        "--vehicle", str(vid), "--autopilot-url", urls[vid],
-                                        "--log-dir", str(run_dir), *zenoh_args[vid]],
-                   run_dir / f"companion_{vid}.out")
-        for vid in ids}
+    per_process = vehicles_per_process if router is not None else 1
+    companions = {}
+    for k in range(0, len(ids), per_process):
+        group = ids[k:k + per_process]
+        name = f"companion {group[0]}" if len(group) == 1 else f"companions {group[0]}-{group[-1]}"
+        vehicle_args = [a for vid in group for a in ("--vehicle", str(vid))]
+        url_args = ["--autopilot-url", urls[group[0]]] if len(group) == 1 else \
+            [a for vid in group for a in ("--autopilot-url", f"{vid}={urls[vid]}")]
+        child = Child(name, [python, "-m", "blf_companion.companion", "--config", str(mission_path),
+                             *vehicle_args, *url_args, "--log-dir", str(run_dir), *zenoh_args[group[0]]],
+                      run_dir / f"{name.replace(' ', '_')}.out")
+        companions.update(dict.fromkeys(group, child))
     return FleetPlan(router, plant, companions, watch, router_port=ports[-1] if router else None)
 
 
@@ -277,19 +291,21 @@ def _wall_budget_s(mission: Mission, speed: float) -> float:
 
 
 def run_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: float = 1.0,
-              port_base: int = 14540, compare_offline: bool = True, quiet: bool = False) -> int:
+              port_base: int = 14540, compare_offline: bool = True, quiet: bool = False,
+              vehicles_per_process: int = 1) -> int:
     """Fly ``mission`` with real processes; write the run folder and the report; return the exit status."""
     from .report import REAL_TIME_TOLERANCE, write_report
     from .simulate import simulate
 
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / CONFIG_FILE).write_text(yaml.safe_dump(mission.raw, sort_keys=False))
-    plan = plan_fleet(mission, mission_path.resolve(), run_dir.resolve(), speed=speed, port_base=port_base)
+    plan = plan_fleet(mission, mission_path.resolve(), run_dir.resolve(), speed=speed, port_base=port_base,
+                      vehicles_per_process=vehicles_per_process)
     board = StatusBoard(mission)
     events: list = []
     interrupted = False
     tty = sys.stdout.isatty() and not quiet
-    children = [c for c in (plan.router, plan.plant) if c is not None] + list(plan.companions.values())
+    children = [c for c in (plan.router, plan.plant) if c is not None] + plan.companion_processes
     session = None
     try:
         for child in children:
@@ -301,7 +317,7 @@ def run_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: flo
         deadline = time.monotonic() + _wall_budget_s(mission, speed)
         shown, next_line = 0, 0.0
         while True:
-            running = [c for c in plan.companions.values() if c.returncode is None]
+            running = [c for c in plan.companion_processes if c.returncode is None]
             if not running:
                 break
             if plan.plant is not None and plan.plant.returncode is not None:
@@ -330,9 +346,9 @@ def run_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: flo
     finally:
         # Every companion at once: one that stops first would look like a lost neighbour
         # (holding) to the others and turn their clean stop into a fail-safe.
-        for child in plan.companions.values():
+        for child in plan.companion_processes:
             child.signal(signal.SIGINT)
-        for child in plan.companions.values():
+        for child in plan.companion_processes:
             child.wait_or_kill(STOP_GRACE_S)
         for child in (plan.plant, plan.router):
             if child is not None:

@@ -5,6 +5,7 @@ The fake link is an ideal PX4: every command is accepted at once and takes effec
 the fake bus holds whatever neighbour states a test puts in it.
 """
 import copy
+import json
 import logging
 import math
 import socket
@@ -478,3 +479,66 @@ def test_autopilot_port_in_use_exits_2_without_a_traceback(tmp_path):
                                  "--log-dir", str(tmp_path / "run")], capture_output=True, text=True, timeout=60)
     assert result.returncode == 2
     assert "cannot open the autopilot link" in result.stderr and "Traceback" not in result.stderr
+
+
+# ---- several vehicles in one process --------------------------------------------------------
+
+
+def test_autopilot_urls_plain_for_one_vehicle_id_equals_url_for_several():
+    assert C.autopilot_urls(None, [1, 2]) == {1: None, 2: None}
+    assert C.autopilot_urls(["udpin:127.0.0.1:14540"], [1]) == {1: "udpin:127.0.0.1:14540"}
+    assert C.autopilot_urls(["2=udpin:127.0.0.1:14541", "1=/dev/ttyACM0,921600"], [1, 2]) == {
+        1: "/dev/ttyACM0,921600", 2: "udpin:127.0.0.1:14541"}
+    with pytest.raises(ValueError, match="give ID=URL"):
+        C.autopilot_urls(["udpin:127.0.0.1:14540"], [1, 2])
+    with pytest.raises(ValueError, match="vehicle 3 is not one of --vehicle"):
+        C.autopilot_urls(["3=udpin:127.0.0.1:14540"], [1, 2])
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--vehicle", "1"], "given twice"),
+    (["--vehicle", "2", "--zenoh-listen", "tcp/127.0.0.1:7447"], "--zenoh-listen takes one --vehicle"),
+    (["--vehicle", "2", "--autopilot-url", "udpin:127.0.0.1:14540"], "give ID=URL"),
+])
+def test_several_vehicles_bad_flags_exit_2_with_one_line(tmp_path, capsys, extra, message):
+    path = write_mission(tmp_path)
+    assert C.main(["--config", str(path), "--vehicle", "1", *extra, "--log-dir", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
+
+
+class SharedProcessLink(FakeLink):
+    """A FakeLink with what run_several needs: a file descriptor to watch, and close()."""
+
+    def __init__(self, fail_with=None, on_fail=None):
+        super().__init__()
+        self._pair = socket.socketpair()
+        self.fail_with, self.on_fail = fail_with, on_fail
+
+    def fileno(self):
+        return self._pair[0].fileno()
+
+    def poll(self, timeout_s=0.0):
+        if self.fail_with is not None:
+            self.on_fail()
+            raise self.fail_with
+        return super().poll(timeout_s)
+
+    def close(self):
+        for s in self._pair:
+            s.close()
+
+
+def test_a_vehicle_whose_loop_raises_is_aborted_and_the_others_fly_on(tmp_path):
+    mission = load_mission(write_mission(tmp_path))
+    stop = C.threading.Event()
+    links = {1: SharedProcessLink(), 2: SharedProcessLink(RuntimeError("decoder bug"), stop.set)}
+    options = {vid: C.Options(autopilot_url="fake", bus=None, log_dir=tmp_path, duration_s=mission.duration_s)
+               for vid in links}
+    status = C.run_several(mission, options, link_factory=lambda m, vid, o: links[vid],
+                           bus_factory=lambda m, vid, o: FakeBus(m.neighbours(vid)), stop=stop)
+    summaries = {vid: json.loads((tmp_path / f"companion_{vid}.json").read_text()) for vid in links}
+    assert summaries[2]["status"] == "aborted" and summaries[2]["exit_code"] == 1
+    assert any("RuntimeError: decoder bug" in e["detail"] for e in summaries[2]["events"])
+    assert summaries[1]["status"] == "stopped" and summaries[1]["exit_code"] == 0   # the stop, not the crash
+    assert status == 1                        # the worst of the two

@@ -151,3 +151,38 @@ def test_launcher_waits_for_a_slow_router_and_reports_one_that_dies(tmp_path):
     dead = _router_plan(tmp_path, "import sys; sys.exit(3)", free_tcp_ports(1)[0])
     with pytest.raises(FleetStartError, match="exited with 3"):
         _wait_for_router(dead, timeout_s=10.0)
+
+
+def test_vehicles_sharing_processes_fly_with_their_own_logs(tmp_path):
+    n = 6                                                   # above the mesh limit: a router
+    offsets = [[2.0 * (k % 3), 2.0 * (k // 3), 0.0] for k in range(n)]
+    mission = {
+        "fleet": "shared", "duration_s": 3.0, "gravity_mps2": 9.81,
+        "controller": {
+            "gains": {a: {"k_pos": 1.0, "k_vel": 4.0} for a in "xyz"} | {"attitude": {"k_att": 40.0, "k_rate": 40.0}},
+            "omega": {a: {"track_m": 0.5, "pair_m": 0.5} for a in "xyz"} | {"attitude_rad": 1.5}},
+        "graph": {"edges": [[k + 1, (k + 1) % n + 1] for k in range(n)]},
+        "reference": {"type": "hover", "point_m": [0.0, 0.0, 5.0]},
+        "vehicle_defaults": {"mass_kg": 1.47, "inertia_kgm2": [0.01152, 0.01152, 0.0218],
+                             "max_thrust_n": 30.0, "max_torque_nm": [3.0, 3.0, 0.75]},
+        "vehicles": [{"id": k + 1, "offset_m": off, "initial": {"position_m": [off[0], off[1], 5.0]}}
+                     for k, off in enumerate(offsets)],
+        "companion": {"end_action": "hold"},
+    }
+    path = tmp_path / "shared.yaml"
+    path.write_text(yaml.safe_dump(mission))
+    out = tmp_path / "run"
+    status = fleet(["run", str(path), "--out", str(out), "--speed", "2", "--port-base", "25740",
+                    "--quiet", "--no-compare", "--vehicles-per-process", "3"])
+    assert status == 0
+    assert sorted(p.name for p in out.glob("companion*.out")) == ["companions_1-3.out", "companions_4-6.out"]
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["status"] == "completed" and m["min_barrier_margin"] > 0
+    for rate in m["setpoint_rate_hz"]:
+        assert rate == pytest.approx(100.0, rel=0.05)       # every vehicle answered every sample
+    for vid in range(1, n + 1):
+        summary = json.loads((out / f"companion_{vid}.json").read_text())
+        assert summary["status"] == "completed" and summary["track_cpu"]["vehicles_in_process"] == 3
+        lines = (out / f"companion_{vid}.log").read_text().splitlines()
+        assert len(lines) > 10 and all(f" companion {vid} " in line for line in lines)
+    assert not processes_mentioning(str(out))
