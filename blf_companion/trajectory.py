@@ -6,7 +6,9 @@ differences): the BLF law needs the reference velocity and acceleration (alpha-d
 and jerk lets a command filter or feed-forward go one level further.
 
 ``t`` is mission time [s]. A scalar ``t`` gives arrays of shape (3,); a 1-D array of n times gives
-arrays of shape (n, 3).
+arrays of shape (n, 3). ``sample_one(t)`` gives the same for one time as plain-float tuples, for
+the companion's per-step path; closed-form primitives write their formula once (``_terms``, given
+``math`` or ``numpy``) and serve both.
 
 Primitives: :class:`Hover`, :class:`Line`, :class:`Helix` (the paper's Eq. 34), :class:`Waypoints`
 (rest-to-rest legs with a septic smoothstep), and :class:`Offset` (a per-vehicle reference: the
@@ -15,6 +17,7 @@ centre plus a constant formation offset).
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
@@ -58,13 +61,41 @@ class Trajectory(ABC):
             derivatives = derivatives[:, 0, :]
         return TrajectorySample(*derivatives)
 
+    def sample_one(self, t: float) -> tuple[tuple, tuple, tuple, tuple]:
+        """(position, velocity, acceleration, jerk) at one mission time ``t`` [s], each a tuple of
+        3 floats [m, m/s, m/s², m/s³; ENU world]; the same values as :meth:`sample`."""
+        return tuple(tuple(row) for row in self._derivatives(np.array([float(t)]))[:, 0, :].tolist())
+
     @abstractmethod
     def _derivatives(self, t: np.ndarray) -> np.ndarray:
         """Array (4, n, 3): position, velocity, acceleration, jerk at the n times ``t`` [s]."""
 
 
+class ClosedForm(Trajectory):
+    """A trajectory given by one formula, :meth:`_terms`, evaluated with numpy for arrays of
+    times and with math for :meth:`sample_one`."""
+
+    @abstractmethod
+    def _terms(self, m, t) -> tuple:
+        """((x, y, z) position, velocity, acceleration, jerk) at ``t``: floats when ``m`` is
+        math and ``t`` a float, arrays (or constants) when ``m`` is numpy and ``t`` an array."""
+
+    def _derivatives(self, t: np.ndarray) -> np.ndarray:
+        out = np.empty((4, t.size, 3))
+        for k, row in enumerate(self._terms(np, t)):
+            for axis, value in enumerate(row):
+                out[k, :, axis] = value
+        return out
+
+    def sample_one(self, t: float) -> tuple[tuple, tuple, tuple, tuple]:
+        return tuple(tuple(float(v) for v in row) for row in self._terms(math, float(t)))
+
+
+_ZERO = (0.0, 0.0, 0.0)
+
+
 @dataclass(frozen=True, eq=False)
-class Hover(Trajectory):
+class Hover(ClosedForm):
     """Stay at one point."""
 
     point: ArrayLike
@@ -73,14 +104,12 @@ class Hover(Trajectory):
     def __post_init__(self) -> None:
         object.__setattr__(self, "point", _vector3(self.point, "point"))
 
-    def _derivatives(self, t: np.ndarray) -> np.ndarray:
-        out = np.zeros((4, t.size, 3))
-        out[0] = self.point
-        return out
+    def _terms(self, m, t) -> tuple:
+        return tuple(self.point.tolist()), _ZERO, _ZERO, _ZERO
 
 
 @dataclass(frozen=True, eq=False)
-class Line(Trajectory):
+class Line(ClosedForm):
     """Constant velocity: p(t) = start + velocity * t."""
 
     start: ArrayLike
@@ -92,15 +121,13 @@ class Line(Trajectory):
         object.__setattr__(self, "start", _vector3(self.start, "start"))
         object.__setattr__(self, "velocity", _vector3(self.velocity, "velocity"))
 
-    def _derivatives(self, t: np.ndarray) -> np.ndarray:
-        out = np.zeros((4, t.size, 3))
-        out[0] = self.start + t[:, None] * self.velocity
-        out[1] = self.velocity
-        return out
+    def _terms(self, m, t) -> tuple:
+        (x, y, z), (vx, vy, vz) = self.start.tolist(), self.velocity.tolist()
+        return (x + vx * t, y + vy * t, z + vz * t), (vx, vy, vz), _ZERO, _ZERO
 
 
 @dataclass(frozen=True, eq=False)
-class Helix(Trajectory):
+class Helix(ClosedForm):
     """The paper's reference (Eq. 34), generalised; a circle when ``climb_rate_mps`` is 0.
 
     x = cx + R sin(w t + phi0),  y = cy + R cos(w t + phi0),  z = cz + vz t.
@@ -128,20 +155,16 @@ class Helix(Trajectory):
                 raise ValueError(f"{name} must be finite (got {value})")
             object.__setattr__(self, name, value)
 
-    def _derivatives(self, t: np.ndarray) -> np.ndarray:
-        radius, rate = self.radius_m, self.angular_rate_rad_s
+    def _terms(self, m, t) -> tuple:
+        radius, rate, vz = self.radius_m, self.angular_rate_rad_s, self.climb_rate_mps
+        cx, cy, cz = self.centre.tolist()
         angle = rate * t + self.phase_rad
-        sin, cos = np.sin(angle), np.cos(angle)
-        out = np.zeros((4, t.size, 3))
+        sin, cos = m.sin(angle), m.cos(angle)
         # Successive derivatives of (R sin, R cos) rotate by 90 degrees and scale by w.
-        out[0, :, 0], out[0, :, 1] = radius * sin, radius * cos
-        out[1, :, 0], out[1, :, 1] = radius * rate * cos, -radius * rate * sin
-        out[2, :, 0], out[2, :, 1] = -radius * rate**2 * sin, -radius * rate**2 * cos
-        out[3, :, 0], out[3, :, 1] = -radius * rate**3 * cos, radius * rate**3 * sin
-        out[0] += self.centre
-        out[0, :, 2] += self.climb_rate_mps * t
-        out[1, :, 2] = self.climb_rate_mps
-        return out
+        return ((cx + radius * sin, cy + radius * cos, cz + vz * t),
+                (radius * rate * cos, -radius * rate * sin, vz),
+                (-radius * rate**2 * sin, -radius * rate**2 * cos, 0.0),
+                (-radius * rate**3 * cos, radius * rate**3 * sin, 0.0))
 
 
 def septic_smoothstep(tau: np.ndarray) -> np.ndarray:
@@ -232,3 +255,8 @@ class Offset(Trajectory):
         out = self.base._derivatives(t).copy()
         out[0] += self.offset_m
         return out
+
+    def sample_one(self, t: float) -> tuple[tuple, tuple, tuple, tuple]:
+        (x, y, z), v, a, j = self.base.sample_one(t)
+        ox, oy, oz = self.offset_m.tolist()
+        return (x + ox, y + oy, z + oz), v, a, j

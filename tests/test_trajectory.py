@@ -183,3 +183,20 @@ def test_bad_waypoints_are_rejected(points, speed, match):
 def test_trajectory_vectors_are_read_only():
     with pytest.raises(ValueError):
         PAPER_HELIX.centre[0] = 1.0
+
+
+@pytest.mark.parametrize("trajectory", [
+    Hover([1.0, -2.0, 3.0]),
+    Line([1.0, 2.0, 3.0], [0.5, -0.25, 0.1]),
+    Helix([0.5, -1.0, 10.0], 4.0, 0.5, phase_rad=0.3, climb_rate_mps=-0.1),
+    Waypoints([[0, 0, 1], [3, 4, 1], [3, 4, 6]], speed_mps=1.5, start_time_s=0.5),
+    Offset(Helix([0.0, 0.0, 10.0], 4.0, 0.5), [2.0, -1.0, 0.5]),
+    Offset(Waypoints([[0, 0, 1], [3, 4, 1]], speed_mps=2.0), [1.0, 1.0, 0.0]),
+])
+def test_sample_one_gives_the_array_samples_as_float_tuples(trajectory):
+    for t in (0.0, 0.37, 1.0, 2.5, 7.9):
+        one = trajectory.sample_one(t)
+        s = trajectory.sample(t)
+        for got, want in zip(one, (s.position_m, s.velocity_mps, s.acceleration_mps2, s.jerk_mps3)):
+            assert len(got) == 3 and all(type(x) is float for x in got)
+            np.testing.assert_allclose(got, want, rtol=1e-13, atol=1e-13)
