@@ -28,6 +28,9 @@ from __future__ import annotations
 import errno
 import logging
 import socket
+import struct
+import sys
+import time
 from dataclasses import dataclass, fields
 
 from pymavlink.dialects.v20 import common as mavlink
@@ -42,6 +45,9 @@ CRC_LEN = 2
 SIGNATURE_LEN = 13
 MAX_DATAGRAM_BYTES = 1200
 MAX_LEARNED_PEERS = 4
+SO_TIMESTAMPNS = 35                 # Linux (asm-generic/socket.h); Python's socket module lacks it
+_TIMESPEC = struct.Struct("@qq")    # struct timespec: seconds, nanoseconds
+_ANCILLARY_BYTES = socket.CMSG_SPACE(_TIMESPEC.size)
 
 
 @dataclass
@@ -82,6 +88,14 @@ class Endpoint:
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
         self.sock.bind(listen_address)
         self.sock.setblocking(False)
+        self.kernel_timestamps = False
+        """True when arrival times come from the kernel (else: when the datagram is read)"""
+        if sys.platform.startswith("linux"):
+            try:
+                self.sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+                self.kernel_timestamps = True
+            except OSError:
+                pass
         self.listen_address = self.sock.getsockname()
         self.fixed_peers = list(destinations)
         self.learned_peers: list[tuple[str, int]] = []
@@ -122,19 +136,26 @@ class Endpoint:
     def receive(self, max_datagrams: int = 64) -> list[tuple[mavlink.MAVLink_message, bytes]]:
         """Read up to ``max_datagrams`` pending datagrams; returns the accepted (message, frame)
         pairs in order. The bound keeps one flooded vehicle from starving the others."""
+        return [(message, frame) for message, frame, _ in self.receive_timed(max_datagrams)]
+
+    def receive_timed(self, max_datagrams: int = 64) -> list[tuple[mavlink.MAVLink_message, bytes, float]]:
+        """As :meth:`receive`, each message with its datagram's arrival time [s; UNIX wall
+        clock]: the kernel's receive timestamp where the OS gives one (``kernel_timestamps``),
+        so a busy reader does not stretch the times it measures."""
         accepted = []
         for _ in range(max_datagrams):
             try:
-                data, address = self.sock.recvfrom(65535)
+                data, ancillary, _flags, address = self.sock.recvmsg(65535, _ANCILLARY_BYTES)
             except (BlockingIOError, InterruptedError):
                 break
             except OSError:          # ICMP errors from earlier sends surface here; not fatal
                 continue
+            arrival_s = _arrival_time(ancillary)
             self.counters.datagrams += 1
             messages = self._decode_datagram(data)
             if messages:
                 self._learn_peer(address)
-                accepted.extend(messages)
+                accepted.extend((message, frame, arrival_s) for message, frame in messages)
         return accepted
 
     def _decode_datagram(self, data: bytes) -> list[tuple[mavlink.MAVLink_message, bytes]]:
@@ -197,6 +218,15 @@ class Endpoint:
 
     def close(self) -> None:
         self.sock.close()
+
+
+def _arrival_time(ancillary) -> float:
+    """A datagram's kernel receive timestamp [s; UNIX] from recvmsg's ancillary data, else now."""
+    for level, kind, payload in ancillary:
+        if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(payload) >= _TIMESPEC.size:
+            seconds, nanoseconds = _TIMESPEC.unpack_from(payload)
+            return seconds + nanoseconds * 1e-9
+    return time.time()
 
 
 def _datagrams(frames: list[bytes]):

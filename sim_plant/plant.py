@@ -178,6 +178,7 @@ class Plant:
         # Per vehicle: (time_boot_ms, wall time) of the last telemetry samples sent, newest last,
         # so a SET_ATTITUDE_TARGET stamped with a sample's time_boot_ms gives the loop latency.
         self._samples_sent = [deque(maxlen=8) for _ in range(n)]
+        self._arrival_s = math.nan      # [s; UNIX] arrival of the datagram being handled
         self.setpoints_received = np.zeros(n, dtype=int)
         self.setpoints_late = np.zeros(n, dtype=int)
         self._next_log_s = math.inf
@@ -273,10 +274,11 @@ class Plant:
         for key, _ in ready:
             i = key.data
             endpoint = self.endpoints[i]
-            for message, frame in endpoint.receive():
+            for message, frame, arrival_s in endpoint.receive_timed():
                 handler = self._handlers.get(message.id)
                 if handler is None:
                     continue
+                self._arrival_s = arrival_s
                 try:
                     handler(i, message, frame)
                 except Exception:      # noqa: BLE001 - one bad message must not stop the fleet
@@ -336,7 +338,7 @@ class Plant:
             queue = endpoint.queue
             if d[r_att]:
                 queue(builder.fill_attitude(i, time_ms, snapshot))
-                self._samples_sent[i].append((time_ms, time.monotonic()))
+                self._samples_sent[i].append((time_ms, time.time()))
             if d[r_quat]:
                 queue(builder.fill_attitude_quaternion(i, time_ms, snapshot))
             if d[r_local]:
@@ -410,16 +412,18 @@ class Plant:
             self._warn_once(i, f"SET_ATTITUDE_TARGET rejected: {reason}")
 
     def _record_loop_latency(self, i: int, sample_ms: int) -> None:
-        """Count a setpoint; if it names a recent telemetry sample, log how long the loop took."""
+        """Count a setpoint; if it names a recent telemetry sample, log how long the loop took:
+        from that sample's send to the setpoint's arrival at our socket (both UNIX wall time)."""
         self.setpoints_received[i] += 1
-        sent = self._samples_sent[i]
+        sent, arrival_s = self._samples_sent[i], self._arrival_s
         for k in range(len(sent) - 1, -1, -1):
             if sent[k][0] == sample_ms:
-                late = k != len(sent) - 1          # a newer sample went out before this answer
+                # late: a newer sample had gone out before this answer arrived
+                late = any(sent_s < arrival_s for _, sent_s in list(sent)[k + 1:])
                 self.setpoints_late[i] += late
                 if self._setpoint_logs and self.release_time_s is not None:
                     self._setpoint_logs[i].write((sample_ms / 1000 - self.release_time_s,
-                                                  (time.monotonic() - sent[k][1]) * 1e3, late))
+                                                  (arrival_s - sent[k][1]) * 1e3, late))
                 return
 
     def _on_command_long(self, i: int, msg, frame: bytes) -> None:

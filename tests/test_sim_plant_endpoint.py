@@ -3,6 +3,7 @@
 The endpoint under test listens on an OS-assigned port; a plain UDP socket plays the peer."""
 import hashlib
 import socket
+import sys
 import struct
 import time
 
@@ -162,4 +163,22 @@ def test_outgoing_frames_are_signed_with_the_key(peer):
     assert hashlib.sha256(KEY + frame[:-6]).digest()[:6] == frame[-6:]
     timestamp = int.from_bytes(frame[-12:-6], "little")
     assert abs(timestamp - signing_clock_now()) < 5 * 100_000      # follows the wall clock
+    ep.close()
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="kernel receive timestamps: Linux")
+def test_arrival_time_is_when_the_datagram_arrived_not_when_it_was_read(peer):
+    ep = make_endpoint(peer)
+    assert ep.kernel_timestamps
+    sent_s = time.time()
+    peer.sendto(heartbeat_frame(), ep.listen_address)
+    time.sleep(0.3)                               # the reader is busy elsewhere for a while
+    got = []
+    deadline = time.monotonic() + 2.0
+    while not got and time.monotonic() < deadline:
+        got = ep.receive_timed()
+    read_s = time.time()
+    (message, _frame, arrival_s), = got
+    assert message.get_type() == "HEARTBEAT"
+    assert sent_s <= arrival_s < sent_s + 0.1 and read_s - arrival_s >= 0.25
     ep.close()
