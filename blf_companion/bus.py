@@ -404,7 +404,11 @@ class NeighbourBus:
         neighbour_timeout_s: float = DEFAULT_NEIGHBOUR_TIMEOUT_S,
         stale_after_s: float | None = DEFAULT_STALE_AFTER_S,
         clock: Callable[[], float] = time.monotonic,
+        session: zenoh.Session | None = None,
     ):
+        """``session``: an open session to share (vehicles flown by one process); its owner
+        closes it, and :meth:`close` then only undeclares this bus' token, subscribers and
+        publisher. None: the bus opens its own from ``config`` and closes it."""
         if not _FLEET_NAME.fullmatch(fleet):
             raise ValueError(f"fleet name {fleet!r} must match {_FLEET_NAME.pattern}")
         self.fleet = fleet
@@ -420,10 +424,15 @@ class NeighbourBus:
         self._start: MissionStart | None = None
         self._rejected_starts = 0
         self._next_sequence = 0
-        self._session = zenoh.open(build_zenoh_config(config))
-        # close() closes it; so does interpreter exit if nobody did (zenoh threads calling back
-        # into a finalising interpreter abort the process).
-        self._close_session = weakref.finalize(self, self._session.close)
+        self._declared: list = []
+        if session is None:
+            self._session = zenoh.open(build_zenoh_config(config))
+            # close() closes it; so does interpreter exit if nobody did (zenoh threads calling
+            # back into a finalising interpreter abort the process).
+            self._close = weakref.finalize(self, self._session.close)
+        else:
+            self._session = session
+            self._close = weakref.finalize(self, self._undeclare, self._declared)
         try:
             self._declare()
         except BaseException:
@@ -457,6 +466,13 @@ class NeighbourBus:
             express=True,  # no batching: latency over throughput
         )
         self._token = session.liveliness().declare_token(alive_key(self.fleet, self.vehicle_id))
+        # Undeclared in reverse on close() of a shared session: the token first.
+        self._declared += [*self._subscribers, self._start_queryable, self._publisher, self._token]
+
+    @staticmethod
+    def _undeclare(declared: list) -> None:
+        while declared:
+            declared.pop().undeclare()
 
     def _read_states(self) -> None:
         """Move every neighbour sample that has arrived into the filter (call under the lock)."""
@@ -645,8 +661,9 @@ class NeighbourBus:
     # -- lifetime -------------------------------------------------------------------------------
 
     def close(self) -> None:
-        """Close the session (idempotent); neighbours see this vehicle's token disappear."""
-        self._close_session()
+        """Close the session, or leave a shared one (idempotent); neighbours see this vehicle's
+        token disappear."""
+        self._close()
 
     def __enter__(self) -> NeighbourBus:
         return self

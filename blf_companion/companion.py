@@ -52,6 +52,7 @@ import argparse
 import contextlib
 import contextvars
 import enum
+import functools
 import gc
 import json
 import logging
@@ -67,10 +68,11 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+import zenoh
 from pymavlink.dialects.v20 import common as mavlink
 
 from . import assembly, frames
-from .bus import BusConfig, NeighbourBus, StatusFlags
+from .bus import BusConfig, NeighbourBus, StatusFlags, build_zenoh_config
 from .control.formation import ControlOutput, predict_neighbour_error
 from .link import COMPANION_COMPONENT, PX4_AUTO, PX4_AUTO_LOITER, Link, Offboard, OffboardState
 from .mission import Mission, MissionError, check_barrier_precondition, load_mission
@@ -216,15 +218,32 @@ def default_link(mission: Mission, vehicle_id: int, options: Options) -> Link:
                                      mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: -1})
 
 
-def default_bus(mission: Mission, vehicle_id: int, options: Options) -> NeighbourBus:
-    """The zenoh neighbour bus of ``vehicle_id``."""
+def default_bus(mission: Mission, vehicle_id: int, options: Options, session=None) -> NeighbourBus:
+    """The zenoh neighbour bus of ``vehicle_id`` (on its own session, or on ``session``)."""
     return NeighbourBus(options.bus, mission.fleet, vehicle_id, mission.neighbours(vehicle_id),
-                        neighbour_timeout_s=mission.companion.neighbour_timeout_s)
+                        neighbour_timeout_s=mission.companion.neighbour_timeout_s, session=session)
 
 
 # ---------------------------------------------------------------------------------------------
 # The process
 # ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class Answer:
+    """A control step whose setpoint has left (Companion.respond), for Companion.record."""
+
+    t: float                      # mission time of the sample [s]
+    started: bool                 # the mission clock has started
+    logged: bool                  # tracking and sent: the step gets a CSV row
+    sample: object                # the Telemetry answered
+    p_d: tuple                    # reference position [m; ENU]
+    v_d: tuple                    # reference velocity [m/s; ENU]
+    out: ControlOutput
+    rate_ff: tuple                # body-rate feed-forward sent [rad/s; FLU]
+    compute_us: float             # control step wall time [µs]
+    latency_ms: float             # sample received -> setpoint sent [ms] (NaN: not sent)
+    neighbour_age_max_ms: float   # oldest neighbour sample used [ms] (NaN: none)
 
 
 class Companion:
@@ -348,9 +367,17 @@ class Companion:
     def run_once(self, timeout_s: float) -> None:
         """One loop iteration: wait up to ``timeout_s`` for telemetry, step on a fresh sample,
         then the phase logic."""
+        self.finish_iteration(self.answer_telemetry(timeout_s))
+
+    def answer_telemetry(self, timeout_s: float) -> Answer | None:
+        """The first half of an iteration: wait up to ``timeout_s``, answer a fresh sample."""
         sample = self.link.poll(timeout_s)
-        if sample is not None:
-            self.on_sample(sample)
+        return None if sample is None else self.respond(sample)
+
+    def finish_iteration(self, answer: Answer | None) -> None:
+        """The second half: record the answered step (if any), then the phase logic."""
+        if answer is not None:
+            self.record(answer)
         self.advance()
 
     def crashed(self, error: BaseException) -> None:
@@ -379,10 +406,16 @@ class Companion:
     # ---- the control step (hot path) ------------------------------------------------------------
     def on_sample(self, sample) -> None:
         """One fresh telemetry sample: control step, setpoint, bus, log row."""
+        answer = self.respond(sample)
+        if answer is not None:
+            self.record(answer)
+
+    def respond(self, sample) -> Answer | None:
+        """The latency path of a step: reference, neighbours, control step, setpoint out.
+        Returns what :meth:`record` needs, or None if the step refused its input."""
         started = self.t0_autopilot_s is not None
         t = max(sample.time_s - self.t0_autopilot_s, 0.0) if started else 0.0
         self.mission_time_s = t
-        tracking = self.phase is Phase.TRACK
         p_d, v_d, a_d, j_d = self._reference_at(t)
         if self.hover_point is not None:
             p_d, v_d, a_d, j_d = join_reference(p_d, v_d, a_d, j_d, self.hover_point, t,
@@ -403,24 +436,32 @@ class Companion:
         except ValueError as error:               # non-finite input: never sent to a motor
             if self.phase in FLYING_PHASES and self.fault is None:
                 self.fault = ("aborted", f"control step refused its input: {error}")
-            return
+            return None
         compute_us = (time.perf_counter() - step_start) * 1e6
         rate_ff = frames.euler_rates_to_body_rates_tuple(out.euler_d, out.euler_rate_d)
         sent = self.offboard.streaming and self.fault is None
+        latency_ms = math.nan
         if sent:
             self.link.send_attitude_target(out.euler_d, rate_ff, out.thrust_norm, sample.time_s)
             latency_ms = (time.perf_counter() - sample.received_s) * 1e3
             self.latencies_ms.append(latency_ms)
         self.steps += 1
+        return Answer(t, started, self.phase is Phase.TRACK and sent, sample, p_d, v_d, out, rate_ff,
+                      compute_us, latency_ms, age_max_s * 1e3 if neighbours else math.nan)
+
+    def record(self, answer: Answer) -> None:
+        """The rest of a step, off the latency path: our state on the bus, the log row, the
+        barrier watch, the next reference."""
+        a, out, sample = answer, answer.out, answer.sample
         flags = self._flags if out.breach is None else self._flags | StatusFlags.BREACH
-        self.bus.publish(t if started else 0.0, sample.position_m, sample.velocity_mps, out.error,
+        self.bus.publish(a.t if a.started else 0.0, sample.position_m, sample.velocity_mps, out.error,
                          out.error_rate, flags)
-        if tracking and sent:
-            age_ms = age_max_s * 1e3 if neighbours else math.nan
-            self.csv.write(controller_row(t, sample.position_m, sample.velocity_mps, sample.euler_rad,
-                                          p_d, v_d, out, rate_ff, compute_us, latency_ms, age_ms))
+        if a.logged:
+            self.csv.write(controller_row(a.t, sample.position_m, sample.velocity_mps, sample.euler_rad,
+                                          a.p_d, a.v_d, out, a.rate_ff, a.compute_us, a.latency_ms,
+                                          a.neighbour_age_max_ms))
             self._watch_barriers(out)
-        self._prefetch_reference(t)
+        self._prefetch_reference(a.t)
 
     def _reference_at(self, t: float) -> tuple:
         """The formation reference (p, v, a, j) at mission time ``t`` (prefetched if predicted)."""
@@ -430,13 +471,11 @@ class Companion:
         return self._sample_reference(t)
 
     def _sample_reference(self, t: float) -> tuple:
-        ref = self.reference.sample(t)
-        return (ref.position_m.tolist(), ref.velocity_mps.tolist(), ref.acceleration_mps2.tolist(),
-                ref.jerk_mps3.tolist())
+        return self.reference.sample_one(t)
 
     def _prefetch_reference(self, t: float) -> None:
         """After the setpoint has left, sample the reference at the next telemetry time predicted
-        from the last interval (keeps numpy's per-call cost off the latency path)."""
+        from the last interval (keeps the reference's cost off the latency path)."""
         t_next = t + max(t - self._last_t, 0.0) if math.isfinite(self._last_t) else t
         self._last_t = t
         if not abs(self._prefetched[0] - t_next) < PREFETCH_MATCH_S:   # (NaN: nothing cached)
@@ -720,7 +759,7 @@ def run(mission: Mission, vehicle_id: int, options: Options, *,
 
 def run_several(mission: Mission, options: dict[int, Options], *,
                 link_factory: Callable[[Mission, int, Options], Link] = default_link,
-                bus_factory: Callable[[Mission, int, Options], NeighbourBus] = default_bus,
+                bus_factory: Callable[[Mission, int, Options], NeighbourBus] | None = None,
                 stop: threading.Event | None = None) -> int:
     """Fly the vehicles ``options`` names (id -> Options) from this one process; returns the
     worst exit status.
@@ -730,8 +769,26 @@ def run_several(mission: Mission, options: dict[int, Options], *,
     loop serves them all (a vehicle steps when its telemetry arrives, and runs its phase logic at
     least every LOOP_PERIOD_S). A vehicle whose loop raises is aborted, handed to Hold and closed;
     the others fly on. Log records are tagged with the vehicle being served (:func:`serving`).
+    Without a ``bus_factory`` the buses share one zenoh session (the vehicles' Zenoh settings
+    must then agree): traffic between vehicles of this process stays in it, and the router
+    sees one client.
     """
     stop = stop or threading.Event()
+    session = None
+    if bus_factory is None:
+        configs = {o.bus for o in options.values()}
+        if len(configs) != 1:
+            raise ValueError("vehicles sharing a process need the same Zenoh settings")
+        session = zenoh.open(build_zenoh_config(configs.pop()))
+        bus_factory = functools.partial(default_bus, session=session)
+    try:
+        return _serve_vehicles(mission, options, link_factory, bus_factory, stop)
+    finally:
+        if session is not None:
+            session.close()
+
+
+def _serve_vehicles(mission, options, link_factory, bus_factory, stop) -> int:
     companions: list[Companion] = []
     try:
         for vehicle_id, vehicle_options in options.items():
@@ -762,27 +819,40 @@ def run_several(mission: Mission, options: dict[int, Options], *,
         while active:
             ready = {key.data.vehicle_id for key, _ in selector.select(LOOP_PERIOD_S)}
             now = time.monotonic()
-            for companion in list(active):
-                vehicle_id = companion.vehicle_id
-                if vehicle_id not in ready and now - last_run_s[vehicle_id] < LOOP_PERIOD_S:
-                    continue
-                last_run_s[vehicle_id] = now
-                with serving(vehicle_id):
-                    try:
-                        companion.run_once(0.0)
-                    except Exception as error:     # noqa: BLE001 - this vehicle only
-                        log.exception("vehicle %d: the companion loop failed", vehicle_id)
-                        companion.crashed(error)
-                    if companion.phase is Phase.DONE:
-                        selector.unregister(companion.link.fileno())
+            due = [c for c in active if c.vehicle_id in ready or now - last_run_s[c.vehicle_id] >= LOOP_PERIOD_S]
+            # Every due vehicle's setpoint first, then everyone's bookkeeping: a vehicle whose
+            # telemetry came in the same wake-up does not wait for the others' logs.
+            answers = {}
+            for companion in due:
+                last_run_s[companion.vehicle_id] = now
+                answers[companion.vehicle_id] = _guarded(companion, companion.answer_telemetry, 0.0)
+            for companion in due:
+                _guarded(companion, companion.finish_iteration, answers[companion.vehicle_id])
+                if companion.phase is Phase.DONE:
+                    selector.unregister(companion.link.fileno())
+                    with serving(companion.vehicle_id):
                         companion.close()
-                        active.remove(companion)
+                    active.remove(companion)
     finally:
         for companion in active:                   # only on an exception escaping the loop
             with serving(companion.vehicle_id):
                 companion.finish("aborted", EXIT_FAILED, "the process stopped")
                 companion.close()
     return max(c.exit_code for c in companions)
+
+
+def _guarded(companion: Companion, method: Callable, *args):
+    """``method(*args)`` for one vehicle of run_several; if it raises, that vehicle is aborted
+    (crashed) and the others go on. Returns its result (None after a failure)."""
+    with serving(companion.vehicle_id):
+        if companion.phase is Phase.DONE:
+            return None
+        try:
+            return method(*args)
+        except Exception as error:              # noqa: BLE001 - this vehicle only
+            log.exception("vehicle %d: the companion loop failed", companion.vehicle_id)
+            companion.crashed(error)
+            return None
 
 
 _SERVING: contextvars.ContextVar[int | None] = contextvars.ContextVar("serving", default=None)

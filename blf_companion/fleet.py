@@ -218,6 +218,12 @@ class StatusBoard:
             if view is not None and (view.state is None or state.sequence > view.state.sequence):
                 view.state, view.received_wall_s = state, time.monotonic()
 
+    def read(self, subscribers) -> None:
+        """Take every record waiting in ``subscribers`` (zenoh subscribers with a channel)."""
+        for subscriber in subscribers:
+            while (sample := subscriber.try_recv()) is not None:
+                self.on_sample(sample)
+
     def mission_time(self) -> float:
         """Latest mission time any vehicle reported [s] (0 before the first record)."""
         with self.lock:
@@ -313,10 +319,14 @@ def run_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: flo
             if child is plan.router:
                 _wait_for_router(plan)
         session = zenoh.open(build_zenoh_config(plan.watch_bus))
-        subscriber = session.declare_subscriber(state_key(mission.fleet, "*"), board.on_sample)
+        # The newest record per vehicle waits in a zenoh-side ring, read once per refresh: no
+        # Python per record (a 50-vehicle fleet publishes 5000 a second).
+        rings = [session.declare_subscriber(state_key(mission.fleet, vid), zenoh.handlers.RingChannel(1))
+                 for vid in mission.vehicle_ids]
         deadline = time.monotonic() + _wall_budget_s(mission, speed)
         shown, next_line = 0, 0.0
         while True:
+            board.read(rings)
             running = [c for c in plan.companion_processes if c.returncode is None]
             if not running:
                 break
@@ -336,7 +346,8 @@ def run_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: flo
                 running[0].process.wait(STATUS_PERIOD_S)
             except subprocess.TimeoutExpired:
                 pass
-        subscriber.undeclare()
+        for ring in rings:
+            ring.undeclare()
     except FleetStartError as error:
         events.append(make_event(0.0, "aborted", None, str(error)))
     except KeyboardInterrupt:

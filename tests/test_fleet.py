@@ -129,6 +129,19 @@ def test_status_board_margins_and_lines_from_state_records():
     assert len(lines) == 5 and "starting" in lines[3] and "tracking" in lines[1]
     assert "2.0 / 60 s" in lines[-1]
 
+    class Ring:                                    # a zenoh subscriber with a channel, as read()
+        def __init__(self, *payloads):             # sees it: try_recv() until None
+            self.samples = [SimpleNamespace(payload=p) for p in payloads]
+
+        def try_recv(self):
+            return self.samples.pop(0) if self.samples else None
+
+    later = NeighbourState(3, 5, 4.5, (0.0,) * 3, (0.0,) * 3, (0.0, 0.0, 0.05), (0.0,) * 3, StatusFlags.TRACKING)
+    rings = [Ring(b"junk", later.encode()), Ring()]
+    board.read(rings)
+    assert all(not r.samples for r in rings) and board.mission_time() == 4.5
+    assert board.margins()[3] == pytest.approx(0.5)      # z tracking: (0.1 − 0.05)/0.1
+
 
 def _router_plan(tmp_path, script, port):
     from blf_companion.fleet import Child, FleetPlan
