@@ -2,7 +2,8 @@
 
 Key expressions (DESIGN.md §3), with ``<fleet>`` the fleet name and ``<id>`` a vehicle id::
 
-    blf/<fleet>/<id>/state      NeighbourState records (binary, fixed layout)
+    blf/<fleet>/<id>/state      NeighbourState records (binary, fixed layout); a query on it
+                                is answered with the vehicle's latest record (fleet status)
     blf/<fleet>/<id>/alive      liveliness token, present while the vehicle's session is up
     blf/<fleet>/mission/start   MissionStart record: the agreed mission time zero
 
@@ -424,6 +425,7 @@ class NeighbourBus:
         self._start: MissionStart | None = None
         self._rejected_starts = 0
         self._next_sequence = 0
+        self._last_record: bytes | None = None  # the latest record published (answers queries)
         self._declared: list = []
         if session is None:
             self._session = zenoh.open(build_zenoh_config(config))
@@ -459,6 +461,9 @@ class NeighbourBus:
         self._start_queryable = session.declare_queryable(
             start, _on_network_thread(self._on_start_query)
         )
+        self._state_queryable = session.declare_queryable(
+            state_key(self.fleet, self.vehicle_id), _on_network_thread(self._on_state_query)
+        )
         self._publisher = session.declare_publisher(
             state_key(self.fleet, self.vehicle_id),
             congestion_control=zenoh.CongestionControl.DROP,  # never block the control loop
@@ -467,7 +472,8 @@ class NeighbourBus:
         )
         self._token = session.liveliness().declare_token(alive_key(self.fleet, self.vehicle_id))
         # Undeclared in reverse on close() of a shared session: the token first.
-        self._declared += [*self._subscribers, self._start_queryable, self._publisher, self._token]
+        self._declared += [*self._subscribers, self._start_queryable, self._state_queryable,
+                           self._publisher, self._token]
 
     @staticmethod
     def _undeclare(declared: list) -> None:
@@ -519,6 +525,12 @@ class NeighbourBus:
                 self._start = start
                 self._changed.notify_all()
 
+    def _on_state_query(self, query: zenoh.Query) -> None:
+        # A watcher (the launcher's status board) polls instead of taking every record.
+        record = self._last_record
+        if record is not None:
+            query.reply(state_key(self.fleet, self.vehicle_id), record)
+
     def _on_start_query(self, query: zenoh.Query) -> None:
         # Late joiners ask; every bus that knows the start answers.
         with self._changed:
@@ -550,7 +562,8 @@ class NeighbourBus:
             self.vehicle_id, sequence, sample_time,
             tuple(position), tuple(velocity), tuple(error), tuple(error_rate), flags,
         )
-        self._publisher.put(state.encode())
+        record = self._last_record = state.encode()
+        self._publisher.put(record)
         return state
 
     def publish_start(self, autopilot_t0_s: float, wall_t0_s: float) -> MissionStart:

@@ -199,7 +199,7 @@ class VehicleView:
 
 @dataclass
 class StatusBoard:
-    """Live fleet status from the vehicles' Zenoh state records (no extra traffic)."""
+    """Live fleet status from the vehicles' Zenoh state records (queried once per refresh)."""
 
     mission: Mission
     views: dict[int, VehicleView] = field(default_factory=dict)
@@ -218,11 +218,17 @@ class StatusBoard:
             if view is not None and (view.state is None or state.sequence > view.state.sequence):
                 view.state, view.received_wall_s = state, time.monotonic()
 
-    def read(self, subscribers) -> None:
-        """Take every record waiting in ``subscribers`` (zenoh subscribers with a channel)."""
-        for subscriber in subscribers:
-            while (sample := subscriber.try_recv()) is not None:
-                self.on_sample(sample)
+    def read(self, replies) -> None:
+        """Take every record waiting in ``replies`` (the channel of a zenoh query)."""
+        while True:
+            try:
+                reply = replies.try_recv()
+            except zenoh.ZError:                 # the query has ended and every reply was read
+                return
+            if reply is None:
+                return
+            if reply.ok is not None:
+                self.on_sample(reply.ok)
 
     def mission_time(self) -> float:
         """Latest mission time any vehicle reported [s] (0 before the first record)."""
@@ -319,14 +325,16 @@ def run_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: flo
             if child is plan.router:
                 _wait_for_router(plan)
         session = zenoh.open(build_zenoh_config(plan.watch_bus))
-        # The newest record per vehicle waits in a zenoh-side ring, read once per refresh: no
-        # Python per record (a 50-vehicle fleet publishes 5000 a second).
-        rings = [session.declare_subscriber(state_key(mission.fleet, vid), zenoh.handlers.RingChannel(1))
-                 for vid in mission.vehicle_ids]
         deadline = time.monotonic() + _wall_budget_s(mission, speed)
-        shown, next_line = 0, 0.0
+        shown, next_line, replies = 0, 0.0, None
         while True:
-            board.read(rings)
+            # Once per refresh, ask every vehicle for its latest record (answers arrive while we
+            # wait below): a 50-vehicle fleet publishes 5000 records a second, none of them for us.
+            if replies is not None:
+                board.read(replies)
+            replies = session.get(state_key(mission.fleet, "*"), zenoh.handlers.FifoChannel(4 * len(plan.companions)),
+                                  target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE,
+                                  timeout=STATUS_PERIOD_S)
             running = [c for c in plan.companion_processes if c.returncode is None]
             if not running:
                 break
@@ -346,8 +354,6 @@ def run_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: flo
                 running[0].process.wait(STATUS_PERIOD_S)
             except subprocess.TimeoutExpired:
                 pass
-        for ring in rings:
-            ring.undeclare()
     except FleetStartError as error:
         events.append(make_event(0.0, "aborted", None, str(error)))
     except KeyboardInterrupt:
@@ -375,9 +381,11 @@ def run_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: flo
     metrics = write_report(run_dir)
     rtf = metrics.get("real_time_factor")
     if rtf is not None and rtf < REAL_TIME_TOLERANCE * speed:
+        remedy = (f"--vehicles-per-process {min(25, len(mission.vehicles))}, "
+                  if len(mission.vehicles) > MESH_MAX_VEHICLES and vehicles_per_process == 1 else "")
         print(f"warning: the SITL ran at {rtf:.2f}x wall time instead of {speed:g}x: this machine "
               f"could not keep up with {len(mission.vehicles)} vehicles, so the loop figures are those "
-              f"of a slowed-down fleet (try --speed {max(rtf * 0.8, 0.01):.2g} or fewer vehicles)",
+              f"of a slowed-down fleet (try {remedy}--speed {max(rtf * 0.8, 0.01):.2g} or fewer vehicles)",
               file=sys.stderr)
     if not quiet:
         print(f"fleet run: {status}; rmse {metrics.get('rmse_m')} m, loop latency p99 "

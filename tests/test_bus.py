@@ -577,3 +577,21 @@ def test_secure_example_admits_the_fleet_and_enforces_access_control(tmp_path):
     finally:
         vehicle0.close()
         vehicle1.close()
+
+
+def test_a_query_on_the_state_keys_gets_each_vehicles_latest_record(fleet):
+    buses = [fleet(0, [1]), fleet(1, [0])]
+    exchange_until_ready(buses)                 # both sessions see each other
+    latest = {bus.vehicle_id: publish_step(bus, 1000 + bus.vehicle_id, marker=7.0) for bus in buses}
+    watcher = zenoh.open(build_zenoh_config(BusConfig(connect=[f"tcp/127.0.0.1:{p}" for p in fleet.ports])))
+    try:
+        answered = {}
+        deadline = time.monotonic() + WAIT_S
+        while len(answered) < 2 and time.monotonic() < deadline:   # until both answered (routes settle)
+            for reply in watcher.get(state_key("test", "*"), timeout=1.0):
+                if reply.ok is not None:
+                    record = NeighbourState.decode(reply.ok.payload.to_bytes())
+                    answered[record.vehicle_id] = record
+        assert answered == latest               # the newest record of each, nothing older
+    finally:
+        watcher.close()

@@ -129,17 +129,18 @@ def test_status_board_margins_and_lines_from_state_records():
     assert len(lines) == 5 and "starting" in lines[3] and "tracking" in lines[1]
     assert "2.0 / 60 s" in lines[-1]
 
-    class Ring:                                    # a zenoh subscriber with a channel, as read()
-        def __init__(self, *payloads):             # sees it: try_recv() until None
-            self.samples = [SimpleNamespace(payload=p) for p in payloads]
+    class Replies:                                 # a query's reply channel, as read() sees it:
+        def __init__(self, *replies):              # try_recv() until None; a reply has .ok
+            self.replies = list(replies)
 
         def try_recv(self):
-            return self.samples.pop(0) if self.samples else None
+            return self.replies.pop(0) if self.replies else None
 
     later = NeighbourState(3, 5, 4.5, (0.0,) * 3, (0.0,) * 3, (0.0, 0.0, 0.05), (0.0,) * 3, StatusFlags.TRACKING)
-    rings = [Ring(b"junk", later.encode()), Ring()]
-    board.read(rings)
-    assert all(not r.samples for r in rings) and board.mission_time() == 4.5
+    replies = Replies(SimpleNamespace(ok=SimpleNamespace(payload=b"junk")), SimpleNamespace(ok=None),
+                      SimpleNamespace(ok=SimpleNamespace(payload=later.encode())))
+    board.read(replies)
+    assert not replies.replies and board.mission_time() == 4.5
     assert board.margins()[3] == pytest.approx(0.5)      # z tracking: (0.1 − 0.05)/0.1
 
 
