@@ -8,7 +8,11 @@ latencies are those of a slowed-down fleet), the companions' mean CPU per contro
 plant's CPU in flight, and the CPU the whole run used (all processes, start-up included,
 cores = CPU seconds / wall seconds).  Goal: 50 vehicles in real time on the 2-core machine with
 p99 <= 5 ms and < 1 % missed deadlines.
-Usage:  .venv/bin/python bench/fleet_scale.py [--sizes 3 10 25 50] [--duration 10]
+
+Each size flies once per --vehicles-per-process value K (default: 1, a process per vehicle as on
+real vehicles, and 25); K > 1 only applies to fleets behind the router (more than 5 vehicles).
+Usage:  .venv/bin/python bench/fleet_scale.py [--sizes 3 10 25 50] [--vehicles-per-process 1 25]
+                                              [--duration 10]
 """
 import argparse
 import json
@@ -21,6 +25,8 @@ import time
 from pathlib import Path
 
 import yaml
+
+from blf_companion.fleet import MESH_MAX_VEHICLES
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -47,21 +53,22 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sizes", type=int, nargs="+", default=[3, 10, 25, 50])
     parser.add_argument("--duration", type=float, default=10.0, help="mission length [s] (default 10)")
-    parser.add_argument("--vehicles-per-process", type=int, default=1, metavar="K",
-                        help="blf-fleet run --vehicles-per-process (default 1: a process per vehicle)")
+    parser.add_argument("--vehicles-per-process", type=int, nargs="+", default=[1, 25], metavar="K",
+                        help="blf-fleet run --vehicles-per-process values to fly (default 1 25)")
     args = parser.parse_args()
-    print(f"{'N':>4} {'status':>10} {'p99 [ms]':>9} {'p50 [ms]':>9} {'missed':>8} {'real time':>9} "
+    print(f"{'N':>4} {'K':>3} {'status':>10} {'p99 [ms]':>9} {'p50 [ms]':>9} {'missed':>8} {'real time':>9} "
           f"{'comp. CPU/step [ms]':>19} {'plant CPU':>9} {'run CPU [cores]':>15} {'wall [s]':>9}")
+    runs = [(n, k) for n in args.sizes for k in args.vehicles_per_process if k == 1 or n > MESH_MAX_VEHICLES]
     with tempfile.TemporaryDirectory() as tmp:
-        for n in args.sizes:
+        for n, k in runs:
             path = Path(tmp) / f"scale{n}.yaml"
             path.write_text(yaml.safe_dump(mission(n, args.duration)))
-            out = Path(tmp) / f"run{n}"
+            out = Path(tmp) / f"run{n}-{k}"
             before = resource.getrusage(resource.RUSAGE_CHILDREN)
             start = time.monotonic()
             subprocess.run([sys.executable, "-m", "blf_companion.cli", "run", str(path), "--out", str(out),
                             "--quiet", "--no-compare", "--port-base", "34540",
-                            "--vehicles-per-process", str(args.vehicles_per_process)], check=False,
+                            "--vehicles-per-process", str(k)], check=False,
                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
             wall = time.monotonic() - start
             after = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -74,7 +81,7 @@ def main() -> None:
 
             per_step = [c for c in m.get("companion_cpu_per_step_ms") or [] if c is not None]
             m["companion_cpu_mean"] = sum(per_step) / len(per_step) if per_step else None
-            print(f"{n:>4} {m.get('status', 'no run'):>10} {fmt('loop_latency_ms_p99', '9.2f')} "
+            print(f"{n:>4} {k:>3} {m.get('status', 'no run'):>10} {fmt('loop_latency_ms_p99', '9.2f')} "
                   f"{fmt('loop_latency_ms_p50', '9.2f')} {fmt('deadline_miss_ratio', '8.4f')} "
                   f"{fmt('real_time_factor', '9.2f')} {fmt('companion_cpu_mean', '19.3f')} "
                   f"{fmt('plant_cpu_cores', '9.2f')} {cpu / wall:15.2f} {wall:9.1f}", flush=True)
