@@ -1,9 +1,10 @@
 """Neighbour bus costs on loopback: publish() call, publish -> receive latency, receive path.
 
 Two NeighbourBus sessions in one process (tcp/127.0.0.1, multicast scouting off). Vehicle 0
-publishes one state at a time; the time until vehicle 1's bus has accepted it (its subscriber
-callback ran and a thread waiting on the bus woke up) is one latency sample. The receive-path
-figure is the Python work per sample (decode + filter), timed without the network.
+publishes one state at a time; the time until vehicle 1's bus returns it from latest() (it has
+reached vehicle 1's zenoh-side ring and been read and accepted, as a control step would read it;
+polled without pause, bounded by 1 s) is one latency sample. The receive-path figure is the
+Python work per sample (decode + filter), timed without the network.
 
     .venv/bin/python bench/bus_roundtrip.py [--count 2000]
 """
@@ -48,8 +49,9 @@ def roundtrip(count: int, warmup: int) -> tuple[list[float], list[float]]:
             start = time.perf_counter()
             sequence = publish(sender, first_step + i).sequence
             published = time.perf_counter()
-            if not receiver.wait_for(lambda: receiver.latest(0).sequence == sequence, 1.0):
-                raise RuntimeError(f"sample {sequence} not received within 1 s")
+            while receiver.latest(0).sequence != sequence:      # as a control step reads it
+                if time.perf_counter() - published > 1.0:
+                    raise RuntimeError(f"sample {sequence} not received within 1 s")
             received = time.perf_counter()
             if i >= warmup:
                 calls.append(published - start)
@@ -78,7 +80,7 @@ def main(count: int = 2000, warmup: int = 100) -> None:
     calls, latencies = roundtrip(count, warmup)
     print(f"bus roundtrip on loopback, {len(latencies)} samples (after {warmup} warm-up)")
     print(f"  publish() call            {percentiles_us(calls)}")
-    print(f"  publish -> accepted+woken {percentiles_us(latencies)}")
+    print(f"  publish -> read, accepted {percentiles_us(latencies)}")
     print(f"  receive path (decode+filter, no network) {percentiles_us(receive_path(count))}")
     print(f"  mean latency {statistics.fmean(latencies) * 1e6:.1f} us")
 
