@@ -789,6 +789,7 @@ def run_several(mission: Mission, options: dict[int, Options], *,
 
 
 def _serve_vehicles(mission, options, link_factory, bus_factory, stop) -> int:
+    """run_several's body once the buses' session is settled: build, serve, close."""
     companions: list[Companion] = []
     try:
         for vehicle_id, vehicle_options in options.items():
