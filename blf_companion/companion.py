@@ -747,6 +747,11 @@ def run(mission: Mission, vehicle_id: int, options: Options, *,
     The factories build the link and the bus (tests inject their own); ``stop`` ends the
     mission early (hand-over to stop_action).
     """
+    return _build(mission, vehicle_id, options, link_factory, bus_factory, stop).run()
+
+
+def _build(mission, vehicle_id, options, link_factory, bus_factory, stop) -> Companion:
+    """A Companion on a fresh bus and link (the bus closed again if the link cannot open)."""
     options.log_dir.mkdir(parents=True, exist_ok=True)
     bus = bus_factory(mission, vehicle_id, options)
     try:
@@ -754,7 +759,7 @@ def run(mission: Mission, vehicle_id: int, options: Options, *,
     except BaseException:
         bus.close()
         raise
-    return Companion(mission, vehicle_id, options, link, bus, stop).run()
+    return Companion(mission, vehicle_id, options, link, bus, stop)
 
 
 def run_several(mission: Mission, options: dict[int, Options], *,
@@ -794,14 +799,7 @@ def _serve_vehicles(mission, options, link_factory, bus_factory, stop) -> int:
     try:
         for vehicle_id, vehicle_options in options.items():
             with serving(vehicle_id):
-                vehicle_options.log_dir.mkdir(parents=True, exist_ok=True)
-                bus = bus_factory(mission, vehicle_id, vehicle_options)
-                try:
-                    link = link_factory(mission, vehicle_id, vehicle_options)
-                except BaseException:
-                    bus.close()
-                    raise
-                companions.append(Companion(mission, vehicle_id, vehicle_options, link, bus, stop))
+                companions.append(_build(mission, vehicle_id, vehicle_options, link_factory, bus_factory, stop))
                 companions[-1].vehicles_in_process = len(options)
     except BaseException:
         for companion in companions:
