@@ -484,7 +484,13 @@ class NeighbourBus:
         """Move every neighbour sample that has arrived into the filter (call under the lock)."""
         now = None
         for sender_id, ring in self._state_rings.items():
-            while (sample := ring.try_recv()) is not None:
+            while True:
+                try:
+                    sample = ring.try_recv()
+                except zenoh.ZError:         # the subscriber is closed (the bus is closing)
+                    break
+                if sample is None:
+                    break
                 now = self._clock() if now is None else now
                 self._filter.offer(sender_id, sample.payload.to_bytes(), now)
 
