@@ -74,7 +74,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from . import assembly, frames
 from .bus import BusConfig, NeighbourBus, StatusFlags, build_zenoh_config
 from .control.formation import ControlOutput, predict_neighbour_error
-from .link import COMPANION_COMPONENT, PX4_AUTO, PX4_AUTO_LOITER, Link, Offboard, OffboardState
+from .link import COMPANION_COMPONENT, PX4_AUTO, PX4_AUTO_LOITER, Link, Offboard, OffboardState, Telemetry
 from .mission import Mission, MissionError, check_barrier_precondition, load_mission
 from .runlog import CONTROLLER_COLUMNS, CsvLog, controller_log_path, controller_row, make_event
 from .signing import SigningKeyError, load_signing_key
@@ -236,7 +236,7 @@ class Answer:
     t: float                      # mission time of the sample [s]
     started: bool                 # the mission clock has started
     logged: bool                  # tracking and sent: the step gets a CSV row
-    sample: object                # the Telemetry answered
+    sample: Telemetry             # the sample answered
     p_d: tuple                    # reference position [m; ENU]
     v_d: tuple                    # reference velocity [m/s; ENU]
     out: ControlOutput

@@ -54,9 +54,14 @@ def flu_to_frd(w):
 frd_to_flu = flu_to_frd
 
 
+def _wrap(a):
+    # [rad] -> [−π, π); floats or arrays alike
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
 def wrap_angle(a):
     """Angle(s) [rad] wrapped to [−π, π)."""
-    return (np.asarray(a, dtype=float) + np.pi) % (2.0 * np.pi) - np.pi
+    return _wrap(np.asarray(a, dtype=float))
 
 
 def euler_zyx_to_matrix(euler):
@@ -82,7 +87,7 @@ def matrix_to_euler_zyx(m):
 
 def _euler_flip(roll, pitch, yaw):
     # ENU/FLU <-> NED/FRD Euler angles: (φ, −θ, π/2 − ψ), yaw wrapped to [−π, π).
-    return roll, -pitch, (math.pi / 2 - yaw + math.pi) % (2.0 * math.pi) - math.pi
+    return roll, -pitch, _wrap(math.pi / 2 - yaw)
 
 
 def _euler_to_quat(m, roll, pitch, yaw):
