@@ -14,7 +14,7 @@ import statistics
 import time
 
 from blf_companion.bus import BusConfig, NeighbourBus, NeighbourFilter, NeighbourState
-from blf_companion.fleet import free_tcp_ports
+from blf_companion.tools.fleet import free_tcp_ports
 
 
 def free_port() -> int:

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from blf_companion.fleet import free_tcp_ports
+from blf_companion.tools.fleet import free_tcp_ports
 from blf_companion.runlog import controller_log_path, load_log
 from sim_plant.client import bind_consecutive, start_plant
 
@@ -53,7 +53,7 @@ def main() -> int:
     config.write_text(yaml.safe_dump(mission))
 
     plant = start_plant(["--config", str(config), "--speed", str(args.speed)], udp_base, out / "plant.log")
-    companions = [subprocess.Popen([sys.executable, "-m", "blf_companion.companion", "--config", str(config),
+    companions = [subprocess.Popen([sys.executable, "-m", "blf_companion.companion_cli", "--config", str(config),
                                     "--vehicle", str(v["id"])], stdout=subprocess.DEVNULL,
                                    stderr=subprocess.DEVNULL) for v in mission["vehicles"]]
     try:

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import yaml
 
-from blf_companion.fleet import MESH_MAX_VEHICLES
+from blf_companion.tools.fleet import MESH_MAX_VEHICLES
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -66,7 +66,7 @@ def main() -> None:
             out = Path(tmp) / f"run{n}-{k}"
             before = resource.getrusage(resource.RUSAGE_CHILDREN)
             start = time.monotonic()
-            subprocess.run([sys.executable, "-m", "blf_companion.cli", "run", str(path), "--out", str(out),
+            subprocess.run([sys.executable, "-m", "blf_companion.tools.cli", "run", str(path), "--out", str(out),
                             "--quiet", "--no-compare", "--port-base", "34540",
                             "--vehicles-per-process", str(k)], check=False,
                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

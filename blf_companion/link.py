@@ -1,19 +1,17 @@
-"""The companion's MAVLink 2 link to its autopilot (pymavlink), and the offboard state machine.
+"""The companion's MAVLink 2 link to its autopilot (pymavlink): the real :class:`AutopilotLink`.
 
 Layers, from small to large:
 
 - signing keys and verification: :mod:`blf_companion.signing` (keys never from the command line).
 - :class:`Tlog`: the link recorded as a ``.tlog`` (8-byte big-endian UNIX time [µs] + one raw
   frame, both directions), which pymavlink's ``mavlogdump.py`` and MAVProxy read.
-- :class:`Telemetry`: one control sample, already in the control frames (ENU world, FLU body).
-- :class:`Command`: one COMMAND_LONG, retried like MAVSDK (0.5 s timeout, 3 tries, the
+- :class:`~blf_companion.interfaces.Command` (one COMMAND_LONG), retried like MAVSDK (0.5 s timeout, 3 tries, the
   ``confirmation`` field counting retransmissions); commands with the same id are sent one at a
   time (a COMMAND_ACK names only the command id).
 - :class:`Link`: transport by pymavlink URL (``udpin:``, ``udpout:``, ``tcp:``, serial), codec,
   signing, autopilot status from HEARTBEAT, telemetry pairing, setpoints, silence detection.
-- :class:`Offboard`: the sequence that hands the vehicle to the companion (stream setpoints →
-  arm → optional takeoff → OFFBOARD, each confirmed from HEARTBEAT) and takes it back (Hold,
-  Land).
+
+The hand-over state machine that runs over it is :mod:`blf_companion.offboard`.
 
 Conventions (DESIGN.md §3): MAVLink 2 only, PX4 custom modes (main mode in bits 16-23, sub mode in
 bits 24-31). The companion is component MAV_COMP_ID_ONBOARD_COMPUTER (191) of its vehicle's
@@ -27,55 +25,31 @@ retries, the 1 Hz companion HEARTBEAT and silence detection all advance inside i
 from __future__ import annotations
 
 import collections
-import enum
 import logging
 import math
 import os
 import select
 import struct
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
-from sim_plant.telemetry import REL_MS_NAME
-
 from . import frames
+from .protocol import REL_MS_NAME, px4_mode, px4_mode_name
+from .interfaces import AutopilotStatus, Command, CommandResult, LinkCounters, Telemetry
 from .signing import MessageSigning, signing_clock_now
 
 log = logging.getLogger("blf_companion.link")
 M = mavlink
-
-"""environment variable naming a signing key file"""
-"""environment variable holding the signing key as 64 hex digits"""
 
 COMMAND_TIMEOUT_S = 0.5      # MAVSDK's default command timeout
 COMMAND_TRIES = 3            # sends per command, the first included
 HEARTBEAT_INTERVAL_S = 1.0   # the companion's own HEARTBEAT
 AUTOPILOT_COMPONENT = M.MAV_COMP_ID_AUTOPILOT1
 COMPANION_COMPONENT = M.MAV_COMP_ID_ONBOARD_COMPUTER
-
-# PX4 main modes and AUTO sub modes (px4_custom_mode.h).
-PX4_POSCTL, PX4_AUTO, PX4_OFFBOARD = 3, 4, 6
-PX4_AUTO_TAKEOFF, PX4_AUTO_LOITER, PX4_AUTO_LAND = 2, 3, 6
-
-
-def px4_mode(custom_mode: int) -> tuple[int, int]:
-    """(main mode, sub mode) of a PX4 HEARTBEAT.custom_mode."""
-    return (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
-
-
-def px4_mode_name(main: int, sub: int) -> str:
-    """A readable PX4 mode name, e.g. 'OFFBOARD', 'AUTO.LOITER' (Hold), 'AUTO.LAND'."""
-    mains = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD",
-             7: "STABILIZED", 8: "RATTITUDE"}
-    subs = {1: "READY", 2: "TAKEOFF", 3: "LOITER", 4: "MISSION", 5: "RTL", 6: "LAND"}
-    name = mains.get(main, f"main{main}")
-    return f"{name}.{subs.get(sub, sub)}" if main == PX4_AUTO else name
-
 
 # ---------------------------------------------------------------------------------------------
 # Signing key and tlog
@@ -105,119 +79,6 @@ class Tlog:
     def close(self) -> None:
         if not self._file.closed:
             self._file.close()
-
-
-# ---------------------------------------------------------------------------------------------
-# Telemetry, autopilot status, commands
-# ---------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True, slots=True)
-class Telemetry:
-    """One fresh sample of the vehicle's state, in the control frames."""
-
-    time_s: float
-    """autopilot clock: time_boot_ms of the attitude and position messages / 1000 [s]"""
-    position_m: tuple
-    """position (x, y, z) [m; ENU world, LOCAL_POSITION_NED's origin]"""
-    velocity_mps: tuple
-    """velocity [m/s; ENU world]"""
-    euler_rad: tuple
-    """(roll, pitch, yaw) [rad; ZYX, ENU world / FLU body]"""
-    received_s: float
-    """time.perf_counter() when the datagram completing this sample was read [s]"""
-
-
-@dataclass
-class AutopilotStatus:
-    """What the autopilot last said about itself."""
-
-    armed: bool = False
-    """HEARTBEAT base_mode has MAV_MODE_FLAG_SAFETY_ARMED"""
-    main_mode: int = 0
-    """PX4 main mode (custom_mode bits 16-23)"""
-    sub_mode: int = 0
-    """PX4 sub mode (bits 24-31)"""
-    system_status: int = 0
-    """MAV_STATE"""
-    heartbeats: int = 0
-    """HEARTBEATs received (cumulative)"""
-    landed_state: int = M.MAV_LANDED_STATE_UNDEFINED
-    """EXTENDED_SYS_STATE.landed_state"""
-    altitude_amsl_m: float = math.nan
-    """GLOBAL_POSITION_INT.alt [m above mean sea level]"""
-
-    @property
-    def mode_name(self) -> str:
-        return px4_mode_name(self.main_mode, self.sub_mode)
-
-    def in_mode(self, main: int, sub: int | None = None) -> bool:
-        """In PX4 main mode ``main`` (and sub mode ``sub`` when given)."""
-        return self.main_mode == main and (sub is None or self.sub_mode == sub)
-
-
-class CommandResult(enum.Enum):
-    """How a command ended."""
-
-    ACCEPTED = "accepted"
-    REJECTED = "rejected"      # any MAV_RESULT other than ACCEPTED / IN_PROGRESS
-    TIMEOUT = "timeout"        # no COMMAND_ACK after COMMAND_TRIES sends
-
-
-@dataclass
-class Command:
-    """One COMMAND_LONG and its progress. Read ``done``, ``result``, ``mav_result``."""
-
-    command: int
-    """MAV_CMD id"""
-    params: tuple
-    """param1..param7"""
-    label: str
-    """for the log, e.g. 'arm'"""
-    result: CommandResult | None = None
-    """None while pending"""
-    mav_result: int | None = None
-    """MAV_RESULT of the final COMMAND_ACK, None if none came"""
-    sends: int = 0
-    """COMMAND_LONGs sent so far (confirmation = sends - 1)"""
-    deadline_s: float = math.inf
-    """[s; link clock] when the current send times out"""
-    sent_at_s: float = math.nan
-    """[s; link clock] of the first send"""
-    done_at_s: float = math.nan
-    """[s; link clock] when the result was known"""
-
-    @property
-    def done(self) -> bool:
-        return self.result is not None
-
-    @property
-    def accepted(self) -> bool:
-        return self.result is CommandResult.ACCEPTED
-
-
-@dataclass
-class LinkCounters:
-    """Frames received and dropped, by reason (cumulative)."""
-
-    accepted: int = 0
-    """frames from the autopilot, decoded and (with signing) verified"""
-    bad_data: int = 0
-    """bytes that are not a valid frame (CRC, length, junk)"""
-    mavlink1: int = 0
-    """MAVLink 1 frames (dropped: MAVLink 2 only)"""
-    unsigned: int = 0
-    """unsigned frames while signing is on"""
-    bad_signature: int = 0
-    """wrong key or corrupted"""
-    replayed: int = 0
-    """signature timestamp not newer than the stream's last"""
-    other_source: int = 0
-    """valid frames from a system/component other than the autopilot"""
-    setpoints_sent: int = 0
-
-    def as_dict(self) -> dict[str, int]:
-        return dict(self.__dict__)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -511,201 +372,3 @@ class Link:
         if self.tlog is not None:
             self.tlog.close()
         self._transport.close()
-
-
-# ---------------------------------------------------------------------------------------------
-# Offboard state machine
-# ---------------------------------------------------------------------------------------------
-
-
-class OffboardState(enum.Enum):
-    """Where the hand-over of the vehicle to the companion stands."""
-
-    IDLE = "idle"
-    ARMING = "arming"              # arm command sent, waiting for an armed HEARTBEAT
-    TAKING_OFF = "taking off"      # NAV_TAKEOFF accepted, climbing
-    STREAMING = "streaming"        # setpoints flowing, before asking for OFFBOARD
-    ENGAGING = "engaging"          # OFFBOARD requested, waiting for its HEARTBEAT
-    ENGAGED = "engaged"            # in OFFBOARD, armed: the companion flies
-    HOLDING = "holding"            # Hold requested
-    HELD = "held"                  # Hold confirmed
-    LANDING = "landing"            # Land requested / landing
-    LANDED = "landed"              # disarmed after landing
-    FAILED = "failed"              # see ``failure``
-
-
-STREAM_WARMUP_S = 0.5          # setpoints streamed this long before the OFFBOARD request (> 2 Hz)
-STREAM_WARMUP_SETPOINTS = 5
-CONFIRM_TIMEOUT_S = 3.0        # a HEARTBEAT must confirm an accepted arm / mode change by then
-OFFBOARD_REQUESTS = 3          # OFFBOARD denials tolerated (the stream may not be seen yet)
-TAKEOFF_TOLERANCE_M = 0.3      # takeoff done within this height of the target ...
-TAKEOFF_SETTLED_MPS = 0.3      # ... and this slow vertically
-TAKEOFF_TIMEOUT_S = 30.0
-
-
-@dataclass
-class Offboard:
-    """Hands the vehicle to the companion and back; call :meth:`update` every loop iteration.
-
-    :meth:`engage`: (no takeoff) stream → arm → OFFBOARD, or (takeoff) arm → NAV_TAKEOFF to
-    ``takeoff_height_m`` above the current position → stream → OFFBOARD. ``streaming`` tells the
-    companion when to send setpoints. Arm and mode changes count only once a HEARTBEAT shows
-    them. Once ENGAGED, leaving OFFBOARD or disarming (autopilot fail-safe, pilot) is FAILED.
-    :meth:`hold` / :meth:`land` take the vehicle back (Hold confirmed from HEARTBEAT; Land
-    ends LANDED on the disarm).
-    """
-
-    link: Link
-    clock: Callable[[], float] = time.monotonic
-    state: OffboardState = OffboardState.IDLE
-    failure: str = ""
-    """why the state is FAILED"""
-    streaming: bool = False
-    """the companion should stream setpoints now"""
-    takeoff_target_z_m: float = math.nan
-    """[m; ENU z] height the takeoff climbs to"""
-    _since_s: float = 0.0
-    _command: Command | None = None
-    _offboard_requests: int = 0
-    _stream_started_s: float = 0.0
-    _setpoints_at_stream_start: int = 0
-    _takeoff_height_m: float | None = None
-    _confirm_requested: bool = False
-
-    def engage(self, takeoff_height_m: float | None = None) -> None:
-        """Start the hand-over (from IDLE)."""
-        self._takeoff_height_m = takeoff_height_m
-        if takeoff_height_m is None:
-            self._start_streaming()
-        else:
-            self._arm()
-
-    def hold(self) -> Command:
-        """Give the vehicle to the autopilot's Hold (PX4 AUTO.LOITER); returns the command."""
-        self.streaming = False
-        self._command = self.link.set_mode(PX4_AUTO, PX4_AUTO_LOITER, "hold")
-        self._enter(OffboardState.HOLDING)
-        return self._command
-
-    def land(self) -> Command:
-        """Land where the vehicle is (PX4 AUTO.LAND); returns the command."""
-        self.streaming = False
-        self._command = self.link.set_mode(PX4_AUTO, PX4_AUTO_LAND, "land")
-        self._enter(OffboardState.LANDING)
-        return self._command
-
-    @property
-    def handed_back(self) -> bool:
-        """The autopilot flies the vehicle by itself (Hold/Land confirmed, or landed)."""
-        return self.state in (OffboardState.HELD, OffboardState.LANDED)
-
-    def update(self) -> OffboardState:
-        """Advance on the link's latest status; returns the state."""
-        status, now = self.link.status, self.clock()
-        age = now - self._since_s
-        state = self.state
-        command = self._command
-        if (state in (OffboardState.ARMING, OffboardState.ENGAGING, OffboardState.HOLDING)
-                and command.accepted and not self._confirm_requested):
-            # Ask for a HEARTBEAT now rather than waiting up to 1 s for the periodic one.
-            self._confirm_requested = True
-            self.link.request_message(M.MAVLINK_MSG_ID_HEARTBEAT, "request heartbeat")
-        if state is OffboardState.ARMING:
-            if command.done and not command.accepted:
-                self._fail(f"arm {command.result.value} (MAV_RESULT {command.mav_result})")
-            elif command.accepted and status.armed:
-                if self._takeoff_height_m is None:
-                    self._request_offboard()
-                else:
-                    self._take_off()
-            elif command.accepted and age > CONFIRM_TIMEOUT_S:
-                self._fail("arm accepted but no HEARTBEAT shows the vehicle armed")
-        elif state is OffboardState.TAKING_OFF:
-            sample = self.link.latest
-            if command.done and not command.accepted:
-                self._fail(f"takeoff {command.result.value} (MAV_RESULT {command.mav_result})")
-            elif (sample is not None and abs(sample.position_m[2] - self.takeoff_target_z_m) < TAKEOFF_TOLERANCE_M
-                  and abs(sample.velocity_mps[2]) < TAKEOFF_SETTLED_MPS):
-                log.info("takeoff complete at z = %.2f m", sample.position_m[2])
-                self._start_streaming()
-            elif age > TAKEOFF_TIMEOUT_S:
-                self._fail(f"takeoff did not reach z = {self.takeoff_target_z_m:.2f} m "
-                           f"within {TAKEOFF_TIMEOUT_S:g} s")
-        elif state is OffboardState.STREAMING:
-            sent = self.link.counters.setpoints_sent - self._setpoints_at_stream_start
-            if age >= STREAM_WARMUP_S and sent >= STREAM_WARMUP_SETPOINTS:
-                if status.armed:
-                    self._request_offboard()
-                else:
-                    self._arm()
-        elif state is OffboardState.ENGAGING:
-            if command.done and not command.accepted:
-                if self._offboard_requests < OFFBOARD_REQUESTS and command.result is CommandResult.REJECTED:
-                    log.info("OFFBOARD denied (%d/%d): streaming on and asking again",
-                             self._offboard_requests, OFFBOARD_REQUESTS)
-                    self._start_streaming()
-                else:
-                    self._fail(f"OFFBOARD {command.result.value} (MAV_RESULT {command.mav_result})")
-            elif command.accepted and status.in_mode(PX4_OFFBOARD) and status.armed:
-                log.info("OFFBOARD confirmed by heartbeat: the companion flies the vehicle")
-                self._enter(OffboardState.ENGAGED)
-            elif command.accepted and age > CONFIRM_TIMEOUT_S:
-                self._fail("OFFBOARD accepted but no HEARTBEAT shows it")
-        elif state is OffboardState.ENGAGED:
-            if not status.armed or not status.in_mode(PX4_OFFBOARD):
-                self._fail(f"the autopilot left OFFBOARD ({'armed' if status.armed else 'disarmed'}, "
-                           f"mode {status.mode_name})")
-        elif state is OffboardState.HOLDING:
-            if command.done and not command.accepted:
-                self._fail(f"hold {command.result.value} (MAV_RESULT {command.mav_result})")
-            elif command.accepted and status.in_mode(PX4_AUTO, PX4_AUTO_LOITER):
-                log.info("Hold confirmed by heartbeat")
-                self._enter(OffboardState.HELD)
-            elif command.accepted and age > CONFIRM_TIMEOUT_S:
-                self._fail("hold accepted but no HEARTBEAT shows it")
-        elif state is OffboardState.LANDING:
-            if command.done and not command.accepted:
-                self._fail(f"land {command.result.value} (MAV_RESULT {command.mav_result})")
-            elif command.accepted and not status.armed:
-                log.info("landed and disarmed")
-                self._enter(OffboardState.LANDED)
-        return self.state
-
-    # ---- transitions ------------------------------------------------------------------------
-    def _enter(self, state: OffboardState) -> None:
-        if state is not self.state:
-            log.info("offboard: %s -> %s", self.state.value, state.value)
-        self.state, self._since_s = state, self.clock()
-        self._confirm_requested = False
-
-    def _fail(self, why: str) -> None:
-        self.failure = why
-        self.streaming = False
-        log.error("offboard: %s", why)
-        self._enter(OffboardState.FAILED)
-
-    def _arm(self) -> None:
-        self._command = self.link.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, label="arm")
-        self._enter(OffboardState.ARMING)
-
-    def _take_off(self) -> None:
-        sample, status = self.link.latest, self.link.status
-        if sample is None or not math.isfinite(status.altitude_amsl_m):
-            self._fail("takeoff needs position and GLOBAL_POSITION_INT altitude telemetry")
-            return
-        self.takeoff_target_z_m = sample.position_m[2] + self._takeoff_height_m
-        target_amsl = status.altitude_amsl_m + self._takeoff_height_m
-        self._command = self.link.command(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan,
-                                          target_amsl, label=f"takeoff to {target_amsl:.2f} m AMSL")
-        self._enter(OffboardState.TAKING_OFF)
-
-    def _start_streaming(self) -> None:
-        self.streaming = True
-        self._setpoints_at_stream_start = self.link.counters.setpoints_sent
-        self._enter(OffboardState.STREAMING)
-
-    def _request_offboard(self) -> None:
-        self._offboard_requests += 1
-        self.streaming = True
-        self._command = self.link.set_mode(PX4_OFFBOARD, 0, "OFFBOARD")
-        self._enter(OffboardState.ENGAGING)

@@ -27,6 +27,7 @@ x, pitch about y, yaw about z). Angles are degrees in the YAML, radians in the t
 from __future__ import annotations
 
 import copy
+import enum
 import math
 import re
 from collections.abc import Callable, Mapping
@@ -38,13 +39,12 @@ from typing import Any
 import numpy as np
 import yaml
 
+from blf_companion.protocol import COMPANION_PORT_BASE
 from blf_companion.trajectory import Helix, Hover, Line, Offset, Trajectory, Waypoints
 
 AXES = ("x", "y", "z")
 """Position axes in ENU array order (paper indices 3, 5, 1)."""
 
-DEFAULT_AUTOPILOT_PORT = 14540
-"""vehicle i's companion link listens on UDP 14540 + i by default (PX4 SITL convention)"""
 
 
 class MissionError(ValueError):
@@ -251,16 +251,51 @@ class SensorNoiseConfig:
     """[rad/s]"""
 
 
+class FaultKind(enum.StrEnum):
+    """Faults the offline simulator can inject (``simulation.faults``, ``blf-fleet simulate --fault``)."""
+
+    COMPANION_DIES = "companion_dies"      # the vehicle's companion stops dead (as SIGKILL): no
+                                           # setpoints, no state records, its liveliness token gone
+    AUTOPILOT_SILENT = "autopilot_silent"  # the companion-autopilot link carries nothing, both ways,
+                                           # for ``for_s`` seconds
+
+
+@dataclass(frozen=True)
+class FaultConfig:
+    """One injected fault."""
+
+    kind: FaultKind
+    vehicle: int
+    """vehicle id it strikes"""
+    at_s: float
+    """mission time it strikes [s]"""
+    for_s: float
+    """how long it lasts [s] (inf: for good)"""
+
+
+@dataclass(frozen=True)
+class NeighbourLinkConfig:
+    """The offline simulator's neighbour network (the SITL's is the real Zenoh one)."""
+
+    delay_s: float
+    """added to every state record's delivery, on top of the one control period it takes [s]"""
+    drop_probability: float
+    """each record to each receiver is lost with this probability [-]"""
+
+
 @dataclass(frozen=True, eq=False)
 class SimulationConfig:
     """Options of the offline simulator and of the SITL plant."""
 
     seed: int
-    """random seed (gusts, noise)"""
+    """random seed (gusts, noise, record drops)"""
     ground_z_m: float | None
     """height of the ground [m; ENU world]; None = no ground"""
     wind: WindConfig
     sensor_noise: SensorNoiseConfig
+    neighbour_link: NeighbourLinkConfig
+    faults: tuple[FaultConfig, ...]
+    """injected by the offline simulator only"""
 
 
 @dataclass(frozen=True, eq=False)
@@ -354,6 +389,23 @@ def number(*, gt: float | None = None, ge: float | None = None,
             raise _Invalid(f"must be < {lt:g} (got {value})")
         return float(value)
     return check
+
+
+def fault_entry(value: Any) -> dict:
+    """One ``simulation.faults`` entry: {kind, vehicle, at_s[, for_s]} (for_s: autopilot_silent only)."""
+    if not isinstance(value, dict):
+        raise _Invalid(f"expected a mapping, got {_describe(value)}")
+    unknown = set(value) - {"kind", "vehicle", "at_s", "for_s"}
+    if unknown:
+        raise _Invalid(f"unknown key(s) {sorted(unknown)}")
+    kinds = [k.value for k in FaultKind]
+    entry = {"kind": choice(*kinds)(value.get("kind")), "vehicle": integer(ge=1)(value.get("vehicle")),
+             "at_s": number(ge=0)(value.get("at_s"))}
+    if entry["kind"] == FaultKind.AUTOPILOT_SILENT:
+        entry["for_s"] = number(gt=0)(value.get("for_s"))
+    elif "for_s" in value:
+        raise _Invalid(f"for_s applies to {FaultKind.AUTOPILOT_SILENT.value} only")
+    return entry
 
 
 def integer(*, ge: int | None = None, le: int | None = None) -> Callable[[Any], int]:
@@ -535,6 +587,9 @@ SCHEMA = Section({
                                  "velocity_std_mps": Key(non_negative, 0.0),
                                  "attitude_std_rad": Key(non_negative, 0.0),
                                  "rate_std_rad_s": Key(non_negative, 0.0)}),
+        "neighbour_link": Section({"delay_s": Key(non_negative, 0.0),
+                                   "drop_probability": Key(number(ge=0, lt=1), 0.0)}),
+        "faults": Key(list_of(fault_entry), []),
     }),
     "companion": Section({
         "log_dir": Key(nullable(text(r".+")), None),
@@ -702,6 +757,10 @@ def load_mission(path: str | Path) -> Mission:
     raw = _resolve(SCHEMA, _apply_vehicle_defaults(document, source), "", source)
     _check_rates(raw["rates"], source)
     _check_vehicles(raw, source)
+    ids = {vehicle["id"] for vehicle in raw["vehicles"]}
+    for index, fault in enumerate(raw["simulation"]["faults"]):
+        if fault["vehicle"] not in ids:
+            raise MissionError(source, f"simulation.faults[{index}].vehicle", f"no vehicle {fault['vehicle']}")
     edges = _graph_edges(raw, source)
     mission = _build_mission(raw, edges, source)
     _check_companion(raw["companion"], source)
@@ -748,7 +807,7 @@ def _check_vehicles(raw: dict, source: str) -> None:
                                    f"required when id > 255 (id is {vehicle['id']})")
             vehicle["mavlink_system_id"] = vehicle["id"]
         if vehicle["autopilot_url"] is None:  # PX4 SITL convention: vehicle i on 14540 + i
-            vehicle["autopilot_url"] = f"udpin:127.0.0.1:{DEFAULT_AUTOPILOT_PORT + index}"
+            vehicle["autopilot_url"] = f"udpin:127.0.0.1:{COMPANION_PORT_BASE + index}"
         for key in ("id", "mavlink_system_id"):
             seen = first_index.setdefault((key, vehicle[key]), index)
             if seen != index:
@@ -856,6 +915,9 @@ def _build_mission(raw: dict, edges: tuple[tuple[int, int], ...], source: str) -
                         gust_tau_s=sim["wind"]["gust_tau_s"],
                         drag_n_s_per_m=sim["wind"]["drag_n_s_per_m"]),
         sensor_noise=SensorNoiseConfig(**sim["sensor_noise"]),
+        neighbour_link=NeighbourLinkConfig(**sim["neighbour_link"]),
+        faults=tuple(FaultConfig(FaultKind(f["kind"]), f["vehicle"], f["at_s"], f.get("for_s", math.inf))
+                     for f in sim["faults"]),
     )
     return Mission(
         source=source, fleet=raw["fleet"], duration_s=raw["duration_s"],

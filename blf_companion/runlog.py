@@ -8,7 +8,7 @@ Every run (offline simulator now, SITL fleet later) leaves one folder::
       controller_<id>.csv    one row per control step (companion side), CONTROLLER_COLUMNS
       plant_<id>.csv         one row per telemetry sample (autopilot/plant side), PLANT_COLUMNS
       variants/<name>/       optional: the same mission flown with another controller variant
-      metrics.json, report.md, plots/   written by blf_companion.report.write_report
+      metrics.json, report.md, plots/   written by blf_companion.tools.report.write_report
 
 The CSV files are plain comma-separated text with one header line, loadable with
 ``numpy.genfromtxt(path, delimiter=",", names=True)``, ``pandas.read_csv(path)`` or
@@ -22,6 +22,7 @@ angles (roll about x, pitch about y, yaw about z), as in the paper and all contr
 
 from __future__ import annotations
 
+import enum
 import json
 import os
 import time
@@ -133,6 +134,61 @@ def setpoint_log_path(run_dir: str | os.PathLike, vehicle_id: int) -> Path:
     return Path(run_dir) / f"setpoints_{vehicle_id}.csv"
 
 
+class FlightStatus(enum.StrEnum):
+    """How a vehicle's flight (companion_<id>.json ``status``) or a whole run (run.json
+    ``status``) stands or ended. A StrEnum: it is written to JSON as its value."""
+
+    RUNNING = "running"        # still flying (a vehicle only)
+    COMPLETED = "completed"    # the mission ran to its end and the end action was confirmed
+    FAILSAFE = "failsafe"      # a fail-safe took the vehicle (Hold/Land, or the autopilot's own)
+    ABORTED = "aborted"        # it could not go on (no autopilot, no fleet, a crash, a kill)
+    REFUSED = "refused"        # a precondition failed: it never flew
+    STOPPED = "stopped"        # ended early on request (a signal), the vehicle handed back
+    BREACH = "breach"          # a run whose barrier was breached (offline: where it stopped)
+
+
+class EventKind(enum.StrEnum):
+    """``kind`` of a run.json / companion_<id>.json event (see make_event)."""
+
+    FLEET_READY = "fleet_ready"        # every neighbour alive and heard: engaging
+    START = "start"                    # mission time zero
+    END = "end"                        # duration reached: the end action commanded
+    FINISH = "finish"                  # the vehicle's flight ended (detail: its status)
+    FAILSAFE = "failsafe"              # a fault handed the vehicle to Hold/Land
+    FAILSAFE_ACK = "failsafe_ack"      # the autopilot's answer to that command
+    NEIGHBOUR_LOST = "neighbour_lost"
+    POLICY = "policy"                  # the neighbour-loss policy 'continue' dropped barrier terms
+    LINK_LOST = "link_lost"            # the autopilot fell silent
+    LINK_RESTORED = "link_restored"
+    MARGIN_WARNING = "margin_warning"  # a barrier margin fell below companion.margin_warning
+    STOP = "stop"                      # a signal (or a stop request) in flight
+    BREACH = "breach"                  # a barrier breach seen by the offline run
+    ABORTED = "aborted"                # the run (not one vehicle) could not go on
+    FAULT = "fault"                    # a fault injected into an offline run
+
+
+def fleet_outcome(vehicles: Mapping[int, tuple[int | None, Mapping[str, Any]]]) -> tuple[FlightStatus, list[dict]]:
+    """The run's status and events from its vehicles' flights (SITL and offline alike).
+
+    ``vehicles``: id -> (exit status of its flight or process, None if unknown; its
+    companion_<id>.json summary, {} if none). Events come vehicle by vehicle, each in its own
+    order. The run completed only if every vehicle exited 0 with a completed flight.
+    """
+    status, events = FlightStatus.COMPLETED, []
+    for vehicle_id, (exit_code, summary) in vehicles.items():
+        for event in summary.get("events", []):
+            events.append(make_event(event.get("t_s") or 0.0, event.get("kind", "event"), vehicle_id,
+                                     event.get("detail", "")))
+        if exit_code != 0 or summary.get("status") != FlightStatus.COMPLETED:
+            status = FlightStatus.ABORTED
+            if not summary:
+                events.append(make_event(0.0, EventKind.ABORTED, vehicle_id, f"exited {exit_code} without a "
+                                                                             f"summary (see companion_{vehicle_id}.log)"))
+    if any(e["kind"] == EventKind.BREACH for e in events):
+        status = FlightStatus.BREACH
+    return status, events
+
+
 PLANT_SUMMARY_FILE = "plant_summary.json"
 """Written by sim_plant on shutdown: per-vehicle link counters and setpoint counts."""
 
@@ -144,7 +200,7 @@ def make_event(t_s: float, kind: str, vehicle: int | None = None, detail: str = 
     ``vehicle`` the vehicle id it concerns (None: whole fleet); ``detail`` free text.
     The report describes a non-completed run by its first event whose kind equals the status.
     """
-    return {"t_s": float(t_s), "kind": kind, "vehicle": vehicle, "detail": detail}
+    return {"t_s": float(t_s), "kind": str(kind), "vehicle": vehicle, "detail": detail}
 
 
 def write_run_info(run_dir: str | os.PathLike, info: Mapping[str, Any]) -> Path:

@@ -47,19 +47,13 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from blf_companion import frames
+from blf_companion.protocol import (PX4_AUTO, PX4_AUTO_LAND, PX4_AUTO_LOITER, PX4_AUTO_TAKEOFF, PX4_OFFBOARD,
+                                    PX4_POSCTL, TYPEMASK_ATTITUDE_IGNORE, TYPEMASK_PITCH_RATE_IGNORE,
+                                    TYPEMASK_ROLL_RATE_IGNORE, TYPEMASK_THROTTLE_IGNORE, TYPEMASK_THRUST_BODY_SET,
+                                    TYPEMASK_YAW_RATE_IGNORE, px4_custom_mode)
 from blf_companion.control.attitude import InnerAttitudeLoop
 
 log = logging.getLogger("sim_plant.autopilot")
-
-FORCE_MAGIC = 21196.0
-"""param2 of MAV_CMD_COMPONENT_ARM_DISARM that forces arming/disarming (PX4, MAVSDK)."""
-
-TYPEMASK_ROLL_RATE_IGNORE = 1
-TYPEMASK_PITCH_RATE_IGNORE = 2
-TYPEMASK_YAW_RATE_IGNORE = 4
-TYPEMASK_THRUST_BODY_SET = 32     # not in the installed pymavlink's common.xml, but in MAVLink's
-TYPEMASK_THROTTLE_IGNORE = 64
-TYPEMASK_ATTITUDE_IGNORE = 128
 
 STREAM_WINDOW = 3                 # setpoints kept to judge the stream rate (> 2 Hz: 3 within 1 s)
 STREAM_MAX_AGE_S = 0.5            # newest setpoint at most this old for the stream to count
@@ -82,8 +76,7 @@ class FlightMode(enum.IntEnum):
     @property
     def custom_mode(self) -> int:
         """HEARTBEAT.custom_mode: main mode in bits 16-23, sub mode in bits 24-31."""
-        main, sub = _PX4_MODES[self]
-        return (main << 16) | (sub << 24)
+        return px4_custom_mode(*_PX4_MODES[self])
 
     @property
     def label(self) -> str:
@@ -94,18 +87,17 @@ class FlightMode(enum.IntEnum):
         """The mode of a DO_SET_MODE (param2 main, param3 sub); None when not supported."""
         for mode, (main, sub) in _PX4_MODES.items():
             # Only AUTO has sub modes we distinguish; PX4 ignores the sub mode of the others.
-            if main == main_mode and (main != _PX4_AUTO or sub == sub_mode):
+            if main == main_mode and (main != PX4_AUTO or sub == sub_mode):
                 return mode
         return None
 
 
-_PX4_AUTO = 4
 _PX4_MODES = {
-    FlightMode.POSCTL: (3, 0),
-    FlightMode.OFFBOARD: (6, 0),
-    FlightMode.AUTO_TAKEOFF: (4, 2),
-    FlightMode.AUTO_LOITER: (4, 3),
-    FlightMode.AUTO_LAND: (4, 6),
+    FlightMode.POSCTL: (PX4_POSCTL, 0),
+    FlightMode.OFFBOARD: (PX4_OFFBOARD, 0),
+    FlightMode.AUTO_TAKEOFF: (PX4_AUTO, PX4_AUTO_TAKEOFF),
+    FlightMode.AUTO_LOITER: (PX4_AUTO, PX4_AUTO_LOITER),
+    FlightMode.AUTO_LAND: (PX4_AUTO, PX4_AUTO_LAND),
 }
 _LABELS = {
     FlightMode.POSCTL: "POSCTL",
@@ -185,7 +177,7 @@ class FleetAutopilot:
     """N simulated PX4 autopilots. Commands return (MAV_RESULT, reason); :meth:`step` flies.
 
     ``attitude_loop``: the inner loop (Eq. 30) for the same N vehicles, e.g. from
-    blf_companion.assembly.inner_attitude_loop, so the SITL flies the offline simulator's numbers.
+    sim_plant.build.inner_attitude_loop, so the SITL flies the offline simulator's numbers.
 
     Public per-vehicle state (read it, don't write it): ``armed`` (N,) bool, ``mode`` (N,) int
     (FlightMode values), ``thrust_n`` (N,) and ``torque_nm`` (N,3) last outputs [N, N·m; FLU],

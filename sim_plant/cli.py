@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from blf_companion.control.attitude import InnerAttitudeLoop
+from blf_companion.protocol import AUTOPILOT_PORT_BASE, COMPANION_PORT_BASE, GCS_PORT
 from blf_companion.signing import KEY_FILE_ENV, KEY_HEX_ENV, load_signing_key
 from sim_plant.autopilot import AutopilotParams
 from sim_plant.dynamics import FleetParams, FleetState, QuadcopterFleet
@@ -100,12 +101,12 @@ def build_parser() -> argparse.ArgumentParser:
                     help="NAV_TAKEOFF without altitude climbs M metres above the start point")
     net = p.add_argument_group("network (vehicle i uses base + i)")
     net.add_argument("--bind-host", default="127.0.0.1", help="address the vehicles listen on")
-    net.add_argument("--listen-port-base", type=int, default=14580,
+    net.add_argument("--listen-port-base", type=int, default=AUTOPILOT_PORT_BASE,
                      help="vehicle i listens on this + i (0: OS-assigned ports, logged at start)")
     net.add_argument("--companion-host", default="127.0.0.1", help="where companions / MAVSDK listen")
-    net.add_argument("--companion-port-base", type=int, default=14540, help="vehicle i sends to this + i")
+    net.add_argument("--companion-port-base", type=int, default=COMPANION_PORT_BASE, help="vehicle i sends to this + i")
     net.add_argument("--gcs-host", default="127.0.0.1", help="ground station host")
-    net.add_argument("--gcs-port", type=int, default=14550, help="ground station port (0: none)")
+    net.add_argument("--gcs-port", type=int, default=GCS_PORT, help="ground station port (0: none)")
     net.add_argument("--home", default="47.397742,8.545594,488.0", metavar="LAT,LON,ALT",
                      help="geodetic origin of the local frame [deg, deg, m AMSL] for GLOBAL_POSITION_INT")
     p.add_argument("--signing-key-file", type=Path, default=None, metavar="PATH",
@@ -141,7 +142,7 @@ def ground_fleet(n: int, seed: int, attitude: dict):
 def mission_fleet(path: Path, seed: int | None, gains: dict):
     """--config: the mission's vehicles (file order: vehicle i gets ports base + i), built by
     blf_companion.assembly like the offline simulator; ``gains`` overrides the attitude law."""
-    from blf_companion import assembly
+    from sim_plant import build
     from blf_companion.mission import MissionError, load_mission
     try:
         mission = load_mission(path)
@@ -152,7 +153,7 @@ def mission_fleet(path: Path, seed: int | None, gains: dict):
     mission = dataclasses.replace(mission, simulation=simulation, controller=dataclasses.replace(
         mission.controller, attitude=attitude))
     identities = [VehicleIdentity(vehicle_id=v.id, system_id=v.mavlink_system_id) for v in mission.vehicles]
-    return (assembly.quadcopter_fleet(mission), assembly.inner_attitude_loop(mission), identities,
+    return (build.quadcopter_fleet(mission), build.inner_attitude_loop(mission), identities,
             mission.rates)
 
 

@@ -59,19 +59,18 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from blf_companion import frames
-from blf_companion.runlog import (PLANT_COLUMNS, PLANT_SUMMARY_FILE, SETPOINT_COLUMNS, CsvLog, plant_log_path,
-                                  setpoint_log_path)
+from blf_companion.runlog import PLANT_SUMMARY_FILE, SETPOINT_COLUMNS, CsvLog, setpoint_log_path
 from blf_companion.control.attitude import InnerAttitudeLoop
-from sim_plant.autopilot import (ACCEPTED, DENIED, FORCE_MAGIC, TYPEMASK_THRUST_BODY_SET, AutopilotParams,
-                                 FleetAutopilot, FlightMode)
+from blf_companion.protocol import AUTOPILOT_PORT_BASE, COMPANION_PORT_BASE, GCS_PORT, TYPEMASK_THRUST_BODY_SET
+from sim_plant.autopilot import ACCEPTED, DENIED, AutopilotParams
 from sim_plant.dynamics import FleetState, QuadcopterFleet
+from sim_plant.fleet_sim import FleetSim
 from sim_plant.endpoint import HEADER_LEN, Endpoint, MessageSigning
 from sim_plant.telemetry import RELEASE_INTERVAL_S, Home, MessageBuilder, Snapshot, StreamSchedule
 
 log = logging.getLogger("sim_plant")
 M = mavlink
 
-RELEASE_COMMAND = M.MAV_CMD_USER_1
 MAX_LAG_S = 0.1            # behind wall time by more than this: stop trying to catch up
 LOG_WINDOW_S = 10.0        # per vehicle, at most LOG_LINES_PER_WINDOW command/rejection lines per
 LOG_LINES_PER_WINDOW = 20  # window of wall time, so a flood of bad commands cannot flood the log
@@ -96,11 +95,11 @@ class NetworkConfig:
     sends to companion_port_base + i and to the GCS port (None: no GCS output)."""
 
     bind_host: str = "127.0.0.1"
-    listen_port_base: int = 14580
+    listen_port_base: int = AUTOPILOT_PORT_BASE
     companion_host: str = "127.0.0.1"
-    companion_port_base: int = 14540
+    companion_port_base: int = COMPANION_PORT_BASE
     gcs_host: str = "127.0.0.1"
-    gcs_port: int | None = 14550
+    gcs_port: int | None = GCS_PORT
 
 
 @dataclass(frozen=True)
@@ -130,26 +129,20 @@ class PlantConfig:
             raise ValueError("telemetry_hz must be in (0, attitude_hz]")
 
 
-class Plant:
+class Plant(FleetSim):
     """N simulated vehicles behind N MAVLink endpoints. Build it, then :meth:`run`, then :meth:`close`."""
 
     def __init__(self, fleet: QuadcopterFleet, attitude_loop: InnerAttitudeLoop,
                  vehicles: Sequence[VehicleIdentity], config: PlantConfig):
         """``fleet`` at its start state and ``attitude_loop`` for the same N vehicles (see
-        blf_companion.assembly); vehicles that start off the ground are frozen until release."""
-        n = self.n = fleet.n_vehicles
-        if len(vehicles) != n or attitude_loop.inertia.shape[0] != n:
-            raise ValueError("fleet, attitude loop and vehicle list must have the same length")
+        sim_plant.build); vehicles that start off the ground are frozen until release."""
+        super().__init__(fleet, attitude_loop, [v.vehicle_id for v in vehicles], physics_hz=config.physics_hz,
+                         attitude_hz=config.attitude_hz, autopilot=config.autopilot, home_alt_m=config.home.alt_m,
+                         log_dir=config.log_dir, log_period_s=1.0 / config.telemetry_hz)
+        n = self.n
         self.config = config
         self.vehicles = list(vehicles)
-        self.fleet = fleet
-        params = fleet.params
         start = fleet.state
-        self.fleet.frozen = ~self.fleet.on_ground          # spawned in the air: frozen until release
-        self.autopilot = FleetAutopilot(params.mass_kg, params.max_thrust_n, params.gravity_mps2,
-                                        start.position, start.euler, fleet.on_ground, attitude_loop,
-                                        config.autopilot, [v.vehicle_id for v in vehicles])
-        self.max_torque = params.max_torque_nm
         self.schedule = StreamSchedule(n, 1.0 / config.telemetry_hz, 1.0 / config.attitude_hz)
         self.builder = MessageBuilder(config.home, frames.enu_to_ned(start.position))
         self.endpoints: list[Endpoint] = []
@@ -163,17 +156,14 @@ class Plant:
         self.selector = selectors.DefaultSelector()
         for i, endpoint in enumerate(self.endpoints):
             self.selector.register(endpoint.sock, selectors.EVENT_READ, i)
-        self.release_time_s: float | None = None
         self._release_clocks: tuple[float, float] | None = None   # (wall [s; monotonic], process CPU [s])
         self._last_step_wall_s = math.nan                       # wall time of the last step [s; monotonic]
-        self.t = 0.0                                        # plant time [s]
         self.real_time_factor = math.nan                    # over the last status interval
         self._load_permille = 0
         self._warned: set[tuple[int, str]] = set()
         self._log_budget = [[-math.inf, 0] for _ in range(n)]    # per vehicle: window start, lines
         self._suppressed_lines = 0
         self._heard: set[tuple[int, int, int]] = set()
-        self._csv_logs: list[CsvLog] = []
         self._setpoint_logs: list[CsvLog] = []
         # Per vehicle: (time_boot_ms, wall time) of the last telemetry samples sent, newest last,
         # so a SET_ATTITUDE_TARGET stamped with a sample's time_boot_ms gives the loop latency.
@@ -181,7 +171,6 @@ class Plant:
         self._arrival_s = math.nan      # [s; UNIX] arrival of the datagram being handled
         self.setpoints_received = np.zeros(n, dtype=int)
         self.setpoints_late = np.zeros(n, dtype=int)
-        self._next_log_s = math.inf
         self._snapshot: Snapshot | None = None
         self._handlers = {
             M.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET: self._on_set_attitude_target,
@@ -215,15 +204,10 @@ class Plant:
     def run(self, stop: threading.Event, until_s: float | None = None) -> None:
         """Run until ``stop`` is set (or plant time reaches ``until_s``), paced to wall × speed."""
         cfg = self.config
-        dt_att = 1.0 / cfg.attitude_hz
-        substeps = round(cfg.physics_hz / cfg.attitude_hz)
-        dt_phys = 1.0 / cfg.physics_hz
-        fleet, autopilot = self.fleet, self.autopilot
         wall0, sim0 = time.monotonic(), self.t
         status_wall, status_sim, idle = wall0, self.t, 0.0
-        measured = fleet.measure()
         gc.freeze()      # start-up's objects never die: keep full collections to microseconds
-        self._send_telemetry(self.t, measured)
+        self._send_telemetry(self.t, self.measured)
         while not stop.is_set() and (until_s is None or self.t < until_s):
             # Telemetry for plant time t went out as soon as the state at t was known (end of the
             # previous iteration), so the answers to it arrive while we wait for t's wall time and
@@ -236,19 +220,7 @@ class Plant:
                 self._serve(0.0)
                 if now - target > MAX_LAG_S:               # CPU-bound: run as fast as we can
                     wall0, sim0 = now, self.t
-            t = self.t
-            # Released before the control step, so the first step after the release starts
-            # from re-seated attitude loops.
-            if self.release_time_s is None and np.all(autopilot.armed & (autopilot.mode == FlightMode.OFFBOARD)):
-                self.release(t, "all vehicles armed and in OFFBOARD")
-            thrust, torque = autopilot.step(dt_att, t, measured.position, measured.velocity,
-                                            measured.euler, measured.euler_rate, fleet.on_ground)
-            if self._csv_logs and t >= self._next_log_s - 1e-9:
-                self._write_csv_rows(t)                     # state at t, inputs applied from t on
-            for _ in range(substeps):
-                fleet.step(dt_phys, thrust, torque)
-            self.t = fleet.time()
-            measured = fleet.measure()
+            measured = self.step()
             self._send_telemetry(self.t, measured)
             now = self._last_step_wall_s = time.monotonic()
             if now - status_wall >= cfg.status_interval_s:
@@ -289,28 +261,17 @@ class Plant:
         return waited
 
     # ---- release -----------------------------------------------------------------------------
-    def release(self, t: float, why: str) -> None:
-        """Unfreeze every vehicle now; this instant becomes mission time zero (REL_MS)."""
-        if self.release_time_s is not None:
-            return
-        frozen = self.fleet.frozen
-        self.fleet.frozen = np.zeros(self.n, dtype=bool)
-        self.autopilot.reset_attitude(frozen)
-        self.release_time_s = t
+    def release(self, t: float, why: str) -> bool:
+        """Unfreeze every vehicle now (mission time zero); every vehicle announces REL_MS."""
+        if not super().release(t, why):
+            return False
         self._release_clocks = (time.monotonic(), time.process_time())
-        for i in np.flatnonzero(frozen & ~self.autopilot.armed):
-            log.warning("vehicle %d released while disarmed: it will fall", self.vehicles[i].vehicle_id)
         self.schedule.set_interval(slice(None), M.MAVLINK_MSG_ID_NAMED_VALUE_INT, RELEASE_INTERVAL_S * 1e6, t)
         self.schedule.send_now(slice(None), M.MAVLINK_MSG_ID_NAMED_VALUE_INT, t)   # companions start now
-        log.info("release at t=%.3f s (REL_MS=%d): %s; %d vehicle(s) unfrozen", t, self.release_ms,
-                 why, int(frozen.sum()))
         if self.config.log_dir is not None:
-            self._open_csv_logs()
-
-    @property
-    def release_ms(self) -> int | None:
-        """Release instant in the time_boot_ms clock, or None before the release."""
-        return None if self.release_time_s is None else int(round(self.release_time_s * 1000))
+            self._setpoint_logs = [CsvLog(setpoint_log_path(self.config.log_dir, v.vehicle_id), SETPOINT_COLUMNS)
+                                   for v in self.vehicles]
+        return True
 
     # ---- telemetry -----------------------------------------------------------------------------
     def _send_telemetry(self, t: float, measured: FleetState) -> None:
@@ -453,19 +414,11 @@ class Plant:
 
     def _execute(self, i: int, command: int, p) -> tuple[int, str, list]:
         """Run one command for vehicle i; returns (MAV_RESULT, reason, messages to send after the ACK)."""
-        ap, t = self.autopilot, self.t
-        if command == M.MAV_CMD_COMPONENT_ARM_DISARM:
-            return (*ap.arm(i, t, arm=p[0] >= 0.5, force=abs(p[1] - FORCE_MAGIC) < 0.5), [])
-        if command == M.MAV_CMD_DO_SET_MODE:
-            if not _finite(p[0], p[1], p[2]) or not int(p[0]) & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-                return DENIED, "only PX4 custom modes are supported", []
-            return (*ap.set_mode(i, t, FlightMode.from_px4(int(p[1]), int(p[2]))), [])
-        if command == M.MAV_CMD_NAV_TAKEOFF:
-            altitude = p[6] - self.config.home.alt_m if _finite(p[6]) else None   # AMSL -> ENU z
-            return (*ap.takeoff(i, t, altitude), [])
-        if command == M.MAV_CMD_NAV_LAND:
-            return (*ap.land(i, t), [])
-        if not _finite(p[0]):
+        t = self.t
+        flight = self.execute(i, command, p)
+        if flight is not None:
+            return (*flight, [])
+        if not math.isfinite(p[0]):
             return DENIED, "param1 must be finite", []
         if command == M.MAV_CMD_SET_MESSAGE_INTERVAL:
             ok = self.schedule.set_interval(i, int(p[0]), p[1], t)
@@ -479,11 +432,6 @@ class Plant:
             wanted = int(p[0]) if command == M.MAV_CMD_REQUEST_MESSAGE else M.MAVLINK_MSG_ID_AUTOPILOT_VERSION
             result, replies = self._requested_message(i, wanted)
             return result, "", replies
-        if command == RELEASE_COMMAND:
-            if p[0] != 1:
-                return DENIED, "release: param1 must be 1", []
-            self.release(t, f"release command to vehicle {self.vehicles[i].vehicle_id}")
-            return ACCEPTED, "", []
         return M.MAV_RESULT_UNSUPPORTED, "", []
 
     def _on_timesync(self, i: int, msg, frame: bytes) -> None:
@@ -532,25 +480,6 @@ class Plant:
                  f", rejected setpoints by vehicle {rejected}" if rejected else "",
                  f", {self._suppressed_lines} repetitive log lines suppressed" if self._suppressed_lines else "")
 
-    def _open_csv_logs(self) -> None:
-        self.config.log_dir.mkdir(parents=True, exist_ok=True)
-        self._csv_logs = [CsvLog(plant_log_path(self.config.log_dir, v.vehicle_id), PLANT_COLUMNS)
-                          for v in self.vehicles]
-        self._setpoint_logs = [CsvLog(setpoint_log_path(self.config.log_dir, v.vehicle_id), SETPOINT_COLUMNS)
-                               for v in self.vehicles]
-        self._next_log_s = self.release_time_s
-
-    def _write_csv_rows(self, t: float) -> None:
-        self._next_log_s += 1.0 / self.config.telemetry_hz
-        state, ap = self.fleet.state, self.autopilot
-        thrust = np.clip(ap.thrust_n, 0.0, self.fleet.params.max_thrust_n)
-        saturated = np.any(np.abs(ap.torque_nm) > self.max_torque, axis=1)
-        table = np.column_stack([
-            np.full(self.n, t - self.release_time_s), state.position, state.velocity, state.euler,
-            ap.loop.reference, thrust, ap.torque_nm, ap.loop.margin, saturated.astype(float)])
-        for csv_log, row in zip(self._csv_logs, table.tolist()):
-            csv_log.write(row)
-
     def close(self) -> None:
         """Close sockets and logs (idempotent)."""
         for endpoint in self.endpoints:
@@ -559,11 +488,11 @@ class Plant:
             except (KeyError, ValueError):
                 pass
             endpoint.close()
-        for csv_log in self._csv_logs + self._setpoint_logs:
+        for csv_log in self._setpoint_logs:
             csv_log.close()
         if self.config.log_dir is not None:
             self._write_summary()
-        self.fleet.shutdown()
+        self.shutdown()
         pace = self.pace()
         log.info("stopped at t=%.3f s; since the release: real-time factor %.2f (target %.2f), "
                  "%.2f CPU cores", self.t, pace["real_time_factor"], pace["speed"], pace["cpu_cores"])
@@ -597,6 +526,3 @@ class Plant:
         tmp.write_text(json.dumps(summary, indent=2, default=float) + "\n")
         tmp.replace(path)
 
-
-def _finite(*values: float) -> bool:
-    return all(math.isfinite(v) for v in values)

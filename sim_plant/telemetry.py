@@ -26,10 +26,9 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from blf_companion import frames
+from blf_companion.protocol import REL_MS_NAME
 
 EARTH_RADIUS_M = 6_378_137.0
-REL_MS_NAME = "REL_MS"
-"""NAMED_VALUE_INT carrying the release instant (mission time zero) in time_boot_ms."""
 
 M = mavlink
 DEFAULT_INTERVALS_S = {

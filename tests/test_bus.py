@@ -17,25 +17,20 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from blf_companion.bus import (
+from blf_companion.bus import BusConfig, NeighbourBus, alive_key, build_zenoh_config, mission_start_key, state_key
+from blf_companion.neighbours import (
     ACCEPTED,
-    BusConfig,
+    STATE_VERSION,
     DecodeError,
     DropReason,
     LossReason,
     MissionStart,
-    NeighbourBus,
     NeighbourFilter,
     NeighbourState,
-    STATE_VERSION,
     StatusFlags,
-    alive_key,
-    build_zenoh_config,
     lost_neighbours,
-    mission_start_key,
-    state_key,
 )
-from blf_companion.fleet import free_tcp_ports
+from blf_companion.tools.fleet import free_tcp_ports
 
 SECURE_EXAMPLE = Path(__file__).resolve().parents[1] / "configs" / "zenoh_secure_example.json5"
 WAIT_S = 5.0  # upper bound on any network wait; on a healthy loopback they take milliseconds

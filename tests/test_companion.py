@@ -1,5 +1,5 @@
-"""blf_companion.companion without sockets: pure helpers, the phase logic and fail-safes driven
-through a fake link and a fake bus, and the command line.
+"""blf_companion.flight and the companion process without sockets: pure helpers, the phase logic
+and fail-safes driven through a fake link and a fake bus, and the command line.
 
 The fake link is an ideal PX4: every command is accepted at once and takes effect (arm, modes);
 the fake bus holds whatever neighbour states a test puts in it.
@@ -19,9 +19,12 @@ import yaml
 from pymavlink.dialects.v20 import common as M
 
 from blf_companion import companion as C
-from blf_companion.bus import LossReason, MissionStart, NeighbourState, StatusFlags
-from blf_companion.link import (PX4_AUTO, PX4_AUTO_LAND, PX4_AUTO_LOITER, PX4_OFFBOARD, AutopilotStatus,
-                                Command, CommandResult, Link, LinkCounters, Telemetry)
+from blf_companion import companion_cli as CLI
+from blf_companion import flight as F
+from blf_companion.neighbours import LossReason, MissionStart, NeighbourState, StatusFlags
+from blf_companion.interfaces import AutopilotStatus, Command, CommandResult, LinkCounters, Telemetry
+from blf_companion.link import Link
+from blf_companion.protocol import PX4_AUTO, PX4_AUTO_LAND, PX4_AUTO_LOITER, PX4_OFFBOARD
 from blf_companion.mission import load_mission
 from blf_companion.runlog import controller_log_path, load_log
 from blf_companion.trajectory import Helix
@@ -62,7 +65,7 @@ def test_join_starts_at_rest_on_the_hover_point_and_ends_on_the_formation():
 
     def blended(t):
         s = helix.sample(t)
-        return C.join_reference(s.position_m, s.velocity_mps, s.acceleration_mps2, s.jerk_mps3,
+        return F.join_reference(s.position_m, s.velocity_mps, s.acceleration_mps2, s.jerk_mps3,
                                 hover, t, join)
     p, v, a, j = blended(0.0)
     assert p == pytest.approx(hover) and v == pytest.approx((0, 0, 0)) and a == pytest.approx((0, 0, 0))
@@ -80,7 +83,7 @@ def test_join_starts_at_rest_on_the_hover_point_and_ends_on_the_formation():
 
 
 def test_without_a_join_the_reference_is_the_formation():
-    out = C.join_reference((1, 2, 3), (4, 5, 6), (7, 8, 9), (1, 1, 1), (0, 0, 0), 0.5, 0.0)
+    out = F.join_reference((1, 2, 3), (4, 5, 6), (7, 8, 9), (1, 1, 1), (0, 0, 0), 0.5, 0.0)
     assert out == ((1, 2, 3), (4, 5, 6), (7, 8, 9), (1, 1, 1))
 
 
@@ -92,15 +95,15 @@ def state(vehicle_id, t, flags=StatusFlags.TRACKING, error=(0.0, 0.0, 0.0), sequ
 def test_a_neighbour_holding_after_its_start_counts_as_stopped():
     latest = {2: state(2, 1.0, StatusFlags.HOLD), 3: state(3, 0.0, StatusFlags.HOLD),
               4: state(4, 1.0, StatusFlags.LANDING), 5: state(5, 1.0), 6: None}
-    assert C.stopped_neighbours(latest, own_started=True) == {2: "holding", 4: "landing"}
-    assert C.stopped_neighbours(latest, own_started=False) == {}
+    assert F.stopped_neighbours(latest, own_started=True) == {2: "holding", 4: "landing"}
+    assert F.stopped_neighbours(latest, own_started=False) == {}
 
 
 def test_latency_summary():
-    summary = C.latency_summary(np.arange(1, 101, dtype=float))
+    summary = F.latency_summary(np.arange(1, 101, dtype=float))
     assert summary["count"] == 100 and summary["p50_ms"] == pytest.approx(50.5)
     assert summary["p99_ms"] == pytest.approx(99.01) and summary["max_ms"] == 100
-    assert math.isnan(C.latency_summary([])["p50_ms"])
+    assert math.isnan(F.latency_summary([])["p50_ms"])
 
 
 # ---- the phases, with a fake autopilot and bus ------------------------------------------------
@@ -203,14 +206,12 @@ class Flight:
                 edit(document)
         self.mission = load_mission(write_mission(tmp_path, full_edit))
         self.vehicle_id = vehicle_id
-        self.options = C.Options(autopilot_url="fake", bus=None, log_dir=tmp_path,
-                                 duration_s=self.mission.duration_s)
         self.link = FakeLink(release_probe)
         self.bus = FakeBus(self.mission.neighbours(vehicle_id))
         self.time_ms = 1000
         self.now = 0.0                            # the companion's clock [s], 10 ms per sample
-        self.companion = C.Companion(self.mission, vehicle_id, self.options, self.link, self.bus,
-                                     clock=lambda: self.now)
+        self.companion = F.VehicleFlight(self.mission, vehicle_id, self.link, self.bus, log_dir=tmp_path,
+                                         duration_s=self.mission.duration_s, clock=lambda: self.now)
         self.offset = (vehicle_id - 1.0, 0.0, 0.0)
 
     def neighbour_states(self, flags=StatusFlags.TRACKING, t=None):
@@ -226,15 +227,13 @@ class Flight:
             where = position or tuple(HOVER[i] + self.offset[i] + error[i] for i in range(3))
             self.link.samples.append(Telemetry(self.time_ms / 1000.0, where, (0.0, 0.0, 0.0),
                                                (0.0, 0.0, 0.0), time.perf_counter()))
-            sample = self.link.poll()
-            self.companion.on_sample(sample)
-            self.companion.advance()
+            self.companion.run_once(0.0)
 
     def fly_to_tracking(self):
         self.neighbour_states(StatusFlags.HOLD, t=0.0)
         for _ in range(300):
             self.step()
-            if self.companion.phase is C.Phase.TRACK:
+            if self.companion.phase is F.Phase.TRACK:
                 return
         raise AssertionError(f"stuck in phase {self.companion.phase}")
 
@@ -247,7 +246,7 @@ def test_phases_run_in_order_and_the_mission_completes(tmp_path):
     flight = Flight(tmp_path, {"end_action": "hold"})
     flight.fly_to_tracking()
     assert flight.link.status.armed and flight.link.setpoints
-    while flight.companion.phase is not C.Phase.DONE:
+    while flight.companion.phase is not F.Phase.DONE:
         flight.neighbour_states()
         flight.step()
     assert flight.companion.status == "completed" and flight.companion.exit_code == 0
@@ -288,7 +287,7 @@ def test_continue_policy_drops_the_lost_neighbours_terms_and_flies_on(tmp_path):
     flight.bus.alive_ids.discard(3)
     flight.step()                              # the loss is noticed
     flight.step()                              # the first step without vehicle 3
-    assert flight.companion.neighbours == {2} and flight.companion.phase is C.Phase.TRACK
+    assert flight.companion.neighbours == {2} and flight.companion.phase is F.Phase.TRACK
     assert flight.link.setpoints[-1] != pulled
     # With only on-target neighbours left, vehicle 1 on target gets a level attitude.
     assert flight.link.setpoints[-1][0][:2] == pytest.approx((0.0, 0.0), abs=1e-9)
@@ -314,7 +313,7 @@ def test_neighbours_ending_first_are_not_losses(tmp_path):
         flight.neighbour_states()
         flight.step()
     flight.bus.alive_ids.clear()               # both neighbours already held and exited
-    while flight.companion.phase is not C.Phase.DONE:
+    while flight.companion.phase is not F.Phase.DONE:
         flight.step()
     assert (flight.companion.status, flight.companion.exit_code) == ("completed", 0)
     assert not [e for e in flight.companion.events if e["kind"] == "neighbour_lost"]
@@ -328,7 +327,7 @@ def test_breach_holds_and_margin_warning_is_logged_once(tmp_path, caplog):
         flight.neighbour_states()
         flight.step(error=(error, 0.0, 0.0))
     assert [e["kind"] for e in flight.companion.events].count("margin_warning") == 1
-    assert flight.companion.phase is C.Phase.TRACK
+    assert flight.companion.phase is F.Phase.TRACK
     flight.neighbour_states()
     flight.step(error=(0.6, 0.0, 0.0))          # beyond the tracking barrier
     assert modes(flight.link)[-1] == (PX4_AUTO, PX4_AUTO_LOITER)
@@ -352,7 +351,7 @@ def test_stop_request_in_flight_holds_and_exits_zero(tmp_path):
     flight.neighbour_states()
     flight.step(n=2)
     assert modes(flight.link)[-1] == (PX4_AUTO, PX4_AUTO_LOITER)
-    assert flight.companion.phase is C.Phase.DONE
+    assert flight.companion.phase is F.Phase.DONE
     assert (flight.companion.status, flight.companion.exit_code) == ("stopped", 0)
 
 
@@ -387,12 +386,12 @@ def test_a_follower_waits_for_the_announced_start(tmp_path):
     flight = Flight(tmp_path, vehicle_id=2, companion={"start": "bus"})
     flight.neighbour_states(StatusFlags.HOLD, t=0.0)
     flight.step(n=100)
-    assert flight.companion.phase is C.Phase.WAIT_START and flight.bus.start is None
+    assert flight.companion.phase is F.Phase.WAIT_START and flight.bus.start is None
     flight.bus.start = MissionStart(1, 0.0, time.time() + 0.05)
     deadline = time.monotonic() + 5
-    while flight.companion.phase is C.Phase.WAIT_START and time.monotonic() < deadline:
+    while flight.companion.phase is F.Phase.WAIT_START and time.monotonic() < deadline:
         flight.step()
-    assert flight.companion.phase is C.Phase.TRACK
+    assert flight.companion.phase is F.Phase.TRACK
 
 
 # ---- options and the command line -------------------------------------------------------------
@@ -422,9 +421,9 @@ def test_options_come_from_the_mission_and_the_flags_override_them(tmp_path):
 
 
 def test_help_explains_every_flag(capsys):
-    parser = C.build_parser()
+    parser = CLI.build_parser()
     with pytest.raises(SystemExit) as exit_info:
-        C.main(["--help"])
+        CLI.main(["--help"])
     assert exit_info.value.code == 0
     text = capsys.readouterr().out
     for action in parser._actions:
@@ -441,14 +440,14 @@ def test_help_explains_every_flag(capsys):
 ])
 def test_bad_input_exits_2_with_one_line(tmp_path, capsys, args, message):
     config = write_mission(tmp_path)
-    assert C.main(["--config", str(config), *args]) == 2
+    assert CLI.main(["--config", str(config), *args]) == 2
     err = capsys.readouterr().err.strip()
     assert message in err and "\n" not in err
 
 
 def test_invalid_mission_exits_2(tmp_path, capsys):
     config = write_mission(tmp_path, lambda d: d.update(companion={"neighbour_loss_policy": "panic"}))
-    assert C.main(["--config", str(config), "--vehicle", "1"]) == 2
+    assert CLI.main(["--config", str(config), "--vehicle", "1"]) == 2
     assert "companion.neighbour_loss_policy" in capsys.readouterr().err
 
 
@@ -459,7 +458,7 @@ def test_no_autopilot_exits_1_after_the_connect_timeout(tmp_path):
     probe.close()
     config = write_mission(tmp_path, lambda d: d.update(companion={"connect_timeout_s": 0.5}))
     started = time.monotonic()
-    result = subprocess.run([sys.executable, "-m", "blf_companion.companion", "--config", str(config),
+    result = subprocess.run([sys.executable, "-m", "blf_companion.companion_cli", "--config", str(config),
                              "--vehicle", "1", "--autopilot-url", f"udpin:127.0.0.1:{port}",
                              "--log-dir", str(tmp_path / "run")], capture_output=True, text=True, timeout=60)
     assert result.returncode == 1
@@ -474,7 +473,7 @@ def test_autopilot_port_in_use_exits_2_without_a_traceback(tmp_path):
         busy.bind(("127.0.0.1", 0))
         port = busy.getsockname()[1]
         config = write_mission(tmp_path)
-        result = subprocess.run([sys.executable, "-m", "blf_companion.companion", "--config", str(config),
+        result = subprocess.run([sys.executable, "-m", "blf_companion.companion_cli", "--config", str(config),
                                  "--vehicle", "1", "--autopilot-url", f"udpin:127.0.0.1:{port}",
                                  "--log-dir", str(tmp_path / "run")], capture_output=True, text=True, timeout=60)
     assert result.returncode == 2
@@ -485,14 +484,14 @@ def test_autopilot_port_in_use_exits_2_without_a_traceback(tmp_path):
 
 
 def test_autopilot_urls_plain_for_one_vehicle_id_equals_url_for_several():
-    assert C.autopilot_urls(None, [1, 2]) == {1: None, 2: None}
-    assert C.autopilot_urls(["udpin:127.0.0.1:14540"], [1]) == {1: "udpin:127.0.0.1:14540"}
-    assert C.autopilot_urls(["2=udpin:127.0.0.1:14541", "1=/dev/ttyACM0,921600"], [1, 2]) == {
+    assert CLI.autopilot_urls(None, [1, 2]) == {1: None, 2: None}
+    assert CLI.autopilot_urls(["udpin:127.0.0.1:14540"], [1]) == {1: "udpin:127.0.0.1:14540"}
+    assert CLI.autopilot_urls(["2=udpin:127.0.0.1:14541", "1=/dev/ttyACM0,921600"], [1, 2]) == {
         1: "/dev/ttyACM0,921600", 2: "udpin:127.0.0.1:14541"}
     with pytest.raises(ValueError, match="give ID=URL"):
-        C.autopilot_urls(["udpin:127.0.0.1:14540"], [1, 2])
+        CLI.autopilot_urls(["udpin:127.0.0.1:14540"], [1, 2])
     with pytest.raises(ValueError, match="vehicle 3 is not one of --vehicle"):
-        C.autopilot_urls(["3=udpin:127.0.0.1:14540"], [1, 2])
+        CLI.autopilot_urls(["3=udpin:127.0.0.1:14540"], [1, 2])
 
 
 @pytest.mark.parametrize("extra, message", [
@@ -502,7 +501,7 @@ def test_autopilot_urls_plain_for_one_vehicle_id_equals_url_for_several():
 ])
 def test_several_vehicles_bad_flags_exit_2_with_one_line(tmp_path, capsys, extra, message):
     path = write_mission(tmp_path)
-    assert C.main(["--config", str(path), "--vehicle", "1", *extra, "--log-dir", str(tmp_path)]) == 2
+    assert CLI.main(["--config", str(path), "--vehicle", "1", *extra, "--log-dir", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1
 

@@ -25,7 +25,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as M
 
 from blf_companion.bus import NeighbourState, StatusFlags, state_key
-from blf_companion.fleet import free_tcp_ports
+from blf_companion.tools.fleet import free_tcp_ports
 from blf_companion.runlog import controller_log_path, load_log, plant_log_path
 from sim_plant.client import bind_consecutive, start_plant
 from waiting import wait_for
@@ -83,7 +83,7 @@ class Sitl:
 
     def start_companion(self, vehicle_id, *extra, env=None):
         self.companions[vehicle_id] = subprocess.Popen(
-            [sys.executable, "-m", "blf_companion.companion", "--config", str(self.config),
+            [sys.executable, "-m", "blf_companion.companion_cli", "--config", str(self.config),
              "--vehicle", str(vehicle_id), *extra],
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
         return self.companions[vehicle_id]

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from blf_companion.cli import fleet
+from blf_companion.tools.cli import fleet
 from blf_companion.runlog import load_log
 from waiting import wait_for
 
@@ -78,7 +78,7 @@ def test_ctrl_c_stops_every_process_and_leaves_the_logs(tmp_path):
     mission = short_mission(tmp_path, 60.0, join_s=3.0)
     out = tmp_path / "run"
     launcher = subprocess.Popen(
-        [sys.executable, "-m", "blf_companion.cli", "run", str(mission), "--out", str(out),
+        [sys.executable, "-m", "blf_companion.tools.cli", "run", str(mission), "--out", str(out),
          "--speed", "2", "--port-base", "25640", "--quiet", "--no-compare"],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
@@ -107,7 +107,7 @@ def test_status_board_margins_and_lines_from_state_records():
     from types import SimpleNamespace
 
     from blf_companion.bus import NeighbourState, StatusFlags
-    from blf_companion.fleet import Child, FleetPlan, StatusBoard
+    from blf_companion.tools.fleet import Child, FleetPlan, StatusBoard
     from blf_companion.mission import load_mission
 
     mission = load_mission(ROOT / "configs" / "paper_3quads.yaml")   # Ω: z 0.1, x 0.49, y 0.25
@@ -145,7 +145,7 @@ def test_status_board_margins_and_lines_from_state_records():
 
 
 def _router_plan(tmp_path, script, port):
-    from blf_companion.fleet import Child, FleetPlan
+    from blf_companion.tools.fleet import Child, FleetPlan
     from blf_companion.bus import BusConfig
     router = Child("router", [sys.executable, "-c", script], tmp_path / "router.log")
     router.start()
@@ -153,7 +153,7 @@ def _router_plan(tmp_path, script, port):
 
 
 def test_launcher_waits_for_a_slow_router_and_reports_one_that_dies(tmp_path):
-    from blf_companion.fleet import FleetStartError, _wait_for_router, free_tcp_ports
+    from blf_companion.tools.fleet import FleetStartError, _wait_for_router, free_tcp_ports
     port = free_tcp_ports(1)[0]
     slow = _router_plan(tmp_path, "import socket, time; time.sleep(0.5); s = socket.socket(); "
                                   f"s.bind(('127.0.0.1', {port})); s.listen(); time.sleep(30)", port)

@@ -14,9 +14,10 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as M
 
-from blf_companion.link import (COMMAND_TIMEOUT_S, COMMAND_TRIES, COMPANION_COMPONENT, OFFBOARD_REQUESTS, PX4_AUTO,
-                                PX4_AUTO_LOITER, PX4_OFFBOARD, PX4_POSCTL, CommandResult, Link, Offboard,
-                                OffboardState, px4_mode)
+from blf_companion.interfaces import CommandResult
+from blf_companion.link import COMMAND_TIMEOUT_S, COMMAND_TRIES, COMPANION_COMPONENT, Link
+from blf_companion.offboard import OFFBOARD_REQUESTS, Offboard, OffboardState
+from blf_companion.protocol import PX4_AUTO, PX4_AUTO_LOITER, PX4_OFFBOARD, PX4_POSCTL, px4_mode
 from sim_plant.endpoint import MessageSigning, signing_clock_now
 
 KEY = bytes(range(32))

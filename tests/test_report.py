@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from blf_companion import report
+from blf_companion.tools import report
 from blf_companion.runlog import (
     CONTROLLER_COLUMNS, PLANT_COLUMNS, CsvLog, controller_log_path, make_event, plant_log_path,
     write_run_info,

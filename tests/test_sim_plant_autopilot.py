@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from sim_plant.autopilot import (FleetAutopilot, FlightMode, AutopilotParams, position_control,
-                                 TYPEMASK_THRUST_BODY_SET, TYPEMASK_THROTTLE_IGNORE, TYPEMASK_ATTITUDE_IGNORE)
+from blf_companion.protocol import TYPEMASK_ATTITUDE_IGNORE, TYPEMASK_THROTTLE_IGNORE, TYPEMASK_THRUST_BODY_SET
+from sim_plant.autopilot import AutopilotParams, FleetAutopilot, FlightMode, position_control
 from sim_plant.cli import DEFAULT_ATTITUDE, ground_fleet
 
 ACCEPTED, DENIED = mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_DENIED

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import yaml
 
-from blf_companion.cli import fleet
+from blf_companion.tools.cli import fleet
 from blf_companion.runlog import load_log
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -45,10 +45,6 @@ def test_simulate_refuses_bad_input_and_runs_nothing(tmp_path, capsys):
     assert "mass_kg" in capsys.readouterr().err
 
 
-def columns_without_timing(log):
-    return {name: log[name] for name in log.dtype.names if name != "compute_us"}
-
-
 def test_short_simulation_writes_a_complete_deterministic_run_folder(tmp_path):
     runs = [tmp_path / "a", tmp_path / "b"]
     for run in runs:
@@ -61,11 +57,13 @@ def test_short_simulation_writes_a_complete_deterministic_run_folder(tmp_path):
     assert info["mode"] == "simulate" and info["variant"] == "regularized" and info["status"] == "completed"
     # The other variant flown beside it.
     assert json.loads((a / "variants" / "paper" / "run.json").read_text())["variant"] == "paper"
-    log_a, log_b = load_log(a / "controller_2.csv"), load_log(b / "controller_2.csv")
-    assert len(log_a) == 201                         # 2 s at control_hz = 100, both ends included
+    log_a = load_log(a / "controller_2.csv")
+    # Tracking from the start (a few control periods for the release to be heard, as in the SITL)
+    # to the end, one row per control period (control_hz = 100).
+    assert log_a["t_s"][0] <= 0.05 and log_a["t_s"][-1] == pytest.approx(2.0)
     assert np.allclose(np.diff(log_a["t_s"]), 0.01)
-    for name, values in columns_without_timing(log_a).items():
-        assert np.array_equal(values, log_b[name]), name   # deterministic
+    for name in ("controller_1.csv", "controller_2.csv", "controller_3.csv", "plant_1.csv", "run.json"):
+        assert (a / name).read_bytes() == (b / name).read_bytes(), name    # deterministic
     # Logged errors are position minus reference, as the column says.
     assert np.allclose(log_a["ey_m"], log_a["y_m"] - log_a["yd_m"])
     metrics = json.loads((a / "metrics.json").read_text())
@@ -81,11 +79,13 @@ def test_infeasible_mission_stops_with_a_breach_report(tmp_path, capsys):
     assert fleet(["simulate", str(cfg), "--out", str(out), "--duration", "10", "--quiet", "--no-compare"]) == 1
     info = json.loads((out / "run.json").read_text())
     assert info["status"] == "breach"
-    event = info["events"][0]
-    assert event["kind"] == "breach" and "barrier breach" in event["detail"] and event["t_s"] < 10
-    log = load_log(out / "controller_1.csv")
+    event = next(e for e in info["events"] if e["kind"] == "breach")
+    assert "barrier breach" in event["detail"] and event["t_s"] < 10
+    # The breaching vehicle's last tracked step is the breach; then its fail-safe holds.
+    log = load_log(out / f"controller_{event['vehicle']}.csv")
     assert log["t_s"][-1] == pytest.approx(event["t_s"])
     assert np.all(np.isfinite(log["u1_n"])) and log["breach"][-1] == 1.0
+    assert any(e["kind"] == "failsafe" and e["vehicle"] == event["vehicle"] for e in info["events"])
     assert "breach" in capsys.readouterr().err
     assert (out / "report.md").is_file()
 

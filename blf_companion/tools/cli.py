@@ -1,4 +1,4 @@
-"""Console entry points: ``blf-fleet`` (run / simulate / validate / report) and ``blf-companion``.
+"""Console entry point ``blf-fleet`` (run / simulate / validate / report).
 
 Thin shells over library functions; exit status 0 = success, 1 = the mission ran but failed
 (breach, abort), 2 = bad input (nothing ran).
@@ -10,8 +10,13 @@ import sys
 import time
 from pathlib import Path
 
-from .control.formation import PAPER, REGULARIZED, VARIANTS
-from .mission import MissionError, load_mission
+from ..control.formation import PAPER, REGULARIZED, VARIANTS
+from ..mission import MissionError, load_mission
+from ..protocol import COMPANION_PORT_BASE
+from ..runlog import EventKind, FlightStatus
+
+ROUTINE_EVENTS = (EventKind.FLEET_READY, EventKind.START, EventKind.END)
+"""events of every healthy flight: ``simulate`` prints the others"""
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 
@@ -35,7 +40,7 @@ def _fleet_parser() -> argparse.ArgumentParser:
                      help="run folder to write (default: runs/<fleet>-run-<UTC time>)")
     run.add_argument("--speed", type=float, default=1.0, metavar="X",
                      help="plant time per wall time (default 1; >1 runs faster than real time)")
-    run.add_argument("--port-base", type=int, default=14540, metavar="PORT",
+    run.add_argument("--port-base", type=int, default=COMPANION_PORT_BASE, metavar="PORT",
                      help="UDP port of vehicle 0's companion link (PX4 SITL convention, default 14540); "
                           "the plant listens on PORT+40+i (PORT+N+i above 40 vehicles)")
     run.add_argument("--no-compare", action="store_true",
@@ -111,14 +116,16 @@ def _simulate(args) -> int:
         progress = None if args.quiet else progress_bar(f"{name:>11}")
         result = simulate(mission, run_dir, variant=name, duration_s=args.duration, progress=progress)
         for event in result.events:
-            print(f"{name}: {event['kind']} at t={event['t_s']:.3f} s: {event['detail']}", file=sys.stderr)
+            if event["kind"] not in ROUTINE_EVENTS and not event["detail"].startswith(FlightStatus.COMPLETED):
+                print(f"{name}: vehicle {event['vehicle']}: {event['kind']} at t={event['t_s']:.3f} s: "
+                      f"{event['detail']}", file=sys.stderr)
         main_status = main_status or result.status
     metrics = write_report(out)
     print(f"variant {variant}: {metrics['status']}; rmse {metrics['rmse_m']} m, steady-state error "
           f"{metrics['steady_state_error_m']} m, settling {metrics['settling_time_s']} s, "
           f"min barrier margin {metrics['min_barrier_margin']}")
     print(f"report: {out / 'report.md'}")
-    return EXIT_OK if main_status == "completed" else EXIT_FAILED
+    return EXIT_OK if main_status is FlightStatus.COMPLETED else EXIT_FAILED
 
 
 def _run(args) -> int:
@@ -150,7 +157,7 @@ def _validate(args) -> int:
 
 def _report(args) -> int:
     from .report import write_report
-    from .runlog import RUN_INFO_FILE
+    from ..runlog import RUN_INFO_FILE
 
     if not (args.run_dir / RUN_INFO_FILE).is_file():
         print(f"error: {args.run_dir}: not a run folder (no {RUN_INFO_FILE})", file=sys.stderr)
@@ -169,12 +176,6 @@ def fleet(argv: list[str] | None = None) -> int:
 
 def fleet_main() -> None:
     sys.exit(fleet())
-
-
-def companion_main() -> None:
-    from .companion import main
-
-    sys.exit(main(sys.argv[1:]))
 
 
 if __name__ == "__main__":

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure
 
-from blf_companion.runlog import (PLANT_SUMMARY_FILE, SETPOINT_COLUMNS, RunLogs, empty_log, load_log, load_run,
+from ..runlog import (PLANT_SUMMARY_FILE, SETPOINT_COLUMNS, RunLogs, empty_log, load_log, load_run,
                                   setpoint_log_path, variant_dirs)
 
 SETTLING_BAND_M = 0.01          # settling band on |p - p_d| [m] (the paper's Fig. 9 / Table 1)

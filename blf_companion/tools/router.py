@@ -1,6 +1,6 @@
 """A Zenoh router process for fleets too large for a full mesh of peers (``blf-fleet run``).
 
-    python -m blf_companion.router --listen tcp/127.0.0.1:7447 [--zenoh-config FILE]
+    python -m blf_companion.tools.router --listen tcp/127.0.0.1:7447 [--zenoh-config FILE]
 
 Every companion connects to it in client mode.  Runs until SIGINT/SIGTERM, then exits 0.
 """
@@ -13,13 +13,13 @@ import threading
 
 import zenoh
 
-from .bus import BusConfig, build_zenoh_config
+from ..bus import BusConfig, build_zenoh_config
 
-log = logging.getLogger("blf_companion.router")
+log = logging.getLogger("blf_companion.tools.router")
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m blf_companion.router", description=__doc__,
+    parser = argparse.ArgumentParser(prog="python -m blf_companion.tools.router", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--listen", action="append", required=True, metavar="ENDPOINT",
                         help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")

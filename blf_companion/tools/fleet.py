@@ -4,7 +4,7 @@ It starts, in this order, each as its own process with its log in the run folder
 
 1. the Zenoh side: for up to ``MESH_MAX_VEHICLES`` vehicles every companion listens on its own
    loopback endpoint and connects to the others (a full mesh of peers); larger fleets get a Zenoh
-   router process (``blf_companion.router``) that every companion joins as a client;
+   router process (``blf_companion.tools.router``) that every companion joins as a client;
 2. ``sim-plant --config MISSION`` (unless the mission's ``autopilots`` is ``external``);
 3. one ``blf-companion`` per vehicle.
 
@@ -34,10 +34,11 @@ from pathlib import Path
 import yaml
 import zenoh
 
-from . import assembly
-from .bus import BusConfig, NeighbourState, StatusFlags, build_zenoh_config, state_key
-from .mission import Mission
-from .runlog import CONFIG_FILE, make_event, write_run_info
+from .. import assembly
+from ..bus import BusConfig, NeighbourState, StatusFlags, build_zenoh_config, state_key
+from ..mission import Mission
+from ..protocol import COMPANION_PORT_BASE
+from ..runlog import CONFIG_FILE, EventKind, FlightStatus, fleet_outcome, make_event, write_run_info
 
 MESH_MAX_VEHICLES = 5          # above this, a router instead of a full mesh of peers
 STOP_GRACE_S = 20.0            # wall time a companion gets to hold/land and exit after SIGINT
@@ -154,7 +155,7 @@ def plan_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: fl
     router = None
     if len(ids) > MESH_MAX_VEHICLES:
         router_endpoint = f"tcp/127.0.0.1:{ports[-1]}"
-        router = Child("router", [python, "-m", "blf_companion.router", "--listen", router_endpoint],
+        router = Child("router", [python, "-m", "blf_companion.tools.router", "--listen", router_endpoint],
                        run_dir / "router.log")
         zenoh_args = {vid: ["--zenoh-connect", router_endpoint, "--zenoh-mode", "client"] for vid in ids}
         watch = BusConfig(connect=[router_endpoint], mode="client")
@@ -182,7 +183,7 @@ def plan_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: fl
         vehicle_args = [a for vid in group for a in ("--vehicle", str(vid))]
         url_args = ["--autopilot-url", urls[group[0]]] if len(group) == 1 else \
             [a for vid in group for a in ("--autopilot-url", f"{vid}={urls[vid]}")]
-        child = Child(name, [python, "-m", "blf_companion.companion", "--config", str(mission_path),
+        child = Child(name, [python, "-m", "blf_companion.companion_cli", "--config", str(mission_path),
                              *vehicle_args, *url_args, "--log-dir", str(run_dir), *zenoh_args[group[0]]],
                       run_dir / f"{name.replace(' ', '_')}.out")
         companions.update(dict.fromkeys(group, child))
@@ -303,7 +304,7 @@ def _wall_budget_s(mission: Mission, speed: float) -> float:
 
 
 def run_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: float = 1.0,
-              port_base: int = 14540, compare_offline: bool = True, quiet: bool = False,
+              port_base: int = COMPANION_PORT_BASE, compare_offline: bool = True, quiet: bool = False,
               vehicles_per_process: int = 1) -> int:
     """Fly ``mission`` with real processes; write the run folder and the report; return the exit status."""
     from .report import REAL_TIME_TOLERANCE, write_report
@@ -339,11 +340,11 @@ def run_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: flo
             if not running:
                 break
             if plan.plant is not None and plan.plant.returncode is not None:
-                events.append(make_event(board.mission_time(), "aborted", None,
+                events.append(make_event(board.mission_time(), EventKind.ABORTED, None,
                                          f"sim-plant exited with {plan.plant.returncode} (see plant.log)"))
                 break
             if time.monotonic() > deadline:
-                events.append(make_event(board.mission_time(), "aborted", None,
+                events.append(make_event(board.mission_time(), EventKind.ABORTED, None,
                                          "the run exceeded its wall-time budget"))
                 break
             now = time.monotonic()
@@ -355,10 +356,10 @@ def run_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: flo
             except subprocess.TimeoutExpired:
                 pass
     except FleetStartError as error:
-        events.append(make_event(0.0, "aborted", None, str(error)))
+        events.append(make_event(0.0, EventKind.ABORTED, None, str(error)))
     except KeyboardInterrupt:
         interrupted = True
-        events.append(make_event(board.mission_time(), "aborted", None,
+        events.append(make_event(board.mission_time(), EventKind.ABORTED, None,
                                  "interrupted (Ctrl-C): companions told to stop"))
     finally:
         # Every companion at once: one that stops first would look like a lost neighbour
@@ -393,23 +394,16 @@ def run_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: flo
         print(f"report: {run_dir / 'report.md'}")
     if interrupted:
         return EXIT_INTERRUPTED
-    return EXIT_OK if status == "completed" else EXIT_FAILED
+    return EXIT_OK if status is FlightStatus.COMPLETED else EXIT_FAILED
 
 
 def _fleet_status(plan: FleetPlan, run_dir: Path, events: list) -> str:
-    """completed only if every companion exited 0 reporting a completed mission; gathers events."""
-    status = "completed"
+    """completed only if every companion exited 0 reporting a completed mission; appends the
+    companions' events to ``events``."""
+    vehicles = {}
     for vid, child in plan.companions.items():
         path = run_dir / f"companion_{vid}.json"
-        summary = json.loads(path.read_text()) if path.is_file() else {}
-        for event in summary.get("events", []):
-            events.append(make_event(event.get("t_s") or 0.0, event.get("kind", "event"), vid,
-                                     event.get("detail", "")))
-        if child.returncode != 0 or summary.get("status") != "completed":
-            status = summary.get("status") if summary.get("status") in ("breach", "aborted") else "aborted"
-            if not summary:
-                events.append(make_event(0.0, "aborted", vid, f"companion exited {child.returncode} "
-                                                              f"without a summary (see companion_{vid}.log)"))
-    if any(e["kind"] == "breach" for e in events):
-        status = "breach"
-    return status
+        vehicles[vid] = (child.returncode, json.loads(path.read_text()) if path.is_file() else {})
+    status, vehicle_events = fleet_outcome(vehicles)
+    events.extend(vehicle_events)
+    return FlightStatus.BREACH if any(e["kind"] == EventKind.BREACH for e in events) else status

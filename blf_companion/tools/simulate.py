@@ -1,0 +1,173 @@
+"""Offline runs: the companions' own flight logic over sim_plant's vehicles, in lockstep, in one process.
+
+Every vehicle is a :class:`blf_companion.flight.VehicleFlight`, the same object the
+``blf-companion`` process drives, here over the lockstep backend (:mod:`sim_plant.lockstep`):
+its phases (preflight, fleet, engage, start, takeoff/join, track, end), its fail-safes and its
+logs are those of a SITL run, so a ground start takes off, joins, lands and disarms, and a
+fault gives the same fail-safe events. Per attitude period (plant time):
+
+    plant step (autopilots, Eq. 30, physics) → when telemetry is due (every 1/control_hz):
+    every vehicle answers its sample (control step, setpoint applied at once), then every
+    vehicle's bookkeeping (state record on the bus, CSV row, phase logic).
+
+Neighbour records therefore reach a step one control period old, plus the mission's
+``simulation.neighbour_link.delay_s``. Faults (``simulation.faults`` or ``faults=``) strike at
+mission time: ``companion_dies`` (no setpoints, no records, token gone, no summary: as a
+SIGKILL), ``autopilot_silent`` (the link carries nothing, both ways, for ``for_s``).
+
+Deterministic: the same mission and seed give byte-identical controller/plant CSVs and
+run.json (nothing is timed: the compute-time and latency columns are NaN; time the step with
+``bench/control_step.py``).
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+import yaml
+
+from .. import assembly
+from ..flight import Phase, VehicleFlight
+from ..mission import FaultConfig, FaultKind, Mission
+from ..runlog import CONFIG_FILE, EventKind, FlightStatus, fleet_outcome, make_event, write_run_info
+from sim_plant.lockstep import LockstepWorld
+
+log = logging.getLogger("blf_companion.simulate")
+
+KILLED_EXIT = -9           # a dead companion's "exit status" (what SIGKILL gives a process)
+EXTRA_SIM_S = 30.0         # plant time allowed past the companions' own timeouts
+
+
+@dataclass
+class SimulationResult:
+    """How an offline run ended."""
+
+    run_dir: Path
+    status: FlightStatus  # of the run: COMPLETED, BREACH or ABORTED
+    events: list          # run.json events
+    end_time_s: float     # mission time reached [s]
+
+
+def with_variant(mission: Mission, variant: str | None) -> Mission:
+    """``mission`` flown with controller variant ``variant`` (None: as it is)."""
+    if variant is None or variant == mission.controller.variant:
+        return mission
+    raw = {**mission.raw, "controller": {**mission.raw["controller"], "variant": variant}}
+    return dataclasses.replace(mission, controller=dataclasses.replace(mission.controller, variant=variant), raw=raw)
+
+
+def simulate(mission: Mission, run_dir: str | Path, *, variant: str | None = None,
+             duration_s: float | None = None, faults: Sequence[FaultConfig] = (),
+             progress: Callable[[float, float], None] | None = None) -> SimulationResult:
+    """Fly ``mission`` offline; write the run folder (config.yaml, run.json, controller/plant CSVs,
+    companion_<id>.json).
+
+    ``variant`` / ``duration_s`` override the mission's; ``faults`` add to its
+    ``simulation.faults``; ``progress(t, duration)`` is called about a hundred times.
+    """
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    mission = with_variant(mission, variant)
+    duration = mission.duration_s if duration_s is None else float(duration_s)
+    (run_dir / CONFIG_FILE).write_text(yaml.safe_dump(mission.raw, sort_keys=False))
+    world = LockstepWorld(mission, log_dir=run_dir)
+    flights = {vid: VehicleFlight(mission, vid, link, bus, log_dir=run_dir, duration_s=duration,
+                                  clock=world.time, wall_clock=world.time, stopwatch=None,
+                                  autopilot_label=f"lockstep vehicle {vid}")
+               for vid, link, bus in zip(mission.vehicle_ids, world.links, world.buses)}
+    index = {vid: k for k, vid in enumerate(mission.vehicle_ids)}
+    pending = sorted((*mission.simulation.faults, *faults), key=lambda f: f.at_s)
+    run_events: list = []
+    outcomes: dict[int, tuple[int, dict]] = {}
+    attitude_breached = np.zeros(world.n, dtype=bool)
+    settings = mission.companion
+    budget_s = (settings.connect_timeout_s + settings.fleet_timeout_s + duration + settings.join_s
+                + settings.land_timeout_s + EXTRA_SIM_S)
+    for flight in flights.values():
+        flight.begin()
+    active = list(flights.values())
+    progress_every, next_progress = duration / 100, 0.0
+    try:
+        while active and world.t < budget_s:
+            world.step()
+            mission_t = world.t - world.release_time_s if world.release_time_s is not None else -math.inf
+            while pending and mission_t >= pending[0].at_s:
+                fault = pending.pop(0)
+                _inject(fault, world, flights[fault.vehicle], index[fault.vehicle], run_events, outcomes)
+                if fault.kind is FaultKind.COMPANION_DIES and flights[fault.vehicle] in active:
+                    active.remove(flights[fault.vehicle])
+            newly = world.autopilot.loop.breach & ~attitude_breached
+            for k in np.flatnonzero(newly):
+                run_events.append(make_event(mission_t, EventKind.BREACH, mission.vehicle_ids[k],
+                                             f"attitude barrier: margin {world.autopilot.loop.margin[k]:.3g} <= 0"))
+            attitude_breached |= newly
+            if not world.telemetry_due():
+                continue
+            world.deliver_telemetry()
+            answers = [flight.answer_telemetry(0.0) for flight in active]
+            for flight, answer in zip(list(active), answers):
+                flight.finish_iteration(answer)
+                if flight.phase is Phase.DONE:
+                    outcomes[flight.vehicle_id] = (flight.exit_code, flight.close())
+                    active.remove(flight)
+            if progress is not None and mission_t >= next_progress:
+                progress(min(mission_t, duration), duration)
+                next_progress += progress_every
+    finally:
+        for flight in active:                        # out of plant time (or an exception)
+            flight.finish(FlightStatus.ABORTED, 1, f"no end within {budget_s:g} s of plant time")
+            outcomes[flight.vehicle_id] = (flight.exit_code, flight.close())
+        world.shutdown()
+    status, events = fleet_outcome({vid: outcomes[vid] for vid in mission.vehicle_ids})
+    events = run_events + events
+    if any(e["kind"] == EventKind.BREACH for e in events):
+        status = FlightStatus.BREACH
+    end_t = world.t - world.release_time_s if world.release_time_s is not None else 0.0
+    if progress is not None:
+        progress(min(end_t, duration), duration)
+    write_run_info(run_dir, assembly.run_info(mission, mode="simulate", variant=mission.controller.variant,
+                                              status=status, events=events))
+    return SimulationResult(run_dir, status, events, end_t)
+
+
+def _inject(fault: FaultConfig, world: LockstepWorld, flight: VehicleFlight, k: int, run_events: list,
+            outcomes: dict) -> None:
+    """Strike ``fault`` now (see the module doc)."""
+    t = world.t - world.release_time_s
+    if fault.kind is FaultKind.COMPANION_DIES:
+        if fault.vehicle in outcomes:                # its flight had ended already
+            return
+        detail = "companion killed (no setpoints, no state records)"
+        flight.csv.close()                           # what it flushed survives; no summary
+        flight.bus.close()
+        outcomes[fault.vehicle] = (KILLED_EXIT, {})
+    else:
+        detail = f"autopilot link silent for {fault.for_s:g} s"
+        world.links[k].silence(world.t + fault.for_s)
+    run_events.append(make_event(t, EventKind.FAULT, fault.vehicle, f"{fault.kind.value}: {detail}"))
+    log.info("fault at t=%.3f s, vehicle %d: %s", t, fault.vehicle, detail)
+
+
+def progress_bar(label: str, stream=sys.stderr) -> Callable[[float, float], None]:
+    """A one-line text progress bar for :func:`simulate` (redraws in place on a terminal)."""
+    tty = stream.isatty()
+    last = [-1]
+
+    def show(t: float, duration: float) -> None:
+        frac = 1.0 if duration <= 0 else min(max(t / duration, 0.0), 1.0)
+        pct = int(frac * 100)
+        if pct == last[0] or (not tty and pct % 25 and pct != 100):
+            return
+        last[0] = pct
+        bar = "#" * (pct // 4) + "." * (25 - pct // 4)
+        start, end = ("\r", "\n" if pct == 100 else "") if tty else ("", "\n")
+        stream.write(f"{start}{label} [{bar}] {pct:3d}%  t={t:6.1f}/{duration:.1f} s{end}")
+        stream.flush()
+
+    return show
