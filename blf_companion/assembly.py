@@ -35,6 +35,7 @@ def run_info(mission: Mission, *, mode: str, variant: str, status: str, events: 
     omega["attitude_rad"] = ctrl.attitude.omega_rad
     return {
         "mode": mode, "variant": variant, "fleet": mission.fleet, "duration_s": mission.duration_s,
+        "join_s": mission.companion.join_s,
         "gravity_mps2": mission.gravity_mps2,
         "vehicles": [{"id": v.id, "mass_kg": v.mass_kg} for v in mission.vehicles],
         "edges": [list(e) for e in mission.edges], "omega": omega,

@@ -42,8 +42,8 @@ STREAM_WARMUP_S = 0.5          # setpoints streamed this long before the OFFBOAR
 STREAM_WARMUP_SETPOINTS = 5
 CONFIRM_TIMEOUT_S = 3.0        # a HEARTBEAT must confirm an accepted arm / mode change by then
 OFFBOARD_REQUESTS = 3          # OFFBOARD denials tolerated (the stream may not be seen yet)
-TAKEOFF_TOLERANCE_M = 0.3      # takeoff done within this height of the target ...
-TAKEOFF_SETTLED_MPS = 0.3      # ... and this slow vertically
+TAKEOFF_TOLERANCE_M = 0.1      # takeoff done within this height of the target ...
+TAKEOFF_SETTLED_MPS = 0.05     # ... and this slow vertically (the join starts at rest)
 TAKEOFF_TIMEOUT_S = 30.0
 
 

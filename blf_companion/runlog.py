@@ -112,7 +112,8 @@ VARIANTS_DIR = "variants"
 #   vehicles [{"id": int, "mass_kg": float}, ...] (this order is the report's vehicle order);
 #   edges [[id_i, id_j], ...] (communication graph); omega {"z"|"x"|"y": {"track_m", "pair_m"},
 #   "attitude_rad": float} (barrier limits); paper_reference (compare with the paper's Table 1);
-#   status "completed"|"breach"|"aborted"; events [see make_event].
+#   status "completed"|"breach"|"aborted"; events [see make_event]. Optional: join_s (the
+#   companions' join [s] after mission time zero; 0 or absent without one).
 RUN_INFO_KEYS: tuple[str, ...] = (
     "mode", "variant", "fleet", "duration_s", "gravity_mps2", "vehicles", "edges",
     "omega", "paper_reference", "status", "events",

@@ -67,6 +67,12 @@ class LockstepWorld(FleetSim):
     def telemetry_due(self) -> bool:
         return self.t >= self._next_telemetry_s - 1e-9
 
+    def announce_release(self) -> None:
+        """Every link hears the release at once (sim-plant sends REL_MS the instant it releases)."""
+        for link in self.links:
+            if not link.silent:
+                link.release_ms = self.release_ms
+
     def deliver_telemetry(self) -> None:
         """Every link's sample of the state at ``t`` (sensor noise included)."""
         self._next_telemetry_s += self.telemetry_period_s

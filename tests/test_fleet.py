@@ -82,10 +82,10 @@ def test_ctrl_c_stops_every_process_and_leaves_the_logs(tmp_path):
          "--speed", "2", "--port-base", "25640", "--quiet", "--no-compare"],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
-        def tracking():
-            path = out / "controller_1.csv"
-            return path.is_file() and path.stat().st_size > 20_000
-        wait_for(tracking, 60, "vehicle 1 to log its tracking")
+        def tracking():          # every vehicle has flushed over 100 rows of tracking
+            paths = [out / f"controller_{vid}.csv" for vid in (1, 2, 3)]
+            return all(p.is_file() and p.read_bytes().count(b"\n") > 101 for p in paths)
+        wait_for(tracking, 60, "every vehicle to log its tracking")
         launcher.send_signal(signal.SIGINT)
         assert launcher.wait(60) == 130
     finally:

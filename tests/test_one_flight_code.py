@@ -20,10 +20,10 @@ from waiting import wait_for
 
 ROOT = Path(__file__).resolve().parent.parent
 CONTROL_PERIOD_S = 0.01
-# Per shipped SITL mission: a shortened duration [s] and the SITL speed it is flown at (the paper's
-# transient needs speed 1: see the README's limits).
-SHIPPED = {"paper_3quads.yaml": (6.0, 1.0), "ground_helix_3quads.yaml": (6.0, 2.0),
-           "rings_10quads.yaml": (6.0, 2.0)}
+# Per shipped SITL mission: a shortened duration [s] (past its join) and the SITL speed (1: at
+# speed 2 two shared cores add timing jitter that the figures compared here would show).
+SHIPPED = {"paper_3quads.yaml": (6.0, 1.0), "ground_helix_3quads.yaml": (9.0, 1.0),
+           "rings_10quads.yaml": (20.0, 1.0)}
 
 
 def shortened(tmp_path, name, duration_s):
@@ -60,9 +60,15 @@ def test_simulate_flies_the_sitl_runs_phases_events_and_rmse(tmp_path, name):
     offline = json.loads((out / "variants" / "offline" / "run.json").read_text())
     assert sitl["status"] == offline["status"] == "completed"
     assert kinds_by_vehicle(offline["events"]) == kinds_by_vehicle(sitl["events"])
-    sitl_rmse = compute_metrics(out)["rmse_m"]
-    offline_rmse = compute_metrics(out / "variants" / "offline")["rmse_m"]
-    assert abs(offline_rmse - sitl_rmse) <= 0.10 * sitl_rmse, (offline_rmse, sitl_rmse)
+    sitl, offline = compute_metrics(out), compute_metrics(out / "variants" / "offline")
+    # Without a join the whole flight compares; with one, the formation phase after it (the
+    # join's first second depends on how settled each takeoff was when it ended: SITL runs of
+    # the same file differ there by more than 10 %).
+    key = "rmse_formation_m"
+    assert abs(offline[key] - sitl[key]) <= 0.10 * sitl[key], (offline[key], sitl[key])
+    if not load_mission(mission).companion.join_s:
+        assert offline["rmse_m"] == offline[key]
+        assert abs(offline["rmse_m"] - sitl["rmse_m"]) <= 0.10 * sitl["rmse_m"], (offline["rmse_m"], sitl["rmse_m"])
 
 
 def failsafe_times(events, killed):
@@ -99,7 +105,9 @@ def test_a_killed_companion_gives_the_same_failsafes_offline_as_in_the_sitl(tmp_
             launcher.send_signal(signal.SIGINT)
             launcher.wait(60)
     sitl_events = json.loads((out / "run.json").read_text())["events"]
-    killed_sitl_s = load_log(out / "controller_2.csv")["t_s"][-1]   # its last step before death
+    # Its last setpoint as the plant received it (the plant's log is complete; the killed
+    # companion's own CSV lost its last unflushed second).
+    killed_sitl_s = load_log(out / "setpoints_2.csv")["t_s"][-1]
     # Offline: the same mission, vehicle 2's companion dies at that instant.
     mission = load_mission(mission_path)
     result = simulate(mission, tmp_path / "offline",

@@ -229,6 +229,16 @@ def _rmse(run: RunLogs) -> float | None:
     return float(np.sqrt(squared.mean())) if len(squared) else None
 
 
+@metric("rmse_formation_m")
+def _rmse_formation(run: RunLogs) -> float | None:
+    """As rmse_m over the formation phase only: from the end of the join (run.json ``join_s``;
+    0 without a join) [m]. A ground start's whole-flight RMSE is dominated by the join's first
+    second, whose size depends on how settled the takeoff was; this one is not."""
+    join_s = float(run.info.get("join_s", 0.0))
+    squared = np.concatenate([error_norm(log)[log["t_s"] >= join_s] ** 2 for log in _controller_logs(run)])
+    return float(np.sqrt(squared.mean())) if len(squared) else None
+
+
 @metric("steady_state_error_m")
 def _steady_state_error(run: RunLogs) -> float | None:
     """max |p - p_d| over each vehicle's last 10 s of log (all of it if shorter), all vehicles [m]."""

@@ -95,7 +95,12 @@ def simulate(mission: Mission, run_dir: str | Path, *, variant: str | None = Non
     progress_every, next_progress = duration / 100, 0.0
     try:
         while active and world.t < budget_s:
+            released = world.release_time_s is not None
             world.step()
+            if not released and world.release_time_s is not None:
+                world.announce_release()             # the REL_MS datagram wakes every companion
+                for flight in active:
+                    flight.finish_iteration(None)
             mission_t = world.t - world.release_time_s if world.release_time_s is not None else -math.inf
             while pending and mission_t >= pending[0].at_s:
                 fault = pending.pop(0)
