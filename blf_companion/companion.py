@@ -18,8 +18,6 @@ timeout, link lost), 2 bad input (mission file, vehicle id, key, barrier precond
 """
 from __future__ import annotations
 
-import contextlib
-import contextvars
 import functools
 import gc
 import logging
@@ -36,7 +34,7 @@ import zenoh
 from pymavlink.dialects.v20 import common as mavlink
 
 from .bus import BusConfig, NeighbourBus, build_zenoh_config
-from .flight import EXIT_FAILED, Phase, VehicleFlight
+from .flight import EXIT_FAILED, Phase, VehicleFlight, serving
 from .link import COMPANION_COMPONENT, Link
 from .mission import Mission
 from .runlog import FlightStatus
@@ -250,30 +248,3 @@ def _guarded(flight: VehicleFlight, method: Callable, *args):
             log.exception("vehicle %d: the flight loop failed", flight.vehicle_id)
             flight.crashed(error)
             return None
-
-
-_SERVING: contextvars.ContextVar[int | None] = contextvars.ContextVar("serving", default=None)
-
-
-@contextlib.contextmanager
-def serving(vehicle_id: int):
-    """Tag this thread's log records with ``vehicle_id`` while the block runs (run_several)."""
-    token = _SERVING.set(vehicle_id)
-    try:
-        yield
-    finally:
-        _SERVING.reset(token)
-
-
-class VehicleTag(logging.Filter):
-    """Stamps ``record.vehicle`` (the vehicle being served, else ``default``); with ``only``,
-    passes only that vehicle's records."""
-
-    def __init__(self, default, only: int | None = None):
-        super().__init__()
-        self.default, self.only = default, only
-
-    def filter(self, record: logging.LogRecord) -> bool:
-        serving_id = _SERVING.get()
-        record.vehicle = self.default if serving_id is None else serving_id
-        return self.only is None or serving_id == self.only

@@ -9,7 +9,8 @@ import sys
 import threading
 from pathlib import Path
 
-from .companion import VehicleTag, log, resolve_options, run, run_several
+from .companion import log, resolve_options, run, run_several
+from .flight import VehicleTag
 from .flight import EXIT_BAD_INPUT
 from .mission import MissionError, load_mission
 from .signing import SigningKeyError

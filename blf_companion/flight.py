@@ -41,6 +41,8 @@ companion_<id>.json (status, events, counters, latency).
 """
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import enum
 import json
 import logging
@@ -632,3 +634,32 @@ class VehicleFlight:
         self._flags = StatusFlags.HOLD
         log.info("waiting for the autopilot's heartbeat; its own fail-safe has the vehicle")
         self.enter(Phase.HANDED_BACK)
+
+
+# ---- logging: which vehicle a record is about -------------------------------------------------
+
+_SERVING: contextvars.ContextVar[int | None] = contextvars.ContextVar("serving", default=None)
+
+
+@contextlib.contextmanager
+def serving(vehicle_id: int):
+    """Tag this thread's log records with ``vehicle_id`` while the block runs (a process or a simulator flying several)."""
+    token = _SERVING.set(vehicle_id)
+    try:
+        yield
+    finally:
+        _SERVING.reset(token)
+
+
+class VehicleTag(logging.Filter):
+    """Stamps ``record.vehicle`` (the vehicle being served, else ``default``); with ``only``,
+    passes only that vehicle's records."""
+
+    def __init__(self, default, only: int | None = None):
+        super().__init__()
+        self.default, self.only = default, only
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        serving_id = _SERVING.get()
+        record.vehicle = self.default if serving_id is None else serving_id
+        return self.only is None or serving_id == self.only

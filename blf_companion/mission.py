@@ -751,6 +751,12 @@ def load_mission(path: str | Path) -> Mission:
     document = _read_yaml(Path(path), source)
     if document is None:
         raise MissionError(source, "", "the file is empty")
+    return mission_from_document(document, source)
+
+
+def mission_from_document(document: Any, source: str) -> Mission:
+    """Validate and type a mission given as data (a parsed file, or a ``Mission.raw`` edited by a
+    tool); ``source`` names it in errors. Raises :class:`MissionError` on any problem."""
     if not isinstance(document, dict):
         raise MissionError(source, "", f"expected a mapping at the top level, "
                                        f"got {_describe(document)}")

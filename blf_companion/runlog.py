@@ -168,12 +168,14 @@ class EventKind(enum.StrEnum):
     FAULT = "fault"                    # a fault injected into an offline run
 
 
-def fleet_outcome(vehicles: Mapping[int, tuple[int | None, Mapping[str, Any]]]) -> tuple[FlightStatus, list[dict]]:
+def fleet_outcome(vehicles: Mapping[int, tuple[int | None, Mapping[str, Any]]],
+                  log_name: str = "companion_{vehicle}.log") -> tuple[FlightStatus, list[dict]]:
     """The run's status and events from its vehicles' flights (SITL and offline alike).
 
     ``vehicles``: id -> (exit status of its flight or process, None if unknown; its
     companion_<id>.json summary, {} if none). Events come vehicle by vehicle, each in its own
     order. The run completed only if every vehicle exited 0 with a completed flight.
+    ``log_name``: where a vehicle without a summary left its story ({vehicle}: its id).
     """
     status, events = FlightStatus.COMPLETED, []
     for vehicle_id, (exit_code, summary) in vehicles.items():
@@ -184,7 +186,7 @@ def fleet_outcome(vehicles: Mapping[int, tuple[int | None, Mapping[str, Any]]]) 
             status = FlightStatus.ABORTED
             if not summary:
                 events.append(make_event(0.0, EventKind.ABORTED, vehicle_id, f"exited {exit_code} without a "
-                                                                             f"summary (see companion_{vehicle_id}.log)"))
+                                         f"summary (see {log_name.format(vehicle=vehicle_id)})"))
     if any(e["kind"] == EventKind.BREACH for e in events):
         status = FlightStatus.BREACH
     return status, events

@@ -6,12 +6,15 @@ Thin shells over library functions; exit status 0 = success, 1 = the mission ran
 from __future__ import annotations
 
 import argparse
+import copy
+import math
+import re
 import sys
 import time
 from pathlib import Path
 
 from ..control.formation import PAPER, REGULARIZED, VARIANTS
-from ..mission import MissionError, load_mission
+from ..mission import FaultConfig, FaultKind, MissionError, load_mission, mission_from_document
 from ..protocol import COMPANION_PORT_BASE
 from ..runlog import EventKind, FlightStatus
 
@@ -53,12 +56,17 @@ def _fleet_parser() -> argparse.ArgumentParser:
     run.add_argument("--quiet", action="store_true", help="no live status")
 
     sim = sub.add_parser(
-        "simulate", help="closed loop offline (control core + dynamics, no networking)",
-        description="Run the mission offline in one process: the formation law at rates.control_hz, "
-                    "the attitude law (Eq. 30) at rates.attitude_hz, RK4 dynamics at rates.physics_hz. "
-                    "Writes a run folder (per-vehicle CSV logs, metrics.json, plots, report.md). "
-                    "By default the other controller variant is flown too, into RUN/variants/, "
-                    "and compared in the report.")
+        "simulate", help="fly the mission offline: the companions' own flight logic over sim_plant, in lockstep",
+        description="Fly the mission offline in one process, deterministically: every vehicle's "
+                    "companion flight logic (phases, takeoff and join, the formation law at "
+                    "rates.control_hz, fail-safes, end action) over sim_plant's autopilots (Eq. 30 at "
+                    "rates.attitude_hz) and RK4 dynamics (rates.physics_hz), neighbour records on an "
+                    "in-memory bus, on a simulated clock. Writes a run folder (per-vehicle CSV logs, "
+                    "run.json with the same events as a SITL run, metrics.json, plots, report.md). "
+                    "By default the other controller variant is flown too, into RUN/variants/, and "
+                    "compared in the report. Faults come from simulation.faults in the mission and "
+                    "from --fault.",
+        epilog="Exit 0 if every vehicle completed the mission, 1 if not (breach, fail-safe), 2 bad input.")
     sim.add_argument("config", type=Path, help="mission YAML file")
     sim.add_argument("--out", type=Path, default=None,
                      help="run folder to write (default: runs/<fleet>-simulate-<UTC time>)")
@@ -68,6 +76,15 @@ def _fleet_parser() -> argparse.ArgumentParser:
                      help="mission duration [s] (default: the mission's duration_s)")
     sim.add_argument("--no-compare", action="store_true",
                      help="do not also fly the other variant for comparison")
+    sim.add_argument("--fault", action="append", default=[], metavar="KIND:VEHICLE@T[+S]",
+                     help="inject a fault at mission time T [s]: companion_dies:2@8 (vehicle 2's companion "
+                          "stops dead, as a SIGKILL), autopilot_silent:1@5+2 (vehicle 1's autopilot link "
+                          "carries nothing for 2 s); repeat for more")
+    sim.add_argument("--neighbour-delay", type=float, default=None, metavar="S",
+                     help="extra delay of every neighbour record [s] (default: simulation.neighbour_link.delay_s)")
+    sim.add_argument("--neighbour-drop", type=float, default=None, metavar="P",
+                     help="probability that a neighbour record is lost, 0 <= P < 1 (default: "
+                          "simulation.neighbour_link.drop_probability)")
     sim.add_argument("--quiet", action="store_true", help="no progress bar")
 
     val = sub.add_parser("validate", help="check a mission file and exit",
@@ -95,6 +112,33 @@ def _load(path: Path):
         return None
 
 
+def parse_fault(text: str, mission) -> FaultConfig:
+    """``KIND:VEHICLE@T[+S]`` -> FaultConfig; raises ValueError naming the problem."""
+    match = re.fullmatch(r"([a-z_]+):(\d+)@([0-9.]+)(?:\+([0-9.]+))?", text.strip())
+    kinds = [k.value for k in FaultKind]
+    if match is None or match.group(1) not in kinds:
+        raise ValueError(f"--fault {text!r}: expected KIND:VEHICLE@T[+S] with KIND one of {kinds}")
+    kind, vehicle, at_s = FaultKind(match.group(1)), int(match.group(2)), float(match.group(3))
+    if vehicle not in mission.vehicle_ids:
+        raise ValueError(f"--fault {text!r}: no vehicle {vehicle} in the mission")
+    if (kind is FaultKind.AUTOPILOT_SILENT) != (match.group(4) is not None):
+        raise ValueError(f"--fault {text!r}: +S (a duration) goes with {FaultKind.AUTOPILOT_SILENT.value} only")
+    for_s = float(match.group(4)) if match.group(4) is not None else math.inf
+    if kind is FaultKind.AUTOPILOT_SILENT and not for_s > 0:
+        raise ValueError(f"--fault {text!r}: the duration must be > 0")
+    return FaultConfig(kind, vehicle, at_s, for_s)
+
+
+def _with_neighbour_link(mission, delay_s, drop):
+    """``mission`` with the flags' neighbour-link settings laid over its own (validated)."""
+    if delay_s is None and drop is None:
+        return mission
+    raw = copy.deepcopy(dict(mission.raw))
+    link = raw["simulation"]["neighbour_link"]
+    link.update({k: v for k, v in (("delay_s", delay_s), ("drop_probability", drop)) if v is not None})
+    return mission_from_document(raw, f"{mission.source} with --neighbour-delay/--neighbour-drop")
+
+
 def _simulate(args) -> int:
     from .report import write_report
     from .simulate import progress_bar, simulate
@@ -105,6 +149,12 @@ def _simulate(args) -> int:
     if args.duration is not None and not args.duration > 0:
         print("error: --duration must be > 0", file=sys.stderr)
         return EXIT_BAD_INPUT
+    try:
+        faults = [parse_fault(text, mission) for text in args.fault]
+        mission = _with_neighbour_link(mission, args.neighbour_delay, args.neighbour_drop)
+    except (ValueError, MissionError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     out = args.out or _default_run_dir(mission, "simulate")
     variant = args.variant or mission.controller.variant
     runs = [(variant, out)]
@@ -114,7 +164,8 @@ def _simulate(args) -> int:
     main_status = None
     for name, run_dir in runs:
         progress = None if args.quiet else progress_bar(f"{name:>11}")
-        result = simulate(mission, run_dir, variant=name, duration_s=args.duration, progress=progress)
+        result = simulate(mission, run_dir, variant=name, duration_s=args.duration, faults=faults,
+                          progress=progress)
         for event in result.events:
             if event["kind"] not in ROUTINE_EVENTS and not event["detail"].startswith(FlightStatus.COMPLETED):
                 print(f"{name}: vehicle {event['vehicle']}: {event['kind']} at t={event['t_s']:.3f} s: "

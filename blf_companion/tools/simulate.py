@@ -17,10 +17,12 @@ SIGKILL), ``autopilot_silent`` (the link carries nothing, both ways, for ``for_s
 
 Deterministic: the same mission and seed give byte-identical controller/plant CSVs and
 run.json (nothing is timed: the compute-time and latency columns are NaN; time the step with
-``bench/control_step.py``).
+``bench/control_step.py``). The companions' and the autopilots' log lines go to
+``simulate.log`` in the run folder, each stamped with plant time and the vehicle it is about.
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import math
@@ -33,7 +35,7 @@ import numpy as np
 import yaml
 
 from .. import assembly
-from ..flight import Phase, VehicleFlight
+from ..flight import Phase, VehicleFlight, VehicleTag, serving
 from ..mission import FaultConfig, FaultKind, Mission
 from ..runlog import CONFIG_FILE, EventKind, FlightStatus, fleet_outcome, make_event, write_run_info
 from sim_plant.lockstep import LockstepWorld
@@ -42,6 +44,7 @@ log = logging.getLogger("blf_companion.simulate")
 
 KILLED_EXIT = -9           # a dead companion's "exit status" (what SIGKILL gives a process)
 EXTRA_SIM_S = 30.0         # plant time allowed past the companions' own timeouts
+LOG_FILE = "simulate.log"
 
 
 @dataclass
@@ -77,6 +80,44 @@ def simulate(mission: Mission, run_dir: str | Path, *, variant: str | None = Non
     duration = mission.duration_s if duration_s is None else float(duration_s)
     (run_dir / CONFIG_FILE).write_text(yaml.safe_dump(mission.raw, sort_keys=False))
     world = LockstepWorld(mission, log_dir=run_dir)
+    with _run_log(run_dir / LOG_FILE, world.time):
+        return _fly(mission, world, run_dir, duration, faults, progress)
+
+
+@contextlib.contextmanager
+def _run_log(path: Path, plant_time: Callable[[], float]):
+    """INFO and up from the flight logic and the plant into ``path`` while the block runs (and
+    not to stderr: the CLI prints the run's events)."""
+    handler = logging.FileHandler(path, mode="w")
+    handler.addFilter(VehicleTag("-"))
+    handler.addFilter(_PlantTime(plant_time))
+    handler.setFormatter(logging.Formatter("t=%(plant_t_s).3f %(levelname)s vehicle %(vehicle)s %(name)s: %(message)s"))
+    root = logging.getLogger()
+    previous_level = root.level
+    root.addHandler(handler)
+    root.setLevel(min(previous_level, logging.INFO) if previous_level else logging.INFO)
+    try:
+        yield
+    finally:
+        root.removeHandler(handler)
+        root.setLevel(previous_level)
+        handler.close()
+
+
+class _PlantTime(logging.Filter):
+    """Stamps ``record.plant_t_s`` [s; plant time] on the records of an offline run."""
+
+    def __init__(self, clock: Callable[[], float]):
+        super().__init__()
+        self.clock = clock
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        record.plant_t_s = self.clock()
+        return True
+
+
+def _fly(mission: Mission, world: LockstepWorld, run_dir: Path, duration: float, faults, progress) -> SimulationResult:
+    """simulate's body once the world and the log are set up."""
     flights = {vid: VehicleFlight(mission, vid, link, bus, log_dir=run_dir, duration_s=duration,
                                   clock=world.time, wall_clock=world.time, stopwatch=None,
                                   autopilot_label=f"lockstep vehicle {vid}")
@@ -90,7 +131,8 @@ def simulate(mission: Mission, run_dir: str | Path, *, variant: str | None = Non
     budget_s = (settings.connect_timeout_s + settings.fleet_timeout_s + duration + settings.join_s
                 + settings.land_timeout_s + EXTRA_SIM_S)
     for flight in flights.values():
-        flight.begin()
+        with serving(flight.vehicle_id):
+            flight.begin()
     active = list(flights.values())
     progress_every, next_progress = duration / 100, 0.0
     try:
@@ -100,7 +142,8 @@ def simulate(mission: Mission, run_dir: str | Path, *, variant: str | None = Non
             if not released and world.release_time_s is not None:
                 world.announce_release()             # the REL_MS datagram wakes every companion
                 for flight in active:
-                    flight.finish_iteration(None)
+                    with serving(flight.vehicle_id):
+                        flight.finish_iteration(None)
             mission_t = world.t - world.release_time_s if world.release_time_s is not None else -math.inf
             while pending and mission_t >= pending[0].at_s:
                 fault = pending.pop(0)
@@ -115,21 +158,26 @@ def simulate(mission: Mission, run_dir: str | Path, *, variant: str | None = Non
             if not world.telemetry_due():
                 continue
             world.deliver_telemetry()
-            answers = [flight.answer_telemetry(0.0) for flight in active]
+            answers = []
+            for flight in active:
+                with serving(flight.vehicle_id):
+                    answers.append(flight.answer_telemetry(0.0))
             for flight, answer in zip(list(active), answers):
-                flight.finish_iteration(answer)
-                if flight.phase is Phase.DONE:
-                    outcomes[flight.vehicle_id] = (flight.exit_code, flight.close())
-                    active.remove(flight)
+                with serving(flight.vehicle_id):
+                    flight.finish_iteration(answer)
+                    if flight.phase is Phase.DONE:
+                        outcomes[flight.vehicle_id] = (flight.exit_code, flight.close())
+                        active.remove(flight)
             if progress is not None and mission_t >= next_progress:
                 progress(min(mission_t, duration), duration)
                 next_progress += progress_every
     finally:
         for flight in active:                        # out of plant time (or an exception)
-            flight.finish(FlightStatus.ABORTED, 1, f"no end within {budget_s:g} s of plant time")
-            outcomes[flight.vehicle_id] = (flight.exit_code, flight.close())
+            with serving(flight.vehicle_id):
+                flight.finish(FlightStatus.ABORTED, 1, f"no end within {budget_s:g} s of plant time")
+                outcomes[flight.vehicle_id] = (flight.exit_code, flight.close())
         world.shutdown()
-    status, events = fleet_outcome({vid: outcomes[vid] for vid in mission.vehicle_ids})
+    status, events = fleet_outcome({vid: outcomes[vid] for vid in mission.vehicle_ids}, log_name=LOG_FILE)
     events = run_events + events
     if any(e["kind"] == EventKind.BREACH for e in events):
         status = FlightStatus.BREACH
