@@ -218,6 +218,9 @@ def _fleet_derivative(y: np.ndarray, out: np.ndarray, thrust_over_mass: np.ndarr
 
     Component-first layout for speed: y, out are (12,N); torque_over_inertia, wind are (3,N);
     coupling is (N,3) as from `coupling_coefficients`; thrust_over_mass, drag_over_mass are (N,).
+    This is the plain statement of the model; `QuadcopterFleet` integrates the same formulas
+    (the same floating-point operations in the same order) through `_FleetArrays` (large fleets)
+    or `_rk4_floats` (small fleets).
     """
     sin_e = np.sin(y[_EUL])
     cos_e = np.cos(y[_EUL])
@@ -237,34 +240,233 @@ def _fleet_derivative(y: np.ndarray, out: np.ndarray, thrust_over_mass: np.ndarr
     np.add(euler_coupling_accel(y[_RATE].T, coupling).T, torque_over_inertia, out=out[_RATE])
 
 
+# Fleets up to this size are stepped in plain floats, vehicle by vehicle (`_rk4_floats`); larger
+# ones with numpy over the packed (12,N) state (`_FleetArrays`). Measured with
+# bench/dynamics_step.py (CPython 3.11, this VM): floats cost about 4 us per vehicle and step,
+# numpy about 70 us per step whatever N up to 25 (86 us at 100), so they meet near 16 vehicles.
+SCALAR_MAX_VEHICLES = 16
+
+
+def _rk4_floats(flat: list, n: int, i: int, dt: float, thrust_over_mass: float, tau_x: float,
+                tau_y: float, tau_z: float, a1: float, a3: float, a5: float, gravity: float,
+                drag: float | None, wind) -> None:
+    """One classical RK4 step of vehicle i, in plain floats, in place in `flat`.
+
+    `flat` holds the whole fleet's state field by field: positions of vehicles 0..n−1, then
+    velocities, Euler angles, Euler rates (index f·3n + 3i + c). Inputs are held over the step:
+    u1/m, τ/I per axis; a1, a3, a5 the Eq. 3 coefficients (E2); drag c/m or None; wind (3,).
+
+    The same model as `_fleet_derivative`, written out per stage, with the same floating-point
+    operations in the same order as the array path (so both give the same numbers):
+    stage = y + (h·k), y_new = y + ((2(k2 + k3) + k1) + k4)·(dt/6). Euler angles and rates do
+    not depend on position or velocity (Eq. 3), and position's derivative is the stage's
+    velocity, so each stage needs only the attitude's sines and cosines.
+    """
+    p = 3 * i
+    v = p + 3 * n
+    e = v + 3 * n
+    w = e + 3 * n
+    px, py, pz = flat[p], flat[p + 1], flat[p + 2]
+    vx, vy, vz = flat[v], flat[v + 1], flat[v + 2]
+    ex, ey, ez = flat[e], flat[e + 1], flat[e + 2]
+    wx, wy, wz = flat[w], flat[w + 1], flat[w + 2]
+    half = 0.5 * dt
+    sin, cos = math.sin, math.cos
+
+    # Stage 1 at y.  Eq. 4: acc = (u1/m) R(η)[:, 2] − g ẑ (E1), R = Rz(ψ)Ry(θ)Rx(φ).
+    s_phi, s_theta, s_psi = sin(ex), sin(ey), sin(ez)
+    c_phi, c_theta, c_psi = cos(ex), cos(ey), cos(ez)
+    stc = s_theta * c_phi
+    a1x = thrust_over_mass * (c_psi * stc + s_psi * s_phi)
+    a1y = thrust_over_mass * (s_psi * stc - c_psi * s_phi)
+    a1z = thrust_over_mass * (c_theta * c_phi) - gravity
+    if drag is not None:
+        wind_x, wind_y, wind_z = wind
+        a1x -= drag * (vx - wind_x)
+        a1y -= drag * (vy - wind_y)
+        a1z -= drag * (vz - wind_z)
+    # Eq. 3 with E2 (I_r neglected): η̈ = [a1 θ'ψ', a3 φ'ψ', a5 φ'θ'] + τ/I.
+    r1x = a1 * wy * wz + tau_x
+    r1y = a3 * wx * wz + tau_y
+    r1z = a5 * wx * wy + tau_z
+
+    # Stage 2 at y + (dt/2)·k1.
+    v2x, v2y, v2z = vx + a1x * half, vy + a1y * half, vz + a1z * half
+    e2x, e2y, e2z = ex + wx * half, ey + wy * half, ez + wz * half
+    w2x, w2y, w2z = wx + r1x * half, wy + r1y * half, wz + r1z * half
+    s_phi, s_theta, s_psi = sin(e2x), sin(e2y), sin(e2z)
+    c_phi, c_theta, c_psi = cos(e2x), cos(e2y), cos(e2z)
+    stc = s_theta * c_phi
+    a2x = thrust_over_mass * (c_psi * stc + s_psi * s_phi)
+    a2y = thrust_over_mass * (s_psi * stc - c_psi * s_phi)
+    a2z = thrust_over_mass * (c_theta * c_phi) - gravity
+    if drag is not None:
+        a2x -= drag * (v2x - wind_x)
+        a2y -= drag * (v2y - wind_y)
+        a2z -= drag * (v2z - wind_z)
+    r2x = a1 * w2y * w2z + tau_x
+    r2y = a3 * w2x * w2z + tau_y
+    r2z = a5 * w2x * w2y + tau_z
+
+    # Stage 3 at y + (dt/2)·k2.
+    v3x, v3y, v3z = vx + a2x * half, vy + a2y * half, vz + a2z * half
+    e3x, e3y, e3z = ex + w2x * half, ey + w2y * half, ez + w2z * half
+    w3x, w3y, w3z = wx + r2x * half, wy + r2y * half, wz + r2z * half
+    s_phi, s_theta, s_psi = sin(e3x), sin(e3y), sin(e3z)
+    c_phi, c_theta, c_psi = cos(e3x), cos(e3y), cos(e3z)
+    stc = s_theta * c_phi
+    a3x = thrust_over_mass * (c_psi * stc + s_psi * s_phi)
+    a3y = thrust_over_mass * (s_psi * stc - c_psi * s_phi)
+    a3z = thrust_over_mass * (c_theta * c_phi) - gravity
+    if drag is not None:
+        a3x -= drag * (v3x - wind_x)
+        a3y -= drag * (v3y - wind_y)
+        a3z -= drag * (v3z - wind_z)
+    r3x = a1 * w3y * w3z + tau_x
+    r3y = a3 * w3x * w3z + tau_y
+    r3z = a5 * w3x * w3y + tau_z
+
+    # Stage 4 at y + dt·k3.
+    v4x, v4y, v4z = vx + a3x * dt, vy + a3y * dt, vz + a3z * dt
+    e4x, e4y, e4z = ex + w3x * dt, ey + w3y * dt, ez + w3z * dt
+    w4x, w4y, w4z = wx + r3x * dt, wy + r3y * dt, wz + r3z * dt
+    s_phi, s_theta, s_psi = sin(e4x), sin(e4y), sin(e4z)
+    c_phi, c_theta, c_psi = cos(e4x), cos(e4y), cos(e4z)
+    stc = s_theta * c_phi
+    a4x = thrust_over_mass * (c_psi * stc + s_psi * s_phi)
+    a4y = thrust_over_mass * (s_psi * stc - c_psi * s_phi)
+    a4z = thrust_over_mass * (c_theta * c_phi) - gravity
+    if drag is not None:
+        a4x -= drag * (v4x - wind_x)
+        a4y -= drag * (v4y - wind_y)
+        a4z -= drag * (v4z - wind_z)
+    r4x = a1 * w4y * w4z + tau_x
+    r4y = a3 * w4x * w4z + tau_y
+    r4z = a5 * w4x * w4y + tau_z
+
+    sixth = dt / 6.0
+    flat[p] = px + ((v2x + v3x) * 2.0 + vx + v4x) * sixth
+    flat[p + 1] = py + ((v2y + v3y) * 2.0 + vy + v4y) * sixth
+    flat[p + 2] = pz + ((v2z + v3z) * 2.0 + vz + v4z) * sixth
+    flat[v] = vx + ((a2x + a3x) * 2.0 + a1x + a4x) * sixth
+    flat[v + 1] = vy + ((a2y + a3y) * 2.0 + a1y + a4y) * sixth
+    flat[v + 2] = vz + ((a2z + a3z) * 2.0 + a1z + a4z) * sixth
+    flat[e] = ex + ((w2x + w3x) * 2.0 + wx + w4x) * sixth
+    flat[e + 1] = ey + ((w2y + w3y) * 2.0 + wy + w4y) * sixth
+    flat[e + 2] = ez + ((w2z + w3z) * 2.0 + wz + w4z) * sixth
+    flat[w] = wx + ((r2x + r3x) * 2.0 + r1x + r4x) * sixth
+    flat[w + 1] = wy + ((r2y + r3y) * 2.0 + r1y + r4y) * sixth
+    flat[w + 2] = wz + ((r2z + r3z) * 2.0 + r1z + r4z) * sixth
+
+
+class _FleetArrays:
+    """The RK4 step over the packed (12,N) state with numpy, for large fleets: preallocated
+    buffers and `out=` everywhere, the four stages evaluated by one derivative routine."""
+
+    def __init__(self, n: int, coupling: np.ndarray, gravity: float,
+                 drag_over_mass: np.ndarray | None) -> None:
+        self.coupling = np.ascontiguousarray(coupling.T)                  # (3,N) a1, a3, a5
+        self.gravity = gravity
+        self.drag = drag_over_mass
+        self.k = [np.empty((_STATE_SIZE, n)) for _ in range(4)]
+        self.stage = np.empty((_STATE_SIZE, n))
+        self.trig = np.empty((6, n))
+        self.tmp = np.empty((3, n))
+        self.tmp3 = np.empty((3, n))
+
+    def derivative(self, y: np.ndarray, out: np.ndarray, thrust_over_mass: np.ndarray,
+                   torque_over_inertia: np.ndarray, wind: np.ndarray) -> None:
+        """`_fleet_derivative`'s formulas (Eqs. 3-4, E1, E2) into `out`, without temporaries."""
+        trig, tmp = self.trig, self.tmp
+        np.sin(y[_EUL], out=trig[0:3])
+        np.cos(y[_EUL], out=trig[3:6])
+        s_phi, s_theta, s_psi, c_phi, c_theta, c_psi = trig
+        stc, t1, t2 = tmp
+        np.multiply(s_theta, c_phi, out=stc)
+        out[_POS] = y[_VEL]
+        # Eq. 4: (u1/m) times the third column of Rz(ψ)Ry(θ)Rx(φ), minus gravity (E1).
+        np.multiply(c_psi, stc, out=t1)
+        np.multiply(s_psi, s_phi, out=t2)
+        t1 += t2
+        np.multiply(thrust_over_mass, t1, out=out[3])
+        np.multiply(s_psi, stc, out=t1)
+        np.multiply(c_psi, s_phi, out=t2)
+        t1 -= t2
+        np.multiply(thrust_over_mass, t1, out=out[4])
+        np.multiply(c_theta, c_phi, out=t1)
+        np.multiply(thrust_over_mass, t1, out=out[5])
+        out[5] -= self.gravity
+        if self.drag is not None:
+            np.subtract(y[_VEL], wind, out=self.tmp3)
+            np.multiply(self.drag, self.tmp3, out=self.tmp3)
+            out[_VEL] -= self.tmp3
+        out[_EUL] = y[_RATE]
+        # Eq. 3 (E2, I_r neglected): [a1 θ'ψ', a3 φ'ψ', a5 φ'θ'] + τ/I.
+        a = self.coupling
+        np.multiply(a[0], y[10], out=out[9])
+        out[9] *= y[11]
+        np.multiply(a[1], y[9], out=out[10])
+        out[10] *= y[11]
+        np.multiply(a[2], y[9], out=out[11])
+        out[11] *= y[10]
+        out[_RATE] += torque_over_inertia
+
+    def rk4(self, y: np.ndarray, dt: float, thrust_over_mass: np.ndarray,
+            torque_over_inertia: np.ndarray, wind: np.ndarray) -> np.ndarray:
+        """Classical 4th-order Runge–Kutta step of the packed state; returns a new array."""
+        k1, k2, k3, k4 = self.k
+        stage = self.stage
+        args = (thrust_over_mass, torque_over_inertia, wind)
+        self.derivative(y, k1, *args)
+        np.multiply(k1, 0.5 * dt, out=stage)
+        stage += y
+        self.derivative(stage, k2, *args)
+        np.multiply(k2, 0.5 * dt, out=stage)
+        stage += y
+        self.derivative(stage, k3, *args)
+        np.multiply(k3, dt, out=stage)
+        stage += y
+        self.derivative(stage, k4, *args)
+        k2 += k3
+        k2 *= 2.0
+        k2 += k1
+        k2 += k4
+        k2 *= dt / 6.0
+        return y + k2
+
+
 class QuadcopterFleet:
     """N quadcopters stepped together (Crazyswarm2-like backend: time / step / state / measure).
 
     seed: one seed drives both the wind gusts and the sensor noise (independent streams, so
     turning one on does not change the other). Same seed and same calls give the same results;
     seed=None draws fresh OS entropy.
+
+    Up to `SCALAR_MAX_VEHICLES` vehicles the state lives in a flat list of floats and each step
+    runs per vehicle in plain floats (numpy's per-call cost dominates on such small arrays);
+    larger fleets use numpy over the packed (12,N) state. Both give the same numbers.
     """
 
     def __init__(self, params: FleetParams, initial_state: FleetState, *, seed: int | None = None,
                  wind: WindModel | None = None, sensor_noise: SensorNoise | None = None) -> None:
         n = params.n_vehicles
         self._params = params
-        self._y = np.empty((_STATE_SIZE, n))     # packed state, component-first (rows _POS.._RATE)
+        y = np.empty((_STATE_SIZE, n))     # packed state, component-first (rows _POS.._RATE)
         for rows, name in ((_POS, "position"), (_VEL, "velocity"), (_EUL, "euler"),
                            (_RATE, "euler_rate")):
             value = np.asarray(getattr(initial_state, name), dtype=float)
             if value.shape != (n, 3) or not np.isfinite(value).all():
                 raise ValueError(f"initial_state.{name}: need finite shape ({n}, 3), got {value.shape}")
-            self._y[rows] = value.T
+            y[rows] = value.T
         ground = params.ground_z_m
-        if ground is not None and np.any(self._y[2] < ground):
+        if ground is not None and np.any(y[2] < ground):
             raise ValueError(f"initial_state: vehicles below the ground (z < {ground} m)")
         if wind is not None and params.drag_n_s_per_m == 0.0:
             raise ValueError("wind acts through drag: set FleetParams.drag_n_s_per_m > 0")
 
         self._time_ns = 0
         self._frozen = np.zeros(n, dtype=bool)
-        self._on_ground = np.zeros(n, dtype=bool) if ground is None else self._y[2] <= ground
+        self._on_ground = np.zeros(n, dtype=bool) if ground is None else y[2] <= ground
         self._thrust_clip_count = np.zeros(n, dtype=np.int64)
         self._torque_clip_count = np.zeros(n, dtype=np.int64)
 
@@ -275,8 +477,20 @@ class QuadcopterFleet:
         self._weight_n = params.mass_kg * params.gravity_mps2
         self._drag_over_mass = (None if params.drag_n_s_per_m == 0.0
                                 else params.drag_n_s_per_m * self._inv_mass)
-        self._k = [np.empty_like(self._y) for _ in range(4)]
-        self._y_stage = np.empty_like(self._y)
+        self._scalar = n <= SCALAR_MAX_VEHICLES
+        if self._scalar:
+            # State as floats, field by field: [positions, velocities, eulers, rates], each
+            # vehicle's 3 components together (the (4,N,3) layout of FleetState, flattened).
+            self._flat = y.reshape(4, 3, n).transpose(0, 2, 1).ravel().tolist()
+            drag = [None] * n if self._drag_over_mass is None else self._drag_over_mass.tolist()
+            self._vehicle_constants = list(zip(
+                params.max_thrust_n.tolist(), params.max_torque_nm.tolist(),
+                self._inv_mass.tolist(), self._inv_inertia.T.tolist(), self._coupling.tolist(),
+                self._weight_n.tolist(), drag))
+        else:
+            self._y = y
+            self._arrays = _FleetArrays(n, self._coupling, params.gravity_mps2,
+                                        self._drag_over_mass)
 
         wind_seed, noise_seed = np.random.SeedSequence(seed).spawn(2)
         self._wind = wind
@@ -307,6 +521,9 @@ class QuadcopterFleet:
     @property
     def state(self) -> FleetState:
         """True state, as a copy (mutating it does not affect the simulation)."""
+        if self._scalar:
+            fields = np.array(self._flat).reshape(4, self._params.n_vehicles, 3)
+            return FleetState(fields[0], fields[1], fields[2], fields[3])
         return _unpack(self._y)
 
     @property
@@ -356,15 +573,71 @@ class QuadcopterFleet:
         """
         if not (math.isfinite(dt) and dt > 0.0):
             raise ValueError(f"dt must be finite and > 0, got {dt}")
-        n, p = self.n_vehicles, self._params
+        n = self._params.n_vehicles
         thrust = np.asarray(thrust_n, dtype=float)
         torque = np.asarray(torque_nm, dtype=float)
         if thrust.shape != (n,) or torque.shape != (n, 3):
             raise ValueError(f"need thrust_n ({n},) and torque_nm ({n}, 3), "
                              f"got {thrust.shape} and {torque.shape}")
+        if self._scalar:
+            self._step_floats(dt, thrust.tolist(), torque.tolist())
+        else:
+            self._step_arrays(dt, thrust, torque)
+        self._time_ns += round(dt * 1e9)
+        if self._wind is not None:
+            self._advance_gusts(dt)
+
+    def _step_floats(self, dt: float, thrust: list, torque: list) -> None:
+        """`step` for a small fleet: per vehicle, plain floats (the same rules as `_step_arrays`)."""
+        isfinite = math.isfinite
+        for u, (tx, ty, tz) in zip(thrust, torque):
+            if not (isfinite(u) and isfinite(tx) and isfinite(ty) and isfinite(tz)):
+                raise ValueError("thrust_n and torque_nm must be finite")
+        n = len(thrust)
+        flat = self._flat
+        frozen = self._frozen.tolist()
+        on_ground = self._on_ground.tolist()
+        ground = self._params.ground_z_m
+        gravity = self._params.gravity_mps2
+        wind = self._wind_now.T.tolist() if self._drag_over_mass is not None else None
+        for i, (max_thrust, (mx, my, mz), inv_mass, (jx, jy, jz), (a1, a3, a5), weight,
+                drag) in enumerate(self._vehicle_constants):
+            if frozen[i]:
+                continue                          # held exactly: inputs ignored, not counted
+            u, (tx, ty, tz) = thrust[i], torque[i]
+            u_used = min(max(u, 0.0), max_thrust)
+            if u_used != u:
+                self._thrust_clip_count[i] += 1
+            tx_used = min(max(tx, -mx), mx)
+            ty_used = min(max(ty, -my), my)
+            tz_used = min(max(tz, -mz), mz)
+            if tx_used != tx or ty_used != ty or tz_used != tz:
+                self._torque_clip_count[i] += 1
+            resting = on_ground[i] and u_used <= weight
+            v = 3 * (n + i)
+            if resting:
+                # Held in place, level (yaw kept), velocity and euler rates zero.
+                flat[v] = flat[v + 1] = flat[v + 2] = 0.0
+                flat[v + 3 * n] = flat[v + 3 * n + 1] = 0.0
+                w = v + 6 * n
+                flat[w] = flat[w + 1] = flat[w + 2] = 0.0
+            else:
+                _rk4_floats(flat, n, i, dt, u_used * inv_mass, tx_used * jx, ty_used * jy,
+                            tz_used * jz, a1, a3, a5, gravity, drag,
+                            None if wind is None else wind[i])
+            if ground is not None:
+                below = flat[3 * i + 2] < ground
+                if below:
+                    flat[3 * i + 2] = ground
+                    flat[v + 2] = max(flat[v + 2], 0.0)    # remove downward velocity
+                if (resting or below) != on_ground[i]:
+                    self._on_ground[i] = resting or below
+
+    def _step_arrays(self, dt: float, thrust: np.ndarray, torque: np.ndarray) -> None:
+        """`step` for a large fleet: numpy over the packed (12,N) state."""
         if not (np.isfinite(thrust).all() and np.isfinite(torque).all()):
             raise ValueError("thrust_n and torque_nm must be finite")
-
+        p = self._params
         thrust_used = np.minimum(np.maximum(thrust, 0.0), p.max_thrust_n)
         torque_used = np.minimum(np.maximum(torque, -p.max_torque_nm), p.max_torque_nm)
         moving = ~self._frozen
@@ -375,13 +648,13 @@ class QuadcopterFleet:
         held = self._frozen | resting
 
         y_old = self._y
-        y_new = self._rk4(y_old, dt, thrust_used * self._inv_mass,
-                          torque_used.T * self._inv_inertia)
+        y_new = self._arrays.rk4(y_old, dt, thrust_used * self._inv_mass,
+                                 torque_used.T * self._inv_inertia, self._wind_now)
         if held.any():
             y_new[:, held] = y_old[:, held]
-        if resting.any():
-            y_new[3:8, resting] = 0.0     # velocity, roll, pitch (level)
-            y_new[_RATE, resting] = 0.0   # euler rates; yaw angle kept
+            if resting.any():
+                y_new[3:8, resting] = 0.0     # velocity, roll, pitch (level)
+                y_new[_RATE, resting] = 0.0   # euler rates; yaw angle kept
         if p.ground_z_m is not None:
             below = moving & (y_new[2] < p.ground_z_m)
             if below.any():
@@ -389,33 +662,6 @@ class QuadcopterFleet:
                 y_new[5, below] = np.maximum(y_new[5, below], 0.0)   # remove downward velocity
             self._on_ground = np.where(moving, resting | below, self._on_ground)
         self._y = y_new
-        self._time_ns += round(dt * 1e9)
-        if self._wind is not None:
-            self._advance_gusts(dt)
-
-    def _rk4(self, y: np.ndarray, dt: float, thrust_over_mass: np.ndarray,
-             torque_over_inertia: np.ndarray) -> np.ndarray:
-        """Classical 4th-order Runge–Kutta step of the packed state; returns a new array."""
-        k1, k2, k3, k4 = self._k
-        stage = self._y_stage
-        args = (thrust_over_mass, torque_over_inertia, self._coupling, self._params.gravity_mps2,
-                self._drag_over_mass, self._wind_now)
-        _fleet_derivative(y, k1, *args)
-        np.multiply(k1, 0.5 * dt, out=stage)
-        stage += y
-        _fleet_derivative(stage, k2, *args)
-        np.multiply(k2, 0.5 * dt, out=stage)
-        stage += y
-        _fleet_derivative(stage, k3, *args)
-        np.multiply(k3, dt, out=stage)
-        stage += y
-        _fleet_derivative(stage, k4, *args)
-        k2 += k3
-        k2 *= 2.0
-        k2 += k1
-        k2 += k4
-        k2 *= dt / 6.0
-        return y + k2
 
     def _advance_gusts(self, dt: float) -> None:
         """Exact Ornstein–Uhlenbeck update of the gusts over dt."""
@@ -432,7 +678,13 @@ class QuadcopterFleet:
         """
         if self._noise_std is None:
             return self.state
-        return _unpack(self._y + self._noise_std * self._noise_rng.standard_normal(self._y.shape))
+        n = self._params.n_vehicles
+        noise = self._noise_std * self._noise_rng.standard_normal((_STATE_SIZE, n))   # (12,N)
+        if self._scalar:
+            fields = (np.array(self._flat).reshape(4, n, 3)
+                      + noise.reshape(4, 3, n).transpose(0, 2, 1))
+            return FleetState(fields[0], fields[1], fields[2], fields[3])
+        return _unpack(self._y + noise)
 
     def shutdown(self) -> None:
         """Nothing to release (kept for the backend interface)."""
