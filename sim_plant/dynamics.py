@@ -605,12 +605,22 @@ class QuadcopterFleet:
             if frozen[i]:
                 continue                          # held exactly: inputs ignored, not counted
             u, (tx, ty, tz) = thrust[i], torque[i]
-            u_used = min(max(u, 0.0), max_thrust)
+            # Clipping, min(max(x, lo), hi) written out (the same result without the builtins'
+            # call cost); the counters count steps with a clipped input.
+            u_used = 0.0 if u < 0.0 else u
+            if u_used > max_thrust:
+                u_used = max_thrust
             if u_used != u:
                 self._thrust_clip_count[i] += 1
-            tx_used = min(max(tx, -mx), mx)
-            ty_used = min(max(ty, -my), my)
-            tz_used = min(max(tz, -mz), mz)
+            tx_used = -mx if tx < -mx else tx
+            if tx_used > mx:
+                tx_used = mx
+            ty_used = -my if ty < -my else ty
+            if ty_used > my:
+                ty_used = my
+            tz_used = -mz if tz < -mz else tz
+            if tz_used > mz:
+                tz_used = mz
             if tx_used != tx or ty_used != ty or tz_used != tz:
                 self._torque_clip_count[i] += 1
             resting = on_ground[i] and u_used <= weight
