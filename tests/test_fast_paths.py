@@ -15,6 +15,10 @@ import numpy as np
 import pytest
 
 import sim_plant.dynamics as dynamics
+from blf_companion.control import attitude as attitude_module
+from blf_companion.control.attitude import InnerAttitudeLoop, attitude_torque
+from blf_companion.control.barrier import GAP_FLOOR
+from blf_companion.control.filters import CommandFilter
 from sim_plant.dynamics import FleetParams, FleetState, QuadcopterFleet, SensorNoise, WindModel
 
 RTOL = 1e-12
@@ -264,3 +268,221 @@ def test_rejected_input_leaves_the_state_untouched(path, bad):
     assert_same_state(fleet.state, [getattr(before, f) for f in FIELDS], rtol=0.0)
     assert fleet.thrust_clip_count.sum() == 0 and fleet.torque_clip_count.sum() == 0
     assert fleet.time() == 0.0
+
+
+# ---- reference attitude loop (Eq. 30 behind the command filter, the pre-fast-path code) -------
+
+def reference_attitude_torque(euler, rate, ref, ref_rate, ref_acc, inertia, k7, k8, omega):
+    """Eq. 30: τ = I(−f2 + α̇8 − B7 e7 − k8 z8), α8 = η̇_d − k7 e7/B7, z8 = η̇ − α8, gap floored."""
+    euler, rate, inertia = (np.asarray(a, dtype=float) for a in (euler, rate, inertia))
+    e7 = euler - ref
+    e7[:, 2] = (e7[:, 2] + np.pi) % (2.0 * np.pi) - np.pi
+    e7_dot = rate - ref_rate
+    d7 = np.sqrt(np.sum(e7 * e7, axis=-1))
+    gap = omega - d7
+    breach = gap <= GAP_FLOOR * omega
+    gap = np.maximum(gap, GAP_FLOOR * omega)
+    inv_b7 = (gap / omega) ** 3
+    d7_dot = np.sum(e7 * e7_dot, axis=-1) / np.where(d7 > 0.0, d7, 1.0)
+    inv_b7_dot = np.where(breach, 0.0, -3.0 * gap * gap * d7_dot / omega ** 3)
+    alpha8 = ref_rate - k7 * e7 * inv_b7[:, None]
+    alpha8_dot = ref_acc - k7 * (e7_dot * inv_b7[:, None] + e7 * inv_b7_dot[:, None])
+    ixx, iyy, izz = inertia.T
+    f2 = np.column_stack([(iyy - izz) / ixx * rate[:, 1] * rate[:, 2],
+                          (izz - ixx) / iyy * rate[:, 0] * rate[:, 2],
+                          (ixx - iyy) / izz * rate[:, 0] * rate[:, 1]])         # E2
+    torque = inertia * (-f2 + alpha8_dot - e7 / inv_b7[:, None] - k8 * (rate - alpha8))
+    return torque, (omega - d7) / omega, breach
+
+
+class ReferenceAttitudeLoop:
+    """InnerAttitudeLoop as it was: setpoint hold, Farrell's command filter, Eq. 30."""
+
+    def __init__(self, inertia, k7, k8, omega, wn, zeta, max_rate, max_acc, start, max_hold=0.1):
+        n = len(inertia)
+        self.inertia, self.k7, self.k8, self.omega = np.array(inertia, float), k7, k8, omega
+        self.wn, self.zeta, self.max_rate, self.max_acc = wn, zeta, np.asarray(max_rate), np.asarray(max_acc)
+        self.max_hold = max_hold
+        self.setpoint, self.rate_ff, self.setpoint_time = start.copy(), np.zeros((n, 3)), np.zeros(n)
+        self.value, self.rate, self.acc = start.copy(), np.zeros((n, 3)), np.zeros((n, 3))
+        self.reference, self.margin, self.breach = start.copy(), np.ones(n), np.zeros(n, dtype=bool)
+
+    def set_target(self, index, euler, rate_ff, t):
+        self.setpoint[index], self.rate_ff[index], self.setpoint_time[index] = euler, rate_ff, t
+
+    def reset(self, index, euler):
+        self.setpoint[index] = euler
+        self.rate_ff[index] = 0.0
+        self.value[index], self.rate[index], self.acc[index] = euler, 0.0, 0.0
+
+    def step(self, dt, t, euler, rate):
+        hold = np.clip(t - self.setpoint_time, 0.0, self.max_hold)[:, None]
+        command = self.setpoint + self.rate_ff * hold
+        unwrapped = self.value + (command - self.value + np.pi) % (2.0 * np.pi) - np.pi
+        command = np.where([False, False, True], unwrapped, command)
+        rate_cmd = np.clip(self.wn / (2.0 * self.zeta) * (command - self.value) + self.rate_ff,
+                           -self.max_rate, self.max_rate)
+        self.acc = np.clip(2.0 * self.zeta * self.wn * (rate_cmd - self.rate), -self.max_acc, self.max_acc)
+        ref, ref_rate = self.value, self.rate
+        self.value, self.rate = ref + dt * ref_rate, ref_rate + dt * self.acc
+        torque, self.margin, self.breach = reference_attitude_torque(
+            euler, rate, ref, ref_rate, self.acc, self.inertia, self.k7, self.k8, self.omega)
+        self.reference = ref
+        return torque
+
+
+@pytest.fixture(params=["floats", "arrays"])
+def attitude_path(request, monkeypatch):
+    """Force the inner loop's plain-float path or its numpy path whatever the fleet size."""
+    monkeypatch.setattr(attitude_module, "SCALAR_MAX_VEHICLES", 10 ** 6 if request.param == "floats" else 0)
+    return request.param
+
+
+def limits(kind, n, inertia):
+    if kind == "scalar":
+        return math.radians(300.0), 400.0
+    if kind == "per_axis":
+        return np.array([4.0, 5.0, 3.0]), np.array([300.0, 250.0, 60.0])
+    return np.full((n, 3), math.radians(300.0)), 0.9 * np.array([3.0, 3.0, 0.75]) / inertia
+
+
+@pytest.mark.parametrize("n", [1, 3, 14])
+@pytest.mark.parametrize("limit_kind", ["scalar", "per_axis", "per_vehicle", "none"])
+def test_inner_loop_matches_reference_through_wraps_limits_resets_and_breaches(attitude_path, n, limit_kind):
+    rng = np.random.default_rng(20 + n)
+    inertia = np.column_stack([rng.uniform(0.008, 0.02, n), rng.uniform(0.008, 0.02, n),
+                               rng.uniform(0.015, 0.04, n)])
+    start = np.column_stack([rng.normal(0, 0.1, (n, 2)), rng.uniform(-math.pi, math.pi, n)])
+    if limit_kind == "none":
+        kwargs, (max_rate, max_acc) = {}, (np.inf, np.inf)
+    else:
+        max_rate, max_acc = limits(limit_kind, n, inertia)
+        kwargs = {"max_rate_rad_s": max_rate, "max_acc_rad_s2": max_acc}
+    fast = InnerAttitudeLoop(inertia, 60.0, 60.0, 1.5, 80.0, 0.9, initial_euler=start, **kwargs)
+    ref = ReferenceAttitudeLoop(inertia, 60.0, 60.0, 1.5, 80.0, 0.9, max_rate, max_acc, start)
+    eta = start + rng.normal(0, 0.05, (n, 3))
+    rate = rng.normal(0, 0.5, (n, 3))
+    breaches = 0
+    for k in range(600):
+        t = 0.002 * k
+        if k % 50 == 0:     # new setpoints, some across yaw ±π, some large (limits, breach)
+            index = rng.uniform(size=n) < 0.7
+            target = np.column_stack([rng.normal(0, 0.4, (n, 2)), rng.choice([-3.1, 3.1, 0.0], n)])
+            if k == 300:
+                target[:, 0] += 2.0 * np.sign(rng.normal(size=n))    # a large step
+                eta[0, 0] += 2.0                 # a knock: ‖e7‖ beyond Ω7 = 1.5 rad (breach)
+            ff = rng.normal(0, 1.0, (n, 3))
+            fast.set_target(index, target[index], ff[index], t - 0.01)
+            ref.set_target(index, target[index], ff[index], t - 0.01)
+        if k == 450:
+            mask = rng.uniform(size=n) < 0.5
+            fast.reset(mask, eta[mask])
+            ref.reset(mask, eta[mask])
+        torque = fast.step(0.002, t, eta, rate)
+        expected = ref.step(0.002, t, eta, rate)
+        assert torque.shape == (n, 3) and torque.dtype == np.float64
+        assert_close(torque, expected, err_msg=f"torque, step {k}")
+        assert_close(fast.reference, ref.reference, err_msg="reference")
+        assert_close(fast.margin, ref.margin, err_msg="margin")
+        np.testing.assert_array_equal(fast.breach, ref.breach)
+        assert fast.breach.dtype == bool and fast.margin.shape == (n,)
+        for name in ("value", "rate", "acc"):
+            assert_close(getattr(fast.filter, name), getattr(ref, name), err_msg=name)
+        breaches += int(ref.breach.sum())
+        # Close the loop on Eq. 9 loosely (clipped torques) so the errors stay varied.
+        rate = rate + 0.002 * np.clip(torque, -3.0, 3.0) / inertia
+        eta = eta + 0.002 * rate
+    assert breaches > 0                       # the barrier's clamped branch was exercised
+
+
+def test_inner_loop_outputs_are_fresh_arrays_that_later_steps_do_not_touch(attitude_path):
+    n = 3
+    inertia = np.tile([0.01152, 0.01152, 0.0218], (n, 1))
+    loop = InnerAttitudeLoop(inertia, 60.0, 60.0, 1.5, 80.0, 0.9, max_rate_rad_s=5.0)
+    loop.set_target(slice(None), np.full((n, 3), 0.2), np.zeros((n, 3)), 0.0)
+    torque = loop.step(0.002, 0.0, np.zeros((n, 3)), np.zeros((n, 3)))
+    kept = (torque.copy(), loop.reference.copy(), loop.filter.value.copy(), loop.filter.acc.copy())
+    reference, value, acc = loop.reference, loop.filter.value, loop.filter.acc
+    torque[1] = 0.0                                     # what the autopilot does to idle vehicles
+    np.testing.assert_array_equal(loop.filter.value, kept[2])
+    loop.step(0.002, 0.002, np.zeros((n, 3)), np.zeros((n, 3)))
+    np.testing.assert_array_equal(reference, kept[1])
+    np.testing.assert_array_equal(value, kept[2])
+    np.testing.assert_array_equal(acc, kept[3])
+    assert loop.reference is value                      # η_d tracked at this step = the filter's state
+    loop.reset(0, [0.5, 0.5, 0.5])                       # writes the filter's new state only
+    np.testing.assert_array_equal(value, kept[2])
+    assert loop.filter.value[0].tolist() == [0.5, 0.5, 0.5]
+
+
+@pytest.mark.parametrize("shape", [(4,), (5, 3), (2, 3, 3)])
+def test_command_filter_matches_reference_for_any_shape(shape):
+    rng = np.random.default_rng(len(shape))
+    wn, zeta, dt = 40.0, 0.8, 0.002
+    max_rate, max_acc = rng.uniform(0.5, 3.0, shape[-1:]), 60.0
+    angle_axes = None if shape == (4,) else [False, True, True]
+    f = CommandFilter(np.zeros(shape), wn, zeta, max_rate=max_rate, max_acc=max_acc,
+                      angle_axes=angle_axes)
+    value, rate = np.zeros(shape), np.zeros(shape)
+    for k in range(300):
+        command, command_rate = rng.uniform(-4.0, 4.0, shape), rng.normal(0, 1, shape)
+        if angle_axes is not None:
+            unwrapped = value + (command - value + np.pi) % (2.0 * np.pi) - np.pi
+            command_used = np.where(angle_axes, unwrapped, command)
+        else:
+            command_used = command
+        rate_cmd = np.clip(wn / (2.0 * zeta) * (command_used - value) + command_rate, -max_rate, max_rate)
+        acc = np.clip(2.0 * zeta * wn * (rate_cmd - rate), -max_acc, max_acc)
+        got = f.update(dt, command, command_rate)
+        for g, e in zip(got, (value, rate, acc)):
+            assert_close(g, e)
+        value, rate = value + dt * rate, rate + dt * acc
+
+
+def test_attitude_torque_matches_reference_including_breach_and_zero_error():
+    rng = np.random.default_rng(9)
+    n = 50
+    euler = rng.normal(0, 0.8, (n, 3))
+    ref = euler + rng.normal(0, 0.6, (n, 3))
+    ref[0] = euler[0]                                   # e7 = 0: ḋ7's guarded 0/0
+    ref[1, 0] = euler[1, 0] + 2.0                        # beyond Ω7: clamped gap, breach
+    args = (euler, rng.normal(0, 2, (n, 3)), ref, rng.normal(0, 2, (n, 3)), rng.normal(0, 20, (n, 3)),
+            np.column_stack([rng.uniform(0.01, 0.02, (n, 2)), rng.uniform(0.02, 0.04, n)]), 60.0, 50.0, 1.5)
+    out = attitude_torque(*args)
+    torque, margin, breach = reference_attitude_torque(*args)
+    assert_close(out.torque_nm, torque)
+    assert_close(out.margin, margin)
+    np.testing.assert_array_equal(out.breach, breach)
+    assert breach[1] and not breach[0]
+
+
+def test_closed_loop_of_fleet_and_inner_loop_matches_the_reference_pair(path, attitude_path):
+    """The offline simulator's inner cycle (500 Hz Eq. 30, 1 kHz RK4) for 2 s: fast vs reference."""
+    rng = np.random.default_rng(11)
+    n = 3
+    params = FleetParams.uniform(n, mass_kg=1.47, inertia_kgm2=[0.01152, 0.01152, 0.0218],
+                                 max_thrust_n=30.0, max_torque_nm=[3.0, 3.0, 0.75], gravity_mps2=9.8)
+    start = FleetState.at_rest([[0, 3.9, 0.0], [0, 3.9, 0.5], [0, 3.9, 1.0]])
+    inertia = params.inertia_kgm2
+    max_acc = 0.9 * params.max_torque_nm / inertia
+    fleet, fleet_ref = QuadcopterFleet(params, start, seed=1), ReferenceFleet(params, start, seed=1)
+    loop = InnerAttitudeLoop(inertia, 60.0, 60.0, 1.5, 80.0, 0.9, max_rate_rad_s=math.radians(300),
+                             max_acc_rad_s2=max_acc, initial_euler=start.euler)
+    loop_ref = ReferenceAttitudeLoop(inertia, 60.0, 60.0, 1.5, 80.0, 0.9, math.radians(300), max_acc,
+                                     start.euler.copy())
+    thrust = np.full(n, 1.47 * 9.8)
+    for step in range(2000):
+        t = step * DT
+        if step % 10 == 0:                          # 100 Hz setpoints
+            target = np.column_stack([0.3 * np.sin(2.0 * t + np.arange(n)), rng.normal(0, 0.1, n),
+                                      np.full(n, 3.0 * t)])
+            loop.set_target(slice(None), target, np.zeros((n, 3)), t)
+            loop_ref.set_target(slice(None), target, np.zeros((n, 3)), t)
+        if step % 2 == 0:                           # 500 Hz inner loop on the true state
+            truth = fleet.state
+            torque = loop.step(0.002, t, truth.euler, truth.euler_rate)
+            torque_ref = loop_ref.step(0.002, t, *fleet_ref.fields()[2:])
+        fleet.step(DT, thrust, torque)
+        fleet_ref.step(DT, thrust, torque_ref)
+    assert np.abs(fleet_ref.y[6:9]).max() > 0.1          # it did fly something
+    assert_same_state(fleet.state, fleet_ref.fields(), rtol=1e-10)

@@ -3,15 +3,28 @@
 Runs on the autopilot side (sim_plant's inner loop at ``attitude_hz``); vectorised over N vehicles.
 States are the paper's Eq. 9: x7 = η = (φ, θ, ψ) [rad; ZYX, ENU world / FLU body] and
 x8 = η̇ [rad/s; Euler rates].  Inputs are body torques u2..u4 [N·m; FLU body axes].
+
+The loop's step has two implementations giving the same numbers (the same floating-point
+operations in the same order): numpy over the (N,3) arrays, and plain floats per vehicle for
+small fleets (up to ``SCALAR_MAX_VEHICLES``), where numpy's per-call cost on 3-vectors dominates.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from .barrier import GAP_FLOOR
 from .filters import CommandFilter
+
+# Fleets up to this size run the inner loop's step in plain floats, vehicle by vehicle; larger
+# ones with numpy. Measured (CPython 3.11, this VM, bench/dynamics_step.py): floats cost about
+# 3 us per vehicle plus 5 us per step, numpy about 46 us per step up to 25 vehicles (62 us at
+# 100), so they meet near 14 vehicles.
+SCALAR_MAX_VEHICLES = 14
+
+_TWO_PI = 2.0 * math.pi
 
 
 @dataclass
@@ -21,6 +34,12 @@ class AttitudeOutput:
     torque_nm: np.ndarray   # (N,3) u2, u3, u4 [N·m; FLU body]
     margin: np.ndarray      # (N,) (Ω7 − ‖e7‖)/Ω7; ≤ 0 means the attitude barrier is breached
     breach: np.ndarray      # (N,) bool, ‖e7‖ ≥ Ω7 (B7 was evaluated at the clamped gap)
+
+
+def _f2_coefficients(inertia: np.ndarray) -> np.ndarray:
+    """(…,3) [Ixx, Iyy, Izz] -> (…,3) Eq. 9 coefficients with erratum E2:
+    a1 = (Iyy−Izz)/Ixx, a3 = (Izz−Ixx)/Iyy, a5 = (Ixx−Iyy)/Izz."""
+    return (inertia[..., [1, 2, 0]] - inertia[..., [2, 0, 1]]) / inertia
 
 
 def attitude_torque(euler, euler_rate, euler_ref, euler_rate_ref, euler_acc_ref,
@@ -33,32 +52,66 @@ def attitude_torque(euler, euler_rate, euler_ref, euler_rate_ref, euler_acc_ref,
     f₂ uses the corrected coefficients of erratum E2: a1 = (Iyy−Izz)/Ixx, a3 = (Izz−Ixx)/Iyy,
     a5 = (Ixx−Iyy)/Izz.
     """
-    euler = np.asarray(euler, dtype=float)
-    rate = np.asarray(euler_rate, dtype=float)
     inertia = np.asarray(inertia_kgm2, dtype=float)
-    e7 = euler - euler_ref
-    e7[..., 2] = (e7[..., 2] + np.pi) % (2.0 * np.pi) - np.pi
+    return _attitude_torque_arrays(euler, euler_rate, euler_ref, euler_rate_ref, euler_acc_ref,
+                                   inertia, _f2_coefficients(inertia), k_att, k_rate, omega_rad)
+
+
+def _attitude_torque_arrays(euler, euler_rate, euler_ref, euler_rate_ref, euler_acc_ref,
+                            inertia, f2_coefficients, k_att, k_rate, omega_rad) -> AttitudeOutput:
+    """`attitude_torque` with the f₂ coefficients given (the loop computes them once)."""
+    rate = np.asarray(euler_rate, dtype=float)
+    e7 = np.subtract(euler, euler_ref, dtype=float)
+    e7[..., 2] += np.pi
+    e7[..., 2] %= 2.0 * np.pi
+    e7[..., 2] -= np.pi                                   # yaw error wrapped to [−π, π)
     e7_dot = rate - euler_rate_ref
-    d7 = np.sqrt(np.sum(e7 * e7, axis=-1))
+    d7 = np.sqrt(np.add.reduce(e7 * e7, axis=-1))
     gap = omega_rad - d7
-    breach = gap <= GAP_FLOOR * omega_rad
-    gap = np.maximum(gap, GAP_FLOOR * omega_rad)
-    inv_b7 = (gap / omega_rad) ** 3                       # 1/B7
+    floor = GAP_FLOOR * omega_rad
+    breach = gap <= floor
+    np.maximum(gap, floor, out=gap)
+    inv_b7 = gap / omega_rad
+    inv_b7 **= 3                                          # 1/B7
     b7 = 1.0 / inv_b7
     # d/dt(1/B7) = −3 (Ω−d)² ḋ / Ω³, with ḋ = e7·ė7/‖e7‖ (0 at e7 = 0).
-    d7_dot = np.sum(e7 * e7_dot, axis=-1) / np.where(d7 > 0.0, d7, 1.0)
-    inv_b7_dot = np.where(breach, 0.0, -3.0 * gap * gap * d7_dot / omega_rad ** 3)
-    alpha8 = euler_rate_ref - k_att * e7 * inv_b7[..., None]
-    alpha8_dot = euler_acc_ref - k_att * (e7_dot * inv_b7[..., None] + e7 * inv_b7_dot[..., None])
+    d7_dot = np.add.reduce(e7 * e7_dot, axis=-1)
+    d7_dot /= np.where(d7 > 0.0, d7, 1.0)
+    inv_b7_dot = -3.0 * gap
+    inv_b7_dot *= gap
+    inv_b7_dot *= d7_dot
+    inv_b7_dot /= omega_rad ** 3
+    inv_b7_dot[breach] = 0.0
+    inv_b7 = inv_b7[..., None]
+    alpha8 = k_att * e7
+    alpha8 *= inv_b7
+    np.subtract(euler_rate_ref, alpha8, out=alpha8)                 # α8 = η̇_d − k7 e7 / B7
+    alpha8_dot = e7_dot * inv_b7
+    alpha8_dot += e7 * inv_b7_dot[..., None]
+    alpha8_dot *= k_att
+    np.subtract(euler_acc_ref, alpha8_dot, out=alpha8_dot)          # α̇8
     z8 = rate - alpha8
-    ixx, iyy, izz = inertia[..., 0], inertia[..., 1], inertia[..., 2]
-    f2 = np.stack([
-        (iyy - izz) / ixx * rate[..., 1] * rate[..., 2],
-        (izz - ixx) / iyy * rate[..., 0] * rate[..., 2],
-        (ixx - iyy) / izz * rate[..., 0] * rate[..., 1],     # E2
-    ], axis=-1)
-    torque = inertia * (-f2 + alpha8_dot - b7[..., None] * e7 - k_rate * z8)
+    # f2 = [a1 θ'ψ', a3 φ'ψ', a5 φ'θ'] (Eq. 9, E2).
+    f2 = f2_coefficients * rate[..., [1, 0, 0]]
+    f2 *= rate[..., [2, 2, 1]]
+    torque = np.negative(f2, out=f2)
+    torque += alpha8_dot
+    torque -= b7[..., None] * e7
+    z8 *= k_rate
+    torque -= z8
+    torque *= inertia
     return AttitudeOutput(torque_nm=torque, margin=(omega_rad - d7) / omega_rad, breach=breach)
+
+
+def _per_vehicle_axes(limit: np.ndarray, n: int):
+    """A filter limit (scalar, (3,) or (N,3)) as n lists of 3 floats; None for other shapes."""
+    if limit.ndim == 0:
+        return [[float(limit)] * 3] * n
+    if limit.shape == (3,):
+        return [limit.tolist()] * n
+    if limit.shape == (n, 3):
+        return limit.tolist()
+    return None
 
 
 class InnerAttitudeLoop:
@@ -104,10 +157,142 @@ class InnerAttitudeLoop:
 
     def step(self, dt: float, t_s: float, euler_rad, euler_rate_rad_s) -> np.ndarray:
         """Advance the filter by dt [s] and return the torques u2..u4 [N·m; FLU body], (N,3)."""
-        hold = np.clip(t_s - self.setpoint_time, 0.0, self.max_extrapolation_s)[:, None]
-        command = self.setpoint + self.rate_ff * hold
+        n = self.inertia.shape[0]
+        if n <= SCALAR_MAX_VEHICLES:
+            torque = self._step_floats(dt, t_s, euler_rad, euler_rate_rad_s)
+            if torque is not None:
+                return torque
+        hold = np.minimum(np.maximum(t_s - self.setpoint_time, 0.0), self.max_extrapolation_s)
+        command = self.rate_ff * hold[:, None]
+        command += self.setpoint
         ref, ref_rate, ref_acc = self.filter.update(dt, command, self.rate_ff)
-        out = attitude_torque(euler_rad, euler_rate_rad_s, ref, ref_rate, ref_acc,
-                              self.inertia, self.k_att, self.k_rate, self.omega)
+        out = _attitude_torque_arrays(euler_rad, euler_rate_rad_s, ref, ref_rate, ref_acc,
+                                      self.inertia, _f2_coefficients(self.inertia), self.k_att,
+                                      self.k_rate, self.omega)
         self.reference, self.margin, self.breach = ref, out.margin, out.breach
         return out.torque_nm
+
+    def _step_floats(self, dt: float, t_s: float, euler_rad, euler_rate_rad_s):
+        """`step` in plain floats, vehicle by vehicle: the same operations as the numpy path
+        (hold, CommandFilter.update, Eq. 30) in the same order. Returns None (nothing changed)
+        when the filter's shapes are not the loop's usual (N,3) ones; the numpy path runs then."""
+        f = self.filter
+        n = self.inertia.shape[0]
+        value = f.value
+        if (value.shape != (n, 3) or f.rate.shape != (n, 3) or self.setpoint.shape != (n, 3)
+                or self.rate_ff.shape != (n, 3) or self.setpoint_time.shape != (n,)
+                or self.inertia.shape != (n, 3)
+                or (f.angle_axes is not None and f.angle_axes.shape != (3,))):
+            return None
+        max_rate = _per_vehicle_axes(f.max_rate, n)
+        max_acc = _per_vehicle_axes(f.max_acc, n)
+        if max_rate is None or max_acc is None:
+            return None
+        euler = np.asarray(euler_rad, dtype=float)
+        euler_rate = np.asarray(euler_rate_rad_s, dtype=float)
+        if euler.shape != (n, 3) or euler_rate.shape != (n, 3):
+            return None
+        wrap = [False] * 3 if f.angle_axes is None else f.angle_axes.tolist()
+        wrap_x, wrap_y, wrap_z = wrap
+        pi, two_pi = math.pi, _TWO_PI
+        wn, zeta = f.natural_freq, f.damping
+        k_pos = wn / (2.0 * zeta)           # Farrell's filter: ω_n/(2ζ) and 2ζω_n
+        k_vel = 2.0 * zeta * wn
+        k_att, k_rate, omega = self.k_att, self.k_rate, self.omega
+        floor = GAP_FLOOR * omega
+        omega3 = omega ** 3
+        max_hold = self.max_extrapolation_s
+        sqrt = math.sqrt
+        new_value, new_rate, new_acc, torques, margins, breaches = [], [], [], [], [], []
+        put_value, put_rate, put_acc, put_torque = (new_value.extend, new_rate.extend,
+                                                    new_acc.extend, torques.extend)
+        for (sp_x, sp_y, sp_z), (ff_x, ff_y, ff_z), t_sp, (v_x, v_y, v_z), (r_x, r_y, r_z), \
+                (rmax_x, rmax_y, rmax_z), (amax_x, amax_y, amax_z), (ixx, iyy, izz), \
+                (eta_x, eta_y, eta_z), (w_x, w_y, w_z) in zip(
+                    self.setpoint.tolist(), self.rate_ff.tolist(), self.setpoint_time.tolist(),
+                    value.tolist(), f.rate.tolist(), max_rate, max_acc, self.inertia.tolist(),
+                    euler.tolist(), euler_rate.tolist()):
+            # Setpoint hold with first-order extrapolation, capped.
+            hold = t_s - t_sp
+            if hold < 0.0:                    # min(max(·, lo), hi) written out: same result,
+                hold = 0.0                    # without the builtins' call cost
+            if hold > max_hold:
+                hold = max_hold
+            c_x, c_y, c_z = ff_x * hold + sp_x, ff_y * hold + sp_y, ff_z * hold + sp_z
+            # Command filter (filters.py): yaw unwrapped against the filter state, then
+            # ẋ₂ = clip(2ζω_n [clip(ω_n/(2ζ)(r − x₁) + ṙ, ±R) − x₂], ±A), explicit Euler.
+            if wrap_x:
+                c_x = v_x + (c_x - v_x + pi) % two_pi - pi
+            if wrap_y:
+                c_y = v_y + (c_y - v_y + pi) % two_pi - pi
+            if wrap_z:
+                c_z = v_z + (c_z - v_z + pi) % two_pi - pi
+            acc_x = k_pos * (c_x - v_x) + ff_x
+            if acc_x < -rmax_x:
+                acc_x = -rmax_x
+            if acc_x > rmax_x:
+                acc_x = rmax_x
+            acc_x = k_vel * (acc_x - r_x)
+            if acc_x < -amax_x:
+                acc_x = -amax_x
+            if acc_x > amax_x:
+                acc_x = amax_x
+            acc_y = k_pos * (c_y - v_y) + ff_y
+            if acc_y < -rmax_y:
+                acc_y = -rmax_y
+            if acc_y > rmax_y:
+                acc_y = rmax_y
+            acc_y = k_vel * (acc_y - r_y)
+            if acc_y < -amax_y:
+                acc_y = -amax_y
+            if acc_y > amax_y:
+                acc_y = amax_y
+            acc_z = k_pos * (c_z - v_z) + ff_z
+            if acc_z < -rmax_z:
+                acc_z = -rmax_z
+            if acc_z > rmax_z:
+                acc_z = rmax_z
+            acc_z = k_vel * (acc_z - r_z)
+            if acc_z < -amax_z:
+                acc_z = -amax_z
+            if acc_z > amax_z:
+                acc_z = amax_z
+            put_value((v_x + dt * r_x, v_y + dt * r_y, v_z + dt * r_z))
+            put_rate((r_x + dt * acc_x, r_y + dt * acc_y, r_z + dt * acc_z))
+            put_acc((acc_x, acc_y, acc_z))
+            # Eq. 30 on (η_d, η̇_d, η̈_d) = (v, r, acc) before the filter's advance.
+            e_x, e_y = eta_x - v_x, eta_y - v_y
+            e_z = (eta_z - v_z + pi) % two_pi - pi              # yaw error wrapped to [−π, π)
+            de_x, de_y, de_z = w_x - r_x, w_y - r_y, w_z - r_z
+            d7 = sqrt(e_x * e_x + e_y * e_y + e_z * e_z)
+            gap = omega - d7
+            breach = gap <= floor
+            if gap < floor:
+                gap = floor
+            inv_b7 = (gap / omega) ** 3                          # 1/B7 = (Ω7 − ‖e7‖)³/Ω7³
+            b7 = 1.0 / inv_b7
+            # d/dt(1/B7) = −3 (Ω−d)² ḋ / Ω³, with ḋ = e7·ė7/‖e7‖ (0 at e7 = 0).
+            d7_dot = (e_x * de_x + e_y * de_y + e_z * de_z) / (d7 if d7 > 0.0 else 1.0)
+            inv_b7_dot = 0.0 if breach else -3.0 * gap * gap * d7_dot / omega3
+            # α8 = η̇_d − k7 e7/B7, z8 = η̇ − α8, α̇8; τ = I(−f2 + α̇8 − B7 e7 − k8 z8) with
+            # f2 = [a1 θ'ψ', a3 φ'ψ', a5 φ'θ'] (Eq. 9, E2).
+            put_torque((
+                ixx * (-((iyy - izz) / ixx * w_y * w_z)
+                       + (acc_x - k_att * (de_x * inv_b7 + e_x * inv_b7_dot))
+                       - b7 * e_x - k_rate * (w_x - (r_x - k_att * e_x * inv_b7))),
+                iyy * (-((izz - ixx) / iyy * w_x * w_z)
+                       + (acc_y - k_att * (de_y * inv_b7 + e_y * inv_b7_dot))
+                       - b7 * e_y - k_rate * (w_y - (r_y - k_att * e_y * inv_b7))),
+                izz * (-((ixx - iyy) / izz * w_x * w_y)
+                       + (acc_z - k_att * (de_z * inv_b7 + e_z * inv_b7_dot))
+                       - b7 * e_z - k_rate * (w_z - (r_z - k_att * e_z * inv_b7)))))
+            margins.append((omega - d7) / omega)
+            breaches.append(breach)
+        # The filter's new state and outputs, as CommandFilter.update leaves them: new (N,3)
+        # arrays (one allocation: four disjoint C-contiguous blocks of one buffer).
+        block = np.array(new_value + new_rate + new_acc + torques).reshape(4, n, 3)
+        f.value, f.rate, f.acc = block[0], block[1], block[2]
+        self.reference = value
+        self.margin = np.array(margins)
+        self.breach = np.array(breaches, dtype=bool)
+        return block[3]

@@ -51,12 +51,18 @@ class CommandFilter:
         Returns (value, rate, acc) at the current time (new arrays, safe to keep).
         """
         command = np.asarray(command, dtype=float)
+        value, rate = self.value, self.rate
         if self.angle_axes is not None:
-            unwrapped = self.value + (command - self.value + np.pi) % (2.0 * np.pi) - np.pi
+            unwrapped = command - value
+            unwrapped += np.pi
+            unwrapped %= 2.0 * np.pi
+            np.add(value, unwrapped, out=unwrapped)
+            unwrapped -= np.pi                   # value + (command − value + π) mod 2π − π
             command = np.where(self.angle_axes, unwrapped, command)
         wn, zeta = self.natural_freq, self.damping
-        rate_cmd = np.clip(wn / (2.0 * zeta) * (command - self.value) + command_rate, -self.max_rate, self.max_rate)
-        acc = np.clip(2.0 * zeta * wn * (rate_cmd - self.rate), -self.max_acc, self.max_acc)
-        value, rate = self.value, self.rate
+        # np.clip's Python-level wrapper costs more than the arithmetic on small arrays.
+        rate_cmd = np.minimum(np.maximum(wn / (2.0 * zeta) * (command - value) + command_rate,
+                                         -self.max_rate), self.max_rate)
+        acc = np.minimum(np.maximum(2.0 * zeta * wn * (rate_cmd - rate), -self.max_acc), self.max_acc)
         self.acc, self.value, self.rate = acc, value + dt * rate, rate + dt * acc
         return value, rate, acc
