@@ -247,14 +247,13 @@ def _fleet_derivative(y: np.ndarray, out: np.ndarray, thrust_over_mass: np.ndarr
 SCALAR_MAX_VEHICLES = 16
 
 
-def _rk4_floats(flat: list, n: int, i: int, dt: float, thrust_over_mass: float, tau_x: float,
-                tau_y: float, tau_z: float, a1: float, a3: float, a5: float, gravity: float,
-                drag: float | None, wind) -> None:
-    """One classical RK4 step of vehicle i, in plain floats, in place in `flat`.
+def _rk4_floats(flat: list, n: int, dt: float, jobs: list, gravity: float) -> None:
+    """One classical RK4 step, in plain floats, in place in `flat`, of each vehicle in `jobs`.
 
     `flat` holds the whole fleet's state field by field: positions of vehicles 0..n−1, then
-    velocities, Euler angles, Euler rates (index f·3n + 3i + c). Inputs are held over the step:
-    u1/m, τ/I per axis; a1, a3, a5 the Eq. 3 coefficients (E2); drag c/m or None; wind (3,).
+    velocities, Euler angles, Euler rates (index f·3n + 3i + c). Each job is
+    (i, u1/m, τx/Ixx, τy/Iyy, τz/Izz, a1, a3, a5, drag c/m or None, wind (3,) or None), inputs
+    held over the step; a1, a3, a5 are the Eq. 3 coefficients (E2).
 
     The same model as `_fleet_derivative`, written out per stage, with the same floating-point
     operations in the same order as the array path (so both give the same numbers):
@@ -262,101 +261,102 @@ def _rk4_floats(flat: list, n: int, i: int, dt: float, thrust_over_mass: float, 
     not depend on position or velocity (Eq. 3), and position's derivative is the stage's
     velocity, so each stage needs only the attitude's sines and cosines.
     """
-    p = 3 * i
-    v = p + 3 * n
-    e = v + 3 * n
-    w = e + 3 * n
-    px, py, pz = flat[p], flat[p + 1], flat[p + 2]
-    vx, vy, vz = flat[v], flat[v + 1], flat[v + 2]
-    ex, ey, ez = flat[e], flat[e + 1], flat[e + 2]
-    wx, wy, wz = flat[w], flat[w + 1], flat[w + 2]
     half = 0.5 * dt
-    sin, cos = math.sin, math.cos
-
-    # Stage 1 at y.  Eq. 4: acc = (u1/m) R(η)[:, 2] − g ẑ (E1), R = Rz(ψ)Ry(θ)Rx(φ).
-    s_phi, s_theta, s_psi = sin(ex), sin(ey), sin(ez)
-    c_phi, c_theta, c_psi = cos(ex), cos(ey), cos(ez)
-    stc = s_theta * c_phi
-    a1x = thrust_over_mass * (c_psi * stc + s_psi * s_phi)
-    a1y = thrust_over_mass * (s_psi * stc - c_psi * s_phi)
-    a1z = thrust_over_mass * (c_theta * c_phi) - gravity
-    if drag is not None:
-        wind_x, wind_y, wind_z = wind
-        a1x -= drag * (vx - wind_x)
-        a1y -= drag * (vy - wind_y)
-        a1z -= drag * (vz - wind_z)
-    # Eq. 3 with E2 (I_r neglected): η̈ = [a1 θ'ψ', a3 φ'ψ', a5 φ'θ'] + τ/I.
-    r1x = a1 * wy * wz + tau_x
-    r1y = a3 * wx * wz + tau_y
-    r1z = a5 * wx * wy + tau_z
-
-    # Stage 2 at y + (dt/2)·k1.
-    v2x, v2y, v2z = vx + a1x * half, vy + a1y * half, vz + a1z * half
-    e2x, e2y, e2z = ex + wx * half, ey + wy * half, ez + wz * half
-    w2x, w2y, w2z = wx + r1x * half, wy + r1y * half, wz + r1z * half
-    s_phi, s_theta, s_psi = sin(e2x), sin(e2y), sin(e2z)
-    c_phi, c_theta, c_psi = cos(e2x), cos(e2y), cos(e2z)
-    stc = s_theta * c_phi
-    a2x = thrust_over_mass * (c_psi * stc + s_psi * s_phi)
-    a2y = thrust_over_mass * (s_psi * stc - c_psi * s_phi)
-    a2z = thrust_over_mass * (c_theta * c_phi) - gravity
-    if drag is not None:
-        a2x -= drag * (v2x - wind_x)
-        a2y -= drag * (v2y - wind_y)
-        a2z -= drag * (v2z - wind_z)
-    r2x = a1 * w2y * w2z + tau_x
-    r2y = a3 * w2x * w2z + tau_y
-    r2z = a5 * w2x * w2y + tau_z
-
-    # Stage 3 at y + (dt/2)·k2.
-    v3x, v3y, v3z = vx + a2x * half, vy + a2y * half, vz + a2z * half
-    e3x, e3y, e3z = ex + w2x * half, ey + w2y * half, ez + w2z * half
-    w3x, w3y, w3z = wx + r2x * half, wy + r2y * half, wz + r2z * half
-    s_phi, s_theta, s_psi = sin(e3x), sin(e3y), sin(e3z)
-    c_phi, c_theta, c_psi = cos(e3x), cos(e3y), cos(e3z)
-    stc = s_theta * c_phi
-    a3x = thrust_over_mass * (c_psi * stc + s_psi * s_phi)
-    a3y = thrust_over_mass * (s_psi * stc - c_psi * s_phi)
-    a3z = thrust_over_mass * (c_theta * c_phi) - gravity
-    if drag is not None:
-        a3x -= drag * (v3x - wind_x)
-        a3y -= drag * (v3y - wind_y)
-        a3z -= drag * (v3z - wind_z)
-    r3x = a1 * w3y * w3z + tau_x
-    r3y = a3 * w3x * w3z + tau_y
-    r3z = a5 * w3x * w3y + tau_z
-
-    # Stage 4 at y + dt·k3.
-    v4x, v4y, v4z = vx + a3x * dt, vy + a3y * dt, vz + a3z * dt
-    e4x, e4y, e4z = ex + w3x * dt, ey + w3y * dt, ez + w3z * dt
-    w4x, w4y, w4z = wx + r3x * dt, wy + r3y * dt, wz + r3z * dt
-    s_phi, s_theta, s_psi = sin(e4x), sin(e4y), sin(e4z)
-    c_phi, c_theta, c_psi = cos(e4x), cos(e4y), cos(e4z)
-    stc = s_theta * c_phi
-    a4x = thrust_over_mass * (c_psi * stc + s_psi * s_phi)
-    a4y = thrust_over_mass * (s_psi * stc - c_psi * s_phi)
-    a4z = thrust_over_mass * (c_theta * c_phi) - gravity
-    if drag is not None:
-        a4x -= drag * (v4x - wind_x)
-        a4y -= drag * (v4y - wind_y)
-        a4z -= drag * (v4z - wind_z)
-    r4x = a1 * w4y * w4z + tau_x
-    r4y = a3 * w4x * w4z + tau_y
-    r4z = a5 * w4x * w4y + tau_z
-
     sixth = dt / 6.0
-    flat[p] = px + ((v2x + v3x) * 2.0 + vx + v4x) * sixth
-    flat[p + 1] = py + ((v2y + v3y) * 2.0 + vy + v4y) * sixth
-    flat[p + 2] = pz + ((v2z + v3z) * 2.0 + vz + v4z) * sixth
-    flat[v] = vx + ((a2x + a3x) * 2.0 + a1x + a4x) * sixth
-    flat[v + 1] = vy + ((a2y + a3y) * 2.0 + a1y + a4y) * sixth
-    flat[v + 2] = vz + ((a2z + a3z) * 2.0 + a1z + a4z) * sixth
-    flat[e] = ex + ((w2x + w3x) * 2.0 + wx + w4x) * sixth
-    flat[e + 1] = ey + ((w2y + w3y) * 2.0 + wy + w4y) * sixth
-    flat[e + 2] = ez + ((w2z + w3z) * 2.0 + wz + w4z) * sixth
-    flat[w] = wx + ((r2x + r3x) * 2.0 + r1x + r4x) * sixth
-    flat[w + 1] = wy + ((r2y + r3y) * 2.0 + r1y + r4y) * sixth
-    flat[w + 2] = wz + ((r2z + r3z) * 2.0 + r1z + r4z) * sixth
+    sin, cos = math.sin, math.cos
+    for i, thrust_over_mass, tau_x, tau_y, tau_z, a1, a3, a5, drag, wind in jobs:
+        p = 3 * i
+        v = p + 3 * n
+        e = v + 3 * n
+        w = e + 3 * n
+        px, py, pz = flat[p], flat[p + 1], flat[p + 2]
+        vx, vy, vz = flat[v], flat[v + 1], flat[v + 2]
+        ex, ey, ez = flat[e], flat[e + 1], flat[e + 2]
+        wx, wy, wz = flat[w], flat[w + 1], flat[w + 2]
+
+        # Stage 1 at y.  Eq. 4: acc = (u1/m) R(η)[:, 2] − g ẑ (E1), R = Rz(ψ)Ry(θ)Rx(φ).
+        s_phi, s_theta, s_psi = sin(ex), sin(ey), sin(ez)
+        c_phi, c_theta, c_psi = cos(ex), cos(ey), cos(ez)
+        stc = s_theta * c_phi
+        a1x = thrust_over_mass * (c_psi * stc + s_psi * s_phi)
+        a1y = thrust_over_mass * (s_psi * stc - c_psi * s_phi)
+        a1z = thrust_over_mass * (c_theta * c_phi) - gravity
+        if drag is not None:
+            wind_x, wind_y, wind_z = wind
+            a1x -= drag * (vx - wind_x)
+            a1y -= drag * (vy - wind_y)
+            a1z -= drag * (vz - wind_z)
+        # Eq. 3 with E2 (I_r neglected): η̈ = [a1 θ'ψ', a3 φ'ψ', a5 φ'θ'] + τ/I.
+        r1x = a1 * wy * wz + tau_x
+        r1y = a3 * wx * wz + tau_y
+        r1z = a5 * wx * wy + tau_z
+
+        # Stage 2 at y + (dt/2)·k1.
+        v2x, v2y, v2z = vx + a1x * half, vy + a1y * half, vz + a1z * half
+        e2x, e2y, e2z = ex + wx * half, ey + wy * half, ez + wz * half
+        w2x, w2y, w2z = wx + r1x * half, wy + r1y * half, wz + r1z * half
+        s_phi, s_theta, s_psi = sin(e2x), sin(e2y), sin(e2z)
+        c_phi, c_theta, c_psi = cos(e2x), cos(e2y), cos(e2z)
+        stc = s_theta * c_phi
+        a2x = thrust_over_mass * (c_psi * stc + s_psi * s_phi)
+        a2y = thrust_over_mass * (s_psi * stc - c_psi * s_phi)
+        a2z = thrust_over_mass * (c_theta * c_phi) - gravity
+        if drag is not None:
+            a2x -= drag * (v2x - wind_x)
+            a2y -= drag * (v2y - wind_y)
+            a2z -= drag * (v2z - wind_z)
+        r2x = a1 * w2y * w2z + tau_x
+        r2y = a3 * w2x * w2z + tau_y
+        r2z = a5 * w2x * w2y + tau_z
+
+        # Stage 3 at y + (dt/2)·k2.
+        v3x, v3y, v3z = vx + a2x * half, vy + a2y * half, vz + a2z * half
+        e3x, e3y, e3z = ex + w2x * half, ey + w2y * half, ez + w2z * half
+        w3x, w3y, w3z = wx + r2x * half, wy + r2y * half, wz + r2z * half
+        s_phi, s_theta, s_psi = sin(e3x), sin(e3y), sin(e3z)
+        c_phi, c_theta, c_psi = cos(e3x), cos(e3y), cos(e3z)
+        stc = s_theta * c_phi
+        a3x = thrust_over_mass * (c_psi * stc + s_psi * s_phi)
+        a3y = thrust_over_mass * (s_psi * stc - c_psi * s_phi)
+        a3z = thrust_over_mass * (c_theta * c_phi) - gravity
+        if drag is not None:
+            a3x -= drag * (v3x - wind_x)
+            a3y -= drag * (v3y - wind_y)
+            a3z -= drag * (v3z - wind_z)
+        r3x = a1 * w3y * w3z + tau_x
+        r3y = a3 * w3x * w3z + tau_y
+        r3z = a5 * w3x * w3y + tau_z
+
+        # Stage 4 at y + dt·k3.
+        v4x, v4y, v4z = vx + a3x * dt, vy + a3y * dt, vz + a3z * dt
+        e4x, e4y, e4z = ex + w3x * dt, ey + w3y * dt, ez + w3z * dt
+        w4x, w4y, w4z = wx + r3x * dt, wy + r3y * dt, wz + r3z * dt
+        s_phi, s_theta, s_psi = sin(e4x), sin(e4y), sin(e4z)
+        c_phi, c_theta, c_psi = cos(e4x), cos(e4y), cos(e4z)
+        stc = s_theta * c_phi
+        a4x = thrust_over_mass * (c_psi * stc + s_psi * s_phi)
+        a4y = thrust_over_mass * (s_psi * stc - c_psi * s_phi)
+        a4z = thrust_over_mass * (c_theta * c_phi) - gravity
+        if drag is not None:
+            a4x -= drag * (v4x - wind_x)
+            a4y -= drag * (v4y - wind_y)
+            a4z -= drag * (v4z - wind_z)
+        r4x = a1 * w4y * w4z + tau_x
+        r4y = a3 * w4x * w4z + tau_y
+        r4z = a5 * w4x * w4y + tau_z
+
+        flat[p] = px + ((v2x + v3x) * 2.0 + vx + v4x) * sixth
+        flat[p + 1] = py + ((v2y + v3y) * 2.0 + vy + v4y) * sixth
+        flat[p + 2] = pz + ((v2z + v3z) * 2.0 + vz + v4z) * sixth
+        flat[v] = vx + ((a2x + a3x) * 2.0 + a1x + a4x) * sixth
+        flat[v + 1] = vy + ((a2y + a3y) * 2.0 + a1y + a4y) * sixth
+        flat[v + 2] = vz + ((a2z + a3z) * 2.0 + a1z + a4z) * sixth
+        flat[e] = ex + ((w2x + w3x) * 2.0 + wx + w4x) * sixth
+        flat[e + 1] = ey + ((w2y + w3y) * 2.0 + wy + w4y) * sixth
+        flat[e + 2] = ez + ((w2z + w3z) * 2.0 + wz + w4z) * sixth
+        flat[w] = wx + ((r2x + r3x) * 2.0 + r1x + r4x) * sixth
+        flat[w + 1] = wy + ((r2y + r3y) * 2.0 + r1y + r4y) * sixth
+        flat[w + 2] = wz + ((r2z + r3z) * 2.0 + r1z + r4z) * sixth
 
 
 class _FleetArrays:
@@ -449,7 +449,7 @@ class QuadcopterFleet:
 
     def __init__(self, params: FleetParams, initial_state: FleetState, *, seed: int | None = None,
                  wind: WindModel | None = None, sensor_noise: SensorNoise | None = None) -> None:
-        n = params.n_vehicles
+        n = self._n = params.n_vehicles
         self._params = params
         y = np.empty((_STATE_SIZE, n))     # packed state, component-first (rows _POS.._RATE)
         for rows, name in ((_POS, "position"), (_VEL, "velocity"), (_EUL, "euler"),
@@ -573,7 +573,7 @@ class QuadcopterFleet:
         """
         if not (math.isfinite(dt) and dt > 0.0):
             raise ValueError(f"dt must be finite and > 0, got {dt}")
-        n = self._params.n_vehicles
+        n = self._n
         thrust = np.asarray(thrust_n, dtype=float)
         torque = np.asarray(torque_nm, dtype=float)
         if thrust.shape != (n,) or torque.shape != (n, 3):
@@ -597,9 +597,9 @@ class QuadcopterFleet:
         flat = self._flat
         frozen = self._frozen.tolist()
         on_ground = self._on_ground.tolist()
-        ground = self._params.ground_z_m
-        gravity = self._params.gravity_mps2
         wind = self._wind_now.T.tolist() if self._drag_over_mass is not None else None
+        jobs = []
+        resting_now = []
         for i, (max_thrust, (mx, my, mz), inv_mass, (jx, jy, jz), (a1, a3, a5), weight,
                 drag) in enumerate(self._vehicle_constants):
             if frozen[i]:
@@ -623,25 +623,35 @@ class QuadcopterFleet:
                 tz_used = mz
             if tx_used != tx or ty_used != ty or tz_used != tz:
                 self._torque_clip_count[i] += 1
-            resting = on_ground[i] and u_used <= weight
-            v = 3 * (n + i)
-            if resting:
-                # Held in place, level (yaw kept), velocity and euler rates zero.
-                flat[v] = flat[v + 1] = flat[v + 2] = 0.0
-                flat[v + 3 * n] = flat[v + 3 * n + 1] = 0.0
-                w = v + 6 * n
-                flat[w] = flat[w + 1] = flat[w + 2] = 0.0
+            if on_ground[i] and u_used <= weight:
+                resting_now.append(i)
             else:
-                _rk4_floats(flat, n, i, dt, u_used * inv_mass, tx_used * jx, ty_used * jy,
-                            tz_used * jz, a1, a3, a5, gravity, drag,
-                            None if wind is None else wind[i])
-            if ground is not None:
-                below = flat[3 * i + 2] < ground
+                jobs.append((i, u_used * inv_mass, tx_used * jx, ty_used * jy, tz_used * jz,
+                             a1, a3, a5, drag, None if wind is None else wind[i]))
+        _rk4_floats(flat, n, dt, jobs, self._params.gravity_mps2)
+        for i in resting_now:
+            # Held in place, level (yaw kept), velocity and euler rates zero.
+            v = 3 * (n + i)
+            flat[v] = flat[v + 1] = flat[v + 2] = 0.0
+            flat[v + 3 * n] = flat[v + 3 * n + 1] = 0.0
+            w = v + 6 * n
+            flat[w] = flat[w + 1] = flat[w + 2] = 0.0
+        ground = self._params.ground_z_m
+        if ground is not None:
+            for i in range(n):
+                if frozen[i]:
+                    continue
+                z = 3 * i + 2
+                below = flat[z] < ground
                 if below:
-                    flat[3 * i + 2] = ground
-                    flat[v + 2] = max(flat[v + 2], 0.0)    # remove downward velocity
-                if (resting or below) != on_ground[i]:
-                    self._on_ground[i] = resting or below
+                    flat[z] = ground
+                    v = z + 3 * n
+                    flat[v] = max(flat[v], 0.0)           # remove downward velocity
+                if below or i in resting_now:
+                    if not on_ground[i]:
+                        self._on_ground[i] = True
+                elif on_ground[i]:
+                    self._on_ground[i] = False
 
     def _step_arrays(self, dt: float, thrust: np.ndarray, torque: np.ndarray) -> None:
         """`step` for a large fleet: numpy over the packed (12,N) state."""
