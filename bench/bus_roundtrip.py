@@ -34,9 +34,9 @@ def publish(bus, k):
 def roundtrip(count: int, warmup: int) -> tuple[list[float], list[float]]:
     """(publish call durations, publish -> accepted latencies) [s]."""
     port0, port1 = free_port(), free_port()
-    with NeighbourBus(BusConfig(listen=[f"tcp/127.0.0.1:{port0}"]), "bench", 0, [1]) as sender, \
+    with NeighbourBus(BusConfig(listen=[f"tcp/127.0.0.1:{port0}"]), "bench", 0, [1], neighbour_timeout_s=0.2) as sender, \
          NeighbourBus(BusConfig(listen=[f"tcp/127.0.0.1:{port1}"], connect=[f"tcp/127.0.0.1:{port0}"]),
-                      "bench", 1, [0]) as receiver:
+                      "bench", 1, [0], neighbour_timeout_s=0.2) as receiver:
         for k in range(1000):  # until the receiver hears the sender (bounded)
             publish(sender, k)
             if receiver.wait_for(lambda: receiver.latest(0) is not None, 0.01):

@@ -31,7 +31,7 @@ from pathlib import Path
 
 import zenoh
 
-from .neighbours import (DEFAULT_NEIGHBOUR_TIMEOUT_S, DEFAULT_STALE_AFTER_S, DecodeError, LossReason, MAX_VEHICLE_ID,
+from .neighbours import (DEFAULT_STALE_AFTER_S, DecodeError, LossReason, MAX_VEHICLE_ID,
                          MissionStart, NeighbourFilter, NeighbourState, StatusFlags, lost_neighbours)
 
 START_QUERY_PERIOD_S = 0.1  # late joiners re-ask for the mission start this often
@@ -119,7 +119,7 @@ class NeighbourBus:
         vehicle_id: int,
         neighbour_ids: Iterable[int],
         *,
-        neighbour_timeout_s: float = DEFAULT_NEIGHBOUR_TIMEOUT_S,
+        neighbour_timeout_s: float,
         stale_after_s: float | None = DEFAULT_STALE_AFTER_S,
         clock: Callable[[], float] = time.monotonic,
         session: zenoh.Session | None = None,

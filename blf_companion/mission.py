@@ -516,6 +516,8 @@ class ListOf:
     min_length: int = 1
 
 
+DEFAULT_RATES_HZ = {"control_hz": 100.0, "attitude_hz": 500.0, "physics_hz": 1000.0}
+"""the loops' rates when a mission gives none (the SITL's defaults too)"""
 _GAINS = Section({"k_pos": Key(positive), "k_vel": Key(positive)})
 _OMEGA = Section({"track_m": Key(positive), "pair_m": Key(positive)})
 _ZERO3 = [0.0, 0.0, 0.0]
@@ -557,8 +559,7 @@ SCHEMA = Section({
                                     "max_rate_deg_s": Key(positive, 200.0),
                                     "max_acc_fraction": Key(number(gt=0, lt=1), 0.7)}),
     }),
-    "rates": Section({"control_hz": Key(positive, 100.0), "attitude_hz": Key(positive, 500.0),
-                      "physics_hz": Key(positive, 1000.0)}),
+    "rates": Section({name: Key(positive, hz) for name, hz in DEFAULT_RATES_HZ.items()}),
     "graph": Section({"complete": Key(boolean, False),
                       "edges": Key(nullable(list_of(list_of(integer(), length=2))), None)}),
     "reference": Tagged("type", {

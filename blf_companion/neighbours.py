@@ -25,7 +25,6 @@ from dataclasses import dataclass
 STATE_VERSION = 1
 START_VERSION = 1
 MAX_VEHICLE_ID = 0xFFFF
-DEFAULT_NEIGHBOUR_TIMEOUT_S = 0.2
 DEFAULT_STALE_AFTER_S = 0.5
 
 class StatusFlags(enum.IntFlag):
@@ -280,7 +279,7 @@ class LossReason(enum.StrEnum):
 
 
 def lost_neighbours(
-    ages: Mapping[int, float], alive: Mapping[int, bool], timeout_s: float = DEFAULT_NEIGHBOUR_TIMEOUT_S
+    ages: Mapping[int, float], alive: Mapping[int, bool], timeout_s: float
 ) -> dict[int, LossReason]:
     """Which neighbours are lost, and why. Neighbours not in the result are healthy.
 

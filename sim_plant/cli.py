@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from blf_companion.control.attitude import InnerAttitudeLoop
+from blf_companion.mission import DEFAULT_RATES_HZ
 from blf_companion.protocol import AUTOPILOT_PORT_BASE, COMPANION_PORT_BASE, GCS_PORT
 from blf_companion.signing import KEY_FILE_ENV, KEY_HEX_ENV, load_signing_key
 from sim_plant.autopilot import AutopilotParams
@@ -82,22 +83,23 @@ def build_parser() -> argparse.ArgumentParser:
                    "(default: the mission's simulation.seed, else 0)")
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="stop after S seconds of plant time (default: run until Ctrl-C / SIGTERM)")
-    rates = p.add_argument_group("rates (default: the mission's, else 1000/500)")
+    rates = p.add_argument_group(f"rates (default: the mission's, else {DEFAULT_RATES_HZ['physics_hz']:g}/"
+                                 f"{DEFAULT_RATES_HZ['attitude_hz']:g})")
     rates.add_argument("--physics-hz", type=float, default=None, help="RK4 integration rate")
     rates.add_argument("--attitude-hz", type=float, default=None,
                        help="inner attitude loop (Eq. 30) rate; physics-hz must be a multiple of it")
-    rates.add_argument("--telemetry-hz", type=float, default=100.0,
+    rates.add_argument("--telemetry-hz", type=float, default=DEFAULT_RATES_HZ["control_hz"],
                        help="rate of ATTITUDE, ATTITUDE_QUATERNION and LOCAL_POSITION_NED")
     gains = p.add_argument_group("inner attitude loop (default: the mission's controller section)")
     gains.add_argument("--k-att", type=float, default=None, help="Eq. 30 gain k7 [1/s]")
     gains.add_argument("--k-rate", type=float, default=None, help="Eq. 30 gain k8 [1/s]")
     gains.add_argument("--omega7", type=float, default=None, help="attitude barrier bound Omega7 [rad]")
     fs = p.add_argument_group("fail-safes and automatic modes")
-    fs.add_argument("--offboard-loss-timeout", type=float, default=1.0, metavar="S",
+    fs.add_argument("--offboard-loss-timeout", type=float, default=AutopilotParams.offboard_loss_timeout_s, metavar="S",
                     help="COM_OF_LOSS_T: no setpoint for S s in OFFBOARD -> HOLD")
-    fs.add_argument("--failsafe-land-after", type=float, default=5.0, metavar="S",
+    fs.add_argument("--failsafe-land-after", type=float, default=AutopilotParams.failsafe_land_after_s, metavar="S",
                     help="fail-safe HOLD lasting S s -> LAND (then disarm once landed)")
-    fs.add_argument("--takeoff-alt", type=float, default=2.5, metavar="M",
+    fs.add_argument("--takeoff-alt", type=float, default=AutopilotParams.takeoff_altitude_m, metavar="M",
                     help="NAV_TAKEOFF without altitude climbs M metres above the start point")
     net = p.add_argument_group("network (vehicle i uses base + i)")
     net.add_argument("--bind-host", default="127.0.0.1", help="address the vehicles listen on")
@@ -176,7 +178,7 @@ def build_plant(args: argparse.Namespace) -> Plant:
             raise UsageError(f"--{name.replace('_', '-')}: must be a number > 0")
     gains = {key: value for key, value in (("k_att", args.k_att), ("k_rate", args.k_rate),
                                            ("omega_rad", args.omega7)) if value is not None}
-    physics_hz, attitude_hz = 1000.0, 500.0
+    physics_hz, attitude_hz = DEFAULT_RATES_HZ["physics_hz"], DEFAULT_RATES_HZ["attitude_hz"]
     try:
         if args.config is not None:
             fleet, loop, identities, rates = mission_fleet(args.config, args.seed, gains)

@@ -59,6 +59,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from blf_companion import frames
+from blf_companion.mission import DEFAULT_RATES_HZ
 from blf_companion.runlog import PLANT_SUMMARY_FILE, SETPOINT_COLUMNS, CsvLog, setpoint_log_path
 from blf_companion.control.attitude import InnerAttitudeLoop
 from blf_companion.protocol import AUTOPILOT_PORT_BASE, COMPANION_PORT_BASE, GCS_PORT, TYPEMASK_THRUST_BODY_SET
@@ -106,9 +107,9 @@ class NetworkConfig:
 class PlantConfig:
     """How the plant runs (the vehicles themselves come as a QuadcopterFleet + attitude loop)."""
 
-    physics_hz: float = 1000.0
-    attitude_hz: float = 500.0
-    telemetry_hz: float = 100.0
+    physics_hz: float = DEFAULT_RATES_HZ["physics_hz"]
+    attitude_hz: float = DEFAULT_RATES_HZ["attitude_hz"]
+    telemetry_hz: float = DEFAULT_RATES_HZ["control_hz"]
     speed: float = 1.0
     """plant time per wall time"""
     home: Home = Home()

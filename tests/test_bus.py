@@ -250,7 +250,7 @@ def open_bus(vehicle_id, neighbour_ids, connect_ports=(), scheme="tcp", config_f
             zenoh_config_file=config_file,
         )
         try:
-            return NeighbourBus(config, fleet, vehicle_id, neighbour_ids), port
+            return NeighbourBus(config, fleet, vehicle_id, neighbour_ids, neighbour_timeout_s=0.2), port
         except zenoh.ZError as err:
             last_error = err
     raise last_error
@@ -456,11 +456,11 @@ def test_mission_start_round_trip_and_late_joiner(fleet):
 
 def test_bus_rejects_bad_identities():
     with pytest.raises(ValueError):
-        NeighbourBus(BusConfig(), "bad/fleet", 0, [1])
+        NeighbourBus(BusConfig(), "bad/fleet", 0, [1], neighbour_timeout_s=0.2)
     with pytest.raises(ValueError):
-        NeighbourBus(BusConfig(), "test", 0, [0, 1])
+        NeighbourBus(BusConfig(), "test", 0, [0, 1], neighbour_timeout_s=0.2)
     with pytest.raises(ValueError):
-        NeighbourBus(BusConfig(), "test", 70000, [1])
+        NeighbourBus(BusConfig(), "test", 70000, [1], neighbour_timeout_s=0.2)
 
 
 def test_key_expressions_follow_the_design():
