@@ -592,6 +592,18 @@ SCHEMA = Section({
                                    "drop_probability": Key(number(ge=0, lt=1), 0.0)}),
         "faults": Key(list_of(fault_entry), []),
     }),
+    "campaign": Section({   # blf-fleet campaign's perturbation envelope (tools/campaign.py)
+        "track_fraction": Key(number(ge=0, lt=1), 0.6),        # |e_i| <= this x Omega
+        "pair_fraction": Key(number(ge=0, lt=1), 0.8),         # |e_i - e_j| <= this x Omega_ij
+        "velocity_error_mps": Key(non_negative, 0.1),
+        "position_noise_std_m": Key(non_negative, 0.003),
+        "velocity_noise_std_mps": Key(non_negative, 0.01),
+        "gust_std_mps": Key(non_negative, 0.5),
+        "drag_n_s_per_m": Key(non_negative, 0.3),              # where the mission has no drag
+        "neighbour_delay_s": Key(non_negative, 0.0),           # drawn uniform up to this
+        "neighbour_drop_probability": Key(number(ge=0, lt=1), 0.0),
+        "in_air": Key(boolean, True),                          # ground starts start at the reference
+    }),
     "companion": Section({
         "log_dir": Key(nullable(text(r".+")), None),
         "neighbour_timeout_s": Key(positive, 0.2),

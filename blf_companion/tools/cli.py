@@ -87,6 +87,40 @@ def _fleet_parser() -> argparse.ArgumentParser:
                           "simulation.neighbour_link.drop_probability)")
     sim.add_argument("--quiet", action="store_true", help="no progress bar")
 
+    camp = sub.add_parser(
+        "campaign", help="Monte Carlo safety campaign: many perturbed offline runs, breach rate with its CI",
+        description="Fly the mission offline N times from perturbed starts (initial position errors up to a "
+                    "fraction of each tracking and pairwise barrier, velocity errors, sensor noise, gusts, "
+                    "neighbour delay and loss; the envelope is the mission's campaign section, the flags "
+                    "override it), in parallel processes. Run k uses seed S + k, so the campaign is "
+                    "reproducible from its seed. Writes campaign.json, campaign.md (breach rate with its "
+                    "95 %% Wilson interval, margins, RMSE, saturation), margins.png and worst_run.yaml (the "
+                    "worst run as a mission file: blf-fleet simulate flies it again).",
+        epilog="Exit 0 if no run breached a barrier, 1 if one did, 2 bad input.")
+    camp.add_argument("config", type=Path, help="mission YAML file")
+    camp.add_argument("--runs", type=int, required=True, metavar="N", help="number of runs")
+    camp.add_argument("--seed", type=int, default=0, metavar="S", help="seed of run 0 (default 0)")
+    camp.add_argument("--jobs", type=int, default=None, metavar="J",
+                      help="parallel processes (default: the cores this process may use)")
+    camp.add_argument("--out", type=Path, default=None,
+                      help="folder to write (default: runs/<fleet>-campaign-<UTC time>)")
+    camp.add_argument("--duration", type=float, default=None, metavar="S",
+                      help="mission time per run [s] (default: the mission's duration_s)")
+    camp.add_argument("--variant", choices=VARIANTS, default=None, help="controller variant (default: the mission's)")
+    env = camp.add_argument_group("envelope (default: the mission's campaign section)")
+    for flag, name, unit in (("--track-fraction", "track_fraction", "of each tracking Omega"),
+                             ("--pair-fraction", "pair_fraction", "of each pairwise Omega_ij"),
+                             ("--velocity-error", "velocity_error_mps", "m/s, per axis"),
+                             ("--position-noise", "position_noise_std_m", "m, std"),
+                             ("--velocity-noise", "velocity_noise_std_mps", "m/s, std"),
+                             ("--gust-std", "gust_std_mps", "m/s"),
+                             ("--neighbour-delay", "neighbour_delay_s", "s, drawn uniform up to it"),
+                             ("--neighbour-drop", "neighbour_drop_probability", "probability per record")):
+        env.add_argument(flag, dest=name, type=float, default=None, metavar="X", help=f"largest draw ({unit})")
+    env.add_argument("--on-ground", dest="in_air", action="store_false", default=None,
+                     help="keep a ground start's takeoff and join (errors then start at zero)")
+    camp.add_argument("--quiet", action="store_true", help="no progress counter")
+
     val = sub.add_parser("validate", help="check a mission file and exit",
                          description="Load and validate a mission file (schema, graph, barrier "
                                      "precondition); print one line per problem. Exit 0 if valid, 2 if not.")
@@ -218,10 +252,38 @@ def _report(args) -> int:
     return EXIT_OK
 
 
+def _campaign(args) -> int:
+    from .campaign import Envelope, default_jobs, progress_counter, run_campaign
+
+    mission = _load(args.config)
+    if mission is None:
+        return EXIT_BAD_INPUT
+    names = ("track_fraction", "pair_fraction", "velocity_error_mps", "position_noise_std_m",
+             "velocity_noise_std_mps", "gust_std_mps", "neighbour_delay_s", "neighbour_drop_probability", "in_air")
+    try:
+        if args.runs < 1 or (args.jobs is not None and args.jobs < 1):
+            raise ValueError("--runs and --jobs must be >= 1")
+        if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+            raise ValueError("--duration must be a number > 0")
+        envelope = Envelope.of(mission, **{name: getattr(args, name) for name in names})
+    except ValueError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    out = args.out or _default_run_dir(mission, "campaign")
+    summary = run_campaign(mission, out, runs=args.runs, seed=args.seed, jobs=args.jobs or default_jobs(),
+                           envelope=envelope, duration_s=args.duration, variant=args.variant,
+                           progress=None if args.quiet else progress_counter())
+    low, high = summary["breach_rate_95ci"]
+    print(f"campaign: {summary['breaches']} breach(es) in {summary['runs']} runs (95 % CI {low:.3f}-{high:.3f}); "
+          f"min barrier margin {summary['min_barrier_margin']['min']:.3f}; {summary['runs_per_minute']:.1f} runs/min")
+    print(f"report: {out / 'campaign.md'}")
+    return EXIT_OK if summary["breaches"] == 0 else EXIT_FAILED
+
+
 def fleet(argv: list[str] | None = None) -> int:
     """``blf-fleet`` as a function (for tests): returns the exit status."""
     args = _fleet_parser().parse_args(argv)
-    commands = {"run": _run, "simulate": _simulate, "validate": _validate, "report": _report}
+    commands = {"run": _run, "simulate": _simulate, "campaign": _campaign, "validate": _validate, "report": _report}
     return commands[args.command](args)
 
 
