@@ -115,6 +115,13 @@ _LABELS = {
     FlightMode.AUTO_LAND: "LAND",
 }
 
+# The modes as plain ints for the per-step masks (an IntEnum member costs an attribute lookup
+# through EnumType and a conversion in every numpy comparison).
+_OFFBOARD = int(FlightMode.OFFBOARD)
+_AUTO_TAKEOFF = int(FlightMode.AUTO_TAKEOFF)
+_AUTO_LOITER = int(FlightMode.AUTO_LOITER)
+_AUTO_LAND = int(FlightMode.AUTO_LAND)
+
 ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
 DENIED = mavlink.MAV_RESULT_DENIED
 
@@ -370,56 +377,78 @@ class FleetAutopilot:
         """
         self.position, self.velocity, self.euler = position, velocity, euler
         self.on_ground = on_ground
-        if self._sp_pending.any():
+        count = np.count_nonzero             # a C call; ndarray.any() goes through Python
+        if count(self._sp_pending):
             self._convert_pending_setpoints()
         self._run_failsafes(t)
 
-        offboard = self.armed & (self.mode == FlightMode.OFFBOARD)
+        mode, n = self.mode, self.n
+        offboard = self.armed & (mode == _OFFBOARD)
+        n_offboard = count(offboard)
+        if n_offboard == n:
+            # Every vehicle in OFFBOARD (a fleet in flight): all setpoints to the inner loop,
+            # nothing guided, idle or resting (what the general case below does then).
+            thrust = self.offboard_thrust_n.copy()
+            self.loop.set_target(slice(None), self.offboard_euler, self.offboard_rate_ff,
+                                 self.offboard_time)
+            torque = self.loop.step(dt, t, euler, euler_rate)
+            self.thrust_n, self.torque_nm = thrust, torque
+            return thrust, torque
         guided = self.armed & ~offboard
         # On the ground and not taking off: motors idle, like PX4 after landing or before takeoff.
-        idle = guided & on_ground & (self.mode != FlightMode.AUTO_TAKEOFF)
+        idle = guided & on_ground & (mode != _AUTO_TAKEOFF)
         guided &= ~idle
-        thrust = np.zeros(self.n)
-        if offboard.any():
+        thrust = np.zeros(n)
+        if n_offboard:
             thrust[offboard] = self.offboard_thrust_n[offboard]
             self.loop.set_target(offboard, self.offboard_euler[offboard],
                                  self.offboard_rate_ff[offboard], self.offboard_time[offboard])
-        if guided.any():
+        if count(guided):
             pc_thrust, pc_euler = position_control(
                 position[guided], velocity[guided], self.target_yaw[guided],
-                self.target_position[guided], self.mode[guided] == FlightMode.AUTO_LAND,
+                self.target_position[guided], mode[guided] == _AUTO_LAND,
                 self.mass[guided], self.max_thrust[guided], self.gravity, self.params)
             thrust[guided] = pc_thrust
             self.loop.set_target(guided, pc_euler, 0.0, t)
         resting = ~(offboard | guided)
-        if resting.any():
+        any_resting = count(resting)
+        if any_resting:
             self.loop.reset(resting, euler[resting])
         torque = self.loop.step(dt, t, euler, euler_rate)
-        torque[resting] = 0.0
+        if any_resting:
+            torque[resting] = 0.0
         self.thrust_n, self.torque_nm = thrust, torque
         return thrust, torque
 
     def _run_failsafes(self, t: float) -> None:
         p = self.params
+        count = np.count_nonzero
         mode = self.mode
-        lost = (mode == FlightMode.OFFBOARD) & (t - self.last_setpoint_s > p.offboard_loss_timeout_s)
-        for i in np.flatnonzero(lost):
-            log.warning("vehicle %d: offboard setpoints lost for %.2f s -> HOLD (fail-safe, t=%.3f s)",
-                        self.ids[i], t - self.last_setpoint_s[i], t)
-            self._enter(i, t, FlightMode.AUTO_LOITER, "setpoint loss")
-            self.failsafe[i] = True
-            self.failsafe_since[i] = t
-        give_up = self.failsafe & (mode == FlightMode.AUTO_LOITER) & (t - self.failsafe_since >= p.failsafe_land_after_s)
-        for i in np.flatnonzero(give_up):
-            log.warning("vehicle %d: still no setpoints after %.1f s of fail-safe HOLD -> LAND",
-                        self.ids[i], p.failsafe_land_after_s)
-            self._enter(i, t, FlightMode.AUTO_LAND, "fail-safe")
-            self.failsafe[i] = True
-        reached = (mode == FlightMode.AUTO_TAKEOFF) & (
-            np.abs(self.position[:, 2] - self.target_position[:, 2]) < p.takeoff_tolerance_m)
-        for i in np.flatnonzero(reached):
-            self._enter(i, t, FlightMode.AUTO_LOITER, "takeoff complete", hold_here=False)
-        landing = self.armed & (mode == FlightMode.AUTO_LAND) & self.on_ground
+        lost = (mode == _OFFBOARD) & (t - self.last_setpoint_s > p.offboard_loss_timeout_s)
+        if count(lost):
+            for i in np.flatnonzero(lost):
+                log.warning("vehicle %d: offboard setpoints lost for %.2f s -> HOLD (fail-safe, t=%.3f s)",
+                            self.ids[i], t - self.last_setpoint_s[i], t)
+                self._enter(i, t, FlightMode.AUTO_LOITER, "setpoint loss")
+                self.failsafe[i] = True
+                self.failsafe_since[i] = t
+        if count(self.failsafe):
+            give_up = self.failsafe & (mode == _AUTO_LOITER) & (t - self.failsafe_since >= p.failsafe_land_after_s)
+            for i in np.flatnonzero(give_up):
+                log.warning("vehicle %d: still no setpoints after %.1f s of fail-safe HOLD -> LAND",
+                            self.ids[i], p.failsafe_land_after_s)
+                self._enter(i, t, FlightMode.AUTO_LAND, "fail-safe")
+                self.failsafe[i] = True
+        taking_off = mode == _AUTO_TAKEOFF
+        if count(taking_off):
+            reached = taking_off & (
+                np.abs(self.position[:, 2] - self.target_position[:, 2]) < p.takeoff_tolerance_m)
+            for i in np.flatnonzero(reached):
+                self._enter(i, t, FlightMode.AUTO_LOITER, "takeoff complete", hold_here=False)
+        landing = self.armed & (mode == _AUTO_LAND) & self.on_ground
+        if not count(landing):
+            self.landed_since.fill(np.nan)       # what the masked updates below do then
+            return
         self.landed_since[~landing] = np.nan
         self.landed_since[landing & np.isnan(self.landed_since)] = t
         for i in np.flatnonzero(landing & (t - self.landed_since >= p.land_disarm_delay_s)):

@@ -486,3 +486,140 @@ def test_closed_loop_of_fleet_and_inner_loop_matches_the_reference_pair(path, at
         fleet_ref.step(DT, thrust, torque_ref)
     assert np.abs(fleet_ref.y[6:9]).max() > 0.1          # it did fly something
     assert_same_state(fleet.state, fleet_ref.fields(), rtol=1e-10)
+
+
+# ---- reference autopilot step (the pre-fast-path FleetAutopilot.step and fail-safes) ----------
+
+from sim_plant.autopilot import AutopilotParams, FleetAutopilot, FlightMode, position_control  # noqa: E402
+from sim_plant.cli import DEFAULT_ATTITUDE, ground_fleet  # noqa: E402
+
+
+class ReferenceAutopilot(FleetAutopilot):
+    """FleetAutopilot with its step and fail-safe checks as they were (every mask computed,
+    IntEnum comparisons, no all-OFFBOARD shortcut)."""
+
+    def step(self, dt, t, position, velocity, euler, euler_rate, on_ground):
+        self.position, self.velocity, self.euler = position, velocity, euler
+        self.on_ground = on_ground
+        if self._sp_pending.any():
+            self._convert_pending_setpoints()
+        self._run_failsafes(t)
+        offboard = self.armed & (self.mode == FlightMode.OFFBOARD)
+        guided = self.armed & ~offboard
+        idle = guided & on_ground & (self.mode != FlightMode.AUTO_TAKEOFF)
+        guided &= ~idle
+        thrust = np.zeros(self.n)
+        if offboard.any():
+            thrust[offboard] = self.offboard_thrust_n[offboard]
+            self.loop.set_target(offboard, self.offboard_euler[offboard],
+                                 self.offboard_rate_ff[offboard], self.offboard_time[offboard])
+        if guided.any():
+            pc_thrust, pc_euler = position_control(
+                position[guided], velocity[guided], self.target_yaw[guided],
+                self.target_position[guided], self.mode[guided] == FlightMode.AUTO_LAND,
+                self.mass[guided], self.max_thrust[guided], self.gravity, self.params)
+            thrust[guided] = pc_thrust
+            self.loop.set_target(guided, pc_euler, 0.0, t)
+        resting = ~(offboard | guided)
+        if resting.any():
+            self.loop.reset(resting, euler[resting])
+        torque = self.loop.step(dt, t, euler, euler_rate)
+        torque[resting] = 0.0
+        self.thrust_n, self.torque_nm = thrust, torque
+        return thrust, torque
+
+    def _run_failsafes(self, t):
+        p = self.params
+        mode = self.mode
+        lost = (mode == FlightMode.OFFBOARD) & (t - self.last_setpoint_s > p.offboard_loss_timeout_s)
+        for i in np.flatnonzero(lost):
+            self._enter(i, t, FlightMode.AUTO_LOITER, "setpoint loss")
+            self.failsafe[i] = True
+            self.failsafe_since[i] = t
+        give_up = self.failsafe & (mode == FlightMode.AUTO_LOITER) & (t - self.failsafe_since >= p.failsafe_land_after_s)
+        for i in np.flatnonzero(give_up):
+            self._enter(i, t, FlightMode.AUTO_LAND, "fail-safe")
+            self.failsafe[i] = True
+        reached = (mode == FlightMode.AUTO_TAKEOFF) & (
+            np.abs(self.position[:, 2] - self.target_position[:, 2]) < p.takeoff_tolerance_m)
+        for i in np.flatnonzero(reached):
+            self._enter(i, t, FlightMode.AUTO_LOITER, "takeoff complete", hold_here=False)
+        landing = self.armed & (mode == FlightMode.AUTO_LAND) & self.on_ground
+        self.landed_since[~landing] = np.nan
+        self.landed_since[landing & np.isnan(self.landed_since)] = t
+        for i in np.flatnonzero(landing & (t - self.landed_since >= p.land_disarm_delay_s)):
+            self.armed[i] = False
+            self.landed_since[i] = np.nan
+
+
+def test_autopilot_step_matches_reference_through_takeoff_offboard_failsafe_land_and_disarm():
+    """Four vehicles through every branch of the step: disarmed (resting), idle on the ground,
+    takeoff, Hold, all in OFFBOARD (the shortcut), setpoint loss → fail-safe Hold → LAND →
+    landed → disarmed, commanded LAND; outputs and mode bookkeeping compared every step."""
+    n = 4
+    fleet, _, _ = ground_fleet(n, 0, DEFAULT_ATTITUDE)
+    params = AutopilotParams(offboard_loss_timeout_s=0.3, failsafe_land_after_s=0.4,
+                             land_disarm_delay_s=0.5, takeoff_altitude_m=1.0)
+    start = fleet.state
+    pilots = []
+    for cls in (FleetAutopilot, ReferenceAutopilot):
+        _, loop, _ = ground_fleet(n, 0, DEFAULT_ATTITUDE)
+        p = fleet.params
+        pilots.append(cls(p.mass_kg, p.max_thrust_n, p.gravity_mps2, start.position, start.euler,
+                          fleet.on_ground, loop, params))
+    fast, ref = pilots
+    hover = float(p.mass_kg[0] * p.gravity_mps2 / p.max_thrust_n[0])
+    seen = set()
+    all_offboard_steps = 0
+    touchdown = None                                        # step vehicle 2 first landed in LAND
+    for k in range(4500):                                   # 9 s at 500 Hz
+        t = 0.002 * k
+        for pilot in pilots:                                # the same commands to both
+            if k == 0:
+                for i in (0, 1, 2):
+                    pilot.arm(i, t, True)
+                for i in (0, 1):
+                    pilot.takeoff(i, t, None)
+            if k == 100:
+                pilot.arm(3, t, True)
+                pilot.takeoff(2, t, None)
+                pilot.takeoff(3, t, None)
+            if k >= 250 and k % 10 == 0:                    # 50 Hz setpoints, vehicle 1 stops at 3 s
+                for i in range(n):
+                    if i != 1 or t < 3.0:
+                        roll = 0.05 * math.sin(3.0 * t + i)
+                        q = (math.cos(roll / 2), math.sin(roll / 2), 0.0, 0.0)
+                        pilot.attitude_target(i, t, 0, q, (0.1, -0.1, 0.05), hover + 0.02 * math.sin(t), None)
+            if k == 900:
+                for i in range(n):
+                    assert pilot.set_mode(i, t, FlightMode.OFFBOARD)[1] == ""
+            if k == 2000:
+                pilot.land(2, t)
+            if touchdown is not None and k == touchdown + 50:   # Hold on the ground, then land:
+                pilot.set_mode(2, t, FlightMode.AUTO_LOITER)   # the disarm delay starts again
+            if touchdown is not None and k == touchdown + 100:
+                pilot.land(2, t)
+        s = fleet.state
+        on_ground = fleet.on_ground
+        thrust, torque = fast.step(0.002, t, s.position, s.velocity, s.euler, s.euler_rate, on_ground)
+        thrust_ref, torque_ref = ref.step(0.002, t, s.position, s.velocity, s.euler, s.euler_rate,
+                                          on_ground)
+        assert_close(thrust, thrust_ref, err_msg=f"thrust, step {k}")
+        assert_close(torque, torque_ref, err_msg=f"torque, step {k}")
+        for name in ("mode", "armed", "failsafe", "failsafe_since", "landed_since", "target_position",
+                     "target_yaw"):
+            np.testing.assert_array_equal(getattr(fast, name), getattr(ref, name), err_msg=name)
+        assert fast.thrust_n is thrust and fast.torque_nm is torque
+        assert_close(fast.loop.reference, ref.loop.reference)
+        seen.update(zip(range(n), fast.mode.tolist(), fast.armed.tolist()))
+        if touchdown is None and on_ground[2] and fast.mode[2] == int(FlightMode.AUTO_LAND):
+            touchdown = k
+        all_offboard_steps += bool(np.all(fast.armed & (fast.mode == int(FlightMode.OFFBOARD))))
+        for _ in range(2):
+            fleet.step(0.001, thrust_ref, torque_ref)
+    assert all_offboard_steps > 500
+    assert (1, int(FlightMode.AUTO_LAND), True) in seen and not fast.armed[1]   # fail-safe land, disarmed
+    assert (2, int(FlightMode.AUTO_LAND), True) in seen and not fast.armed[2]   # commanded land, disarmed
+    assert touchdown is not None and (2, int(FlightMode.AUTO_LOITER), True) in seen
+    assert (3, int(FlightMode.AUTO_LOITER), False) in seen                       # disarmed on the ground
+    assert fast.flight_mode(0) == FlightMode.OFFBOARD and fast.armed[0]
