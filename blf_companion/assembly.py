@@ -24,7 +24,9 @@ def law_params(mission: Mission, vehicle_id: int, variant: str | None = None) ->
     return VehicleLawParams(
         vehicle_id=vehicle_id, axes=axes, variant=variant or ctrl.variant,
         mass_kg=vehicle.mass_kg, gravity_mps2=mission.gravity_mps2, max_thrust_n=vehicle.max_thrust_n,
-        tilt_max_rad=ctrl.tilt_max_rad, yaw_rad=ctrl.yaw_rad)
+        tilt_max_rad=ctrl.tilt_max_rad, yaw_rad=ctrl.yaw_rad,
+        pair_weight=ctrl.pair_weight, observer_gain=ctrl.observer_gain_1_s,
+        max_disturbance=ctrl.max_disturbance_mps2, shaping_speed=ctrl.shaping_speed_mps, max_dt_s=5.0 / mission.rates.control_hz)
 
 
 def formation_controller(mission: Mission, vehicle_id: int, variant: str | None = None) -> FormationController:

@@ -107,7 +107,8 @@ class ControllerConfig:
     """The formation law: variant, attitude targets, per-axis and attitude settings."""
 
     variant: str
-    """'regularized' (alpha = v_d - k1*A) or 'paper' (alpha = v_d - k1*e^2/A, Eq. 17); see E5"""
+    """'compensated' (saturation-aware, control/compensated.py), 'regularized' (alpha = v_d - k1*A) or
+    'paper' (alpha = v_d - k1*e^2/A, Eq. 17); see E5"""
     yaw_rad: float
     """desired yaw psi_d [rad; ENU: 0 = east, counter-clockwise positive]"""
     tilt_max_rad: float
@@ -115,6 +116,14 @@ class ControllerConfig:
     axes: Mapping[str, AxisConfig]
     """'x', 'y', 'z' -> that axis's gains and barrier bounds (read-only mapping)"""
     attitude: AttitudeConfig
+    pair_weight: float = 1.0
+    """compensated variant: weight c of the inter-agent barriers in V1 [-]"""
+    observer_gain_1_s: float = 0.0
+    """compensated variant: disturbance-observer gain l [1/s]; 0 = no observer"""
+    max_disturbance_mps2: float = 3.0
+    """compensated variant: clamp on each component of the disturbance estimate [m/s^2]"""
+    shaping_speed_mps: float = 0.0
+    """compensated variant: bound V of the saturated shaping term V tanh(k1 A / V) [m/s]; 0 = k1 A"""
 
 
 @dataclass(frozen=True)
@@ -493,7 +502,12 @@ SCHEMA = Section({
     "compare_with_paper": Key(boolean, False),   # report shows the paper's Table 1 beside the run
     "autopilots": Key(choice("sitl", "external"), "sitl"),  # blf-fleet run: start sim-plant, or not
     "controller": Section({
-        "variant": Key(choice("regularized", "paper"), "regularized"),
+        "variant": Key(choice("compensated", "regularized", "paper"), "regularized"),
+        # Only the compensated variant reads these (control/compensated.py).
+        "compensated": Section({"pair_weight": Key(positive, 1.0),
+                                "observer_gain_1_s": Key(non_negative, 0.0),
+                                "max_disturbance_mps2": Key(positive, 3.0),
+                                "shaping_speed_mps": Key(non_negative, 0.0)}),
         "yaw_deg": Key(finite, 0.0),
         "tilt_max_deg": Key(number(gt=0, lt=90), 35.0),
         "gains": Section({"z": _GAINS, "x": _GAINS, "y": _GAINS,
@@ -826,6 +840,10 @@ def _build_mission(raw: dict, edges: tuple[tuple[int, int], ...], source: str) -
             filter_damping=control["attitude_filter"]["damping"],
             filter_max_rate_rad_s=math.radians(control["attitude_filter"]["max_rate_deg_s"]),
             filter_max_acc_fraction=control["attitude_filter"]["max_acc_fraction"]),
+        pair_weight=control["compensated"]["pair_weight"],
+        observer_gain_1_s=control["compensated"]["observer_gain_1_s"],
+        max_disturbance_mps2=control["compensated"]["max_disturbance_mps2"],
+        shaping_speed_mps=control["compensated"]["shaping_speed_mps"],
     )
     try:
         reference = _REFERENCE_BUILDERS[raw["reference"]["type"]](raw["reference"])

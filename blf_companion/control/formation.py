@@ -15,10 +15,11 @@ from dataclasses import dataclass
 from typing import NamedTuple, Sequence
 
 from .barrier import GAP_FLOOR, BarrierBreach
+from .compensated import COMPENSATED, log_axis_law, realised_acceleration, tilt_scale
 
 REGULARIZED = "regularized"
 PAPER = "paper"
-VARIANTS = (REGULARIZED, PAPER)
+VARIANTS = (COMPENSATED, REGULARIZED, PAPER)
 AXES = ("x", "y", "z")
 _A_EPS = 1e-12  # |A| below which the paper variant's e²/A is taken at its 0/0 limit
 
@@ -145,16 +146,26 @@ class VehicleLawParams:
 
     vehicle_id: int
     axes: tuple[AxisParams, AxisParams, AxisParams]   # x, y, z
-    variant: str                     # "regularized" | "paper"
+    variant: str                     # "compensated" | "regularized" | "paper"
     mass_kg: float
     gravity_mps2: float
     max_thrust_n: float              # thrust that normalised 1.0 stands for [N]
     tilt_max_rad: float              # limit on |φ_d| and |θ_d|
     yaw_rad: float                   # desired yaw ψ_d [rad; ENU, 0 = east], held constant
+    # Only the "compensated" variant reads the fields below (control/compensated.py).
+    pair_weight: float = 1.0         # c in A_i = B_i e_i + 2c Σ_j B_ij (e_i − e_j) [-], > 0
+    observer_gain: float = 0.0       # ℓ of the disturbance observer [1/s]; 0 = no observer
+    max_disturbance: float = 3.0     # clamp on |d̂| per axis [m/s²]
+    max_dt_s: float = 0.1            # longest step integrated at once [s] (a gap beyond is clamped)
+    shaping_speed: float = 0.0       # V̄: |α − v_d| < V̄ via V̄ tanh(k₁A/V̄) [m/s]; 0 = linear k₁A
 
     def __post_init__(self):
         if self.variant not in VARIANTS:
             raise ValueError(f"variant must be one of {VARIANTS}, got {self.variant!r}")
+        if not self.pair_weight > 0:
+            raise ValueError(f"pair_weight must be > 0, got {self.pair_weight!r}")
+        if not self.observer_gain >= 0:
+            raise ValueError(f"observer_gain must be >= 0, got {self.observer_gain!r}")
 
 
 class ControlOutput(NamedTuple):
@@ -173,16 +184,40 @@ class ControlOutput(NamedTuple):
     sat_tilt: bool                   # φ_d or θ_d was clipped to the tilt limit
     sat_thrust: bool                 # u1 was clipped to [0, max thrust]
     breach: BarrierBreach | None     # the first barrier found at or beyond its pole, else None
+    # Fields below are filled by the "compensated" variant only (defaults for the others).
+    accel_cmd: tuple = (0.0, 0.0, 0.0)        # commanded w_c (x, y, z) before saturation [m/s²; ENU]
+    accel_realised: tuple = (0.0, 0.0, 0.0)   # a_r from measured attitude and last thrust [m/s²; ENU]
+    disturbance: tuple = (0.0, 0.0, 0.0)      # observer estimate d̂ [m/s²; ENU]
+    compensation: tuple = (0.0, 0.0, 0.0)     # Farrell compensation state ξ [m/s; ENU]
+    lyapunov: float = 0.0                     # this vehicle's share of V = V₁ + ½Σz̄² [m²]
+    budget: float = 0.0                       # ∫ Σ max(0, A(ξ − σ)) dt so far [m²]: V(t) ≤ V(0) + Σ budgets (+ d̃ term)
 
 
 class FormationController:
     """Per-vehicle step of the formation law; the companion calls :meth:`step` once per telemetry sample.
 
-    Stateless: the same inputs always give the same setpoint.
+    ``paper`` and ``regularized`` are stateless: the same inputs always give the same setpoint.
+    ``compensated`` keeps, per ENU axis, the observer state ζ [m/s], the compensation state
+    ξ [m/s], the last commanded acceleration w_c [m/s²] and the last thrust u1 [N], advanced by the
+    time between successive ``t_s`` (first call and non-increasing t_s: no advance; a gap longer
+    than ``max_dt_s`` is integrated as ``max_dt_s``).  :meth:`reset` forgets them (e.g. on arming
+    or when offboard starts).
     """
 
     def __init__(self, params: VehicleLawParams):
         self.params = params
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the compensated variant's internal states (observer, compensation, last inputs)."""
+        self._t_prev = None               # t_s of the last step [s]
+        self._zeta = [0.0, 0.0, 0.0]      # observer state ζ [m/s]
+        self._d_hat = [0.0, 0.0, 0.0]     # d̂ [m/s²]
+        self._xi = [0.0, 0.0, 0.0]        # ξ [m/s]
+        self._w_prev = [0.0, 0.0, 0.0]    # w_c of the last step [m/s²]
+        self._a_prev = [0.0, 0.0, 0.0]    # a_r at the last step [m/s²]
+        self._u1_prev = self.params.mass_kg * self.params.gravity_mps2   # last thrust sent [N]
+        self._budget = 0.0
 
     def step(self, t_s: float, position_m, velocity_mps, euler_rad,
              ref_position_m, ref_velocity_mps, ref_acceleration_mps2, ref_jerk_mps3,
@@ -194,6 +229,9 @@ class FormationController:
         neighbour.
         """
         p = self.params
+        if p.variant == COMPENSATED:
+            return self._step_compensated(t_s, position_m, velocity_mps, euler_rad, ref_position_m,
+                                          ref_velocity_mps, ref_acceleration_mps2, ref_jerk_mps3, neighbours)
         e = [position_m[i] - ref_position_m[i] for i in range(3)]
         e_dot = [velocity_mps[i] - ref_velocity_mps[i] for i in range(3)]
         results = []
@@ -238,6 +276,93 @@ class FormationController:
         return ControlOutput(u1, u1 / p.max_thrust_n, euler_d, euler_rate_d, tuple(e), tuple(e_dot),
                              (rx.B, ry.B, rz.B), (rx.A, ry.A, rz.A), (rx.alpha, ry.alpha, rz.alpha),
                              margin_min, sat_tilt, sat_thrust, breach)
+
+    def _step_compensated(self, t_s, position_m, velocity_mps, euler_rad, ref_position_m,
+                          ref_velocity_mps, ref_acceleration_mps2, ref_jerk_mps3, neighbours) -> ControlOutput:
+        """The saturation-aware law (control/compensated.py for the equations and the guarantee)."""
+        p = self.params
+        m, g = p.mass_kg, p.gravity_mps2
+        e = [position_m[i] - ref_position_m[i] for i in range(3)]
+        e_dot = [velocity_mps[i] - ref_velocity_mps[i] for i in range(3)]
+        # Time step from successive t_s: nothing to integrate on the first call or if time went back.
+        dt = 0.0 if self._t_prev is None else min(t_s - self._t_prev, p.max_dt_s)
+        first = self._t_prev is None
+        if first or t_s > self._t_prev:
+            self._t_prev = t_s
+        # Realised virtual input: the last thrust sent, at the attitude the vehicle has now.
+        a_r = realised_acceleration(self._u1_prev, euler_rad, m, g)
+        ell = p.observer_gain
+        zeta, d_hat, xi = self._zeta, self._d_hat, self._xi
+        if first:
+            for i in range(3):
+                zeta[i] = velocity_mps[i]         # d̂(0) = 0
+        elif dt > 0.0:
+            dmax = p.max_disturbance
+            for i in range(3):
+                # Observer ζ̇ = a_r + d̂ (trapezoid on a_r), d̂ = ℓ(v − ζ), clamped (anti-windup).
+                zeta[i] += dt * (0.5 * (a_r[i] + self._a_prev[i]) + d_hat[i])
+                d = ell * (velocity_mps[i] - zeta[i])
+                if d > dmax or d < -dmax:
+                    d = math.copysign(dmax, d)
+                    zeta[i] = velocity_mps[i] - d / ell
+                d_hat[i] = d
+                # Farrell's compensation: ξ̇ = −k₂ ξ + (a_r − w_c), exact discretisation of the decay.
+                k2 = p.axes[i].k_vel
+                decay = math.exp(-k2 * dt)
+                xi[i] = decay * xi[i] + (1.0 - decay) / k2 * (a_r[i] - self._w_prev[i])
+        self._a_prev = list(a_r)
+        results = []
+        for i in range(3):
+            ax = p.axes[i]
+            results.append(log_axis_law(e[i], e_dot[i], ref_velocity_mps[i], ref_acceleration_mps2[i],
+                                        [nb[1][i] for nb in neighbours], [nb[2][i] for nb in neighbours],
+                                        ax.k_pos, ax.k_vel, ax.omega_track_m, ax.omega_pair_m, p.pair_weight,
+                                        p.shaping_speed))
+        rx, ry, rz = results
+        w = [rx.accel - d_hat[0], ry.accel - d_hat[1], rz.accel - d_hat[2]]
+        roll, pitch, yaw = euler_rad[0], euler_rad[1], euler_rad[2]
+        # Eq. 16 on w_z: thrust for the vertical demand at the current tilt (floored at 80°).
+        tilt_factor = max(math.cos(roll) * math.cos(pitch), 0.17)
+        u1 = (g + w[2]) * m / tilt_factor
+        u_min = 0.1 * m * g
+        sat_thrust = not (u_min <= u1 <= p.max_thrust_n)
+        u1 = min(max(u1, u_min), p.max_thrust_n)
+        # Eq. 27, then Eq. 29 on the direction-preserving scaled (u_v3, u_v5): no per-angle clipping.
+        u_v3, u_v5 = w[0] * m / u1, w[1] * m / u1
+        s_max = math.sin(p.tilt_max_rad)
+        lam = tilt_scale(u_v3, u_v5, yaw, s_max)
+        sat_tilt = lam < 1.0
+        u_v3 *= lam
+        u_v5 *= lam
+        s_yaw, c_yaw = math.sin(yaw), math.cos(yaw)
+        s_roll = max(-s_max, min(s_max, u_v3 * s_yaw - u_v5 * c_yaw))
+        roll_d = math.asin(s_roll)
+        s_pitch = max(-s_max, min(s_max, (u_v3 * c_yaw + u_v5 * s_yaw) / math.cos(roll_d)))
+        euler_d = (roll_d, math.asin(s_pitch), p.yaw_rad)
+        if not math.isfinite(u1 + roll_d + euler_d[1]):
+            raise ValueError(f"vehicle {p.vehicle_id}: non-finite control input at t={t_s} "
+                             f"(state {position_m}, {velocity_mps}, {euler_rad}; neighbours {neighbours})")
+        self._w_prev = w
+        self._u1_prev = u1
+        euler_rate_d = nominal_euler_rate(ref_acceleration_mps2, ref_jerk_mps3, p.yaw_rad, g)
+        margin_min = min(rx.margin, ry.margin, rz.margin)
+        breach = None
+        if rx.breached or ry.breached or rz.breached:
+            breach = self._first_breach(t_s, e, neighbours)
+        lyap = rx.V + ry.V + rz.V
+        spent = 0.0
+        for i, r in enumerate(results):
+            sigma = ref_velocity_mps[i] - r.alpha                 # shaping term σ = v_d − α
+            zbar = e_dot[i] + sigma - xi[i]                       # z̄ = v − α − ξ
+            lyap += 0.5 * zbar * zbar
+            residual = r.A * (xi[i] - sigma)                      # the part of V̇ not ≤ 0 in (*)
+            if residual > 0.0:
+                spent += residual
+        self._budget += spent * dt
+        return ControlOutput(u1, u1 / p.max_thrust_n, euler_d, euler_rate_d, tuple(e), tuple(e_dot),
+                             (rx.B, ry.B, rz.B), (rx.A, ry.A, rz.A), (rx.alpha, ry.alpha, rz.alpha),
+                             margin_min, sat_tilt, sat_thrust, breach,
+                             tuple(w), a_r, tuple(d_hat), tuple(xi), lyap, self._budget)
 
     def _first_breach(self, t_s, e, neighbours) -> BarrierBreach:
         """Name the barrier that was reached (rare path, only called on a breach)."""
