@@ -140,10 +140,21 @@ def _run(args) -> int:
 
 
 def _validate(args) -> int:
+    from .control.feasibility import check_feasibility
+
     mission = _load(args.config)
     if mission is None:
         return EXIT_BAD_INPUT
-    print(f"{args.config}: ok ({len(mission.vehicles)} vehicles, {len(mission.edges)} edges, "
+    # Feasibility of the barriers against the vehicle's limits (control/feasibility.py).
+    report = check_feasibility(mission)
+    for line in report.lines():
+        print(f"{args.config}: {line}", file=sys.stderr if line.startswith("refuse") else sys.stdout)
+    if report.level == "refuse":
+        print(f"error: {args.config}: infeasible: a barrier breach is certain (see 'refuse' above)",
+              file=sys.stderr)
+        return EXIT_BAD_INPUT
+    verdict = "ok" if report.level == "ok" else "ok with warnings"
+    print(f"{args.config}: {verdict} ({len(mission.vehicles)} vehicles, {len(mission.edges)} edges, "
           f"variant {mission.controller.variant}, {mission.duration_s:g} s)")
     return EXIT_OK
 
