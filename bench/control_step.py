@@ -19,9 +19,10 @@ CONFIG = Path(__file__).resolve().parent.parent / "configs" / "paper_3quads.yaml
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--calls", type=int, default=50_000, help="number of timed steps (default 50000)")
+    parser.add_argument("--variant", default=None, help="controller variant (default: the mission's)")
     args = parser.parse_args()
     mission = load_mission(CONFIG)
-    ctrl = assembly.formation_controller(mission, 1)
+    ctrl = assembly.formation_controller(mission, 1, args.variant)
     ref = mission.vehicle_reference(1)
     times = []
     for k in range(args.calls):
@@ -40,7 +41,7 @@ def main() -> None:
         times.append(time.perf_counter_ns() - t0)
     times.sort()
     us = [x / 1000 for x in times]
-    print(f"control step, 1 vehicle + 2 neighbours, {args.calls} calls: "
+    print(f"{ctrl.params.variant}: control step, 1 vehicle + 2 neighbours, {args.calls} calls: "
           f"p50 {us[len(us) // 2]:.2f} µs, p99 {us[int(len(us) * 0.99)]:.2f} µs, "
           f"mean {statistics.fmean(us):.2f} µs  (paper, Table 1: 53.7 µs)")
 

@@ -118,11 +118,11 @@ class ControllerConfig:
     attitude: AttitudeConfig
     pair_weight: float = 1.0
     """compensated variant: weight c of the inter-agent barriers in V1 [-]"""
-    observer_gain_1_s: float = 0.0
+    observer_gain_1_s: float = 2.0
     """compensated variant: disturbance-observer gain l [1/s]; 0 = no observer"""
     max_disturbance_mps2: float = 3.0
     """compensated variant: clamp on each component of the disturbance estimate [m/s^2]"""
-    shaping_speed_mps: float = 0.0
+    shaping_speed_mps: float = 0.5
     """compensated variant: bound V of the saturated shaping term V tanh(k1 A / V) [m/s]; 0 = k1 A"""
 
 
@@ -505,9 +505,9 @@ SCHEMA = Section({
         "variant": Key(choice("compensated", "regularized", "paper"), "regularized"),
         # Only the compensated variant reads these (control/compensated.py).
         "compensated": Section({"pair_weight": Key(positive, 1.0),
-                                "observer_gain_1_s": Key(non_negative, 0.0),
+                                "observer_gain_1_s": Key(non_negative, 2.0),
                                 "max_disturbance_mps2": Key(positive, 3.0),
-                                "shaping_speed_mps": Key(non_negative, 0.0)}),
+                                "shaping_speed_mps": Key(non_negative, 0.5)}),
         "yaw_deg": Key(finite, 0.0),
         "tilt_max_deg": Key(number(gt=0, lt=90), 35.0),
         "gains": Section({"z": _GAINS, "x": _GAINS, "y": _GAINS,

@@ -34,7 +34,13 @@ gravity_mps2: 9.8                  # [m/s^2], see E7 above
 compare_with_paper: true           # this is the paper's scenario: reports show its Table 1 beside ours
 
 controller:
-  variant: regularized             # regularized (alpha = v_d - k1*A) | paper (Eq. 17), see E5
+  variant: compensated             # compensated (saturation-aware, README "The law under saturation")
+                                   # | regularized (alpha = v_d - k1*A) | paper (Eq. 17), see E5
+  compensated:                     # read by the compensated variant only (control/compensated.py)
+    shaping_speed_mps: 0.5         # V: |alpha - v_d| <= V via V tanh(k1 A / V) [m/s]
+    observer_gain_1_s: 2.0         # disturbance observer l [1/s]: no steady error under steady wind
+    pair_weight: 1.0               # c on the inter-agent barriers in V1 (any c > 0 keeps them)
+    max_disturbance_mps2: 3.0      # clamp on each component of the estimate [m/s^2]
   yaw_deg: 0                       # desired yaw psi_d [deg; ENU: 0 = east, CCW positive]
   tilt_max_deg: 45                 # limit on the desired roll and pitch [deg]
   # OURS (E9): (k1,k2) z, (k3,k4) x, (k5,k6) y, (k7,k8) attitude [1/s]. Chosen by sweeping the

@@ -26,7 +26,13 @@ duration_s: 40
 gravity_mps2: 9.81
 
 controller:
-  variant: regularized
+  variant: compensated             # compensated (saturation-aware, README "The law under saturation")
+                                   # | regularized (alpha = v_d - k1*A) | paper (Eq. 17), see E5
+  compensated:                     # read by the compensated variant only (control/compensated.py)
+    shaping_speed_mps: 0.5         # V: |alpha - v_d| <= V via V tanh(k1 A / V) [m/s]
+    observer_gain_1_s: 2.0         # disturbance observer l [1/s]: no steady error under steady wind
+    pair_weight: 1.0               # c on the inter-agent barriers in V1 (any c > 0 keeps them)
+    max_disturbance_mps2: 3.0      # clamp on each component of the estimate [m/s^2]
   yaw_deg: 90                      # ENU 90 deg = north, PX4's yaw 0
   tilt_max_deg: 25
   gains:

@@ -302,7 +302,7 @@ def test_paper_config_matches_section_6(paper):
     assert (axes["y"].omega_track_m, axes["y"].omega_pair_m) == (0.25, 0.25)   # Omega5, Omega5ij
     assert attitude.omega_rad == 1.5                                           # Omega7
     assert paper.compare_with_paper   # the gains are ours (E9) and are checked by what they fly
-    assert paper.controller.variant == "regularized"
+    assert paper.controller.variant == "compensated"
     assert paper.controller.yaw_rad == 0.0
 
 

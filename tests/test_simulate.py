@@ -58,9 +58,9 @@ def test_short_simulation_writes_a_complete_deterministic_run_folder(tmp_path):
         assert (a / name).is_file(), name
     assert len(list((a / "plots").glob("*.png"))) >= 7
     info = json.loads((a / "run.json").read_text())
-    assert info["mode"] == "simulate" and info["variant"] == "regularized" and info["status"] == "completed"
+    assert info["mode"] == "simulate" and info["variant"] == "compensated" and info["status"] == "completed"
     # The other variant flown beside it.
-    assert json.loads((a / "variants" / "paper" / "run.json").read_text())["variant"] == "paper"
+    assert json.loads((a / "variants" / "regularized" / "run.json").read_text())["variant"] == "regularized"
     log_a, log_b = load_log(a / "controller_2.csv"), load_log(b / "controller_2.csv")
     assert len(log_a) == 201                         # 2 s at control_hz = 100, both ends included
     assert np.allclose(np.diff(log_a["t_s"]), 0.01)
@@ -101,9 +101,11 @@ def test_report_rerenders_from_logs(tmp_path):
 
 
 def test_paper_scenario_meets_the_acceptance_figures(tmp_path):
-    """Issue 'Control core …', Done when: the regularized variant on configs/paper_3quads.yaml."""
+    """Issue 'Control core …', Done when: the regularized variant on configs/paper_3quads.yaml
+    (no longer the default; the compensated default's figures are in tests/test_saturation.py)."""
     out = tmp_path / "paper"
-    assert fleet(["simulate", str(PAPER), "--out", str(out), "--quiet", "--no-compare"]) == 0
+    assert fleet(["simulate", str(PAPER), "--out", str(out), "--quiet", "--no-compare",
+                  "--variant", "regularized"]) == 0
     m = json.loads((out / "metrics.json").read_text())
     assert m["variant"] == "regularized" and m["duration_s"] == 60
     assert m["rmse_m"] <= 0.0065

@@ -13,7 +13,8 @@ initial errors:
   stopped in time if ė²/(2·gap) exceeds the acceleration left after the reference's (per axis:
   g·tan(tilt_max) − |a_d| horizontally, u_max/m − g − |a_d,z| up, g − |a_d,z| down): a breach is
   certain → ``refuse``.
-* **margin** — |e(0)|/Ω and |e_i(0) − e_j(0)|/Ω_ij above ``MARGIN_WARN`` → ``warn``.
+* **margin** — |e(0)|/Ω and |e_i(0) − e_j(0)|/Ω_ij above ``MARGIN_WARN`` → ``warn``; at or above
+  1 (outside the safe set: the theorems' precondition fails) → ``refuse``.
 * **initial demand** — the law evaluated at the initial state (the very function the companion
   calls, with the neighbours' initial errors): the tilt and thrust it asks for; beyond the limits
   the first steps saturate → ``warn`` (the ``paper``/``regularized`` guarantees are void while
@@ -156,7 +157,7 @@ def check_feasibility(mission, variant: str | None = None, initial: dict | None 
                 avail = min(veh.max_thrust_n / veh.mass_kg - g, g) - ref_acc[vid][i]
             for omega, d, outward, label in gaps:
                 frac = d / omega
-                level = "warn" if frac > MARGIN_WARN else "ok"
+                level = "refuse" if frac >= 1.0 else "warn" if frac > MARGIN_WARN else "ok"
                 findings.append(Finding(level, "margin", f"{label}: |e(0)| = {d:.4g} m is {100 * frac:.0f} % "
                                         f"of Ω = {omega:g} m (margin {100 * (1 - frac):.0f} %)", frac, MARGIN_WARN))
                 if outward > 0:
@@ -177,8 +178,9 @@ def check_feasibility(mission, variant: str | None = None, initial: dict | None 
             h = 1e-3 * ax.omega_track_m
             ep = max(min(e[i] + h, ax.omega_track_m * 0.999), -ax.omega_track_m * 0.999)
             em = max(min(e[i] - h, ax.omega_track_m * 0.999), -ax.omega_track_m * 0.999)
-            kp[i] = -(_axis_demand(variant, ep, de[i], v_d, a_d, nb_e, nb_de, ax, ctrl)
-                      - _axis_demand(variant, em, de[i], v_d, a_d, nb_e, nb_de, ax, ctrl)) / (ep - em)
+            if ep > em:   # (not when e(0) is outside the set: refused above)
+                kp[i] = -(_axis_demand(variant, ep, de[i], v_d, a_d, nb_e, nb_de, ax, ctrl)
+                          - _axis_demand(variant, em, de[i], v_d, a_d, nb_e, nb_de, ax, ctrl)) / (ep - em)
             hv = 1e-3
             kd[i] = -(_axis_demand(variant, e[i], de[i] + hv, v_d, a_d, nb_e, nb_de, ax, ctrl)
                       - _axis_demand(variant, e[i], de[i] - hv, v_d, a_d, nb_e, nb_de, ax, ctrl)) / (2 * hv)

@@ -199,8 +199,10 @@ class FormationController:
     ``paper`` and ``regularized`` are stateless: the same inputs always give the same setpoint.
     ``compensated`` keeps, per ENU axis, the observer state ζ [m/s], the compensation state
     ξ [m/s], the last commanded acceleration w_c [m/s²] and the last thrust u1 [N], advanced by the
-    time between successive ``t_s`` (first call and non-increasing t_s: no advance; a gap longer
-    than ``max_dt_s`` is integrated as ``max_dt_s``).  :meth:`reset` forgets them (e.g. on arming
+    time between successive ``t_s`` (first call and non-increasing t_s: no advance — a step back
+    becomes the new time origin — the observer
+    re-seated on the measured velocity with d̂ kept; a gap longer than ``max_dt_s`` is integrated
+    as ``max_dt_s``).  :meth:`reset` forgets them (e.g. on arming
     or when offboard starts).
     """
 
@@ -284,19 +286,22 @@ class FormationController:
         m, g = p.mass_kg, p.gravity_mps2
         e = [position_m[i] - ref_position_m[i] for i in range(3)]
         e_dot = [velocity_mps[i] - ref_velocity_mps[i] for i in range(3)]
-        # Time step from successive t_s: nothing to integrate on the first call or if time went back.
-        dt = 0.0 if self._t_prev is None else min(t_s - self._t_prev, p.max_dt_s)
+        # Time step from successive t_s: nothing to integrate on the first call or unless time
+        # advanced (a step back, e.g. a restarted mission clock, becomes the new origin).
         first = self._t_prev is None
-        if first or t_s > self._t_prev:
-            self._t_prev = t_s
+        dt = 0.0 if first else min(t_s - self._t_prev, p.max_dt_s)
+        self._t_prev = t_s
         # Realised virtual input: the last thrust sent, at the attitude the vehicle has now.
         a_r = realised_acceleration(self._u1_prev, euler_rad, m, g)
         ell = p.observer_gain
         zeta, d_hat, xi = self._zeta, self._d_hat, self._xi
-        if first:
+        if first or dt <= 0.0:
+            # Re-seat ζ on the measured velocity, keeping d̂ (0 on the first call): while mission time
+            # does not advance (e.g. the companion before start) the observer neither integrates
+            # nor jumps when it does.
             for i in range(3):
-                zeta[i] = velocity_mps[i]         # d̂(0) = 0
-        elif dt > 0.0:
+                zeta[i] = velocity_mps[i] - (d_hat[i] / ell if ell > 0.0 else 0.0)
+        else:
             dmax = p.max_disturbance
             for i in range(3):
                 # Observer ζ̇ = a_r + d̂ (trapezoid on a_r), d̂ = ℓ(v − ζ), clamped (anti-windup).

@@ -1,0 +1,84 @@
+"""The preflight feasibility check (control/feasibility.py) and `blf-fleet validate`'s use of it."""
+from pathlib import Path
+
+import pytest
+import yaml
+
+from blf_companion.cli import fleet
+from blf_companion.control.compensated import COMPENSATED
+from blf_companion.control.feasibility import check_feasibility
+from blf_companion.control.formation import REGULARIZED
+from blf_companion.mission import load_mission
+
+ROOT = Path(__file__).resolve().parent.parent
+PAPER = ROOT / "configs" / "paper_3quads.yaml"
+
+
+def mission_with(tmp_path, edit):
+    raw = yaml.safe_load(PAPER.read_text())
+    edit(raw)
+    path = tmp_path / "m.yaml"
+    path.write_text(yaml.safe_dump(raw))
+    return path
+
+
+def narrow_y(raw):
+    raw["controller"]["omega"]["y"] = {"track_m": 0.11, "pair_m": 0.11}
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in (ROOT / "configs").glob("*.yaml")))
+def test_shipped_missions_are_feasible_with_their_default_law(name):
+    mission = load_mission(ROOT / "configs" / name)
+    report = check_feasibility(mission)
+    assert report.variant == COMPENSATED and report.level == "ok", report.lines()
+
+
+def test_narrow_y_barrier_is_flagged_with_numbers(tmp_path, capsys):
+    # Issue 9's example: Ω_y = 0.11 m, e_y(0) = −0.1 m passes the precondition at 91 % of the barrier.
+    path = mission_with(tmp_path, narrow_y)
+    assert fleet(["validate", str(path)]) == 0                # a warning, not a certain breach
+    out = capsys.readouterr().out
+    assert out.count("warn: margin: vehicle") == 3 and "is 91 % of Ω = 0.11 m (margin 9 %)" in out
+    assert "ok with warnings" in out
+    # The regularized law asks for far more than the vehicle has at that start (it clips 174 times
+    # offline): the check names the demanded tilt and thrust and the bandwidth.
+    report = check_feasibility(load_mission(path), REGULARIZED)
+    demand = [f for f in report.findings if f.check == "demand" and f.level == "warn"]
+    assert len(demand) == 6 and all(f.value > f.limit for f in demand)
+    tilt = [f for f in demand if "tilt" in f.message]
+    assert all(f.value > 1.5 for f in tilt)                   # ~90° asked, 45° available
+    band = [f for f in report.findings if f.check == "bandwidth" and f.level == "warn"]
+    assert band and all(f.value > 3 * f.limit for f in band)
+
+
+def test_reference_beyond_the_tilt_limit_is_refused(tmp_path, capsys):
+    # A 1° tilt limit cannot fly the 1 m/s² circle (it needs atan(1/9.8) = 5.83°): breach certain.
+    path = mission_with(tmp_path, lambda r: r["controller"].update(tilt_max_deg=1.0))
+    assert fleet(["validate", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert "refuse: reference: vehicle 1: the reference needs 5.83° of tilt (limit 1.0°)" in err
+    assert "infeasible" in err
+
+
+def test_initial_velocity_that_cannot_brake_is_refused(tmp_path, capsys):
+    # e_y(0) = −0.1 m with ė_y(0) = −8 m/s: 64/(2·0.15) = 213 m/s² needed to stop before Ω_y.
+    def edit(raw):
+        raw["vehicles"][1]["initial"]["velocity_mps"][1] = -8.0
+    path = mission_with(tmp_path, edit)
+    assert fleet(["validate", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert "refuse: braking: vehicle 2 y track" in err and "213.33 m/s² to stop" in err
+
+
+def test_preflight_can_pass_measured_states():
+    mission = load_mission(PAPER)
+    ok = check_feasibility(mission)
+    assert ok.level == "ok"
+    s = mission.vehicle_reference(1).sample(0.0)
+    near = (s.position_m - [0.0, 0.24, 0.0], s.velocity_mps)     # e_y = −0.24 m: 96 % of Ω_y
+    report = check_feasibility(mission, initial={1: near})
+    assert report.level == "warn"
+    assert any(f.check == "margin" and "vehicle 1 y track" in f.message and f.level == "warn"
+               for f in report.findings)
+    outside = (s.position_m + [0.0, 0.26, 0.0], s.velocity_mps)  # beyond Ω_y: precondition fails
+    assert check_feasibility(mission, initial={1: outside}).level == "refuse"
