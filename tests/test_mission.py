@@ -180,7 +180,7 @@ BAD_INPUTS = {
                                  "required when id > 255"),
     # names and choices
     "bad variant": (_set(["controller", "variant"], "fast"), "controller.variant",
-                    "must be one of regularized, paper (got string 'fast')"),
+                    "must be one of compensated, regularized, paper (got string 'fast')"),
     "bad reference type": (_set(["reference", "type"], "spiral"), "reference.type",
                            "must be one of hover, line, helix, waypoints (got string 'spiral')"),
     "missing reference type": (_delete(["reference", "type"]), "reference.type",
@@ -302,7 +302,7 @@ def test_paper_config_matches_section_6(paper):
     assert (axes["y"].omega_track_m, axes["y"].omega_pair_m) == (0.25, 0.25)   # Omega5, Omega5ij
     assert attitude.omega_rad == 1.5                                           # Omega7
     assert paper.compare_with_paper   # the gains are ours (E9) and are checked by what they fly
-    assert paper.controller.variant == "regularized"
+    assert paper.controller.variant == "compensated"
     assert paper.controller.yaw_rad == 0.0
 
 
