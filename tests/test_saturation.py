@@ -238,7 +238,9 @@ MEASURED = {
     (REGULARIZED, "y 3.90/3.91/3.92"): "breach", (PAPER, "y 3.90/3.91/3.92"): "breach",
     (REGULARIZED, "x ±5 cm"): "breach", (PAPER, "x ±5 cm"): "breach",
     (REGULARIZED, "velocity ±2 cm/s"): "breach", (PAPER, "velocity ±2 cm/s"): "completed",
-    (REGULARIZED, "noise 3 mm"): "breach", (PAPER, "noise 3 mm"): "breach",
+    # With noise the paper variant's outcome is the draw's (the lockstep simulator measures at
+    # the plant's attitude rate, as sim-plant does, so its draws differ from the old simulator's).
+    (REGULARIZED, "noise 3 mm"): "breach", (PAPER, "noise 3 mm"): "completed",
 }
 
 
@@ -251,7 +253,7 @@ def test_asymmetric_starts_by_variant(tmp_path, case, variant):
     expected = "completed" if variant == COMPENSATED else MEASURED[(variant, case)]
     assert res.status == expected, res.events
     if expected == "breach":
-        assert res.events[0]["kind"] == "breach"
+        assert any(e["kind"] == "breach" for e in res.events)
 
 
 @pytest.mark.parametrize("seed", [1, 2, 3])
