@@ -68,7 +68,7 @@ from .trajectory import septic_smoothstep
 
 log = logging.getLogger("blf_companion.flight")
 
-EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2   # process exit statuses (every CLI of the project)
 PREFETCH_MATCH_S = 1e-6      # a prefetched reference serves a sample this close in time [s]
 END_GRACE_S = 0.1            # the fleet's vehicles end within a telemetry period of each other [s]
 STOP_TIMEOUT_S = 3.0          # on a signal, wait this long for Hold/Land to be confirmed [s]
@@ -145,7 +145,7 @@ def latency_summary(latencies_ms) -> dict:
 
 @dataclass(frozen=True, slots=True)
 class Answer:
-    """A control step whose setpoint has left (Companion.respond), for Companion.record."""
+    """A control step whose setpoint has left (VehicleFlight.respond), for VehicleFlight.record."""
 
     t: float                      # mission time of the sample [s]
     started: bool                 # the mission clock has started

@@ -13,6 +13,7 @@ import sys
 import time
 from pathlib import Path
 
+from ..flight import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK
 from ..control.formation import PAPER, REGULARIZED, VARIANTS
 from ..mission import FaultConfig, FaultKind, MissionError, load_mission, mission_from_document
 from ..protocol import COMPANION_PORT_BASE
@@ -21,7 +22,6 @@ from ..runlog import EventKind, FlightStatus
 ROUTINE_EVENTS = (EventKind.FLEET_READY, EventKind.START, EventKind.END)
 """events of every healthy flight: ``simulate`` prints the others"""
 
-EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 
 
 def _fleet_parser() -> argparse.ArgumentParser:

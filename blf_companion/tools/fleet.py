@@ -36,6 +36,7 @@ import zenoh
 
 from .. import assembly
 from ..bus import BusConfig, NeighbourState, StatusFlags, build_zenoh_config, state_key
+from ..flight import EXIT_FAILED, EXIT_OK
 from ..mission import Mission
 from ..protocol import COMPANION_PORT_BASE
 from ..runlog import CONFIG_FILE, EventKind, FlightStatus, fleet_outcome, make_event, write_run_info
@@ -44,7 +45,7 @@ MESH_MAX_VEHICLES = 5          # above this, a router instead of a full mesh of 
 STOP_GRACE_S = 20.0            # wall time a companion gets to hold/land and exit after SIGINT
 STATUS_PERIOD_S = 1.0          # live status refresh [s; wall]
 ROUTER_START_TIMEOUT_S = 15.0  # the router must accept connections within this [s; wall]
-EXIT_OK, EXIT_FAILED, EXIT_INTERRUPTED = 0, 1, 130
+EXIT_INTERRUPTED = 130
 
 
 def free_tcp_ports(count: int) -> list[int]:
