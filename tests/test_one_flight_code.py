@@ -176,3 +176,29 @@ def test_the_import_graph_has_no_cycle_and_runs_one_way():
     for module in graph:
         if module not in state:
             visit(module, [module])
+
+
+def protocol_members(protocol):
+    """(methods, data attributes) a Protocol class declares."""
+    methods = {name for name, value in vars(protocol).items() if callable(value) and not name.startswith("_")}
+    return methods, set(getattr(protocol, "__annotations__", {}))
+
+
+def test_every_backend_and_fake_implements_the_flight_interfaces(tmp_path):
+    import test_companion as fakes
+    from blf_companion.bus import NeighbourBus
+    from blf_companion.interfaces import AutopilotLink, NeighbourLink
+    from blf_companion.link import Link
+    from sim_plant.lockstep import LockstepLink, LockstepWorld, MemoryBus
+
+    world = LockstepWorld(load_mission(ROOT / "configs" / "paper_3quads.yaml"))
+    fake_link, fake_bus = fakes.FakeLink(), fakes.FakeBus([2, 3])
+    for protocol, classes, instances in (
+            (AutopilotLink, (Link, LockstepLink, fakes.FakeLink), (world.links[0], fake_link)),
+            (NeighbourLink, (NeighbourBus, MemoryBus, fakes.FakeBus), (world.buses[0], fake_bus))):
+        methods, data = protocol_members(protocol)
+        assert methods and (data or protocol is NeighbourLink)
+        for cls in classes:
+            assert methods <= {name for name in dir(cls) if callable(getattr(cls, name))}, (cls, methods)
+        for instance in instances:
+            assert all(hasattr(instance, name) for name in data), (type(instance), data)
