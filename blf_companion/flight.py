@@ -59,7 +59,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from . import assembly, frames
 from .control.formation import ControlOutput, predict_neighbour_error
 from .interfaces import AutopilotLink, NeighbourLink, Telemetry
-from .mission import Mission, check_barrier_precondition
+from .mission import HandBack, LinkLoss, LossPolicy, Mission, StartMode, check_barrier_precondition
 from .neighbours import StatusFlags
 from .offboard import Offboard, OffboardState
 from .protocol import PX4_AUTO, PX4_AUTO_LOITER
@@ -297,7 +297,7 @@ class VehicleFlight:
         self.csv.close()
         summary = {
             "vehicle": self.vehicle_id, "fleet": self.mission.fleet, "status": self.status.value,
-            "exit_code": self.exit_code, "start": self.start_mode, "steps": self.steps,
+            "exit_code": self.exit_code, "start": self.start_mode.value, "steps": self.steps,
             "latency": latency_summary(self.latencies_ms), "track_cpu": self.track_cpu,
             "events": self.events,
             "link": self.link.counters.as_dict(), "bus": self.bus.counts(),
@@ -410,7 +410,7 @@ class VehicleFlight:
                 *FLYING_PHASES, Phase.END, Phase.FAILSAFE) and self.status is FlightStatus.RUNNING:
             self._on_link_lost()
         if self.fault is not None and self.phase in FLYING_PHASES:
-            self._fault_now("hold", self.fault)
+            self._fault_now(HandBack.HOLD, self.fault)
         handler = self._phase_handlers.get(self.phase)
         if handler is not None:
             handler(now)
@@ -425,10 +425,10 @@ class VehicleFlight:
             if now - self.started_s > self.settings.connect_timeout_s:
                 self.finish(FlightStatus.ABORTED, EXIT_FAILED, f"no HEARTBEAT from system {link.target_system} "
                             f"on {self.autopilot_label} within {self.settings.connect_timeout_s:g} s")
-            elif self.settings.link_loss == "exit" and link.connects:
+            elif self.settings.link_loss is LinkLoss.EXIT and link.connects:
                 self.finish(FlightStatus.ABORTED, EXIT_FAILED, "autopilot link lost before the flight")
             return
-        if self.start_mode == "auto":
+        if self.start_mode is StartMode.AUTO:
             if self._probe is None:
                 self._probe = link.request_message(mavlink.MAVLINK_MSG_ID_NAMED_VALUE_INT,
                                                    "ask whether the autopilot announces a release")
@@ -438,9 +438,9 @@ class VehicleFlight:
             # after it; any other autopilot needs the fleet's start on the bus.
             announces = (self._probe.mav_result == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
                          or link.release_ms is not None)
-            self.start_mode = "plant" if announces else "bus"
+            self.start_mode = StartMode.PLANT if announces else StartMode.BUS
             log.info("start: %s (%s)", self.start_mode, "the autopilot announces its release (REL_MS)"
-                     if self.start_mode == "plant" else "agreed on the Zenoh bus")
+                     if self.start_mode is StartMode.PLANT else "agreed on the Zenoh bus")
         if link.latest is None:
             return
         if self._precondition_refused({self.vehicle_id: link.latest.position_m}):
@@ -460,7 +460,7 @@ class VehicleFlight:
 
     def _wait_fleet(self, now: float) -> None:
         if not self.link.connected:
-            if self.settings.link_loss == "exit":
+            if self.settings.link_loss is LinkLoss.EXIT:
                 self.finish(FlightStatus.ABORTED, EXIT_FAILED, "autopilot link lost before the flight")
             return
         if now > self._fleet_deadline_s:
@@ -486,7 +486,7 @@ class VehicleFlight:
             self._flags = StatusFlags.HOLD          # engaged, waiting for the start
             self.enter(Phase.WAIT_START)
         elif now > self._fleet_deadline_s:
-            self._fault_now("hold", f"not engaged within fleet_timeout_s = {self.settings.fleet_timeout_s:g} s")
+            self._fault_now(HandBack.HOLD, f"not engaged within fleet_timeout_s = {self.settings.fleet_timeout_s:g} s")
 
     def _wait_start(self, now: float) -> None:
         if self._check_engaged_and_neighbours():
@@ -494,7 +494,7 @@ class VehicleFlight:
         if self._pending_t0_s is not None:
             if self.link.latest.time_s >= self._pending_t0_s:
                 self._start(self._pending_t0_s)
-        elif self.start_mode == "plant":
+        elif self.start_mode is StartMode.PLANT:
             if self.link.release_ms is not None:
                 self._pending_t0_s = self.link.release_ms / 1000.0
                 log.info("start: the autopilot released the fleet (REL_MS = %d)", self.link.release_ms)
@@ -511,7 +511,7 @@ class VehicleFlight:
                 self._announced_start = True
                 log.info("announced the fleet start, %g s from now", delay)
         if self.phase is Phase.WAIT_START and now > self._fleet_deadline_s:
-            self._fault_now("hold", f"no mission start within fleet_timeout_s = "
+            self._fault_now(HandBack.HOLD, f"no mission start within fleet_timeout_s = "
                             f"{self.settings.fleet_timeout_s:g} s")
 
     def _is_start_leader(self) -> bool:
@@ -536,8 +536,7 @@ class VehicleFlight:
             return
         if self.mission_time_s >= self.duration_s:
             self.event(EventKind.END, f"mission time {self.mission_time_s:.2f} s reached; {self.settings.end_action}")
-            self._flags = StatusFlags.LANDING if self.settings.end_action == "land" else StatusFlags.HOLD
-            (self.offboard.land if self.settings.end_action == "land" else self.offboard.hold)()
+            self._hand_back(self.settings.end_action)
             self.enter(Phase.END)
 
     def _check_engaged_and_neighbours(self) -> bool:
@@ -560,20 +559,24 @@ class VehicleFlight:
         detail = ", ".join(f"vehicle {j} ({reason})" for j, reason in sorted(lost.items()))
         self.event(EventKind.NEIGHBOUR_LOST, detail, logging.WARNING)
         policy = self.settings.neighbour_loss_policy
-        if policy == "continue":
+        if policy is LossPolicy.CONTINUE:
             self.neighbours -= set(lost)
             self.event(EventKind.POLICY, f"continue: flying on WITHOUT the barrier terms of {detail}; the "
                        f"safe sets toward them are no longer enforced", logging.WARNING)
             return False
-        self._fault_now(policy, f"neighbour lost: {detail}")
+        self._fault_now(HandBack(policy.value), f"neighbour lost: {detail}")
         return True
 
-    def _fault_now(self, action: str, detail: str) -> None:
-        """A fault in flight: hand the vehicle to ``action`` ('hold' or 'land')."""
+    def _hand_back(self, action: HandBack):
+        """Give the vehicle to the autopilot's Hold or Land, and say so on the bus; returns the command."""
+        self._flags = StatusFlags.LANDING if action is HandBack.LAND else StatusFlags.HOLD
+        return (self.offboard.land if action is HandBack.LAND else self.offboard.hold)()
+
+    def _fault_now(self, action: HandBack, detail: str) -> None:
+        """A fault in flight: hand the vehicle to ``action``."""
         self.event(EventKind.FAILSAFE, f"{detail} -> {action}", logging.ERROR)
         self.status, self.exit_code = FlightStatus.FAILSAFE, EXIT_FAILED
-        self._flags = StatusFlags.LANDING if action == "land" else StatusFlags.HOLD
-        self._policy_command = (self.offboard.land if action == "land" else self.offboard.hold)()
+        self._policy_command = self._hand_back(action)
         self.enter(Phase.FAILSAFE)
 
     def _failsafe(self, now: float) -> None:
@@ -606,7 +609,9 @@ class VehicleFlight:
         if self.phase in FLYING_PHASES and flying:
             action = self.settings.stop_action
             self.event(EventKind.STOP, f"signal: {action}")
-            (self.offboard.land if action == "land" else self.offboard.hold)()
+            # Its flags stay: the fleet stops together, and a neighbour seen holding first would
+            # turn the others' clean stop into a fail-safe.
+            (self.offboard.land if action is HandBack.LAND else self.offboard.hold)()
             self.enter(Phase.STOPPING)
         else:
             self.event(EventKind.STOP, f"signal in phase {self.phase.value}")
@@ -627,7 +632,7 @@ class VehicleFlight:
         self.offboard.streaming = False
         self.event(EventKind.LINK_LOST, f"autopilot silent for {self.settings.link_timeout_s:g} s in phase "
                    f"{self.phase.value}: setpoint stream stopped", logging.ERROR)
-        if self.settings.link_loss == "exit":
+        if self.settings.link_loss is LinkLoss.EXIT:
             self.finish(FlightStatus.ABORTED, EXIT_FAILED, "autopilot link lost")
             return
         self.status, self.exit_code = FlightStatus.FAILSAFE, EXIT_FAILED

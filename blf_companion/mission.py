@@ -201,10 +201,10 @@ class CompanionConfig:
     """run folder for logs; None: runs/<fleet>"""
     neighbour_timeout_s: float
     """a neighbour silent this long [s; wall clock] counts as lost"""
-    neighbour_loss_policy: str
+    neighbour_loss_policy: LossPolicy
     """on a lost (or stopped) neighbour: 'hold' (autopilot Hold), 'land', or 'continue' (drop
     that neighbour's barrier terms)"""
-    start: str
+    start: StartMode
     """mission time zero: 'plant' (the autopilot's REL_MS release, sim_plant), 'bus' (agreed on
     blf/<fleet>/mission/start), 'auto' (plant if the autopilot announces releases, else bus)"""
     start_delay_s: float
@@ -214,13 +214,13 @@ class CompanionConfig:
     takeoff (the vehicle is already in the air, e.g. a sim_plant in-flight spawn)"""
     join_s: float
     """blend the reference from the hover point into the formation over this time [s]; 0: none"""
-    end_action: str
+    end_action: HandBack
     """after duration_s: 'land' (then wait for the disarm) or 'hold'"""
-    stop_action: str
+    stop_action: HandBack
     """on SIGINT / SIGTERM in flight: 'hold' or 'land'"""
     link_timeout_s: float
     """autopilot silent this long [s] -> stop streaming, wait for it or exit (link_loss)"""
-    link_loss: str
+    link_loss: LinkLoss
     """'wait' (re-establish the link when heartbeats return) or 'exit'"""
     connect_timeout_s: float
     """give up if no autopilot heartbeat arrives within this time [s]"""
@@ -258,6 +258,36 @@ class SensorNoiseConfig:
     """[rad]"""
     rate_std_rad_s: float
     """[rad/s]"""
+
+
+class StartMode(enum.StrEnum):
+    """How a companion learns mission time zero (``companion.start``)."""
+
+    AUTO = "auto"      # PLANT if the autopilot announces a release, else BUS
+    PLANT = "plant"    # the autopilot's release (sim_plant's REL_MS)
+    BUS = "bus"        # agreed on blf/<fleet>/mission/start (announced by the lowest vehicle id)
+
+
+class HandBack(enum.StrEnum):
+    """What the autopilot is told to do when the companion gives the vehicle back."""
+
+    HOLD = "hold"      # PX4 AUTO.LOITER
+    LAND = "land"      # PX4 AUTO.LAND (then the disarm)
+
+
+class LossPolicy(enum.StrEnum):
+    """``companion.neighbour_loss_policy``: what a lost neighbour makes the vehicle do."""
+
+    HOLD = "hold"
+    LAND = "land"
+    CONTINUE = "continue"  # fly on without that neighbour's barrier terms
+
+
+class LinkLoss(enum.StrEnum):
+    """``companion.link_loss``: what a silent autopilot makes the companion do."""
+
+    WAIT = "wait"      # stop streaming, wait for its heartbeat (its own fail-safe has the vehicle)
+    EXIT = "exit"
 
 
 class FaultKind(enum.StrEnum):
@@ -621,15 +651,15 @@ SCHEMA = Section({
     "companion": Section({
         "log_dir": Key(nullable(text(r".+")), None),
         "neighbour_timeout_s": Key(positive, 0.2),
-        "neighbour_loss_policy": Key(choice("hold", "land", "continue"), "hold"),
-        "start": Key(choice("auto", "plant", "bus"), "auto"),
+        "neighbour_loss_policy": Key(choice(*LossPolicy), LossPolicy.HOLD.value),
+        "start": Key(choice(*StartMode), StartMode.AUTO.value),
         "start_delay_s": Key(non_negative, 1.0),
         "takeoff_altitude_m": Key(nullable(positive), None),
         "join_s": Key(non_negative, 0.0),
-        "end_action": Key(choice("land", "hold"), "land"),
-        "stop_action": Key(choice("hold", "land"), "hold"),
+        "end_action": Key(choice(*HandBack), HandBack.LAND.value),
+        "stop_action": Key(choice(*HandBack), HandBack.HOLD.value),
         "link_timeout_s": Key(positive, 1.0),
-        "link_loss": Key(choice("wait", "exit"), "wait"),
+        "link_loss": Key(choice(*LinkLoss), LinkLoss.WAIT.value),
         "connect_timeout_s": Key(positive, 30.0),
         "fleet_timeout_s": Key(positive, 60.0),
         "land_timeout_s": Key(positive, 60.0),
@@ -809,6 +839,15 @@ def mission_from_document(document: Any, source: str) -> Mission:
     return mission
 
 
+def _companion_config(companion: dict) -> CompanionConfig:
+    """The typed companion settings (the choices as their enums)."""
+    return CompanionConfig(**{**companion, "start": StartMode(companion["start"]),
+                              "neighbour_loss_policy": LossPolicy(companion["neighbour_loss_policy"]),
+                              "end_action": HandBack(companion["end_action"]),
+                              "stop_action": HandBack(companion["stop_action"]),
+                              "link_loss": LinkLoss(companion["link_loss"])})
+
+
 def _check_companion(companion: dict, source: str) -> None:
     """A takeoff ends at a hover point that is not the formation's: it needs a join."""
     if companion["takeoff_altitude_m"] is not None and not companion["join_s"] > 0:
@@ -962,7 +1001,7 @@ def _build_mission(raw: dict, edges: tuple[tuple[int, int], ...], source: str) -
         autopilots=raw["autopilots"],
         controller=controller,
         rates=RatesConfig(**raw["rates"]), edges=edges, reference=reference, vehicles=vehicles,
-        simulation=simulation, companion=CompanionConfig(**raw["companion"]), raw=raw,
+        simulation=simulation, companion=_companion_config(raw["companion"]), raw=raw,
     )
 
 
