@@ -116,7 +116,7 @@ class ControllerConfig:
     axes: Mapping[str, AxisConfig]
     """'x', 'y', 'z' -> that axis's gains and barrier bounds (read-only mapping)"""
     attitude: AttitudeConfig
-    pair_weight: float = 1.0
+    pair_weight: float = 0.5
     """compensated variant: weight c of the inter-agent barriers in V1 [-]"""
     observer_gain_1_s: float = 2.0
     """compensated variant: disturbance-observer gain l [1/s]; 0 = no observer"""
@@ -504,7 +504,7 @@ SCHEMA = Section({
     "controller": Section({
         "variant": Key(choice("compensated", "regularized", "paper"), "regularized"),
         # Only the compensated variant reads these (control/compensated.py).
-        "compensated": Section({"pair_weight": Key(positive, 1.0),
+        "compensated": Section({"pair_weight": Key(positive, 0.5),
                                 "observer_gain_1_s": Key(non_negative, 2.0),
                                 "max_disturbance_mps2": Key(positive, 3.0),
                                 "shaping_speed_mps": Key(non_negative, 0.5)}),

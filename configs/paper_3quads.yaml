@@ -39,7 +39,8 @@ controller:
   compensated:                     # read by the compensated variant only (control/compensated.py)
     shaping_speed_mps: 0.5         # V: |alpha - v_d| <= V via V tanh(k1 A / V) [m/s]
     observer_gain_1_s: 2.0         # disturbance observer l [1/s]: no steady error under steady wind
-    pair_weight: 1.0               # c on the inter-agent barriers in V1 (any c > 0 keeps them)
+    pair_weight: 0.5               # c on the inter-agent barriers in V1 (any c > 0 keeps them);
+                                   # 0.5 slows the differential modes (x(1 + 2c lambda_max(L)))
     max_disturbance_mps2: 3.0      # clamp on each component of the estimate [m/s^2]
   yaw_deg: 0                       # desired yaw psi_d [deg; ENU: 0 = east, CCW positive]
   tilt_max_deg: 45                 # limit on the desired roll and pitch [deg]

@@ -47,7 +47,7 @@ def test_narrow_y_barrier_is_flagged_with_numbers(tmp_path, capsys):
     assert len(demand) == 6 and all(f.value > f.limit for f in demand)
     tilt = [f for f in demand if "tilt" in f.message]
     assert all(f.value > 1.5 for f in tilt)                   # ~90° asked, 45° available
-    band = [f for f in report.findings if f.check == "bandwidth" and f.level == "warn"]
+    band = [f for f in report.findings if f.check == "bandwidth" and f.level == "warn" and "vehicle" in f.message]
     assert band and all(f.value > 3 * f.limit for f in band)
 
 
@@ -82,3 +82,15 @@ def test_preflight_can_pass_measured_states():
                for f in report.findings)
     outside = (s.position_m + [0.0, 0.26, 0.0], s.velocity_mps)  # beyond Ω_y: precondition fails
     assert check_feasibility(mission, initial={1: outside}).level == "refuse"
+
+
+def test_fastest_formation_mode_is_checked_against_the_attitude_bandwidth():
+    # Complete graph on 3: λ_max(L) = 3.  c = 1 (regularized): gain ×7, pole 24.1 rad/s > 60/3;
+    # the compensated default's c = 0.5: gain ×4, pole 13.2 rad/s.
+    mission = load_mission(PAPER)
+    modes = {v: [f for f in check_feasibility(mission, v).findings if "formation mode" in f.message]
+             for v in (REGULARIZED, COMPENSATED)}
+    assert [f.level for f in modes[REGULARIZED]] == ["warn"] * 3
+    assert modes[REGULARIZED][0].value == pytest.approx(24.1, abs=0.05)
+    assert [f.level for f in modes[COMPENSATED]] == ["ok"] * 3
+    assert modes[COMPENSATED][0].value == pytest.approx(13.2, abs=0.05)

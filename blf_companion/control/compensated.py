@@ -32,7 +32,10 @@ bang-bang roll, a 2 Hz limit cycle):
        ξ̇ = −k₂ ξ + (a_r − w_c)
 
    defines the compensated velocity error z̄ = z − ξ, in which the closed loop is exact:
-   ż̄ = −A − k₂ z̄ + d̃ whatever the actuator did.  The horizontal command is saturated by
+   ż̄ = −A − k₂ z̄ + d̃ whatever the actuator did.  ξ enters the analysis and the online budget
+   below, not the command: the last stage's deficit cannot feed its own virtual input (w_c would
+   cancel out), and a barrier on compensated errors e − ξ₁ would need the neighbours' ξ_j, which
+   the neighbour message does not carry.  The horizontal command is saturated by
    direction-preserving scaling (no per-angle clipping, which bent the direction and banged the
    roll), and the thrust within [u_min, u_max].
 
@@ -83,33 +86,38 @@ def log_axis_law(e: float, e_dot: float, v_d: float, a_d: float,
     pole evaluated).
     """
     om2 = omega_track * omega_track
-    d = abs(e)
+    d = e if e >= 0.0 else -e
     margin = (omega_track - d) / omega_track
     breached = margin <= GAP_FLOOR
     if breached:
         d = omega_track * (1.0 - GAP_FLOOR)
-    den = om2 - d * d
+    d2 = d * d
+    den = om2 - d2
     b_track = om2 / den
     A = b_track * e
-    A_dot = e_dot * om2 * (om2 + d * d) / (den * den)
-    V = 0.5 * om2 * math.log(b_track)
+    A_dot = e_dot * b_track * (om2 + d2) / den
     op2 = omega_pair * omega_pair
     two_c = 2.0 * pair_weight
+    inv_floor = 1.0 - GAP_FLOOR
+    b_prod = 1.0                                # Π_j B_ij: one log for all the pair terms of V
     for e_j, e_dot_j in zip(nb_e, nb_e_dot):
         delta = e - e_j
-        dd = abs(delta)
-        m = (omega_pair - dd) / omega_pair
-        if m < margin:
-            margin = m
-        if m <= GAP_FLOOR:
+        dd = delta if delta >= 0.0 else -delta
+        if dd >= omega_pair * inv_floor:
             breached = True
-            dd = omega_pair * (1.0 - GAP_FLOOR)
-            delta = math.copysign(dd, delta)
-        den = op2 - dd * dd
+            if (omega_pair - dd) / omega_pair < margin:
+                margin = (omega_pair - dd) / omega_pair
+            dd = omega_pair * inv_floor
+            delta = dd if delta >= 0.0 else -dd
+        elif omega_pair - dd < margin * omega_pair:
+            margin = (omega_pair - dd) / omega_pair
+        dd2 = dd * dd
+        den = op2 - dd2
         b_pair = op2 / den
+        b_prod *= b_pair
         A += two_c * b_pair * delta
-        A_dot += two_c * (e_dot - e_dot_j) * op2 * (op2 + dd * dd) / (den * den)
-        V += pair_weight * 0.5 * op2 * math.log(b_pair)
+        A_dot += two_c * (e_dot - e_dot_j) * b_pair * (op2 + dd2) / den
+    V = 0.5 * (om2 * math.log(b_track) + pair_weight * op2 * math.log(b_prod))
     if shaping_speed > 0.0:
         # Saturated shaping: σ(A) = V̄ tanh(k₁A/V̄), |σ| < V̄, σ' = k₁ sech²(k₁A/V̄); A σ(A) ≥ 0 keeps
         # V̇₁'s sign (nested saturation, Teel 1992): the correction speed never exceeds V̄.

@@ -23,7 +23,8 @@ initial errors:
   (finite differences of the law in the own error): the fastest pole of s² + K_d s + K_p against
   the attitude loop's bandwidth (poles of Eq. 30's error system s² + (k₇+k₈)s + (1 + k₇k₈) and the
   command filter's ω_n) divided by ``BANDWIDTH_SEPARATION``, and against the control rate
-  (ω < 2π·f_c/10).  Beyond → ``warn`` (a cascade without time-scale separation limit-cycles; issue 9 measured a 2 Hz
+  (ω < 2π·f_c/10); likewise the fleet's fastest (differential) mode at e = 0, from λ_max of the
+  graph Laplacian.  Beyond → ``warn`` (a cascade without time-scale separation limit-cycles; issue 9 measured a 2 Hz
   one).
 
 Levels: ``ok`` < ``warn`` < ``refuse``.  ``blf-fleet validate`` prints the findings and exits 2 on
@@ -212,7 +213,50 @@ def check_feasibility(mission, variant: str | None = None, initial: dict | None 
                                     f"K_p = {kp[i]:.1f} 1/s², K_d = {kd[i]:.1f} 1/s, fastest pole {pole:.1f} rad/s "
                                     f"(limit {limit:.1f} = min(attitude {att_pole:.1f}/{BANDWIDTH_SEPARATION:g}, "
                                     f"2π·{mission.rates.control_hz:g} Hz/10))", pole, limit))
+    findings.extend(_formation_modes(mission, variant))
     return FeasibilityReport(variant, tuple(findings))
+
+
+def _laplacian_max_eigenvalue(ids, edges) -> float:
+    """λ_max of the graph Laplacian of the mission's edges."""
+    import numpy as np
+
+    index = {vid: k for k, vid in enumerate(ids)}
+    lap = np.zeros((len(ids), len(ids)))
+    for i, j in edges:
+        a, b = index[i], index[j]
+        lap[a, b] -= 1.0
+        lap[b, a] -= 1.0
+        lap[a, a] += 1.0
+        lap[b, b] += 1.0
+    return float(np.linalg.eigvalsh(lap)[-1]) if len(ids) else 0.0
+
+
+def _formation_modes(mission, variant) -> list:
+    """The law linearised at e = 0 (B = B_ij = 1) over the whole fleet, per axis.
+
+    A = (I + 2cL) e, so each eigenvector of the Laplacian L (eigenvalue λ) is a mode with
+    ë + (k₁μ + k₂) ė + μ(1 + k₁k₂) e = 0, μ = 1 + 2cλ (c = 1 for paper/regularized).  The fastest
+    (differential) mode, λ = λ_max(L), must stay below the same bandwidth limit as above: it is
+    the mode an asymmetric start or a gust excites, and the one that limit-cycled in issue 9.
+    """
+    ctrl = mission.controller
+    c = ctrl.pair_weight if variant == COMPENSATED else 1.0
+    lam = _laplacian_max_eigenvalue(mission.vehicle_ids, mission.edges)
+    mu = 1.0 + 2.0 * c * lam
+    att = ctrl.attitude
+    att_pole = min(_slowest_pole(1.0 + att.k_att * att.k_rate, att.k_att + att.k_rate),
+                   att.filter_natural_freq_rad_s)
+    limit = min(att_pole / BANDWIDTH_SEPARATION, 2.0 * math.pi * mission.rates.control_hz / 10.0)
+    out = []
+    for name in AXES:
+        ax = ctrl.axes[name]
+        pole = _fastest_pole(mu * (1.0 + ax.k_pos * ax.k_vel), ax.k_pos * mu + ax.k_vel)
+        level = "warn" if pole > limit else "ok"
+        out.append(Finding(level, "bandwidth", f"{name}: fastest formation mode (λ_max(L) = {lam:.2f}, "
+                           f"c = {c:g}, gain ×{mu:.2f}) has a pole at {pole:.1f} rad/s (limit {limit:.1f})",
+                           pole, limit))
+    return out
 
 
 def _slowest_pole(kp: float, kd: float) -> float:

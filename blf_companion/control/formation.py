@@ -208,6 +208,8 @@ class FormationController:
 
     def __init__(self, params: VehicleLawParams):
         self.params = params
+        self._s_max = math.sin(params.tilt_max_rad)                  # compensated: tilt limit as sin
+        self._u_min = 0.1 * params.mass_kg * params.gravity_mps2     # compensated: thrust floor [N]
         self.reset()
 
     def reset(self) -> None:
@@ -220,6 +222,8 @@ class FormationController:
         self._a_prev = [0.0, 0.0, 0.0]    # a_r at the last step [m/s²]
         self._u1_prev = self.params.mass_kg * self.params.gravity_mps2   # last thrust sent [N]
         self._budget = 0.0
+        self._decay_dt = None             # dt for which _decay = e^(−k₂ dt) was computed [s]
+        self._decay = [1.0, 1.0, 1.0]
 
     def step(self, t_s: float, position_m, velocity_mps, euler_rad,
              ref_position_m, ref_velocity_mps, ref_acceleration_mps2, ref_jerk_mps3,
@@ -303,6 +307,10 @@ class FormationController:
                 zeta[i] = velocity_mps[i] - (d_hat[i] / ell if ell > 0.0 else 0.0)
         else:
             dmax = p.max_disturbance
+            if dt != self._decay_dt:              # e^(−k₂ dt) per axis, recomputed only when dt changes
+                self._decay_dt = dt
+                self._decay = [math.exp(-p.axes[i].k_vel * dt) for i in range(3)]
+            decays = self._decay
             for i in range(3):
                 # Observer ζ̇ = a_r + d̂ (trapezoid on a_r), d̂ = ℓ(v − ζ), clamped (anti-windup).
                 zeta[i] += dt * (0.5 * (a_r[i] + self._a_prev[i]) + d_hat[i])
@@ -312,10 +320,9 @@ class FormationController:
                     zeta[i] = velocity_mps[i] - d / ell
                 d_hat[i] = d
                 # Farrell's compensation: ξ̇ = −k₂ ξ + (a_r − w_c), exact discretisation of the decay.
-                k2 = p.axes[i].k_vel
-                decay = math.exp(-k2 * dt)
-                xi[i] = decay * xi[i] + (1.0 - decay) / k2 * (a_r[i] - self._w_prev[i])
-        self._a_prev = list(a_r)
+                decay = decays[i]
+                xi[i] = decay * xi[i] + (1.0 - decay) / p.axes[i].k_vel * (a_r[i] - self._w_prev[i])
+        self._a_prev = a_r
         results = []
         for i in range(3):
             ax = p.axes[i]
@@ -329,12 +336,12 @@ class FormationController:
         # Eq. 16 on w_z: thrust for the vertical demand at the current tilt (floored at 80°).
         tilt_factor = max(math.cos(roll) * math.cos(pitch), 0.17)
         u1 = (g + w[2]) * m / tilt_factor
-        u_min = 0.1 * m * g
+        u_min = self._u_min
         sat_thrust = not (u_min <= u1 <= p.max_thrust_n)
         u1 = min(max(u1, u_min), p.max_thrust_n)
         # Eq. 27, then Eq. 29 on the direction-preserving scaled (u_v3, u_v5): no per-angle clipping.
         u_v3, u_v5 = w[0] * m / u1, w[1] * m / u1
-        s_max = math.sin(p.tilt_max_rad)
+        s_max = self._s_max
         lam = tilt_scale(u_v3, u_v5, yaw, s_max)
         sat_tilt = lam < 1.0
         u_v3 *= lam
@@ -363,7 +370,8 @@ class FormationController:
             residual = r.A * (xi[i] - sigma)                      # the part of V̇ not ≤ 0 in (*)
             if residual > 0.0:
                 spent += residual
-        self._budget += spent * dt
+        if dt > 0.0:
+            self._budget += spent * dt
         return ControlOutput(u1, u1 / p.max_thrust_n, euler_d, euler_rate_d, tuple(e), tuple(e_dot),
                              (rx.B, ry.B, rz.B), (rx.A, ry.A, rz.A), (rx.alpha, ry.alpha, rz.alpha),
                              margin_min, sat_tilt, sat_thrust, breach,
