@@ -32,8 +32,16 @@ Public API: `FleetParams` (per-vehicle constants), `FleetState` (the 12 states a
 arrays), `WindModel`, `SensorNoise`, and `QuadcopterFleet` (time / step / state / measure /
 shutdown, plus `frozen`, `on_ground`, clip counters). `coupling_coefficients` and
 `euler_coupling_accel` give the Eq. 3 coupling (f2 of Eq. 9) for controllers that need it.
-The derivative `_fleet_derivative` is pure (arrays in, arrays out); everything else is
-bookkeeping around it (saturation, ground, freezing, wind, noise).
+The derivative `_fleet_derivative` is pure (arrays in, arrays out) and states the model once;
+everything else is bookkeeping around it (saturation, ground, freezing, wind, noise).
+
+Speed: the offline simulator and the SITL step the fleet at 1 kHz, so the step's per-call cost
+matters more than its arithmetic. Fleets up to `SCALAR_MAX_VEHICLES` vehicles keep their state in
+a flat list of floats and integrate each vehicle in plain floats (`_rk4_floats`, all four RK4
+stages written out); larger fleets use numpy over the packed (12,N) state with preallocated
+buffers (`_FleetArrays`). Both perform the same floating-point operations in the same order, so
+they give the same numbers (tests/test_fast_paths.py checks both against the plain numpy
+reference, and the seeded wind and noise streams draw the same numbers in the same order).
 """
 
 from __future__ import annotations
