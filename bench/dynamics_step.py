@@ -14,6 +14,8 @@ for dynamics + autopilot + MAVLink together; the offline simulator of the paper 
 
     .venv/bin/python bench/dynamics_step.py [--both] [--repeat R]
 
+It also runs against older code (PYTHONPATH=<checkout>), which has the numpy path only.
+
 Timings on a shared VM vary; the figure printed is the best of R repeats (default 3).
 """
 
@@ -82,13 +84,22 @@ def best(repeat: int, fn, *args) -> float:
 @contextlib.contextmanager
 def forced(module, scalar: bool | None):
     """Force `module`'s float (True) or numpy (False) path meanwhile; None leaves the default."""
-    saved = module.SCALAR_MAX_VEHICLES
+    saved = getattr(module, "SCALAR_MAX_VEHICLES", None)
     if scalar is not None:
+        if saved is None:
+            raise SystemExit(f"{module.__name__} has a single path (no SCALAR_MAX_VEHICLES): drop --both")
         module.SCALAR_MAX_VEHICLES = 10 ** 9 if scalar else 0
     try:
         yield
     finally:
-        module.SCALAR_MAX_VEHICLES = saved
+        if saved is not None:
+            module.SCALAR_MAX_VEHICLES = saved
+
+
+def paths_note(module) -> str:
+    """Which path the fleet size selects (code before the float paths had only numpy)."""
+    limit = getattr(module, "SCALAR_MAX_VEHICLES", None)
+    return "numpy only" if limit is None else f"floats up to {limit} vehicles, numpy above"
 
 
 def main() -> None:
@@ -98,7 +109,7 @@ def main() -> None:
     args = parser.parse_args()
     paths = [("default", None)] + ([("floats", True), ("numpy", False)] if args.both else [])
     print(f"QuadcopterFleet.step, RK4, {STEPS} steps of {DT_S * 1e3:g} ms "
-          f"(floats up to {dynamics.SCALAR_MAX_VEHICLES} vehicles, numpy above)")
+          f"({paths_note(dynamics)})")
     print(f"{'N':>5} {'path':>8} {'plain [us/step]':>16} {'wind+drag+ground [us/step]':>27}")
     for n in SIZES:
         for label, scalar in paths:
@@ -108,7 +119,7 @@ def main() -> None:
             print(f"{n:>5} {label:>8} {plain:>16.1f} {extras:>27.1f}")
     print()
     print(f"InnerAttitudeLoop.step (command filter + Eq. 30), {STEPS // 2} steps of "
-          f"{ATTITUDE_DT_S * 1e3:g} ms (floats up to {attitude.SCALAR_MAX_VEHICLES} vehicles, numpy above)")
+          f"{ATTITUDE_DT_S * 1e3:g} ms ({paths_note(attitude)})")
     print(f"{'N':>5} {'path':>8} {'[us/step]':>16}")
     for n in SIZES:
         for label, scalar in paths:
