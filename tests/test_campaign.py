@@ -30,7 +30,8 @@ def test_drawn_starts_fill_the_envelope_and_stay_inside_it(path):
     for seed in range(40):
         document = perturbed_document(mission, envelope, seed)
         run = mission_from_document(document, "test")            # a valid mission
-        assert run.companion.join_s == 0 and run.simulation.ground_z_m is None    # in the air
+        assert run.companion.join_s == 0 and run.companion.takeoff_altitude_m is None   # in the air
+        assert run.simulation.ground_z_m == mission.simulation.ground_z_m
         errors = np.array([v.initial.position_m for v in run.vehicles]) - reference
         assert np.all(np.abs(errors) <= envelope.track_fraction * track + 1e-12)
         largest_track = max(largest_track, float(np.max(np.abs(errors) / track)))

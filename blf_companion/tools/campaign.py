@@ -13,7 +13,8 @@ or flags; the defaults are issue 9's acceptance envelope):
   neighbour_delay_s) and loss (neighbour_drop_probability); each run its own seed.
 
 A ground start is flown "in the air" (``in_air``): the takeoff and join are dropped and every
-vehicle starts at its reference at t = 0 plus its drawn error, as the paper's scenario does.
+vehicle starts at its reference at t = 0 plus its drawn error, as the paper's scenario does
+(held there by the plant until the release; the ground stays, so the end action lands).
 
 Run k uses seed ``seed + k``: the campaign is reproducible from its seed, and every run alone
 from the mission file it leaves (``worst_run.yaml`` for the worst one: the simulator is
@@ -98,9 +99,8 @@ def perturbed_document(mission: Mission, envelope: Envelope, seed: int) -> dict:
     else:
         raise ValueError(f"no start within the pairwise envelope after {MAX_REDRAWS} draws")
     velocity_errors = rng.uniform(-1, 1, (len(ids), 3)) * envelope.velocity_error_mps
-    if envelope.in_air:
+    if envelope.in_air:      # the ground stays: an in-air spawn is frozen until the release
         raw["companion"] = {**raw["companion"], "takeoff_altitude_m": None, "join_s": 0.0}
-        raw["simulation"] = {**raw["simulation"], "ground_z_m": None}
     for k, (vid, entry) in enumerate(zip(ids, raw["vehicles"])):
         sample = mission.vehicle_reference(vid).sample(0.0)
         start = sample.position_m if envelope.in_air else np.array(entry["initial"]["position_m"], dtype=float)
