@@ -57,6 +57,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from . import assembly, frames
+from .control.feasibility import check_feasibility
 from .control.formation import ControlOutput, predict_neighbour_error
 from .interfaces import AutopilotLink, NeighbourLink, Telemetry
 from .mission import HandBack, LinkLoss, LossPolicy, Mission, StartMode, check_barrier_precondition
@@ -458,6 +459,21 @@ class VehicleFlight:
                         "barrier precondition violated, refusing to start: " + "; ".join(problems))
         return bool(problems)
 
+    def _infeasible(self) -> bool:
+        """The barriers' feasibility against the vehicle's limits (control.feasibility) from the
+        real states of this vehicle and its neighbours: warnings are logged, a certain breach
+        refuses the flight. True when refused."""
+        states = {self.vehicle_id: (self.link.latest.position_m, self.link.latest.velocity_mps)}
+        states.update({j: (s.position, s.velocity) for j in self.neighbours if (s := self.bus.latest(j))})
+        report = check_feasibility(self.mission, initial=states)
+        for line in report.lines():
+            log.warning("feasibility: %s", line)
+        if report.level == "refuse":
+            self.finish(FlightStatus.REFUSED, EXIT_BAD_INPUT, "infeasible, a barrier breach is certain, refusing "
+                        "to start: " + "; ".join(line for line in report.lines() if line.startswith("refuse")))
+            return True
+        return False
+
     def _wait_fleet(self, now: float) -> None:
         if not self.link.connected:
             if self.settings.link_loss is LinkLoss.EXIT:
@@ -472,7 +488,7 @@ class VehicleFlight:
             return
         positions = {self.vehicle_id: self.link.latest.position_m}
         positions.update({j: self.bus.latest(j).position for j in self.neighbours})
-        if self._precondition_refused(positions):
+        if self._precondition_refused(positions) or self._infeasible():
             return
         self.event(EventKind.FLEET_READY, f"neighbours {sorted(self.neighbours)} alive")
         self.offboard.engage(self.settings.takeoff_altitude_m)

@@ -373,6 +373,19 @@ def test_pair_precondition_is_checked_with_the_neighbours_real_positions(tmp_pat
     assert "vehicle 2 x" in flight.companion.events[-1]["detail"]
 
 
+def test_preflight_refuses_a_start_no_vehicle_could_brake_from(tmp_path):
+    # Neighbour 2 is measured flying 5 m/s towards its x barrier, 0.5 m away: stopping needs
+    # 25 m/s², the 35° tilt limit gives 6.9: the feasibility check (validate's) refuses.
+    flight = Flight(tmp_path)
+    flight.neighbour_states(StatusFlags(0), t=0.0)
+    flight.bus.states[2] = NeighbourState(2, 1, 0.0, (1.0, 0.0, 5.0), (5.0, 0.0, 0.0), (0.0, 0.0, 0.0),
+                                          (5.0, 0.0, 0.0), StatusFlags(0))
+    flight.step(n=5)
+    assert (flight.companion.status, flight.companion.exit_code) == ("refused", 2)
+    assert not flight.link.status.armed and not flight.link.setpoints
+    assert "braking" in flight.companion.events[-1]["detail"]
+
+
 def test_bus_start_is_announced_by_the_lowest_id_once_the_fleet_waits(tmp_path):
     flight = Flight(tmp_path, release_probe=M.MAV_RESULT_UNSUPPORTED,
                     companion={"start": "auto", "start_delay_s": 0.0})
