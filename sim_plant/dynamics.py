@@ -249,10 +249,11 @@ def _fleet_derivative(y: np.ndarray, out: np.ndarray, thrust_over_mass: np.ndarr
 
 
 # Fleets up to this size are stepped in plain floats, vehicle by vehicle (`_rk4_floats`); larger
-# ones with numpy over the packed (12,N) state (`_FleetArrays`). Measured with
-# bench/dynamics_step.py (CPython 3.11, this VM): floats cost about 4 us per vehicle and step,
-# numpy about 70 us per step whatever N up to 25 (86 us at 100), so they meet near 16 vehicles.
-SCALAR_MAX_VEHICLES = 16
+# ones with numpy over the packed (12,N) state (`_FleetArrays`). Measured (CPython 3.11 on this
+# 2-core VM, bench/dynamics_step.py --both and the same forced per size): floats cost about
+# 3 us per vehicle and step plus 1.5 us, numpy about 70 us per step up to 20 vehicles (85 us at
+# 32 and 100); they meet between 24 and 32 vehicles.
+SCALAR_MAX_VEHICLES = 24
 
 
 def _rk4_floats(flat: list, n: int, dt: float, jobs: list, gravity: float) -> None:

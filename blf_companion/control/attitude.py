@@ -5,8 +5,10 @@ States are the paper's Eq. 9: x7 = η = (φ, θ, ψ) [rad; ZYX, ENU world / FLU 
 x8 = η̇ [rad/s; Euler rates].  Inputs are body torques u2..u4 [N·m; FLU body axes].
 
 The loop's step has two implementations giving the same numbers (the same floating-point
-operations in the same order): numpy over the (N,3) arrays, and plain floats per vehicle for
-small fleets (up to ``SCALAR_MAX_VEHICLES``), where numpy's per-call cost on 3-vectors dominates.
+operations in the same order; only the cube in B7 can differ in its last bit, numpy's power and
+libm's pow not being the same code): numpy over the (N,3) arrays, and plain floats per vehicle
+for small fleets (up to ``SCALAR_MAX_VEHICLES``), where numpy's per-call cost on 3-vectors
+dominates. tests/test_fast_paths.py checks both against the plain numpy reference.
 """
 from __future__ import annotations
 
@@ -19,10 +21,10 @@ from .barrier import GAP_FLOOR
 from .filters import CommandFilter
 
 # Fleets up to this size run the inner loop's step in plain floats, vehicle by vehicle; larger
-# ones with numpy. Measured (CPython 3.11, this VM, bench/dynamics_step.py): floats cost about
-# 3 us per vehicle plus 5 us per step, numpy about 46 us per step up to 25 vehicles (62 us at
-# 100), so they meet near 14 vehicles.
-SCALAR_MAX_VEHICLES = 14
+# ones with numpy. Measured (CPython 3.11 on this 2-core VM, bench/dynamics_step.py --both and
+# the same forced per size): floats cost about 2.8 us per vehicle plus 5 us per step, numpy
+# about 46 us per step up to 16 vehicles (50 us at 25, 62 us at 100); they meet near 16.
+SCALAR_MAX_VEHICLES = 16
 
 _TWO_PI = 2.0 * math.pi
 
@@ -174,8 +176,9 @@ class InnerAttitudeLoop:
 
     def _step_floats(self, dt: float, t_s: float, euler_rad, euler_rate_rad_s):
         """`step` in plain floats, vehicle by vehicle: the same operations as the numpy path
-        (hold, CommandFilter.update, Eq. 30) in the same order. Returns None (nothing changed)
-        when the filter's shapes are not the loop's usual (N,3) ones; the numpy path runs then."""
+        (hold, CommandFilter.update, Eq. 30) in the same order (x**3 is libm's pow here, which
+        can differ from numpy's in the last bit). Returns None (nothing changed) when the
+        filter's shapes are not the loop's usual (N,3) ones; the numpy path runs then."""
         f = self.filter
         n = self.inertia.shape[0]
         value = f.value
