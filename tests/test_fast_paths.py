@@ -456,6 +456,20 @@ def test_attitude_torque_matches_reference_including_breach_and_zero_error():
     assert breach[1] and not breach[0]
 
 
+def test_attitude_torque_takes_one_vehicle_as_3_vectors():
+    args = ([0.1, 0.2, 3.0], [0.3, -0.2, 0.1], [0.0, 0.1, -3.1], [0.1, 0.0, 0.2], [1.0, -2.0, 0.5],
+            [0.01, 0.012, 0.02], 60.0, 50.0, 1.5)
+    out = attitude_torque(*args)
+    torque, margin, breach = reference_attitude_torque(*(np.atleast_2d(a) if isinstance(a, list) else a
+                                                         for a in args))
+    assert out.torque_nm.shape == (3,) and np.shape(out.margin) == () and np.shape(out.breach) == ()
+    assert_close(out.torque_nm, torque[0])
+    assert_close(out.margin, margin[0])
+    assert out.breach == breach[0]
+    knocked = attitude_torque([2.0, 0.0, 0.0], *args[1:])                 # ‖e7‖ ≥ Ω7: clamped
+    assert knocked.breach and np.all(np.isfinite(knocked.torque_nm))
+
+
 def test_closed_loop_of_fleet_and_inner_loop_matches_the_reference_pair(path, attitude_path):
     """The offline simulator's inner cycle (500 Hz Eq. 30, 1 kHz RK4) for 2 s: fast vs reference."""
     rng = np.random.default_rng(11)
@@ -623,3 +637,11 @@ def test_autopilot_step_matches_reference_through_takeoff_offboard_failsafe_land
     assert touchdown is not None and (2, int(FlightMode.AUTO_LOITER), True) in seen
     assert (3, int(FlightMode.AUTO_LOITER), False) in seen                       # disarmed on the ground
     assert fast.flight_mode(0) == FlightMode.OFFBOARD and fast.armed[0]
+
+
+def test_command_filter_on_a_scalar_state_with_an_angle_axis():
+    f = CommandFilter(3.0, 40.0, 0.8, angle_axes=[True])
+    value, rate, acc = f.update(0.002, -3.0)            # −3 is 2π − 6 ≈ 0.28 rad ahead of 3
+    assert float(value) == 3.0 and float(rate) == 0.0
+    expected = 2.0 * 0.8 * 40.0 * (40.0 / (2.0 * 0.8) * ((-3.0 - 3.0 + math.pi) % (2.0 * math.pi) - math.pi))
+    assert float(np.ravel(acc)[0]) == pytest.approx(expected, rel=1e-12)

@@ -72,18 +72,12 @@ def _attitude_torque_arrays(euler, euler_rate, euler_ref, euler_rate_ref, euler_
     gap = omega_rad - d7
     floor = GAP_FLOOR * omega_rad
     breach = gap <= floor
-    np.maximum(gap, floor, out=gap)
-    inv_b7 = gap / omega_rad
-    inv_b7 **= 3                                          # 1/B7
+    gap = np.maximum(gap, floor)     # (no out=: gap is a numpy scalar for one vehicle's (3,))
+    inv_b7 = (gap / omega_rad) ** 3                       # 1/B7
     b7 = 1.0 / inv_b7
     # d/dt(1/B7) = −3 (Ω−d)² ḋ / Ω³, with ḋ = e7·ė7/‖e7‖ (0 at e7 = 0).
-    d7_dot = np.add.reduce(e7 * e7_dot, axis=-1)
-    d7_dot /= np.where(d7 > 0.0, d7, 1.0)
-    inv_b7_dot = -3.0 * gap
-    inv_b7_dot *= gap
-    inv_b7_dot *= d7_dot
-    inv_b7_dot /= omega_rad ** 3
-    inv_b7_dot[breach] = 0.0
+    d7_dot = np.add.reduce(e7 * e7_dot, axis=-1) / np.where(d7 > 0.0, d7, 1.0)
+    inv_b7_dot = np.where(breach, 0.0, -3.0 * gap * gap * d7_dot / omega_rad ** 3)
     inv_b7 = inv_b7[..., None]
     alpha8 = k_att * e7
     alpha8 *= inv_b7

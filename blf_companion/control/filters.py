@@ -53,11 +53,7 @@ class CommandFilter:
         command = np.asarray(command, dtype=float)
         value, rate = self.value, self.rate
         if self.angle_axes is not None:
-            unwrapped = command - value
-            unwrapped += np.pi
-            unwrapped %= 2.0 * np.pi
-            np.add(value, unwrapped, out=unwrapped)
-            unwrapped -= np.pi                   # value + (command − value + π) mod 2π − π
+            unwrapped = value + (command - value + np.pi) % (2.0 * np.pi) - np.pi
             command = np.where(self.angle_axes, unwrapped, command)
         wn, zeta = self.natural_freq, self.damping
         # np.clip's Python-level wrapper costs more than the arithmetic on small arrays.
