@@ -5,8 +5,10 @@ States are the paper's Eq. 9: x7 = η = (φ, θ, ψ) [rad; ZYX, ENU world / FLU 
 x8 = η̇ [rad/s; Euler rates].  Inputs are body torques u2..u4 [N·m; FLU body axes].
 
 The loop's step has two implementations giving the same numbers (the same floating-point
-operations in the same order): numpy over the (N,3) arrays, and plain floats per vehicle for
-small fleets (up to ``SCALAR_MAX_VEHICLES``), where numpy's per-call cost on 3-vectors dominates.
+operations in the same order; only the cube in B7 can differ in its last bit, numpy's power and
+libm's pow not being the same code): numpy over the (N,3) arrays, and plain floats per vehicle
+for small fleets (up to ``SCALAR_MAX_VEHICLES``), where numpy's per-call cost on 3-vectors
+dominates. tests/test_fast_paths.py checks both against the plain numpy reference.
 """
 from __future__ import annotations
 
@@ -19,10 +21,10 @@ from .barrier import GAP_FLOOR
 from .filters import CommandFilter
 
 # Fleets up to this size run the inner loop's step in plain floats, vehicle by vehicle; larger
-# ones with numpy. Measured (CPython 3.11, this VM, bench/dynamics_step.py): floats cost about
-# 3 us per vehicle plus 5 us per step, numpy about 46 us per step up to 25 vehicles (62 us at
-# 100), so they meet near 14 vehicles.
-SCALAR_MAX_VEHICLES = 14
+# ones with numpy. Measured (CPython 3.11 on this 2-core VM, bench/dynamics_step.py --both and
+# the same forced per size): floats cost about 2.8 us per vehicle plus 5 us per step, numpy
+# about 46 us per step up to 16 vehicles (50 us at 25, 62 us at 100); they meet near 16.
+SCALAR_MAX_VEHICLES = 16
 
 _TWO_PI = 2.0 * math.pi
 
@@ -70,18 +72,12 @@ def _attitude_torque_arrays(euler, euler_rate, euler_ref, euler_rate_ref, euler_
     gap = omega_rad - d7
     floor = GAP_FLOOR * omega_rad
     breach = gap <= floor
-    np.maximum(gap, floor, out=gap)
-    inv_b7 = gap / omega_rad
-    inv_b7 **= 3                                          # 1/B7
+    gap = np.maximum(gap, floor)     # (no out=: gap is a numpy scalar for one vehicle's (3,))
+    inv_b7 = (gap / omega_rad) ** 3                       # 1/B7
     b7 = 1.0 / inv_b7
     # d/dt(1/B7) = −3 (Ω−d)² ḋ / Ω³, with ḋ = e7·ė7/‖e7‖ (0 at e7 = 0).
-    d7_dot = np.add.reduce(e7 * e7_dot, axis=-1)
-    d7_dot /= np.where(d7 > 0.0, d7, 1.0)
-    inv_b7_dot = -3.0 * gap
-    inv_b7_dot *= gap
-    inv_b7_dot *= d7_dot
-    inv_b7_dot /= omega_rad ** 3
-    inv_b7_dot[breach] = 0.0
+    d7_dot = np.add.reduce(e7 * e7_dot, axis=-1) / np.where(d7 > 0.0, d7, 1.0)
+    inv_b7_dot = np.where(breach, 0.0, -3.0 * gap * gap * d7_dot / omega_rad ** 3)
     inv_b7 = inv_b7[..., None]
     alpha8 = k_att * e7
     alpha8 *= inv_b7
@@ -174,8 +170,9 @@ class InnerAttitudeLoop:
 
     def _step_floats(self, dt: float, t_s: float, euler_rad, euler_rate_rad_s):
         """`step` in plain floats, vehicle by vehicle: the same operations as the numpy path
-        (hold, CommandFilter.update, Eq. 30) in the same order. Returns None (nothing changed)
-        when the filter's shapes are not the loop's usual (N,3) ones; the numpy path runs then."""
+        (hold, CommandFilter.update, Eq. 30) in the same order (x**3 is libm's pow here, which
+        can differ from numpy's in the last bit). Returns None (nothing changed) when the
+        filter's shapes are not the loop's usual (N,3) ones; the numpy path runs then."""
         f = self.filter
         n = self.inertia.shape[0]
         value = f.value
