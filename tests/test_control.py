@@ -350,3 +350,18 @@ def test_inner_loop_holds_level_hover_and_follows_setpoint():
         eta = eta + 0.002 * rate
     assert eta[1, 0] == pytest.approx(0.1, abs=1e-4) and np.allclose(eta[0], 0.0)
     assert loop.margin[1] > 0.99
+
+
+def test_compensated_law_is_the_regularized_one_near_the_origin():
+    # Log and cubic barriers agree to second order at e = 0; with c = 1, no observer and a wide
+    # shaping bound the commanded accelerations agree to first order in small errors.
+    from blf_companion.control.compensated import log_axis_law
+    e, de, nb, nb_d = 2e-4, -1e-4, [1e-4, -3e-4], [2e-4, 0.0]
+    cubic = axis_law(e, de, 0.5, 0.1, nb, nb_d, 3.5, 8.0, 0.25, 0.25, REGULARIZED)
+    log = log_axis_law(e, de, 0.5, 0.1, nb, nb_d, 3.5, 8.0, 0.25, 0.25, 1.0, 100.0)
+    assert log.accel == pytest.approx(cubic.accel, rel=1e-2)
+    assert log.alpha == pytest.approx(cubic.alpha, rel=1e-4)
+    # ... and they part near a barrier: at 60 % of Ω the cubic law pushes ~10x harder.
+    far_c = axis_law(0.15, 0.0, 0.0, 0.0, [], [], 3.5, 8.0, 0.25, 0.25, REGULARIZED)
+    far_l = log_axis_law(0.15, 0.0, 0.0, 0.0, [], [], 3.5, 8.0, 0.25, 0.25, 1.0, 0.0)
+    assert abs(far_c.A) > 9 * abs(far_l.A)
