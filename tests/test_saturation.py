@@ -331,3 +331,23 @@ def test_observer_is_quiet_while_mission_time_stands_still():
         ctrl.step(0.0, zero, [0.5, 0.0, 0.3], zero, zero, zero, zero, zero)
     out = ctrl.step(0.01, zero, [0.5, 0.0, 0.3], zero, zero, zero, zero, zero)
     assert max(abs(d) for d in out.disturbance) < 0.2           # ℓ·Δv = 1 m/s² without re-seating
+
+
+@pytest.mark.parametrize("pattern", [(0.6, -0.2, 0.6), (-0.6, -0.6, -0.6)])
+def test_compensated_holds_at_the_corners_of_the_envelope(tmp_path, pattern):
+    """Every axis at ±60 % of Ω_track, pairs at 80 % of Ω_ij, 0.1 m/s outward, noise and gusts."""
+    from blf_companion.mission import load_mission
+
+    raw = load_raw(PAPER_CFG)
+    mission = load_mission(PAPER_CFG)
+    for k, v in enumerate(raw["vehicles"]):
+        ref = mission.vehicle_reference(v["id"]).sample(0.0)
+        for a, axis in enumerate("xyz"):
+            omega = raw["controller"]["omega"][axis]["track_m"]
+            v["initial"]["position_m"][a] = float(ref.position_m[a] + pattern[k] * omega)
+            v["initial"]["velocity_mps"][a] += 0.1 * math.copysign(1.0, pattern[k])
+    raw["simulation"]["sensor_noise"].update(position_std_m=0.003, velocity_std_mps=0.01)
+    raw["simulation"]["wind"] = {"mean_mps": [0, 0, 0], "gust_std_mps": 0.5, "gust_tau_s": 2.0,
+                                 "drag_n_s_per_m": 0.3}
+    res = fly(raw, tmp_path / "run", variant=COMPENSATED, duration_s=3.0)
+    assert res.status == "completed", res.events
