@@ -351,3 +351,19 @@ def test_compensated_holds_at_the_corners_of_the_envelope(tmp_path, pattern):
                                  "drag_n_s_per_m": 0.3}
     res = fly(raw, tmp_path / "run", variant=COMPENSATED, duration_s=3.0)
     assert res.status == "completed", res.events
+
+
+def test_a_non_finite_sample_is_refused_without_poisoning_the_states():
+    ctrl = FormationController(comp_params())
+    zero = [0.0, 0.0, 0.0]
+    ctrl.step(0.0, [0.01, 0, 0], zero, zero, zero, zero, zero, zero)
+    good = ctrl.step(0.01, [0.01, 0, 0], zero, zero, zero, zero, zero, zero)
+    for bad in ([float("nan"), 0, 0], [0, float("inf"), 0]):
+        with pytest.raises(ValueError):
+            ctrl.step(0.02, [0.01, 0, 0], bad, zero, zero, zero, zero, zero)
+    with pytest.raises(ValueError):                          # a bad neighbour is refused too
+        ctrl.step(0.02, [0.01, 0, 0], zero, zero, zero, zero, zero, zero,
+                  [(2, (float("nan"), 0.0, 0.0), (0.0, 0.0, 0.0))])
+    after = ctrl.step(0.02, [0.01, 0, 0], zero, zero, zero, zero, zero, zero)
+    assert all(math.isfinite(x) for x in after.disturbance + after.compensation)
+    assert math.isfinite(after.thrust_n) and abs(after.thrust_n - good.thrust_n) < 1.0

@@ -290,6 +290,11 @@ class FormationController:
         m, g = p.mass_kg, p.gravity_mps2
         e = [position_m[i] - ref_position_m[i] for i in range(3)]
         e_dot = [velocity_mps[i] - ref_velocity_mps[i] for i in range(3)]
+        # Refuse a non-finite sample before it reaches the observer / compensation states (one bad
+        # sample must not poison every later step).
+        if not math.isfinite(t_s + sum(e) + sum(e_dot) + euler_rad[0] + euler_rad[1] + euler_rad[2]):
+            raise ValueError(f"vehicle {p.vehicle_id}: non-finite control input at t={t_s} "
+                             f"(state {position_m}, {velocity_mps}, {euler_rad})")
         # Time step from successive t_s: nothing to integrate on the first call or unless time
         # advanced (a step back, e.g. a restarted mission clock, becomes the new origin).
         first = self._t_prev is None
@@ -332,6 +337,9 @@ class FormationController:
                                         p.shaping_speed))
         rx, ry, rz = results
         w = [rx.accel - d_hat[0], ry.accel - d_hat[1], rz.accel - d_hat[2]]
+        if not math.isfinite(w[0] + w[1] + w[2]):     # e.g. a non-finite neighbour: before any clamp hides it
+            raise ValueError(f"vehicle {p.vehicle_id}: non-finite control input at t={t_s} "
+                             f"(state {position_m}, {velocity_mps}, {euler_rad}; neighbours {neighbours})")
         roll, pitch, yaw = euler_rad[0], euler_rad[1], euler_rad[2]
         # Eq. 16 on w_z: thrust for the vertical demand at the current tilt (floored at 80°).
         tilt_factor = max(math.cos(roll) * math.cos(pitch), 0.17)
