@@ -54,14 +54,10 @@ def flu_to_frd(w):
 frd_to_flu = flu_to_frd
 
 
-def _wrap(a):
-    # [rad] -> [−π, π); floats or arrays alike
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
-
-
 def wrap_angle(a):
-    """Angle(s) [rad] wrapped to [−π, π)."""
-    return _wrap(np.asarray(a, dtype=float))
+    """Angle(s) [rad] wrapped to [−π, π): a float, or a numpy array elementwise (the one wrap of
+    the project: frames, the attitude loop and its command filter use it)."""
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
 def euler_zyx_to_matrix(euler):
@@ -87,7 +83,7 @@ def matrix_to_euler_zyx(m):
 
 def _euler_flip(roll, pitch, yaw):
     # ENU/FLU <-> NED/FRD Euler angles: (φ, −θ, π/2 − ψ), yaw wrapped to [−π, π).
-    return roll, -pitch, _wrap(math.pi / 2 - yaw)
+    return roll, -pitch, wrap_angle(math.pi / 2 - yaw)
 
 
 def _euler_to_quat(m, roll, pitch, yaw):

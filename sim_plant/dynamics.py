@@ -256,6 +256,26 @@ def _fleet_derivative(y: np.ndarray, out: np.ndarray, thrust_over_mass: np.ndarr
 SCALAR_MAX_VEHICLES = 24
 
 
+def _derivative_floats(ex, ey, ez, vx, vy, vz, wx, wy, wz, thrust_over_mass, tau_x, tau_y, tau_z,
+                       a1, a3, a5, drag, wind, gravity):
+    """One vehicle's velocity and Euler-rate derivatives at one RK4 stage, in plain floats:
+    (v̇x, v̇y, v̇z, η̈x, η̈y, η̈z) [m/s², rad/s²; ENU, Euler] (the same formulas, in the same order,
+    as `_fleet_derivative`)."""
+    # Eq. 4: acc = (u1/m) R(η)[:, 2] − g ẑ (E1), R = Rz(ψ)Ry(θ)Rx(φ).
+    s_phi, s_theta, s_psi = math.sin(ex), math.sin(ey), math.sin(ez)
+    c_phi, c_theta, c_psi = math.cos(ex), math.cos(ey), math.cos(ez)
+    stc = s_theta * c_phi
+    ax = thrust_over_mass * (c_psi * stc + s_psi * s_phi)
+    ay = thrust_over_mass * (s_psi * stc - c_psi * s_phi)
+    az = thrust_over_mass * (c_theta * c_phi) - gravity
+    if drag is not None:
+        ax -= drag * (vx - wind[0])
+        ay -= drag * (vy - wind[1])
+        az -= drag * (vz - wind[2])
+    # Eq. 3 with E2 (I_r neglected): η̈ = [a1 θ'ψ', a3 φ'ψ', a5 φ'θ'] + τ/I.
+    return ax, ay, az, a1 * wy * wz + tau_x, a3 * wx * wz + tau_y, a5 * wx * wy + tau_z
+
+
 def _rk4_floats(flat: list, n: int, dt: float, jobs: list, gravity: float) -> None:
     """One classical RK4 step, in plain floats, in place in `flat`, of each vehicle in `jobs`.
 
@@ -264,96 +284,37 @@ def _rk4_floats(flat: list, n: int, dt: float, jobs: list, gravity: float) -> No
     (i, u1/m, τx/Ixx, τy/Iyy, τz/Izz, a1, a3, a5, drag c/m or None, wind (3,) or None), inputs
     held over the step; a1, a3, a5 are the Eq. 3 coefficients (E2).
 
-    The same model as `_fleet_derivative`, written out per stage, with the same floating-point
-    operations in the same order as the array path (so both give the same numbers):
-    stage = y + (h·k), y_new = y + ((2(k2 + k3) + k1) + k4)·(dt/6). Euler angles and rates do
-    not depend on position or velocity (Eq. 3), and position's derivative is the stage's
-    velocity, so each stage needs only the attitude's sines and cosines.
+    The same model as `_fleet_derivative` (`_derivative_floats` per stage), with the same
+    floating-point operations in the same order as the array path (so both give the same
+    numbers): stage = y + (h·k), y_new = y + ((2(k2 + k3) + k1) + k4)·(dt/6). Position's
+    derivative is the stage's velocity.
     """
     half = 0.5 * dt
     sixth = dt / 6.0
-    sin, cos = math.sin, math.cos
+    derivative = _derivative_floats
     for i, thrust_over_mass, tau_x, tau_y, tau_z, a1, a3, a5, drag, wind in jobs:
         p = 3 * i
         v = p + 3 * n
         e = v + 3 * n
         w = e + 3 * n
+        inputs = (thrust_over_mass, tau_x, tau_y, tau_z, a1, a3, a5, drag, wind, gravity)
         px, py, pz = flat[p], flat[p + 1], flat[p + 2]
         vx, vy, vz = flat[v], flat[v + 1], flat[v + 2]
         ex, ey, ez = flat[e], flat[e + 1], flat[e + 2]
         wx, wy, wz = flat[w], flat[w + 1], flat[w + 2]
-
-        # Stage 1 at y.  Eq. 4: acc = (u1/m) R(η)[:, 2] − g ẑ (E1), R = Rz(ψ)Ry(θ)Rx(φ).
-        s_phi, s_theta, s_psi = sin(ex), sin(ey), sin(ez)
-        c_phi, c_theta, c_psi = cos(ex), cos(ey), cos(ez)
-        stc = s_theta * c_phi
-        a1x = thrust_over_mass * (c_psi * stc + s_psi * s_phi)
-        a1y = thrust_over_mass * (s_psi * stc - c_psi * s_phi)
-        a1z = thrust_over_mass * (c_theta * c_phi) - gravity
-        if drag is not None:
-            wind_x, wind_y, wind_z = wind
-            a1x -= drag * (vx - wind_x)
-            a1y -= drag * (vy - wind_y)
-            a1z -= drag * (vz - wind_z)
-        # Eq. 3 with E2 (I_r neglected): η̈ = [a1 θ'ψ', a3 φ'ψ', a5 φ'θ'] + τ/I.
-        r1x = a1 * wy * wz + tau_x
-        r1y = a3 * wx * wz + tau_y
-        r1z = a5 * wx * wy + tau_z
-
-        # Stage 2 at y + (dt/2)·k1.
+        a1x, a1y, a1z, r1x, r1y, r1z = derivative(ex, ey, ez, vx, vy, vz, wx, wy, wz, *inputs)
         v2x, v2y, v2z = vx + a1x * half, vy + a1y * half, vz + a1z * half
-        e2x, e2y, e2z = ex + wx * half, ey + wy * half, ez + wz * half
         w2x, w2y, w2z = wx + r1x * half, wy + r1y * half, wz + r1z * half
-        s_phi, s_theta, s_psi = sin(e2x), sin(e2y), sin(e2z)
-        c_phi, c_theta, c_psi = cos(e2x), cos(e2y), cos(e2z)
-        stc = s_theta * c_phi
-        a2x = thrust_over_mass * (c_psi * stc + s_psi * s_phi)
-        a2y = thrust_over_mass * (s_psi * stc - c_psi * s_phi)
-        a2z = thrust_over_mass * (c_theta * c_phi) - gravity
-        if drag is not None:
-            a2x -= drag * (v2x - wind_x)
-            a2y -= drag * (v2y - wind_y)
-            a2z -= drag * (v2z - wind_z)
-        r2x = a1 * w2y * w2z + tau_x
-        r2y = a3 * w2x * w2z + tau_y
-        r2z = a5 * w2x * w2y + tau_z
-
-        # Stage 3 at y + (dt/2)·k2.
+        a2x, a2y, a2z, r2x, r2y, r2z = derivative(ex + wx * half, ey + wy * half, ez + wz * half,
+                                                  v2x, v2y, v2z, w2x, w2y, w2z, *inputs)
         v3x, v3y, v3z = vx + a2x * half, vy + a2y * half, vz + a2z * half
-        e3x, e3y, e3z = ex + w2x * half, ey + w2y * half, ez + w2z * half
         w3x, w3y, w3z = wx + r2x * half, wy + r2y * half, wz + r2z * half
-        s_phi, s_theta, s_psi = sin(e3x), sin(e3y), sin(e3z)
-        c_phi, c_theta, c_psi = cos(e3x), cos(e3y), cos(e3z)
-        stc = s_theta * c_phi
-        a3x = thrust_over_mass * (c_psi * stc + s_psi * s_phi)
-        a3y = thrust_over_mass * (s_psi * stc - c_psi * s_phi)
-        a3z = thrust_over_mass * (c_theta * c_phi) - gravity
-        if drag is not None:
-            a3x -= drag * (v3x - wind_x)
-            a3y -= drag * (v3y - wind_y)
-            a3z -= drag * (v3z - wind_z)
-        r3x = a1 * w3y * w3z + tau_x
-        r3y = a3 * w3x * w3z + tau_y
-        r3z = a5 * w3x * w3y + tau_z
-
-        # Stage 4 at y + dt·k3.
+        a3x, a3y, a3z, r3x, r3y, r3z = derivative(ex + w2x * half, ey + w2y * half, ez + w2z * half,
+                                                  v3x, v3y, v3z, w3x, w3y, w3z, *inputs)
         v4x, v4y, v4z = vx + a3x * dt, vy + a3y * dt, vz + a3z * dt
-        e4x, e4y, e4z = ex + w3x * dt, ey + w3y * dt, ez + w3z * dt
         w4x, w4y, w4z = wx + r3x * dt, wy + r3y * dt, wz + r3z * dt
-        s_phi, s_theta, s_psi = sin(e4x), sin(e4y), sin(e4z)
-        c_phi, c_theta, c_psi = cos(e4x), cos(e4y), cos(e4z)
-        stc = s_theta * c_phi
-        a4x = thrust_over_mass * (c_psi * stc + s_psi * s_phi)
-        a4y = thrust_over_mass * (s_psi * stc - c_psi * s_phi)
-        a4z = thrust_over_mass * (c_theta * c_phi) - gravity
-        if drag is not None:
-            a4x -= drag * (v4x - wind_x)
-            a4y -= drag * (v4y - wind_y)
-            a4z -= drag * (v4z - wind_z)
-        r4x = a1 * w4y * w4z + tau_x
-        r4y = a3 * w4x * w4z + tau_y
-        r4z = a5 * w4x * w4y + tau_z
-
+        a4x, a4y, a4z, r4x, r4y, r4z = derivative(ex + w3x * dt, ey + w3y * dt, ez + w3z * dt,
+                                                  v4x, v4y, v4z, w4x, w4y, w4z, *inputs)
         flat[p] = px + ((v2x + v3x) * 2.0 + vx + v4x) * sixth
         flat[p + 1] = py + ((v2y + v3y) * 2.0 + vy + v4y) * sixth
         flat[p + 2] = pz + ((v2z + v3z) * 2.0 + vz + v4z) * sixth

@@ -318,7 +318,7 @@ class ReferenceAttitudeLoop:
     def step(self, dt, t, euler, rate):
         hold = np.clip(t - self.setpoint_time, 0.0, self.max_hold)[:, None]
         command = self.setpoint + self.rate_ff * hold
-        unwrapped = self.value + (command - self.value + np.pi) % (2.0 * np.pi) - np.pi
+        unwrapped = self.value + ((command - self.value + np.pi) % (2.0 * np.pi) - np.pi)
         command = np.where([False, False, True], unwrapped, command)
         rate_cmd = np.clip(self.wn / (2.0 * self.zeta) * (command - self.value) + self.rate_ff,
                            -self.max_rate, self.max_rate)
@@ -427,7 +427,7 @@ def test_command_filter_matches_reference_for_any_shape(shape):
     for k in range(300):
         command, command_rate = rng.uniform(-4.0, 4.0, shape), rng.normal(0, 1, shape)
         if angle_axes is not None:
-            unwrapped = value + (command - value + np.pi) % (2.0 * np.pi) - np.pi
+            unwrapped = value + ((command - value + np.pi) % (2.0 * np.pi) - np.pi)
             command_used = np.where(angle_axes, unwrapped, command)
         else:
             command_used = command

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..frames import wrap_angle
 from .barrier import GAP_FLOOR
 from .filters import CommandFilter
 
@@ -26,7 +27,6 @@ from .filters import CommandFilter
 # about 46 us per step up to 16 vehicles (50 us at 25, 62 us at 100); they meet near 16.
 SCALAR_MAX_VEHICLES = 16
 
-_TWO_PI = 2.0 * math.pi
 
 
 @dataclass
@@ -64,9 +64,7 @@ def _attitude_torque_arrays(euler, euler_rate, euler_ref, euler_rate_ref, euler_
     """`attitude_torque` with the f₂ coefficients given (the loop computes them once)."""
     rate = np.asarray(euler_rate, dtype=float)
     e7 = np.subtract(euler, euler_ref, dtype=float)
-    e7[..., 2] += np.pi
-    e7[..., 2] %= 2.0 * np.pi
-    e7[..., 2] -= np.pi                                   # yaw error wrapped to [−π, π)
+    e7[..., 2] = wrap_angle(e7[..., 2])                   # yaw error wrapped to [−π, π)
     e7_dot = rate - euler_rate_ref
     d7 = np.sqrt(np.add.reduce(e7 * e7, axis=-1))
     gap = omega_rad - d7
@@ -108,6 +106,26 @@ def _per_vehicle_axes(limit: np.ndarray, n: int):
     if limit.shape == (n, 3):
         return limit.tolist()
     return None
+
+
+def _filter_acceleration(command: float, value: float, rate: float, command_rate: float, max_rate: float,
+                         max_acc: float, k_pos: float, k_vel: float, wrap: bool) -> float:
+    """One axis of the command filter (filters.CommandFilter.update) in plain floats: the filter's
+    acceleration ẋ₂ = clip(2ζω_n [clip(ω_n/(2ζ)(r − x₁) + ṙ, ±R) − x₂], ±A), the command unwrapped
+    against the state first on an angle axis (yaw)."""
+    if wrap:
+        command = value + wrap_angle(command - value)
+    rate_cmd = k_pos * (command - value) + command_rate
+    if rate_cmd < -max_rate:              # min(max(·)) written out: the builtins cost more
+        rate_cmd = -max_rate
+    if rate_cmd > max_rate:
+        rate_cmd = max_rate
+    acc = k_vel * (rate_cmd - rate)
+    if acc < -max_acc:
+        acc = -max_acc
+    if acc > max_acc:
+        acc = max_acc
+    return acc
 
 
 class InnerAttitudeLoop:
@@ -191,7 +209,6 @@ class InnerAttitudeLoop:
             return None
         wrap = [False] * 3 if f.angle_axes is None else f.angle_axes.tolist()
         wrap_x, wrap_y, wrap_z = wrap
-        pi, two_pi = math.pi, _TWO_PI
         wn, zeta = f.natural_freq, f.damping
         k_pos = wn / (2.0 * zeta)           # Farrell's filter: ω_n/(2ζ) and 2ζω_n
         k_vel = 2.0 * zeta * wn
@@ -216,50 +233,16 @@ class InnerAttitudeLoop:
             if hold > max_hold:
                 hold = max_hold
             c_x, c_y, c_z = ff_x * hold + sp_x, ff_y * hold + sp_y, ff_z * hold + sp_z
-            # Command filter (filters.py): yaw unwrapped against the filter state, then
-            # ẋ₂ = clip(2ζω_n [clip(ω_n/(2ζ)(r − x₁) + ṙ, ±R) − x₂], ±A), explicit Euler.
-            if wrap_x:
-                c_x = v_x + (c_x - v_x + pi) % two_pi - pi
-            if wrap_y:
-                c_y = v_y + (c_y - v_y + pi) % two_pi - pi
-            if wrap_z:
-                c_z = v_z + (c_z - v_z + pi) % two_pi - pi
-            acc_x = k_pos * (c_x - v_x) + ff_x
-            if acc_x < -rmax_x:
-                acc_x = -rmax_x
-            if acc_x > rmax_x:
-                acc_x = rmax_x
-            acc_x = k_vel * (acc_x - r_x)
-            if acc_x < -amax_x:
-                acc_x = -amax_x
-            if acc_x > amax_x:
-                acc_x = amax_x
-            acc_y = k_pos * (c_y - v_y) + ff_y
-            if acc_y < -rmax_y:
-                acc_y = -rmax_y
-            if acc_y > rmax_y:
-                acc_y = rmax_y
-            acc_y = k_vel * (acc_y - r_y)
-            if acc_y < -amax_y:
-                acc_y = -amax_y
-            if acc_y > amax_y:
-                acc_y = amax_y
-            acc_z = k_pos * (c_z - v_z) + ff_z
-            if acc_z < -rmax_z:
-                acc_z = -rmax_z
-            if acc_z > rmax_z:
-                acc_z = rmax_z
-            acc_z = k_vel * (acc_z - r_z)
-            if acc_z < -amax_z:
-                acc_z = -amax_z
-            if acc_z > amax_z:
-                acc_z = amax_z
+            # Command filter (filters.py), explicit Euler.
+            acc_x = _filter_acceleration(c_x, v_x, r_x, ff_x, rmax_x, amax_x, k_pos, k_vel, wrap_x)
+            acc_y = _filter_acceleration(c_y, v_y, r_y, ff_y, rmax_y, amax_y, k_pos, k_vel, wrap_y)
+            acc_z = _filter_acceleration(c_z, v_z, r_z, ff_z, rmax_z, amax_z, k_pos, k_vel, wrap_z)
             put_value((v_x + dt * r_x, v_y + dt * r_y, v_z + dt * r_z))
             put_rate((r_x + dt * acc_x, r_y + dt * acc_y, r_z + dt * acc_z))
             put_acc((acc_x, acc_y, acc_z))
             # Eq. 30 on (η_d, η̇_d, η̈_d) = (v, r, acc) before the filter's advance.
             e_x, e_y = eta_x - v_x, eta_y - v_y
-            e_z = (eta_z - v_z + pi) % two_pi - pi              # yaw error wrapped to [−π, π)
+            e_z = wrap_angle(eta_z - v_z)                       # yaw error wrapped to [−π, π)
             de_x, de_y, de_z = w_x - r_x, w_y - r_y, w_z - r_z
             d7 = sqrt(e_x * e_x + e_y * e_y + e_z * e_z)
             gap = omega - d7

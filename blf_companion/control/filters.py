@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..frames import wrap_angle
+
 
 class CommandFilter:
     """Vectorised command filter over arrays of any shape (e.g. (N, 3) Euler angles of N vehicles).
@@ -53,7 +55,7 @@ class CommandFilter:
         command = np.asarray(command, dtype=float)
         value, rate = self.value, self.rate
         if self.angle_axes is not None:
-            unwrapped = value + (command - value + np.pi) % (2.0 * np.pi) - np.pi
+            unwrapped = value + wrap_angle(command - value)
             command = np.where(self.angle_axes, unwrapped, command)
         wn, zeta = self.natural_freq, self.damping
         # np.clip's Python-level wrapper costs more than the arithmetic on small arrays.
