@@ -25,10 +25,11 @@ from types import SimpleNamespace
 
 import numpy as np
 
-_ARRAYS = SimpleNamespace(sin=np.sin, cos=np.cos, atan2=np.arctan2, asin=np.arcsin,
-                          sqrt=np.sqrt, clip=np.clip)
-_FLOATS = SimpleNamespace(sin=math.sin, cos=math.cos, atan2=math.atan2, asin=math.asin,
-                          sqrt=math.sqrt, clip=lambda x, lo, hi: min(max(x, lo), hi))
+# The math a formula needs, for numpy arrays or plain floats: one formula serves both.
+ARRAY_MATH = SimpleNamespace(sin=np.sin, cos=np.cos, atan2=np.arctan2, asin=np.arcsin,
+                             sqrt=np.sqrt, clip=np.clip)
+FLOAT_MATH = SimpleNamespace(sin=math.sin, cos=math.cos, atan2=math.atan2, asin=math.asin,
+                             sqrt=math.sqrt, clip=lambda x, lo, hi: min(max(x, lo), hi))
 
 # ENU <-> NED: swap x/y, negate z (the map is its own inverse).
 _ENU_NED = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
@@ -123,12 +124,12 @@ def euler_ned_frd_to_euler_enu_flu(euler):
 
 def euler_to_quat(euler):
     """ZYX Euler (roll, pitch, yaw) [rad] -> unit quaternion (w, x, y, z) of the same rotation (Hamilton)."""
-    return np.stack(_euler_to_quat(_ARRAYS, *_components(euler)), axis=-1)
+    return np.stack(_euler_to_quat(ARRAY_MATH, *_components(euler)), axis=-1)
 
 
 def quat_to_euler(q):
     """Quaternion (w, x, y, z) (need not be unit) -> ZYX Euler (roll, pitch, yaw) [rad]."""
-    return np.stack(_quat_to_euler(_ARRAYS, *_components(q, 4)), axis=-1)
+    return np.stack(_quat_to_euler(ARRAY_MATH, *_components(q, 4)), axis=-1)
 
 
 def euler_enu_flu_to_quat_ned_frd(euler):
@@ -148,7 +149,7 @@ def euler_rates_to_body_rates(euler, euler_rate):
     Valid in either convention as long as ``euler`` and the rates are in the same one.
     """
     roll, pitch, _ = _components(euler)
-    return np.stack(_body_rates(_ARRAYS, roll, pitch, *_components(euler_rate)), axis=-1)
+    return np.stack(_body_rates(ARRAY_MATH, roll, pitch, *_components(euler_rate)), axis=-1)
 
 
 # ---- one vehicle, plain floats (tuples in, tuples out) ---------------------------------------
@@ -170,17 +171,17 @@ def euler_ned_frd_to_euler_enu_flu_tuple(euler) -> tuple:
 
 def euler_enu_flu_to_quat_ned_frd_tuple(euler) -> tuple:
     """As :func:`euler_enu_flu_to_quat_ned_frd` for one attitude."""
-    return _euler_to_quat(_FLOATS, *_euler_flip(*euler))
+    return _euler_to_quat(FLOAT_MATH, *_euler_flip(*euler))
 
 
 def quat_ned_frd_to_euler_enu_flu_tuple(q) -> tuple:
     """As :func:`quat_ned_frd_to_euler_enu_flu` for one quaternion."""
-    return _euler_flip(*_quat_to_euler(_FLOATS, *q))
+    return _euler_flip(*_quat_to_euler(FLOAT_MATH, *q))
 
 
 def euler_rates_to_body_rates_tuple(euler, euler_rate) -> tuple:
     """As :func:`euler_rates_to_body_rates` for one attitude."""
-    return _body_rates(_FLOATS, euler[0], euler[1], *euler_rate)
+    return _body_rates(FLOAT_MATH, euler[0], euler[1], *euler_rate)
 
 
 def body_rates_to_euler_rates(euler, body_rate):

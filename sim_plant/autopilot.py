@@ -47,6 +47,8 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from blf_companion import frames
+from blf_companion.control.formation import desired_roll_pitch
+from blf_companion.frames import ARRAY_MATH
 from blf_companion.protocol import (PX4_AUTO, PX4_AUTO_LAND, PX4_AUTO_LOITER, PX4_AUTO_TAKEOFF, PX4_OFFBOARD,
                                     PX4_POSCTL, TYPEMASK_ATTITUDE_IGNORE, TYPEMASK_PITCH_RATE_IGNORE,
                                     TYPEMASK_ROLL_RATE_IGNORE, TYPEMASK_THROTTLE_IGNORE, TYPEMASK_THRUST_BODY_SET,
@@ -173,9 +175,7 @@ def position_control(position, velocity, yaw, target_position, descend, mass_kg,
     force = mass_kg[:, None] * (acc + np.array([0.0, 0.0, gravity_mps2]))
     force_norm = np.linalg.norm(force, axis=1)
     u3, u5 = force[:, 0] / force_norm, force[:, 1] / force_norm
-    sin_psi, cos_psi = np.sin(yaw), np.cos(yaw)
-    roll = np.arcsin(np.clip(u3 * sin_psi - u5 * cos_psi, -1.0, 1.0))                 # Eq. 29
-    pitch = np.arcsin(np.clip((u3 * cos_psi + u5 * sin_psi) / np.cos(roll), -1.0, 1.0))
+    roll, pitch, _ = desired_roll_pitch(u3, u5, yaw, 1.0, ARRAY_MATH)             # Eq. 29
     thrust = np.clip(force_norm, 0.0, max_thrust_n)
     return thrust, np.stack([roll, pitch, yaw], axis=1)
 

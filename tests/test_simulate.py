@@ -70,17 +70,30 @@ def test_short_simulation_writes_a_complete_deterministic_run_folder(tmp_path):
     assert metrics["mode"] == "simulate" and metrics["duration_s"] == pytest.approx(60.0)
 
 
-def test_infeasible_mission_stops_with_a_breach_report(tmp_path, capsys):
-    # A 1° tilt limit cannot hold the 1 m/s² circle (it needs ~5.8°): the y error grows to Ω.
+def test_an_infeasible_mission_is_refused_before_anything_flies(tmp_path, capsys):
+    # A 1° tilt limit cannot hold the 1 m/s² circle (it needs ~5.8°): a breach is certain.
     raw = paper_raw()
     raw["controller"]["tilt_max_deg"] = 1.0
     cfg = write_config(tmp_path, raw)
     out = tmp_path / "run"
-    assert fleet(["simulate", str(cfg), "--out", str(out), "--duration", "10", "--quiet", "--no-compare"]) == 1
+    assert fleet(["simulate", str(cfg), "--out", str(out), "--duration", "10", "--quiet", "--no-compare"]) == 2
+    assert "refuse: reference" in capsys.readouterr().err and not out.exists()
+
+
+def test_a_breach_in_flight_is_reported_and_the_vehicle_holds(tmp_path, capsys):
+    # The regularized law from issue 9's asymmetric start (y errors -0.10/-0.09/-0.08 m): it
+    # breaches a pair barrier within a second (tests/test_saturation.py for every variant).
+    raw = paper_raw()
+    for vehicle, y in zip(raw["vehicles"], (3.90, 3.91, 3.92)):
+        vehicle["initial"]["position_m"][1] = y
+    cfg = write_config(tmp_path, raw)
+    out = tmp_path / "run"
+    assert fleet(["simulate", str(cfg), "--out", str(out), "--duration", "3", "--quiet", "--no-compare",
+                  "--variant", "regularized"]) == 1
     info = json.loads((out / "run.json").read_text())
     assert info["status"] == "breach"
     event = next(e for e in info["events"] if e["kind"] == "breach")
-    assert "barrier breach" in event["detail"] and event["t_s"] < 10
+    assert "barrier breach" in event["detail"] and event["t_s"] < 3
     # The breaching vehicle's last tracked step is the breach; then its fail-safe holds.
     log = load_log(out / f"controller_{event['vehicle']}.csv")
     assert log["t_s"][-1] == pytest.approx(event["t_s"])

@@ -14,6 +14,7 @@ import math
 from dataclasses import dataclass
 from typing import NamedTuple, Sequence
 
+from ..frames import FLOAT_MATH
 from .barrier import GAP_FLOOR, BarrierBreach
 from .compensated import COMPENSATED, log_axis_law, realised_acceleration, tilt_scale
 
@@ -92,6 +93,23 @@ def axis_law(e: float, e_dot: float, v_d: float, a_d: float,
     alpha_dot = a_d - shaping_dot
     z = e_dot + shaping                          # z = v − α, with v = v_d + ė
     return AxisResult(alpha_dot - A - k_vel * z, alpha, A, b_track, margin, breached)
+
+
+def desired_roll_pitch(u_v3, u_v5, yaw, s_max, m=FLOAT_MATH):
+    """Eq. 29 with E1 (sinψ sinφ in Eq. 7): the desired roll and pitch [rad; ZYX, ENU/FLU] that
+    point the thrust along the virtual inputs u_v3, u_v5 [-] at yaw ψ [rad], each sine limited
+    to ±``s_max``. Returns (roll, pitch, clipped). Plain floats, or numpy arrays with
+    ``m=frames.ARRAY_MATH`` (the autopilot's position controller): one formula for both.
+
+        sin φ_d = u_v3 sinψ − u_v5 cosψ,   sin θ_d = (u_v3 cosψ + u_v5 sinψ) / cos φ_d
+    """
+    s_yaw, c_yaw = m.sin(yaw), m.cos(yaw)
+    s_roll = u_v3 * s_yaw - u_v5 * c_yaw
+    s_roll_clipped = m.clip(s_roll, -s_max, s_max)
+    roll = m.asin(s_roll_clipped)
+    s_pitch = (u_v3 * c_yaw + u_v5 * s_yaw) / m.cos(roll)
+    s_pitch_clipped = m.clip(s_pitch, -s_max, s_max)
+    return roll, m.asin(s_pitch_clipped), (s_roll != s_roll_clipped) | (s_pitch != s_pitch_clipped)
 
 
 def nominal_euler_rate(acc, jerk, yaw: float, gravity: float) -> tuple:
@@ -258,19 +276,8 @@ class FormationController:
         inv_g4 = m / max(u1, 0.1 * m * p.gravity_mps2)
         u_v3 = rx.accel * inv_g4
         u_v5 = ry.accel * inv_g4
-        # Eq. 29 with E1 (sinψ sinφ in Eq. 7): desired roll and pitch from the virtual inputs.
-        s_yaw, c_yaw = math.sin(yaw), math.cos(yaw)
-        s_max = math.sin(p.tilt_max_rad)
-        s_roll = u_v3 * s_yaw - u_v5 * c_yaw
-        sat_tilt = abs(s_roll) > s_max
-        if sat_tilt:
-            s_roll = math.copysign(s_max, s_roll)
-        roll_d = math.asin(s_roll)
-        s_pitch = (u_v3 * c_yaw + u_v5 * s_yaw) / math.cos(roll_d)
-        if abs(s_pitch) > s_max:
-            sat_tilt = True
-            s_pitch = math.copysign(s_max, s_pitch)
-        euler_d = (roll_d, math.asin(s_pitch), p.yaw_rad)
+        roll_d, pitch_d, sat_tilt = desired_roll_pitch(u_v3, u_v5, yaw, math.sin(p.tilt_max_rad))
+        euler_d = (roll_d, pitch_d, p.yaw_rad)
         if not math.isfinite(u1 + roll_d + euler_d[1]):
             raise ValueError(f"vehicle {p.vehicle_id}: non-finite control input at t={t_s} "
                              f"(state {position_m}, {velocity_mps}, {euler_rad}; neighbours {neighbours})")
@@ -354,11 +361,8 @@ class FormationController:
         sat_tilt = lam < 1.0
         u_v3 *= lam
         u_v5 *= lam
-        s_yaw, c_yaw = math.sin(yaw), math.cos(yaw)
-        s_roll = max(-s_max, min(s_max, u_v3 * s_yaw - u_v5 * c_yaw))
-        roll_d = math.asin(s_roll)
-        s_pitch = max(-s_max, min(s_max, (u_v3 * c_yaw + u_v5 * s_yaw) / math.cos(roll_d)))
-        euler_d = (roll_d, math.asin(s_pitch), p.yaw_rad)
+        roll_d, pitch_d, _ = desired_roll_pitch(u_v3, u_v5, yaw, s_max)   # inside by λ; clip is a guard
+        euler_d = (roll_d, pitch_d, p.yaw_rad)
         if not math.isfinite(u1 + roll_d + euler_d[1]):
             raise ValueError(f"vehicle {p.vehicle_id}: non-finite control input at t={t_s} "
                              f"(state {position_m}, {velocity_mps}, {euler_rad}; neighbours {neighbours})")

@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 
 from ..flight import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK
+from ..control.feasibility import check_feasibility
 from ..control.formation import PAPER, REGULARIZED, VARIANTS
 from ..mission import FaultConfig, FaultKind, MissionError, load_mission, mission_from_document
 from ..protocol import COMPANION_PORT_BASE
@@ -123,7 +124,10 @@ def _fleet_parser() -> argparse.ArgumentParser:
 
     val = sub.add_parser("validate", help="check a mission file and exit",
                          description="Load and validate a mission file (schema, graph, barrier "
-                                     "precondition); print one line per problem. Exit 0 if valid, 2 if not.")
+                                     "precondition, the barriers' feasibility against the vehicles' tilt, "
+                                     "thrust and bandwidth limits, as every companion checks it before "
+                                     "arming); print one line per finding, with its numbers. Exit 0 if valid "
+                                     "(warnings included), 2 if not or if a barrier breach is certain.")
     val.add_argument("config", type=Path, help="mission YAML file")
 
     rep = sub.add_parser("report", help="re-render the report of a run folder",
@@ -137,13 +141,23 @@ def _default_run_dir(mission, kind: str) -> Path:
     return Path("runs") / f"{mission.fleet}-{kind}-{time.strftime('%Y%m%d-%H%M%S', time.gmtime())}"
 
 
-def _load(path: Path):
-    """The mission, or None after printing the one-line reason."""
+def _load(path: Path, *, quiet_feasibility: bool = False):
+    """(mission, its feasibility level), or (None, None) after printing the one-line reason; also
+    (None, "refuse") after its findings when the feasibility check finds a barrier breach certain,
+    so nothing flies it. Warnings are printed unless ``quiet_feasibility``."""
     try:
-        return load_mission(path)
+        mission = load_mission(path)
     except MissionError as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return None
+        return None, None
+    report = check_feasibility(mission)      # the same check every companion's preflight makes
+    for line in report.lines():
+        if not quiet_feasibility or line.startswith("refuse"):
+            print(f"{path}: {line}", file=sys.stderr if line.startswith("refuse") else sys.stdout)
+    if report.level == "refuse":
+        print(f"error: {path}: infeasible: a barrier breach is certain (see 'refuse' above)", file=sys.stderr)
+        return None, report.level
+    return mission, report.level
 
 
 def parse_fault(text: str, mission) -> FaultConfig:
@@ -177,7 +191,7 @@ def _simulate(args) -> int:
     from .report import write_report
     from .simulate import progress_bar, simulate
 
-    mission = _load(args.config)
+    mission, _ = _load(args.config)
     if mission is None:
         return EXIT_BAD_INPUT
     if args.duration is not None and not args.duration > 0:
@@ -216,7 +230,7 @@ def _simulate(args) -> int:
 def _run(args) -> int:
     from .fleet import run_fleet
 
-    mission = _load(args.config)
+    mission, _ = _load(args.config)
     if mission is None:
         return EXIT_BAD_INPUT
     if not (args.speed > 0 and args.speed < 1000):
@@ -232,20 +246,10 @@ def _run(args) -> int:
 
 
 def _validate(args) -> int:
-    from ..control.feasibility import check_feasibility
-
-    mission = _load(args.config)
+    mission, level = _load(args.config)
     if mission is None:
         return EXIT_BAD_INPUT
-    # Feasibility of the barriers against the vehicle's limits (control/feasibility.py).
-    report = check_feasibility(mission)
-    for line in report.lines():
-        print(f"{args.config}: {line}", file=sys.stderr if line.startswith("refuse") else sys.stdout)
-    if report.level == "refuse":
-        print(f"error: {args.config}: infeasible: a barrier breach is certain (see 'refuse' above)",
-              file=sys.stderr)
-        return EXIT_BAD_INPUT
-    verdict = "ok" if report.level == "ok" else "ok with warnings"
+    verdict = "ok" if level == "ok" else "ok with warnings"
     print(f"{args.config}: {verdict} ({len(mission.vehicles)} vehicles, {len(mission.edges)} edges, "
           f"variant {mission.controller.variant}, {mission.duration_s:g} s)")
     return EXIT_OK
@@ -266,7 +270,7 @@ def _report(args) -> int:
 def _campaign(args) -> int:
     from .campaign import Envelope, default_jobs, progress_counter, run_campaign
 
-    mission = _load(args.config)
+    mission, _ = _load(args.config)
     if mission is None:
         return EXIT_BAD_INPUT
     names = ("track_fraction", "pair_fraction", "velocity_error_mps", "position_noise_std_m",
