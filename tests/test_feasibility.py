@@ -94,3 +94,13 @@ def test_fastest_formation_mode_is_checked_against_the_attitude_bandwidth():
     assert modes[REGULARIZED][0].value == pytest.approx(24.1, abs=0.05)
     assert [f.level for f in modes[COMPENSATED]] == ["ok"] * 3
     assert modes[COMPENSATED][0].value == pytest.approx(13.2, abs=0.05)
+
+
+def test_a_ground_start_with_a_join_is_checked_from_zero_errors_even_with_measured_states():
+    # A companion's preflight passes the measured states: on the ground, 3 m below the formation.
+    # The join starts every error at zero, so only the reference and bandwidth checks apply.
+    mission = load_mission(ROOT / "configs" / "ground_helix_3quads.yaml")
+    measured = {v.id: (v.initial.position_m, (0.0, 0.0, 0.05)) for v in mission.vehicles}
+    report = check_feasibility(mission, initial=measured)
+    assert report.level != "refuse", report.lines()
+    assert not [f for f in report.findings if f.check in ("margin", "braking") and f.level != "ok"]

@@ -130,7 +130,7 @@ def check_feasibility(mission, variant: str | None = None, initial: dict | None 
     for v in mission.vehicles:
         p, vel = (initial or {}).get(v.id, (v.initial.position_m, v.initial.velocity_mps))
         s = mission.vehicle_reference(v.id).sample(0.0)
-        if mission.companion.join_s > 0 and not initial:
+        if mission.companion.join_s > 0:        # the join starts every error at zero, measured or not
             e, de = [0.0] * 3, [0.0] * 3
         else:
             e = [float(p[i]) - float(s.position_m[i]) for i in range(3)]
