@@ -56,8 +56,25 @@ def test_reference_beyond_the_tilt_limit_is_refused(tmp_path, capsys):
     path = mission_with(tmp_path, lambda r: r["controller"].update(tilt_max_deg=1.0))
     assert fleet(["validate", str(path)]) == 2
     err = capsys.readouterr().err
-    assert "refuse: reference: vehicle 1: the reference needs 5.83° of tilt (limit 1.0°)" in err
+    assert "refuse: reference: vehicle 1: the reference needs 5.83° of tilt (limit 1.0°;" in err
     assert "infeasible" in err
+
+
+def test_a_brief_tilt_peak_of_the_reference_is_a_warning_not_a_refusal(tmp_path):
+    # A 0.4 m step smoothed over 0.5 s peaks above 45° for a moment: the shortfall moves the
+    # vehicle far less than its 0.6 m barrier (tests/test_companion_sitl.py flies it).
+    def step(raw):
+        raw["reference"] = {"type": "waypoints", "points_m": [[0, 0, 1.5], [0.4, 0, 1.5]], "speed_mps": 0.8,
+                            "start_time_s": 3.0}
+        raw["duration_s"] = 7.0
+        raw["controller"]["omega"]["x"] = {"track_m": 0.6, "pair_m": 0.6}
+        for v in raw["vehicles"]:
+            v["initial"]["position_m"] = [0.0, 0.0, 1.5]
+            v["initial"]["velocity_mps"] = [0.0, 0.0, 0.0]
+            v["offset_m"] = [0.0, 0.0, 0.0]
+    report = check_feasibility(load_mission(mission_with(tmp_path, step)))
+    reference = [f for f in report.findings if f.check == "reference" and "tilt" in f.message]
+    assert reference and all(f.level == "warn" for f in reference), [f.message for f in reference]
 
 
 def test_initial_velocity_that_cannot_brake_is_refused(tmp_path, capsys):

@@ -7,8 +7,10 @@ those limits (Tee, Ge & Tay, Automatica 2009, feasibility condition on the virtu
 initial errors:
 
 * **reference** — the tilt and thrust the reference alone needs (e ≡ 0, Eq. 4):
-  T = m‖a_d + g e_z‖, tilt = atan(‖a_d,h‖/(a_d,z + g)).  Above the limits the tracking error must
-  grow until a barrier is reached: a breach is certain → ``refuse``.
+  T = m‖a_d + g e_z‖, tilt = atan(‖a_d,h‖/(a_d,z + g)).  Above the tilt limit the horizontal
+  shortfall drives the error (ë = −shortfall): when its double integral over a stretch of
+  shortfall reaches twice the horizontal barrier, a breach is certain → ``refuse``; a briefer
+  excess → ``warn``. Above the thrust limit → ``refuse``.
 * **braking** — an initial velocity error towards a barrier at distance gap = Ω − |e| cannot be
   stopped in time if ė²/(2·gap) exceeds the acceleration left after the reference's (per axis:
   g·tan(tilt_max) − |a_d| horizontally, u_max/m − g − |a_d,z| up, g − |a_d,z| down): a breach is
@@ -107,6 +109,8 @@ def check_feasibility(mission, variant: str | None = None, initial: dict | None 
         veh = mission.vehicle(vid)
         ref = mission.vehicle_reference(vid)
         worst_t, worst_thrust = 0.0, 0.0
+        dt = mission.duration_s / n
+        drift_v, drift_x, worst_drift = [0.0, 0.0], [0.0, 0.0], 0.0
         for k in range(n + 1):
             s = ref.sample(mission.duration_s * k / n)
             a = s.acceleration_mps2
@@ -116,11 +120,25 @@ def check_feasibility(mission, variant: str | None = None, initial: dict | None 
             tilt = math.atan2(ah, az) if az > 0 else math.pi / 2
             worst_t = max(worst_t, tilt)
             worst_thrust = max(worst_thrust, veh.mass_kg * math.hypot(ah, az))
+            # The horizontal acceleration the tilt limit cannot give, and the error it drives
+            # (ë = −deficit, from rest at the start of each stretch of shortfall).
+            short = ah - max(az, 0.0) * math.tan(tilt_max)
+            if short > 0.0:
+                for i in range(2):
+                    drift_v[i] += short * float(a[i]) / ah * dt
+                    drift_x[i] += drift_v[i] * dt
+                worst_drift = max(worst_drift, math.hypot(*drift_x))
+            else:
+                drift_v, drift_x = [0.0, 0.0], [0.0, 0.0]
         ref_tilt[vid] = worst_t
-        level = "refuse" if worst_t >= tilt_max else "ok"
+        # Beyond the tilt limit the error grows by at least the shortfall's double integral; past
+        # twice the horizontal barrier no start inside the barrier can absorb it: breach certain.
+        omega_h = min(ctrl.axes["x"].omega_track_m, ctrl.axes["y"].omega_track_m)
+        level = ("refuse" if worst_drift >= 2.0 * omega_h else "warn") if worst_t >= tilt_max else "ok"
         findings.append(Finding(level, "reference",
                                 f"vehicle {vid}: the reference needs {math.degrees(worst_t):.2f}° of tilt "
-                                f"(limit {math.degrees(tilt_max):.1f}°)", worst_t, tilt_max))
+                                f"(limit {math.degrees(tilt_max):.1f}°; the shortfall alone drives a "
+                                f"{worst_drift:.3g} m error, barrier {omega_h:g} m)", worst_t, tilt_max))
         level = "refuse" if worst_thrust >= veh.max_thrust_n else "ok"
         findings.append(Finding(level, "reference",
                                 f"vehicle {vid}: the reference needs {worst_thrust:.2f} N of thrust "
