@@ -44,8 +44,9 @@ M = mavlink
 class LockstepWorld(FleetSim):
     """The mission's vehicles, links and neighbour network in one process.
 
-    Telemetry is due every 1/``control_hz`` (the companions ask for that rate); call
-    :meth:`telemetry_due` after each :meth:`step` and, when it is, :meth:`deliver_telemetry`.
+    Telemetry is due every 1/``control_hz`` (the companions ask for that rate), vehicle i's on a
+    grid offset by (i mod k) attitude periods (k per telemetry period) as sim-plant staggers it;
+    after each :meth:`step`, :meth:`deliver_telemetry` hands the due samples over and says whose.
     ``log_dir``: plant_<id>.csv as sim-plant writes them.
     """
 
@@ -55,7 +56,8 @@ class LockstepWorld(FleetSim):
                          physics_hz=rates.physics_hz, attitude_hz=rates.attitude_hz, log_dir=log_dir,
                          log_period_s=1.0 / rates.control_hz)
         self.telemetry_period_s = 1.0 / rates.control_hz
-        self._next_telemetry_s = 0.0
+        periods = max(int(round(self.telemetry_period_s / self.dt_attitude)), 1)
+        self._next_telemetry_s = [(i % periods) * self.dt_attitude for i in range(self.n)]
         self.links = [LockstepLink(self, i, mission.vehicle(vid).mavlink_system_id,
                                    mission.companion.link_timeout_s) for i, vid in enumerate(mission.vehicle_ids)]
         link_config = mission.simulation.neighbour_link
@@ -64,8 +66,6 @@ class LockstepWorld(FleetSim):
         self.buses = [self.network.bus(mission.fleet, vid, mission.neighbours(vid),
                                        mission.companion.neighbour_timeout_s) for vid in mission.vehicle_ids]
 
-    def telemetry_due(self) -> bool:
-        return self.t >= self._next_telemetry_s - 1e-9
 
     def announce_release(self) -> None:
         """Every link hears the release at once (sim-plant sends REL_MS the instant it releases)."""
@@ -73,11 +73,14 @@ class LockstepWorld(FleetSim):
             if not link.silent:
                 link.release_ms = self.release_ms
 
-    def deliver_telemetry(self) -> None:
-        """Every link's sample of the state at ``t`` (sensor noise included)."""
-        self._next_telemetry_s += self.telemetry_period_s
-        for link in self.links:
-            link.deliver(self.t, self.measured)
+    def deliver_telemetry(self) -> list[int]:
+        """Each link whose telemetry is due gets its sample of the state at ``t`` (sensor noise
+        included); returns their indices (mission order)."""
+        due = [i for i, next_s in enumerate(self._next_telemetry_s) if self.t >= next_s - 1e-9]
+        for i in due:
+            self._next_telemetry_s[i] += self.telemetry_period_s
+            self.links[i].deliver(self.t, self.measured)
+        return due
 
 
 class LockstepLink:

@@ -20,6 +20,9 @@ from waiting import wait_for
 
 ROOT = Path(__file__).resolve().parent.parent
 CONTROL_PERIOD_S = 0.01
+# A killed companion's fail-safes offline and in the SITL: within one control period, plus the few
+# ms zenoh takes to see a killed session's link close (the offline bus sees it at once).
+FAILSAFE_TOLERANCE_S = CONTROL_PERIOD_S + 0.005
 # Per shipped SITL mission: a shortened duration [s] (past its join) and the SITL speed (1: at
 # speed 2 two shared cores add timing jitter that the figures compared here would show).
 SHIPPED = {"paper_3quads.yaml": (6.0, 1.0), "ground_helix_3quads.yaml": (9.0, 1.0),
@@ -66,6 +69,8 @@ def test_simulate_flies_the_sitl_runs_phases_events_and_rmse(tmp_path, name):
     # the same file differ there by more than 10 %).
     key = "rmse_formation_m"
     assert abs(offline[key] - sitl[key]) <= 0.10 * sitl[key], (offline[key], sitl[key])
+    report = (out / "report.md").read_text()
+    assert ("RMSE after the join" in report) == bool(load_mission(mission).companion.join_s)
     if not load_mission(mission).companion.join_s:
         assert offline["rmse_m"] == offline[key]
         assert abs(offline["rmse_m"] - sitl["rmse_m"]) <= 0.10 * sitl["rmse_m"], (offline["rmse_m"], sitl["rmse_m"])
@@ -118,7 +123,7 @@ def test_a_killed_companion_gives_the_same_failsafes_offline_as_in_the_sitl(tmp_
     for vehicle in (1, 3):
         assert [k for k, _ in offline[vehicle]] == [k for k, _ in sitl[vehicle]] == ["neighbour_lost", "failsafe"]
         for (_, t_off), (_, t_sitl) in zip(offline[vehicle], sitl[vehicle]):
-            assert abs(t_off - t_sitl) <= CONTROL_PERIOD_S + 1e-6, (vehicle, t_off, t_sitl)
+            assert abs(t_off - t_sitl) <= FAILSAFE_TOLERANCE_S, (vehicle, t_off, t_sitl)
 
 
 DRONE_SIDE = ["blf_companion.companion", "blf_companion.companion_cli", "blf_companion.flight",

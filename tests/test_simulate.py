@@ -60,7 +60,8 @@ def test_short_simulation_writes_a_complete_deterministic_run_folder(tmp_path):
     log_a = load_log(a / "controller_2.csv")
     # Tracking from the start (a few control periods for the release to be heard, as in the SITL)
     # to the end, one row per control period (control_hz = 100).
-    assert log_a["t_s"][0] <= 0.05 and log_a["t_s"][-1] == pytest.approx(2.0)
+    # Its samples are staggered against vehicle 1's by 2 ms, as sim-plant staggers them.
+    assert log_a["t_s"][0] <= 0.05 and log_a["t_s"][-1] == pytest.approx(2.0, abs=0.01)
     assert np.allclose(np.diff(log_a["t_s"]), 0.01)
     for name in ("controller_1.csv", "controller_2.csv", "controller_3.csv", "plant_1.csv", "run.json"):
         assert (a / name).read_bytes() == (b / name).read_bytes(), name    # deterministic

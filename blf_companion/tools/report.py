@@ -653,11 +653,12 @@ def _fmt(value: float | None, unit: str = "", missing: str = "n/a") -> str:
     return f"{value:.5g}{' ' + unit if unit else ''}"
 
 
-def _table1_row(label: str, m: dict, status: str) -> str:
+def _table1_row(label: str, m: dict, status: str, with_join: bool) -> str:
     cells = [
         label,
         _fmt(m.get("settling_time_s"), missing="not settled"),
         _fmt(m.get("rmse_m")),
+        *([_fmt(m.get("rmse_formation_m"))] if with_join else []),
         _fmt(m.get("controller_step_us_mean")),
         _fmt(m.get("steady_state_error_m")),
         status,
@@ -668,7 +669,7 @@ def _table1_row(label: str, m: dict, status: str) -> str:
 # Metrics the report formats itself; any other key goes to "Further metrics".
 _FORMATTED = {
     "mode", "variant", "status", "status_detail", "duration_s", "logged_duration_s",
-    "settling_time_s", "rmse_m", "controller_step_us_mean", "steady_state_error_m",
+    "settling_time_s", "rmse_m", "rmse_formation_m", "controller_step_us_mean", "steady_state_error_m",
     "min_separation_m", "min_barrier_margin", "min_barrier_margin_by_kind", "u1_final_n",
     "saturation_events", "saturation_events_by_kind", "controller_step_us_p50",
     "controller_step_us_p99", "first_breach_t_s", "loop_latency_ms_p50", "loop_latency_ms_p99",
@@ -682,6 +683,8 @@ REAL_TIME_TOLERANCE = 0.95
 def render_markdown(run: RunLogs, metrics: dict, variants: dict[str, dict]) -> str:
     """report.md text for ``run`` with its ``metrics`` and the sub-runs' metrics by name."""
     info = run.info
+    join_s = float(info.get("join_s", 0.0))
+    with_join = join_s > 0
     vehicles = ", ".join(f"{v['id']} ({v['mass_kg']} kg)" for v in info["vehicles"])
     edges = ", ".join(f"{i}-{j}" for i, j in info.get("edges", [])) or "none given"
     lines = [
@@ -706,16 +709,20 @@ def render_markdown(run: RunLogs, metrics: dict, variants: dict[str, dict]) -> s
         "## Comparison with the paper's Table 1",
         "",
         f"Settling: every vehicle stays within {SETTLING_BAND_M} m of its reference. Steady-state error: "
-        f"max |p - p_d| over the last {STEADY_STATE_WINDOW_S:g} s. Calculation time: mean controller step.",
+        f"max |p - p_d| over the last {STEADY_STATE_WINDOW_S:g} s. Calculation time: mean controller step "
+        f"(not timed offline)." + (f" RMSE after the join: the formation phase, from t = {join_s:g} s (the "
+                                   f"join's first second depends on how settled each takeoff was)."
+                                   if with_join else ""),
         "",
-        "| | Settling time (s) | RMSE (m) | Average calculation time (µs) | Steady-state error (m) | Status |",
-        "|---|---|---|---|---|---|",
+        f"| | Settling time (s) | RMSE (m) |{' RMSE after the join (m) |' if with_join else ''} "
+        f"Average calculation time (µs) | Steady-state error (m) | Status |",
+        "|---|---|---|---|---|---|" + ("---|" if with_join else ""),
     ]
     if info.get("paper_reference"):
-        lines.append(_table1_row("Paper (Table 1)", PAPER_TABLE1, "reported"))
-    lines.append(_table1_row(f"This run (`{metrics['variant']}`)", metrics, metrics["status_detail"]))
+        lines.append(_table1_row("Paper (Table 1)", PAPER_TABLE1, "reported", with_join))
+    lines.append(_table1_row(f"This run (`{metrics['variant']}`)", metrics, metrics["status_detail"], with_join))
     for name, m in variants.items():
-        lines.append(_table1_row(f"variants/{name} (`{m['variant']}`)", m, m["status_detail"]))
+        lines.append(_table1_row(f"variants/{name} (`{m['variant']}`)", m, m["status_detail"], with_join))
 
     by_kind = metrics["min_barrier_margin_by_kind"]
     sat = metrics["saturation_events_by_kind"]

@@ -6,12 +6,13 @@ its phases (preflight, fleet, engage, start, takeoff/join, track, end), its fail
 logs are those of a SITL run, so a ground start takes off, joins, lands and disarms, and a
 fault gives the same fail-safe events. Per attitude period (plant time):
 
-    plant step (autopilots, Eq. 30, physics) → when telemetry is due (every 1/control_hz):
-    every vehicle answers its sample (control step, setpoint applied at once), then every
-    vehicle's bookkeeping (state record on the bus, CSV row, phase logic).
+    plant step (autopilots, Eq. 30, physics) → the vehicles whose telemetry is due (every
+    1/control_hz, staggered over the attitude periods as sim-plant does) answer their sample
+    (control step, setpoint applied at once), then do their bookkeeping (state record on the
+    bus, CSV row, phase logic).
 
-Neighbour records therefore reach a step one control period old, plus the mission's
-``simulation.neighbour_link.delay_s``. Faults (``simulation.faults`` or ``faults=``) strike at
+Neighbour records therefore reach a step as old as the staggering makes them (up to one control
+period), plus the mission's ``simulation.neighbour_link.delay_s``. Faults (``simulation.faults`` or ``faults=``) strike at
 mission time: ``companion_dies`` (no setpoints, no records, token gone, no summary: as a
 SIGKILL), ``autopilot_silent`` (the link carries nothing, both ways, for ``for_s``).
 
@@ -155,14 +156,15 @@ def _fly(mission: Mission, world: LockstepWorld, run_dir: Path, duration: float,
                 run_events.append(make_event(mission_t, EventKind.BREACH, mission.vehicle_ids[k],
                                              f"attitude barrier: margin {world.autopilot.loop.margin[k]:.3g} <= 0"))
             attitude_breached |= newly
-            if not world.telemetry_due():
+            due = world.deliver_telemetry()
+            if not due:
                 continue
-            world.deliver_telemetry()
+            stepping = [f for f in active if index[f.vehicle_id] in due]
             answers = []
-            for flight in active:
+            for flight in stepping:
                 with serving(flight.vehicle_id):
                     answers.append(flight.answer_telemetry(0.0))
-            for flight, answer in zip(list(active), answers):
+            for flight, answer in zip(stepping, answers):
                 with serving(flight.vehicle_id):
                     flight.finish_iteration(answer)
                     if flight.phase is Phase.DONE:
