@@ -168,16 +168,18 @@ class EventKind(enum.StrEnum):
     FAULT = "fault"                    # a fault injected into an offline run
 
 
-def fleet_outcome(vehicles: Mapping[int, tuple[int | None, Mapping[str, Any]]],
+def fleet_outcome(vehicles: Mapping[int, tuple[int | None, Mapping[str, Any]]], run_events: Sequence[dict] = (),
                   log_name: str = "companion_{vehicle}.log") -> tuple[FlightStatus, list[dict]]:
     """The run's status and events from its vehicles' flights (SITL and offline alike).
 
     ``vehicles``: id -> (exit status of its flight or process, None if unknown; its
-    companion_<id>.json summary, {} if none). Events come vehicle by vehicle, each in its own
-    order. The run completed only if every vehicle exited 0 with a completed flight.
-    ``log_name``: where a vehicle without a summary left its story ({vehicle}: its id).
+    companion_<id>.json summary, {} if none); ``run_events``: the run's own (the launcher's, the
+    simulator's), which come first; then the vehicles', vehicle by vehicle, each in its own order.
+    The run completed only if every vehicle exited 0 with a completed flight; a breach event
+    anywhere makes it a breach. ``log_name``: where a vehicle without a summary left its story
+    ({vehicle}: its id).
     """
-    status, events = FlightStatus.COMPLETED, []
+    status, events = FlightStatus.COMPLETED, list(run_events)
     for vehicle_id, (exit_code, summary) in vehicles.items():
         for event in summary.get("events", []):
             events.append(make_event(event.get("t_s") or 0.0, event.get("kind", "event"), vehicle_id,

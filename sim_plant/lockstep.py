@@ -63,9 +63,8 @@ class LockstepWorld(FleetSim):
         link_config = mission.simulation.neighbour_link
         self.network = MemoryNetwork(self.time, link_config.delay_s, link_config.drop_probability,
                                      seed=mission.simulation.seed)
-        self.buses = [self.network.bus(mission.fleet, vid, mission.neighbours(vid),
-                                       mission.companion.neighbour_timeout_s) for vid in mission.vehicle_ids]
-
+        self.buses = [self.network.bus(vid, mission.neighbours(vid), mission.companion.neighbour_timeout_s)
+                      for vid in mission.vehicle_ids]
 
     def announce_release(self) -> None:
         """Every link hears the release at once (sim-plant sends REL_MS the instant it releases)."""
@@ -112,16 +111,14 @@ class LockstepLink:
         included): the sample, status, release announcement."""
         if self.silent:
             return
-        i, ap, world = self.index, self.world.autopilot, self.world
+        i = self.index
         time_s = round(t * 1000) / 1000                     # time_boot_ms
         self._pending = Telemetry(time_s, tuple(measured.position[i].tolist()), tuple(measured.velocity[i].tolist()),
                                   tuple(measured.euler[i].tolist()), received_s=t)
-        self.status.armed = bool(ap.armed[i])
-        self.status.main_mode, self.status.sub_mode = ap.flight_mode(i).px4_main_sub
+        self._refresh_status()
         self.status.heartbeats += 1
-        self.status.landed_state = int(ap.landed_state()[i])
-        self.status.altitude_amsl_m = world.home_alt_m + float(measured.position[i, 2])
-        self.release_ms = world.release_ms
+        self.status.landed_state = int(self.world.autopilot.landed_state()[i])
+        self.status.altitude_amsl_m = self.world.home_alt_m + float(measured.position[i, 2])   # ENU z -> AMSL
         self.counters.accepted += 1
         self._last_heard_s = t
 
@@ -180,6 +177,7 @@ class LockstepLink:
         return M.MAV_RESULT_UNSUPPORTED
 
     def _refresh_status(self) -> None:
+        """Arming, mode and release as the autopilot's HEARTBEAT and REL_MS would say them."""
         ap, i = self.world.autopilot, self.index
         self.status.armed = bool(ap.armed[i])
         self.status.main_mode, self.status.sub_mode = ap.flight_mode(i).px4_main_sub
@@ -202,7 +200,7 @@ class MemoryNetwork:
         self.buses: dict[int, MemoryBus] = {}
         self.start: MissionStart | None = None
 
-    def bus(self, fleet: str, vehicle_id: int, neighbour_ids, neighbour_timeout_s: float) -> MemoryBus:
+    def bus(self, vehicle_id: int, neighbour_ids, neighbour_timeout_s: float) -> MemoryBus:
         bus = MemoryBus(self, vehicle_id, neighbour_ids, neighbour_timeout_s)
         self.buses[vehicle_id] = bus
         self.alive.add(vehicle_id)

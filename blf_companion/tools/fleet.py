@@ -405,6 +405,5 @@ def _fleet_status(plan: FleetPlan, run_dir: Path, events: list) -> str:
     for vid, child in plan.companions.items():
         path = run_dir / f"companion_{vid}.json"
         vehicles[vid] = (child.returncode, json.loads(path.read_text()) if path.is_file() else {})
-    status, vehicle_events = fleet_outcome(vehicles)
-    events.extend(vehicle_events)
-    return FlightStatus.BREACH if any(e["kind"] == EventKind.BREACH for e in events) else status
+    status, events[:] = fleet_outcome(vehicles, events)
+    return status

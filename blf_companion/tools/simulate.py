@@ -36,7 +36,7 @@ import numpy as np
 import yaml
 
 from .. import assembly
-from ..flight import Phase, VehicleFlight, VehicleTag, serving
+from ..flight import EXIT_FAILED, Phase, VehicleFlight, VehicleTag, serving
 from ..mission import FaultConfig, FaultKind, Mission
 from ..runlog import CONFIG_FILE, EventKind, FlightStatus, fleet_outcome, make_event, write_run_info
 from sim_plant.lockstep import LockstepWorld
@@ -176,13 +176,10 @@ def _fly(mission: Mission, world: LockstepWorld, run_dir: Path, duration: float,
     finally:
         for flight in active:                        # out of plant time (or an exception)
             with serving(flight.vehicle_id):
-                flight.finish(FlightStatus.ABORTED, 1, f"no end within {budget_s:g} s of plant time")
+                flight.finish(FlightStatus.ABORTED, EXIT_FAILED, f"no end within {budget_s:g} s of plant time")
                 outcomes[flight.vehicle_id] = (flight.exit_code, flight.close())
         world.shutdown()
-    status, events = fleet_outcome({vid: outcomes[vid] for vid in mission.vehicle_ids}, log_name=LOG_FILE)
-    events = run_events + events
-    if any(e["kind"] == EventKind.BREACH for e in events):
-        status = FlightStatus.BREACH
+    status, events = fleet_outcome({vid: outcomes[vid] for vid in mission.vehicle_ids}, run_events, log_name=LOG_FILE)
     end_t = world.t - world.release_time_s if world.release_time_s is not None else 0.0
     if progress is not None:
         progress(min(end_t, duration), duration)
