@@ -203,7 +203,7 @@ class VehicleFlight:
         self._pending_t0_s: float | None = None         # a start heard, not yet reached
         self.mission_time_s = 0.0                       # of the latest sample
         self.hover_point: tuple | None = None            # join start [m; ENU]
-        self.fault: tuple[str, str] | None = None       # (policy or status, detail) to act on
+        self.fault: str | None = None                   # an in-flight fault to hold for (its detail)
         self._probe = None
         self._announced_start = False
         self._margin_low = False

@@ -64,22 +64,9 @@ class Envelope:
     in_air: bool
 
     @classmethod
-    def of(cls, mission: Mission, **overrides) -> Envelope:
-        """The mission's ``campaign`` envelope with ``overrides`` (None values ignored) laid over it."""
-        values = dict(mission.raw["campaign"])
-        values.update({k: v for k, v in overrides.items() if v is not None})
-        return cls(**values)
-
-    def __post_init__(self):
-        for name, value in asdict(self).items():
-            if name == "in_air":
-                continue
-            if not (math.isfinite(value) and value >= 0):
-                raise ValueError(f"campaign {name} must be a number >= 0 (got {value})")
-        if not (self.track_fraction < 1 and self.pair_fraction < 1):
-            raise ValueError("campaign track_fraction and pair_fraction must be < 1 (inside the barriers)")
-        if not self.neighbour_drop_probability < 1:
-            raise ValueError("campaign neighbour_drop_probability must be < 1")
+    def of(cls, mission: Mission) -> Envelope:
+        """The mission's ``campaign`` section (checked by the mission schema)."""
+        return cls(**mission.raw["campaign"])
 
 
 def perturbed_document(mission: Mission, envelope: Envelope, seed: int) -> dict:

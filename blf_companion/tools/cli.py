@@ -177,14 +177,18 @@ def parse_fault(text: str, mission) -> FaultConfig:
     return FaultConfig(kind, vehicle, at_s, for_s)
 
 
-def _with_neighbour_link(mission, delay_s, drop):
-    """``mission`` with the flags' neighbour-link settings laid over its own (validated)."""
-    if delay_s is None and drop is None:
+def _with_flags(mission, section: tuple[str, ...], values: dict, flags: str):
+    """``mission`` with the flags' ``values`` (None: not given) laid over its section ``section``
+    (a key path), validated by the mission schema like the file itself; raises MissionError."""
+    given = {key: value for key, value in values.items() if value is not None}
+    if not given:
         return mission
     raw = copy.deepcopy(dict(mission.raw))
-    link = raw["simulation"]["neighbour_link"]
-    link.update({k: v for k, v in (("delay_s", delay_s), ("drop_probability", drop)) if v is not None})
-    return mission_from_document(raw, f"{mission.source} with --neighbour-delay/--neighbour-drop")
+    node = raw
+    for key in section:
+        node = node[key]
+    node.update(given)
+    return mission_from_document(raw, f"{mission.source} with {flags}")
 
 
 def _simulate(args) -> int:
@@ -199,7 +203,9 @@ def _simulate(args) -> int:
         return EXIT_BAD_INPUT
     try:
         faults = [parse_fault(text, mission) for text in args.fault]
-        mission = _with_neighbour_link(mission, args.neighbour_delay, args.neighbour_drop)
+        mission = _with_flags(mission, ("simulation", "neighbour_link"),
+                              {"delay_s": args.neighbour_delay, "drop_probability": args.neighbour_drop},
+                              "--neighbour-delay/--neighbour-drop")
     except (ValueError, MissionError) as error:
         print(f"error: {error}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -280,13 +286,14 @@ def _campaign(args) -> int:
             raise ValueError("--runs and --jobs must be >= 1")
         if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
             raise ValueError("--duration must be a number > 0")
-        envelope = Envelope.of(mission, **{name: getattr(args, name) for name in names})
-    except ValueError as error:
+        mission = _with_flags(mission, ("campaign",), {name: getattr(args, name) for name in names},
+                              "the campaign flags")
+    except (ValueError, MissionError) as error:
         print(f"error: {error}", file=sys.stderr)
         return EXIT_BAD_INPUT
     out = args.out or _default_run_dir(mission, "campaign")
     summary = run_campaign(mission, out, runs=args.runs, seed=args.seed, jobs=args.jobs or default_jobs(),
-                           envelope=envelope, duration_s=args.duration, variant=args.variant,
+                           envelope=Envelope.of(mission), duration_s=args.duration, variant=args.variant,
                            progress=None if args.quiet else progress_counter())
     low, high = summary["breach_rate_95ci"]
     print(f"campaign: {summary['breaches']} breach(es) in {summary['runs']} runs (95 % CI {low:.3f}-{high:.3f}); "
