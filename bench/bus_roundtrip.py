@@ -4,17 +4,25 @@ Two NeighbourBus sessions in one process (tcp/127.0.0.1, multicast scouting off)
 publishes one state at a time; the time until vehicle 1's bus returns it from latest() (it has
 reached vehicle 1's zenoh-side ring and been read and accepted, as a control step would read it;
 polled without pause, bounded by 1 s) is one latency sample. The receive-path figure is the
-Python work per sample (decode + filter), timed without the network.
+Python work per sample (decode + filter, plausibility on), timed without the network; the seal
+figures are the record authentication each way (record_seal: HMAC-SHA256 seal on the sender,
+open = MAC + stamp checks on the receiver), and the round trip is measured both unauthenticated
+and with a fleet key, so their difference is the whole cost of authentication on the path.
 
     .venv/bin/python bench/bus_roundtrip.py [--count 2000]
 """
 
 import argparse
+import os
 import statistics
 import time
 
 from blf_companion.bus import BusConfig, NeighbourBus, NeighbourFilter, NeighbourState
+from blf_companion.neighbours import Plausibility
+from blf_companion.record_seal import RecordSeal
 from blf_companion.tools.fleet import free_tcp_ports
+
+KEY_EXPR = "blf/bench/1/state"
 
 
 def free_port() -> int:
@@ -31,12 +39,13 @@ def publish(bus, k):
     return bus.publish(k * 0.01, (1.0, 2.0, 3.0), (0.1, 0.2, 0.3), (0.01, 0.02, 0.03), (0.0, 0.0, 0.0))
 
 
-def roundtrip(count: int, warmup: int) -> tuple[list[float], list[float]]:
+def roundtrip(count: int, warmup: int, fleet_key: bytes | None) -> tuple[list[float], list[float]]:
     """(publish call durations, publish -> accepted latencies) [s]."""
     port0, port1 = free_port(), free_port()
-    with NeighbourBus(BusConfig(listen=[f"tcp/127.0.0.1:{port0}"]), "bench", 0, [1], neighbour_timeout_s=0.2) as sender, \
+    with NeighbourBus(BusConfig(listen=[f"tcp/127.0.0.1:{port0}"]), "bench", 0, [1], neighbour_timeout_s=0.2,
+                      fleet_key=fleet_key) as sender, \
          NeighbourBus(BusConfig(listen=[f"tcp/127.0.0.1:{port1}"], connect=[f"tcp/127.0.0.1:{port0}"]),
-                      "bench", 1, [0], neighbour_timeout_s=0.2) as receiver:
+                      "bench", 1, [0], neighbour_timeout_s=0.2, fleet_key=fleet_key) as receiver:
         for k in range(1000):  # until the receiver hears the sender (bounded)
             publish(sender, k)
             if receiver.wait_for(lambda: receiver.latest(0) is not None, 0.01):
@@ -61,14 +70,12 @@ def roundtrip(count: int, warmup: int) -> tuple[list[float], list[float]]:
 
 def receive_path(count: int) -> list[float]:
     """Per-sample decode + filter time [s], no network."""
-    neighbour_filter = NeighbourFilter([1], stale_after_s=0.5)
+    limits = Plausibility(max_speed_mps=15.0, max_accel_mps2=60.0, position_tolerance_m=0.1,
+                          velocity_tolerance_mps=0.5)
+    neighbour_filter = NeighbourFilter([1], stale_after_s=0.5, plausibility=limits)
     neighbour_filter.set_own_time(0.0)
-    payloads = [
-        NeighbourState(1, k, 0.0, (1.0, 2.0, 3.0), (0.1, 0.2, 0.3), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)).encode()
-        for k in range(count)
-    ]
     durations = []
-    for payload in payloads:
+    for payload in records(count):
         start = time.perf_counter()
         neighbour_filter.offer(1, payload, start)
         durations.append(time.perf_counter() - start)
@@ -76,13 +83,37 @@ def receive_path(count: int) -> list[float]:
     return durations
 
 
+def records(count: int) -> list[bytes]:
+    return [NeighbourState(1, k, 0.0, (1.0, 2.0, 3.0), (0.1, 0.2, 0.3), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)).encode()
+            for k in range(count)]
+
+
+def seal_costs(count: int) -> tuple[list[float], list[float]]:
+    """(seal durations, open durations) per record [s]."""
+    key = os.urandom(32)
+    sender, receiver = RecordSeal(key), RecordSeal(key)
+    seal_s, open_s = [], []
+    for record in records(count):
+        start = time.perf_counter()
+        sealed = sender.seal(KEY_EXPR, record)
+        sealed_at = time.perf_counter()
+        receiver.open(KEY_EXPR, sealed, NeighbourState.SIZE)
+        seal_s.append(sealed_at - start)
+        open_s.append(time.perf_counter() - sealed_at)
+    return seal_s, open_s
+
+
 def main(count: int = 2000, warmup: int = 100) -> None:
-    calls, latencies = roundtrip(count, warmup)
-    print(f"bus roundtrip on loopback, {len(latencies)} samples (after {warmup} warm-up)")
-    print(f"  publish() call            {percentiles_us(calls)}")
-    print(f"  publish -> read, accepted {percentiles_us(latencies)}")
-    print(f"  receive path (decode+filter, no network) {percentiles_us(receive_path(count))}")
-    print(f"  mean latency {statistics.fmean(latencies) * 1e6:.1f} us")
+    for label, key in (("unauthenticated", None), ("authenticated (fleet key)", os.urandom(32))):
+        calls, latencies = roundtrip(count, warmup, key)
+        print(f"bus roundtrip on loopback, {label}, {len(latencies)} samples (after {warmup} warm-up)")
+        print(f"  publish() call            {percentiles_us(calls)}")
+        print(f"  publish -> read, accepted {percentiles_us(latencies)}")
+        print(f"  mean latency {statistics.fmean(latencies) * 1e6:.1f} us")
+    print(f"receive path (decode + filter with plausibility, no network) {percentiles_us(receive_path(count))}")
+    seal_s, open_s = seal_costs(count)
+    print(f"record seal (sender)   {percentiles_us(seal_s)}")
+    print(f"record open (receiver) {percentiles_us(open_s)}")
 
 
 if __name__ == "__main__":

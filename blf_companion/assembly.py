@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from .control.formation import AxisParams, FormationController, VehicleLawParams
 from .mission import Mission
+from .neighbours import Plausibility
 
 
 def law_params(mission: Mission, vehicle_id: int, variant: str | None = None) -> VehicleLawParams:
@@ -27,6 +28,17 @@ def law_params(mission: Mission, vehicle_id: int, variant: str | None = None) ->
 def formation_controller(mission: Mission, vehicle_id: int, variant: str | None = None) -> FormationController:
     """A fresh per-vehicle controller."""
     return FormationController(law_params(mission, vehicle_id, variant))
+
+
+def neighbour_plausibility(mission: Mission) -> Plausibility:
+    """The physics every neighbour's states are checked against (companion.plausibility): the
+    acceleration bound is the fleet's largest thrust/mass plus gravity, times accel_margin."""
+    limits = mission.companion.plausibility
+    accel = max(v.max_thrust_n / v.mass_kg for v in mission.vehicles) + mission.gravity_mps2
+    return Plausibility(max_speed_mps=limits["max_speed_mps"], max_accel_mps2=limits["accel_margin"] * accel,
+                        position_tolerance_m=limits["position_tolerance_m"],
+                        velocity_tolerance_mps=limits["velocity_tolerance_mps"],
+                        jitter_s=limits["jitter_s"], faulty_after=limits["faulty_after"])
 
 
 def run_info(mission: Mission, *, mode: str, variant: str, status: str, events: list) -> dict:

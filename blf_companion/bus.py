@@ -8,7 +8,9 @@ Key expressions (DESIGN.md §3), with ``<fleet>`` the fleet name and ``<id>`` a 
     blf/<fleet>/mission/start   MissionStart record: the agreed mission time zero
 
 The records, the hostile-input filter and the loss rule are pure and live in
-:mod:`blf_companion.neighbours`; this module is the transport:
+:mod:`blf_companion.neighbours`; the MAC and replay-proof stamp around every payload in
+:mod:`blf_companion.record_seal` (with a fleet key, every record sent is sealed and every record
+received must open, else it is dropped and counted); this module is the transport:
 
 - ``NeighbourBus``: one zenoh session. Publisher on the own state key, one subscriber per
   neighbour (a ring of its newest samples, read into the filter by whoever reads the bus),
@@ -21,6 +23,7 @@ the companion's policy.
 from __future__ import annotations
 
 import json
+import logging
 import re
 import threading
 import time
@@ -31,11 +34,14 @@ from pathlib import Path
 
 import zenoh
 
-from .neighbours import (DEFAULT_STALE_AFTER_S, DecodeError, LossReason, MAX_VEHICLE_ID,
-                         MissionStart, NeighbourFilter, NeighbourState, StatusFlags, lost_neighbours)
+from .neighbours import (DEFAULT_STALE_AFTER_S, DecodeError, LossReason, MAX_VEHICLE_ID, MissionStart,
+                         NeighbourFilter, NeighbourState, Plausibility, StatusFlags, lost_neighbours)
+from .record_seal import RecordSeal
+
+log = logging.getLogger("blf_companion.bus")
 
 START_QUERY_PERIOD_S = 0.1  # late joiners re-ask for the mission start this often
-STATE_RING_CAPACITY = 16  # per neighbour: newest samples zenoh keeps between two reads of the bus
+STATE_RING_CAPACITY = 64  # per neighbour: newest samples zenoh keeps between two reads of the bus
 STATE_POLL_S = 0.005  # wait_for re-reads the state rings this often [s]
 
 _FLEET_NAME = re.compile(r"[A-Za-z0-9_-]+")  # no '/', '*', '$', '?', '#': one plain key chunk
@@ -121,12 +127,18 @@ class NeighbourBus:
         *,
         neighbour_timeout_s: float,
         stale_after_s: float | None = DEFAULT_STALE_AFTER_S,
+        plausibility: Plausibility | None = None,
+        fleet_key: bytes | None = None,
         clock: Callable[[], float] = time.monotonic,
+        wall_clock: Callable[[], float] = time.time,
         session: zenoh.Session | None = None,
     ):
         """``session``: an open session to share (vehicles flown by one process); its owner
         closes it, and :meth:`close` then only undeclares this bus' token, subscribers and
-        publisher. None: the bus opens its own from ``config`` and closes it."""
+        publisher. None: the bus opens its own from ``config`` and closes it.
+        ``fleet_key`` (32 bytes): seal what we send and accept only authentic records (see
+        record_seal; its replay window runs on ``wall_clock``); None: unauthenticated, loudly.
+        ``plausibility``: the physics neighbours' states are checked against (None: not checked)."""
         if not _FLEET_NAME.fullmatch(fleet):
             raise ValueError(f"fleet name {fleet!r} must match {_FLEET_NAME.pattern}")
         self.fleet = fleet
@@ -136,7 +148,14 @@ class NeighbourBus:
             raise ValueError(f"vehicle {vehicle_id} cannot be its own neighbour")
         self.neighbour_timeout_s = neighbour_timeout_s
         self._clock = clock
-        self._filter = NeighbourFilter(self.neighbour_ids, stale_after_s)
+        self._filter = NeighbourFilter(self.neighbour_ids, stale_after_s, plausibility)
+        self._seal = RecordSeal(fleet_key, clock=wall_clock) if fleet_key is not None else None
+        if self._seal is None:
+            log.warning("neighbour records are NOT authenticated (no fleet key): anyone who can "
+                        "reach the bus can forge them")
+        self._state_keys = {j: state_key(fleet, j) for j in self.neighbour_ids}
+        self._own_state_key = state_key(fleet, vehicle_id)
+        self._start_payload: bytes | None = None   # the accepted start, as received
         self._changed = threading.Condition()  # guards everything below; notified on any change
         self._alive: set[int] = set()
         self._start: MissionStart | None = None
@@ -209,7 +228,14 @@ class NeighbourBus:
                 if sample is None:
                     break
                 now = self._clock() if now is None else now
-                self._filter.offer(sender_id, sample.payload.to_bytes(), now)
+                payload = sample.payload.to_bytes()
+                if self._seal is not None:
+                    try:
+                        payload = self._seal.open(self._state_keys[sender_id], payload, NeighbourState.SIZE)
+                    except DecodeError as error:
+                        self._filter.reject(error.reason)
+                        continue
+                self._filter.offer(sender_id, payload, now)
 
     # -- zenoh callbacks (zenoh threads) ------------------------------------------------------
 
@@ -236,30 +262,48 @@ class NeighbourBus:
             self._record_start(reply.ok.payload.to_bytes())
 
     def _record_start(self, payload: bytes) -> None:
-        try:
-            start = MissionStart.decode(payload)
-        except DecodeError:
-            with self._changed:
+        """Take the first valid start as the mission's; count invalid ones. A copy of the known
+        start (our own put coming back, another vehicle's answer to a query) is no news."""
+        with self._changed:
+            if payload == self._start_payload:
+                return
+            try:
+                start = self._open_start(payload)
+            except DecodeError:
                 self._rejected_starts += 1
                 self._changed.notify_all()
-            return
-        with self._changed:
+                return
             if self._start is None:  # the first start seen is the mission's
-                self._start = start
+                self._start, self._start_payload = start, payload
                 self._changed.notify_all()
+
+    def _open_start(self, payload: bytes) -> MissionStart:
+        """Decode a start payload (call under the lock); with a key, authentic and, unless it
+        repeats the known start, new and within the window."""
+        if self._seal is None:
+            return MissionStart.decode(payload)
+        key = mission_start_key(self.fleet)
+        start = MissionStart.decode(self._seal.verify(key, payload, MissionStart.SIZE))
+        if start != self._start:
+            self._seal.open(key, payload, MissionStart.SIZE)
+        return start
+
+    def _sealed(self, key_expr: str, record: bytes) -> bytes:
+        return self._seal.seal(key_expr, record) if self._seal is not None else record
 
     def _on_state_query(self, query: zenoh.Query) -> None:
         # A watcher (the launcher's status board) polls instead of taking every record.
         record = self._last_record
         if record is not None:
-            query.reply(state_key(self.fleet, self.vehicle_id), record)
+            query.reply(self._own_state_key, record)
 
     def _on_start_query(self, query: zenoh.Query) -> None:
         # Late joiners ask; every bus that knows the start answers.
         with self._changed:
             start = self._start
-        if start is not None:
-            query.reply(query.key_expr, start.encode())
+            reply = None if start is None else self._sealed(mission_start_key(self.fleet), start.encode())
+        if reply is not None:
+            query.reply(query.key_expr, reply)
 
     # -- publishing -----------------------------------------------------------------------------
 
@@ -285,18 +329,20 @@ class NeighbourBus:
             self.vehicle_id, sequence, sample_time,
             tuple(position), tuple(velocity), tuple(error), tuple(error_rate), flags,
         )
-        record = self._last_record = state.encode()
+        record = self._last_record = self._sealed(self._own_state_key, state.encode())
         self._publisher.put(record)
         return state
 
     def publish_start(self, autopilot_t0_s: float, wall_t0_s: float) -> MissionStart:
         """Announce the mission start (see MissionStart) to the fleet, this bus included."""
         start = MissionStart(self.vehicle_id, autopilot_t0_s, wall_t0_s)
+        with self._changed:
+            payload = self._sealed(mission_start_key(self.fleet), start.encode())
+        self._record_start(payload)
         self._session.put(
-            mission_start_key(self.fleet), start.encode(),
+            mission_start_key(self.fleet), payload,
             congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.REAL_TIME,
         )
-        self._record_start(start.encode())
         return start
 
     # -- reading --------------------------------------------------------------------------------
@@ -331,10 +377,11 @@ class NeighbourBus:
             self._read_states()
             ages = self._filter.ages(self._clock() if now is None else now)
             alive = {j: j in self._alive for j in self.neighbour_ids}
-        return lost_neighbours(ages, alive, self.neighbour_timeout_s)
+            faulty = set(self._filter.faulty)
+        return lost_neighbours(ages, alive, self.neighbour_timeout_s, faulty)
 
     def counts(self) -> dict[str, int]:
-        """Received NeighbourStates per DropReason and ACCEPTED, plus ``rejected_starts``."""
+        """Received NeighbourStates per DropReason, ACCEPTED and MISSED, plus ``rejected_starts``."""
         with self._changed:
             self._read_states()
             return dict(self._filter.counts, rejected_starts=self._rejected_starts)

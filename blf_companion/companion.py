@@ -33,11 +33,13 @@ from typing import Callable
 import zenoh
 from pymavlink.dialects.v20 import common as mavlink
 
+from . import assembly
 from .bus import BusConfig, NeighbourBus, build_zenoh_config
 from .flight import EXIT_FAILED, Phase, VehicleFlight, serving
 from .link import COMPANION_COMPONENT, Link
 from .mission import Mission
 from .runlog import FlightStatus
+from .record_seal import load_fleet_key
 from .signing import load_signing_key
 
 log = logging.getLogger("blf_companion.companion_cli")
@@ -64,12 +66,15 @@ class Options:
     """mission length [s] (mission time at which end_action runs)"""
     signing_key: bytes | None = None
     """MAVLink 2 signing key, None: unsigned"""
+    fleet_key: bytes | None = None
+    """key authenticating neighbour records (record_seal), None: unauthenticated"""
 
 
 def resolve_options(mission: Mission, vehicle_id: int, *, autopilot_url: str | None = None,
                     zenoh_listen=None, zenoh_connect=None, zenoh_config: str | None = None,
                     zenoh_mode: str | None = None, log_dir: str | Path | None = None, duration_s: float | None = None,
-                    signing_key_file: str | None = None, environ=None) -> Options:
+                    signing_key_file: str | None = None, fleet_key_file: str | None = None,
+                    environ=None) -> Options:
     """Options from the mission file, overridden where an argument is given.
 
     Raises KeyError for an unknown vehicle, SigningKeyError for a bad key.
@@ -81,14 +86,15 @@ def resolve_options(mission: Mission, vehicle_id: int, *, autopilot_url: str | N
                     connect=tuple(zenoh_connect if zenoh_connect else zenoh.connect),
                     multicast_scouting=None if config_file else False,
                     zenoh_config_file=config_file, mode=zenoh_mode or zenoh.mode)
-    key = load_signing_key(signing_key_file or vehicle.signing_key_file,
-                           os.environ if environ is None else environ)
+    environ = os.environ if environ is None else environ
+    key = load_signing_key(signing_key_file or vehicle.signing_key_file, environ)
+    fleet_key = load_fleet_key(fleet_key_file or mission.companion.fleet_key_file, environ)
     return Options(
         autopilot_url=autopilot_url or vehicle.autopilot_url,
         bus=bus,
         log_dir=Path(log_dir or mission.companion.log_dir or Path("runs") / mission.fleet),
         duration_s=mission.duration_s if duration_s is None else float(duration_s),
-        signing_key=key)
+        signing_key=key, fleet_key=fleet_key)
 
 
 def default_link(mission: Mission, vehicle_id: int, options: Options) -> Link:
@@ -108,7 +114,9 @@ def default_link(mission: Mission, vehicle_id: int, options: Options) -> Link:
 def default_bus(mission: Mission, vehicle_id: int, options: Options, session=None) -> NeighbourBus:
     """The zenoh neighbour bus of ``vehicle_id`` (on its own session, or on ``session``)."""
     return NeighbourBus(options.bus, mission.fleet, vehicle_id, mission.neighbours(vehicle_id),
-                        neighbour_timeout_s=mission.companion.neighbour_timeout_s, session=session)
+                        neighbour_timeout_s=mission.companion.neighbour_timeout_s,
+                        plausibility=assembly.neighbour_plausibility(mission), fleet_key=options.fleet_key,
+                        session=session)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -24,8 +24,10 @@ def build_parser() -> argparse.ArgumentParser:
                     "streamed as SET_ATTITUDE_TARGET. Settings come from the mission file; the "
                     "flags below override them.",
         epilog="MAVLink signing key: the vehicle's signing_key_file in the mission, else "
-               "$BLF_MAVLINK_KEY_FILE (a path), else $BLF_MAVLINK_KEY (64 hex digits); never on "
-               "the command line. Exit status: 0 mission completed or stopped by SIGINT/SIGTERM "
+               "$BLF_MAVLINK_KEY_FILE (a path), else $BLF_MAVLINK_KEY (64 hex digits); fleet key "
+               "(authenticates neighbour records): companion.fleet_key_file, else "
+               "$BLF_FLEET_KEY_FILE, else $BLF_FLEET_KEY; keys are never on the command line, "
+               "only paths. Exit status: 0 mission completed or stopped by SIGINT/SIGTERM "
                "(the vehicle is first handed to companion.stop_action, Hold by default), 1 the "
                "mission failed (fail-safe, timeout, "
                "link lost), 2 bad input.")
@@ -62,6 +64,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--signing-key-file", default=None, metavar="PATH",
                         help="file holding the MAVLink 2 signing key (32 raw bytes or 64 hex digits); "
                              "overrides the mission's signing_key_file")
+    parser.add_argument("--fleet-key-file", default=None, metavar="PATH",
+                        help="file holding the fleet key that authenticates neighbour records (32 raw "
+                             "bytes or 64 hex digits); overrides companion.fleet_key_file. Without "
+                             "any fleet key the records are unauthenticated (a warning says so)")
     parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"],
                         help="log verbosity (INFO shows everything the companion does)")
     return parser
@@ -117,7 +123,8 @@ def main(argv: list[str] | None = None) -> int:
         options = {vid: resolve_options(
             mission, vid, autopilot_url=urls[vid], zenoh_listen=args.zenoh_listen,
             zenoh_connect=args.zenoh_connect, zenoh_config=args.zenoh_config, zenoh_mode=args.zenoh_mode,
-            log_dir=args.log_dir, duration_s=args.duration, signing_key_file=args.signing_key_file)
+            log_dir=args.log_dir, duration_s=args.duration, signing_key_file=args.signing_key_file,
+            fleet_key_file=args.fleet_key_file)
             for vid in vehicle_ids}
     except (MissionError, SigningKeyError, ValueError) as error:
         print(f"blf-companion: {error}", file=sys.stderr)

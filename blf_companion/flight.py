@@ -31,10 +31,15 @@ the second half does the bookkeeping off the latency path (our state on the bus,
 and the phase logic. Mission time is the autopilot's clock minus the agreed time zero; before
 the start it is held at 0.
 
-Neighbour samples: a neighbour whose samples stop for neighbour_timeout_s, whose liveliness
-token disappears, or that reports HOLD/LANDING after its mission clock started, is lost (except
-in the mission's last END_GRACE_S, when neighbours that end first hold and exit); the policy is
-``hold``, ``land`` or ``continue`` (its barrier terms are dropped, loudly).
+Neighbour samples: a neighbour whose samples stop for neighbour_timeout_s (by the time they were
+received, or by their mission time against ours), whose liveliness token disappears, whose
+samples keep failing the physics (neighbours.Plausibility), or that reports HOLD/LANDING after
+its mission clock started, is lost (except in the mission's last END_GRACE_S, when neighbours
+that end first hold and exit); the policy is ``hold``, ``land`` or ``continue`` (its barrier
+terms are dropped, loudly). In WAIT_START and TRACK this is evaluated before every control step,
+so no setpoint is ever computed from a sample older than neighbour_timeout_s (after a stall of
+the process, the first thing that runs is this evaluation); in every phase a step leaves out a
+neighbour sample that old.
 
 Logs (``log_dir``): controller_<id>.csv (runlog.CONTROLLER_COLUMNS) and, on close,
 companion_<id>.json (status, events, counters, latency).
@@ -323,11 +328,15 @@ class VehicleFlight:
         if self.hover_point is not None:
             p_d, v_d, a_d, j_d = join_reference(p_d, v_d, a_d, j_d, self.hover_point, t,
                                                 self.settings.join_s)
-        neighbours, age_max_s = [], -math.inf
         states = self.bus.latest_states()
+        if self.phase in (Phase.WAIT_START, Phase.TRACK) and self._check_engaged_and_neighbours(states):
+            return None                           # the fail-safe has the vehicle: nothing is sent
+        neighbours, age_max_s = [], -math.inf
+        received_ages = self.bus.ages()
+        timeout_s = self.settings.neighbour_timeout_s
         for j in self.neighbours:
             state = states[j]
-            if state is not None:
+            if state is not None and received_ages[j] <= timeout_s and not self._stale(state, t):
                 age_s = t - state.sample_time
                 e_j, de_j = predict_neighbour_error(state.error, state.error_rate, age_s)
                 neighbours.append((j, e_j, de_j))
@@ -555,9 +564,15 @@ class VehicleFlight:
             self._hand_back(self.settings.end_action)
             self.enter(Phase.END)
 
-    def _check_engaged_and_neighbours(self) -> bool:
-        """In WAIT_START / TRACK: the autopilot still in OFFBOARD, every used neighbour alive.
-        Applies the loss policy; True when the phase changed."""
+    def _stale(self, state, t: float) -> bool:
+        """A started neighbour's sample whose mission time lags ours by more than the timeout."""
+        return (self.t0_autopilot_s is not None and state.sample_time > 0.0
+                and t - state.sample_time > self.settings.neighbour_timeout_s)
+
+    def _check_engaged_and_neighbours(self, states: dict | None = None) -> bool:
+        """In WAIT_START / TRACK: the autopilot still in OFFBOARD, every used neighbour alive,
+        fresh and plausible (``states``: the bus' latest, if just read). Applies the loss policy;
+        True when the phase changed."""
         if self.offboard.state is OffboardState.FAILED:
             self.event(EventKind.FAILSAFE, f"autopilot took the vehicle back: {self.offboard.failure}", logging.ERROR)
             self.status, self.exit_code = FlightStatus.FAILSAFE, EXIT_FAILED
@@ -566,10 +581,13 @@ class VehicleFlight:
             return True
         if self.mission_time_s >= self.duration_s - END_GRACE_S:
             return False    # neighbours ending first (they hold, then exit) are not losses
+        states = self.bus.latest_states() if states is None else states
         lost = {j: reason.value for j, reason in self.bus.lost().items() if j in self.neighbours}
         lost.update({j: reason for j, reason in stopped_neighbours(
-            self.bus.latest_states(), self.t0_autopilot_s is not None).items()
-            if j in self.neighbours and j not in lost})
+            states, self.t0_autopilot_s is not None).items() if j in self.neighbours and j not in lost})
+        lost.update({j: f"stale: its sample is {1e3 * (self.mission_time_s - states[j].sample_time):.0f} ms "
+                        f"behind our mission time" for j in self.neighbours
+                     if j not in lost and states[j] is not None and self._stale(states[j], self.mission_time_s)})
         if not lost:
             return False
         detail = ", ".join(f"vehicle {j} ({reason})" for j, reason in sorted(lost.items()))

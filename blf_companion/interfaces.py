@@ -131,6 +131,8 @@ class LinkCounters:
     """signature timestamp not newer than the stream's last"""
     other_source: int = 0
     """valid frames from a system/component other than the autopilot"""
+    other_address: int = 0
+    """datagrams from an address other than the autopilot's (dropped unread; udpin links)"""
     setpoints_sent: int = 0
 
     def as_dict(self) -> dict[str, int]:
@@ -196,6 +198,9 @@ class NeighbourLink(Protocol):
 
     def alive(self, vehicle_id: int) -> bool:
         """Is the neighbour's liveliness token present?"""
+
+    def ages(self) -> dict[int, float]:
+        """Seconds since each neighbour's latest accepted sample was received (inf if never)."""
 
     def lost(self) -> dict[int, LossReason]:
         """Lost neighbours and why."""

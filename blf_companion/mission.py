@@ -230,6 +230,13 @@ class CompanionConfig:
     """end_action land: stop waiting for the disarm after this time [s]"""
     margin_warning: float
     """warn when the smallest barrier margin (Omega - d)/Omega falls below this [-]"""
+    fleet_key_file: str | None
+    """file of the fleet key that authenticates neighbour records (record_seal); None: the
+    environment's ($BLF_FLEET_KEY_FILE / $BLF_FLEET_KEY), else records are unauthenticated"""
+    plausibility: dict
+    """limits a neighbour's successive states must respect (assembly.neighbour_plausibility):
+    max_speed_mps [m/s], accel_margin [-] on thrust/mass + g, position_tolerance_m [m],
+    velocity_tolerance_mps [m/s], jitter_s [s], faulty_after [samples in a row]"""
 
 
 @dataclass(frozen=True, eq=False)
@@ -664,6 +671,13 @@ SCHEMA = Section({
         "fleet_timeout_s": Key(positive, 60.0),
         "land_timeout_s": Key(positive, 60.0),
         "margin_warning": Key(number(gt=0, lt=1), 0.05),
+        "fleet_key_file": Key(nullable(text(r".+")), None),
+        "plausibility": Section({"max_speed_mps": Key(positive, 15.0),
+                                 "accel_margin": Key(number(ge=1), 2.0),
+                                 "position_tolerance_m": Key(positive, 0.1),
+                                 "velocity_tolerance_mps": Key(positive, 0.5),
+                                 "jitter_s": Key(non_negative, 0.02),
+                                 "faulty_after": Key(integer(ge=1), 5)}),
     }),
 })
 """Every key of a mission file. A key with no default is required."""

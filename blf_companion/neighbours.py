@@ -2,8 +2,12 @@
 
 - ``NeighbourState`` / ``MissionStart``: the wire records (``encode()`` / ``decode()``).
 - ``NeighbourFilter``: keeps the latest good sample per neighbour and drops (and counts per
-  ``DropReason``) anything malformed, foreign, replayed or stale.
-- ``lost_neighbours()``: the pure loss decision (timeout vs token gone).
+  ``DropReason``) anything malformed, foreign, replayed, stale or physically implausible
+  (``Plausibility``); a neighbour whose samples keep failing the physics is marked faulty.
+- ``lost_neighbours()``: the pure loss decision (token gone, timeout, faulty).
+
+Authentication (the MAC and replay-proof stamp around each record) is the transport's:
+:mod:`blf_companion.record_seal`, applied by the Zenoh bus before the filter sees a payload.
 
 Every neighbour transport uses them: the Zenoh bus (:mod:`blf_companion.bus`) on a vehicle, the
 in-memory bus of the lockstep simulator (:mod:`sim_plant.lockstep`) offline.
@@ -51,9 +55,16 @@ class DropReason(enum.StrEnum):
     REPLAY = "replay"  # sequence not newer than the latest accepted (duplicate/out of order)
     STALE = "stale"  # sample time older than the latest accepted, or too old for our clock
     FUTURE = "future"  # sample time too far ahead of our clock
+    UNSIGNED = "unsigned"  # no MAC although the fleet authenticates its records
+    BAD_MAC = "bad_mac"  # MAC does not match the fleet key (forged or corrupted)
+    OLD_STAMP = "old_stamp"  # authenticated stamp not newer than the sender's last (a replay)
+    OUT_OF_WINDOW = "out_of_window"  # authenticated stamp too far from our wall clock
+    IMPLAUSIBLE = "implausible"  # state inconsistent with the previous one and the physics
 
 
 ACCEPTED = "accepted"  # the counts key of accepted samples
+MISSED = "missed"  # counts key: a sender's records never seen (sequence gaps: lost in transit,
+                   # or overwritten in the receiver's ring before it was read)
 
 
 class DecodeError(ValueError):
@@ -182,6 +193,43 @@ class MissionStart:
 
 
 @dataclass(frozen=True, slots=True)
+class Plausibility:
+    """The physics a neighbour's consecutive accepted states must respect.
+
+    With dt = max(sample-time step, receive-time step) + ``jitter_s`` between the previous
+    accepted state (p0, v0) and a new one (p1, v1) [m, m/s; ENU world]:
+
+        |v1| <= max_speed_mps + velocity_tolerance_mps
+        |v1 - v0| <= max_accel_mps2 dt + velocity_tolerance_mps
+        |p1 - p0| <= max(|v0|, |v1|) dt + max_accel_mps2 dt^2 / 2 + position_tolerance_m
+
+    ``faulty_after`` implausible samples in a row mark the neighbour faulty (a loss).
+    """
+
+    max_speed_mps: float          # fastest a vehicle of the fleet may fly [m/s]
+    max_accel_mps2: float         # bound on |acceleration| (thrust/mass + g, with margin) [m/s^2]
+    position_tolerance_m: float   # telemetry noise and rounding allowance [m]
+    velocity_tolerance_mps: float  # [m/s]
+    jitter_s: float = 0.02        # transport jitter added to every dt [s]
+    faulty_after: int = 5         # implausible samples in a row that make a neighbour faulty
+
+    def violation(self, previous: NeighbourState, previous_receive_s: float, state: NeighbourState,
+                  receive_s: float) -> str | None:
+        """Why ``state`` cannot follow ``previous`` (receive times [s; receiver's clock]), or None."""
+        dt = max(state.sample_time - previous.sample_time, receive_s - previous_receive_s, 0.0) + self.jitter_s
+        speed0, speed1 = math.hypot(*previous.velocity), math.hypot(*state.velocity)
+        if speed1 > self.max_speed_mps + self.velocity_tolerance_mps:
+            return f"speed {speed1:.2f} m/s above {self.max_speed_mps:g}"
+        dv = math.dist(state.velocity, previous.velocity)
+        if dv > self.max_accel_mps2 * dt + self.velocity_tolerance_mps:
+            return f"velocity jumped {dv:.2f} m/s in {dt * 1e3:.0f} ms"
+        dp = math.dist(state.position, previous.position)
+        if dp > max(speed0, speed1) * dt + 0.5 * self.max_accel_mps2 * dt * dt + self.position_tolerance_m:
+            return f"position jumped {dp:.3f} m in {dt * 1e3:.0f} ms"
+        return None
+
+
+@dataclass(frozen=True, slots=True)
 class _Received:
     state: NeighbourState
     receive_time: float  # [s; receiver's clock, monotonic]
@@ -201,15 +249,23 @@ class NeighbourFilter:
     5. when the receiver's own mission time t_own is known and ``stale_after_s`` is not None:
        t_own - stale_after_s <= sample_time (else STALE) and
        sample_time <= t_own + stale_after_s (else FUTURE; one sample from the far future would
-       make every later honest sample look stale).
+       make every later honest sample look stale);
+    6. with ``plausibility``, it is physically reachable from j's previous accepted state (else
+       IMPLAUSIBLE; ``faulty_after`` of them in a row put j in ``faulty``).
 
-    Rejected samples change nothing but ``counts``.
+    Rejected samples change nothing but ``counts`` (and the implausible run). Accepted ones
+    whose sequence skips numbers add the gap to ``counts[MISSED]``.
     """
 
-    def __init__(self, neighbour_ids: Iterable[int], stale_after_s: float | None = DEFAULT_STALE_AFTER_S):
+    def __init__(self, neighbour_ids: Iterable[int], stale_after_s: float | None = DEFAULT_STALE_AFTER_S,
+                 plausibility: Plausibility | None = None):
         self.neighbour_ids = frozenset(neighbour_ids)
         self.stale_after_s = stale_after_s
-        self.counts: dict[str, int] = {reason.value: 0 for reason in DropReason} | {ACCEPTED: 0}
+        self.plausibility = plausibility
+        self.counts: dict[str, int] = {reason.value: 0 for reason in DropReason} | {ACCEPTED: 0, MISSED: 0}
+        self.faulty: dict[int, str] = {}
+        """neighbour id -> why its samples stopped making physical sense (cleared by forget)"""
+        self._implausible_run: dict[int, int] = {}
         self._latest: dict[int, _Received] = {}
         self._own_time: float | None = None
 
@@ -225,6 +281,10 @@ class NeighbourFilter:
         reason = self._rejection(sender_id, payload, receive_time)
         self.counts[reason.value if reason else ACCEPTED] += 1
         return reason
+
+    def reject(self, reason: DropReason) -> None:
+        """Count a payload the transport dropped before the filter (e.g. a bad MAC)."""
+        self.counts[reason.value] += 1
 
     def _rejection(self, sender_id: int, payload: bytes, receive_time: float) -> DropReason | None:
         if sender_id not in self.neighbour_ids:
@@ -246,6 +306,16 @@ class NeighbourFilter:
                 return DropReason.STALE
             if state.sample_time > self._own_time + self.stale_after_s:
                 return DropReason.FUTURE
+        if previous is not None and self.plausibility is not None:
+            why = self.plausibility.violation(previous.state, previous.receive_time, state, receive_time)
+            if why is not None:
+                run = self._implausible_run[sender_id] = self._implausible_run.get(sender_id, 0) + 1
+                if run >= self.plausibility.faulty_after and sender_id not in self.faulty:
+                    self.faulty[sender_id] = f"{run} implausible samples in a row, last: {why}"
+                return DropReason.IMPLAUSIBLE
+            self._implausible_run[sender_id] = 0
+        if previous is not None:
+            self.counts[MISSED] += state.sequence - previous.state.sequence - 1
         self._latest[sender_id] = _Received(state, receive_time)
         return None
 
@@ -253,6 +323,8 @@ class NeighbourFilter:
         """Drop everything known about a neighbour (its session ended; a new one restarts at
         sequence 0 and must not be taken for a replay)."""
         self._latest.pop(vehicle_id, None)
+        self._implausible_run.pop(vehicle_id, None)
+        self.faulty.pop(vehicle_id, None)
 
     def latest(self, vehicle_id: int) -> NeighbourState | None:
         """The neighbour's latest accepted state, or None if none yet."""
@@ -276,22 +348,28 @@ class LossReason(enum.StrEnum):
 
     TOKEN_GONE = "token_gone"  # no liveliness token (its session closed, or was never seen)
     TIMEOUT = "timeout"  # token present but no accepted sample within the timeout
+    FAULTY = "faulty"  # its samples keep failing the plausibility checks
 
 
 def lost_neighbours(
-    ages: Mapping[int, float], alive: Mapping[int, bool], timeout_s: float
+    ages: Mapping[int, float], alive: Mapping[int, bool], timeout_s: float,
+    faulty: Iterable[int] = (),
 ) -> dict[int, LossReason]:
     """Which neighbours are lost, and why. Neighbours not in the result are healthy.
 
     ``ages``: seconds since each neighbour's latest sample (NeighbourFilter.ages);
-    ``alive``: whether its liveliness token is present. A missing token wins over a timeout:
-    it is the definitive signal, the timeout the fast one (a silent link keeps the token until
-    zenoh's lease expires, 10 s by default).
+    ``alive``: whether its liveliness token is present; ``faulty``: neighbours whose samples
+    stopped making physical sense (NeighbourFilter.faulty). A missing token wins over a fault,
+    a fault over a timeout: the token is the definitive signal, the timeout the fast one (a
+    silent link keeps the token until zenoh's lease expires, 10 s by default).
     """
+    faulty = frozenset(faulty)
     lost = {}
     for vehicle_id in ages.keys() | alive.keys():
         if not alive.get(vehicle_id, False):
             lost[vehicle_id] = LossReason.TOKEN_GONE
+        elif vehicle_id in faulty:
+            lost[vehicle_id] = LossReason.FAULTY
         elif ages.get(vehicle_id, math.inf) > timeout_s:
             lost[vehicle_id] = LossReason.TIMEOUT
     return lost

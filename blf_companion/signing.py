@@ -32,14 +32,16 @@ class SigningKeyError(ValueError):
     """A signing key that cannot be read or has the wrong length."""
 
 
-def load_signing_key(path: str | os.PathLike | None, environ=os.environ) -> bytes | None:
-    """The 32-byte MAVLink 2 signing key, or None for no signing.
+def load_signing_key(path: str | os.PathLike | None, environ=os.environ, *,
+                     file_env: str = KEY_FILE_ENV, hex_env: str = KEY_HEX_ENV) -> bytes | None:
+    """A 32-byte key (by default the MAVLink 2 signing key), or None for none.
 
     From ``path`` if given (32 raw bytes or 64 hex digits), else from the file named by
-    $BLF_MAVLINK_KEY_FILE, else from $BLF_MAVLINK_KEY (64 hex digits). Same rules as sim-plant.
+    $``file_env`` ($BLF_MAVLINK_KEY_FILE), else from $``hex_env`` ($BLF_MAVLINK_KEY, 64 hex
+    digits). Same rules as sim-plant; the fleet's record key (record_seal) uses them too.
     """
-    if path is None and environ.get(KEY_FILE_ENV):
-        path = environ[KEY_FILE_ENV]
+    if path is None and environ.get(file_env):
+        path = environ[file_env]
     if path is not None:
         try:
             data = Path(path).read_bytes()
@@ -48,8 +50,8 @@ def load_signing_key(path: str | os.PathLike | None, environ=os.environ) -> byte
         if len(data) == 32:
             return data
         return _key_from_hex(data.decode("ascii", "replace").strip(), f"signing key file {path}")
-    if environ.get(KEY_HEX_ENV):
-        return _key_from_hex(environ[KEY_HEX_ENV].strip(), f"${KEY_HEX_ENV}")
+    if environ.get(hex_env):
+        return _key_from_hex(environ[hex_env].strip(), f"${hex_env}")
     return None
 
 

@@ -28,11 +28,11 @@ from collections.abc import Iterator
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from blf_companion import frames
+from blf_companion import assembly, frames
 from blf_companion.interfaces import AutopilotStatus, Command, CommandResult, LinkCounters, Telemetry
 from blf_companion.mission import Mission
 from blf_companion.neighbours import (DEFAULT_STALE_AFTER_S, LossReason, MissionStart, NeighbourFilter,
-                                      NeighbourState, StatusFlags, lost_neighbours)
+                                      NeighbourState, Plausibility, StatusFlags, lost_neighbours)
 from sim_plant import build
 from sim_plant.autopilot import ACCEPTED
 from sim_plant.dynamics import FleetState
@@ -63,7 +63,8 @@ class LockstepWorld(FleetSim):
         link_config = mission.simulation.neighbour_link
         self.network = MemoryNetwork(self.time, link_config.delay_s, link_config.drop_probability,
                                      seed=mission.simulation.seed)
-        self.buses = [self.network.bus(vid, mission.neighbours(vid), mission.companion.neighbour_timeout_s)
+        self.buses = [self.network.bus(vid, mission.neighbours(vid), mission.companion.neighbour_timeout_s,
+                                       assembly.neighbour_plausibility(mission))
                       for vid in mission.vehicle_ids]
 
     def announce_release(self) -> None:
@@ -200,8 +201,9 @@ class MemoryNetwork:
         self.buses: dict[int, MemoryBus] = {}
         self.start: MissionStart | None = None
 
-    def bus(self, vehicle_id: int, neighbour_ids, neighbour_timeout_s: float) -> MemoryBus:
-        bus = MemoryBus(self, vehicle_id, neighbour_ids, neighbour_timeout_s)
+    def bus(self, vehicle_id: int, neighbour_ids, neighbour_timeout_s: float,
+            plausibility: Plausibility | None = None) -> MemoryBus:
+        bus = MemoryBus(self, vehicle_id, neighbour_ids, neighbour_timeout_s, plausibility)
         self.buses[vehicle_id] = bus
         self.alive.add(vehicle_id)
         return bus
@@ -232,11 +234,12 @@ class MemoryNetwork:
 class MemoryBus:
     """One vehicle's end of a :class:`MemoryNetwork` (a :class:`~blf_companion.interfaces.NeighbourLink`)."""
 
-    def __init__(self, network: MemoryNetwork, vehicle_id: int, neighbour_ids, neighbour_timeout_s: float):
+    def __init__(self, network: MemoryNetwork, vehicle_id: int, neighbour_ids, neighbour_timeout_s: float,
+                 plausibility: Plausibility | None = None):
         self.network, self.vehicle_id = network, vehicle_id
         self.neighbour_ids = frozenset(neighbour_ids)
         self.neighbour_timeout_s = neighbour_timeout_s
-        self.filter = NeighbourFilter(self.neighbour_ids, DEFAULT_STALE_AFTER_S)
+        self.filter = NeighbourFilter(self.neighbour_ids, DEFAULT_STALE_AFTER_S, plausibility)
         self._sequence = 0
         self._seen_alive: set[int] = set()
 
@@ -279,10 +282,15 @@ class MemoryBus:
     def alive(self, vehicle_id: int) -> bool:
         return vehicle_id in self.network.alive
 
+    def ages(self) -> dict[int, float]:
+        self._read()
+        return self.filter.ages(self.network.clock())
+
     def lost(self) -> dict[int, LossReason]:
         self._read()
         alive = {j: j in self.network.alive for j in self.neighbour_ids}
-        return lost_neighbours(self.filter.ages(self.network.clock()), alive, self.neighbour_timeout_s)
+        return lost_neighbours(self.filter.ages(self.network.clock()), alive, self.neighbour_timeout_s,
+                               self.filter.faulty)
 
     def neighbours_ready(self) -> bool:
         self._read()

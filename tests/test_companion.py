@@ -173,6 +173,9 @@ class FakeBus:
     def alive(self, vehicle_id):
         return vehicle_id in self.alive_ids
 
+    def ages(self):
+        return {j: 0.0 if j in self.states else math.inf for j in self.neighbour_ids}
+
     def neighbours_ready(self):
         return all(j in self.alive_ids and j in self.states for j in self.neighbour_ids)
 
