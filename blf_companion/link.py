@@ -8,6 +8,9 @@ Layers, from small to large:
 - :class:`~blf_companion.interfaces.Command` (one COMMAND_LONG), retried like MAVSDK (0.5 s timeout, 3 tries, the
   ``confirmation`` field counting retransmissions); commands with the same id are sent one at a
   time (a COMMAND_ACK names only the command id).
+- :class:`UdpPeerSocket`: the ``udpin:`` transport, bound exclusively and answering only its
+  autopilot (pymavlink's own UDP server shares its port with any process that asks and streams
+  to every address that ever sent it a byte).
 - :class:`Link`: transport by pymavlink URL (``udpin:``, ``udpout:``, ``tcp:``, serial), codec,
   signing, autopilot status from HEARTBEAT, telemetry pairing, setpoints, silence detection.
 
@@ -29,6 +32,7 @@ import logging
 import math
 import os
 import select
+import socket
 import struct
 import time
 from pathlib import Path
@@ -82,6 +86,84 @@ class Tlog:
 
 
 # ---------------------------------------------------------------------------------------------
+# The udpin transport
+# ---------------------------------------------------------------------------------------------
+
+
+class UdpPeerSocket:
+    """A ``udpin:HOST:PORT`` transport that only its autopilot can use.
+
+    - Bound without SO_REUSEADDR: while it is open no other process can bind the port (a second
+      instance fails with EADDRINUSE instead of silently taking the vehicle's telemetry).
+    - One peer: until :meth:`lock_to_last_sender` (the Link calls it at the autopilot's first
+      valid HEARTBEAT: with signing on, a verified one) every datagram is read and nothing is
+      sent; afterwards datagrams from any other address are dropped unparsed and counted in
+      ``counters.other_address``, and everything is sent to the peer alone.
+    - Only while the autopilot is lost (silent past the link timeout; :meth:`unlock`) are other
+      senders read again, so that an autopilot restarted on another port is found at its next
+      valid HEARTBEAT; replies still go to the old peer until then. (Unsigned, a rogue sender
+      could win that race; with signing it cannot produce a valid heartbeat.)
+    """
+
+    def __init__(self, host: str, port: int, counters: LinkCounters):
+        family = socket.AF_INET6 if ":" in host else socket.AF_INET
+        self.sock = socket.socket(family, socket.SOCK_DGRAM)
+        try:
+            self.sock.bind((host, port))
+        except OSError:
+            self.sock.close()
+            raise
+        self.sock.setblocking(False)
+        self.fd = self.sock.fileno()
+        self.counters = counters
+        self.peer: tuple | None = None
+        """the autopilot's address, once locked"""
+        self.locked = False
+        self.last_sender: tuple | None = None
+        """sender of the latest datagram returned"""
+
+    def recv(self, size: int) -> bytes:
+        """The next datagram from the peer (before the lock: from anyone), b"" if none waits."""
+        while True:
+            try:
+                data, address = self.sock.recvfrom(size)
+            except BlockingIOError:
+                return b""
+            if address == self.peer or not self.locked:
+                self.last_sender = address
+                return data
+            self.counters.other_address += 1
+
+    def lock_to_last_sender(self) -> None:
+        """Accept (and answer) only the sender of the latest datagram read from now on."""
+        if self.last_sender is not None and not self.locked:
+            self.peer, self.locked = self.last_sender, True
+            log.info("MAVLink peer locked to %s:%d; other senders are dropped", *self.peer[:2])
+
+    def unlock(self) -> None:
+        """The autopilot is lost: read other senders again until the next lock."""
+        self.locked = False
+
+    def write(self, frame: bytes) -> None:
+        if self.peer is not None:
+            self.sock.sendto(frame, self.peer)
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def open_transport(url: str, counters: LinkCounters, *, source_system: int, source_component: int):
+    """The transport for a pymavlink URL: ``udpin:HOST:PORT`` as a :class:`UdpPeerSocket`, any
+    other form (udpout, tcp, serial) through pymavlink. Raises OSError (e.g. the port is taken)."""
+    if url.startswith("udpin:"):
+        host, _, port = url[len("udpin:"):].rpartition(":")
+        if not port.isdigit():
+            raise OSError(f"{url}: expected udpin:HOST:PORT")
+        return UdpPeerSocket(host.strip("[]") or "0.0.0.0", int(port), counters)
+    return mavutil.mavlink_connection(url, source_system=source_system, source_component=source_component)
+
+
+# ---------------------------------------------------------------------------------------------
 # The link
 # ---------------------------------------------------------------------------------------------
 
@@ -113,8 +195,9 @@ class Link:
         self.silence_timeout_s = silence_timeout_s
         self.stream_intervals_us = dict(stream_intervals_us or {})
         self._clock = clock
-        self._transport = transport if transport is not None else mavutil.mavlink_connection(
-            url, source_system=source_system, source_component=source_component)
+        self.counters = LinkCounters()
+        self._transport = transport if transport is not None else open_transport(
+            url, self.counters, source_system=source_system, source_component=source_component)
         self._tx = M.MAVLink(None, srcSystem=source_system, srcComponent=source_component)
         self._rx = M.MAVLink(None)           # decoder only: signatures are checked below
         self._rx.robust_parsing = True
@@ -122,7 +205,6 @@ class Link:
         if self.signing is not None:
             self.signing.configure_sender(self._tx)
         self.tlog = Tlog(tlog_path) if tlog_path is not None else None
-        self.counters = LinkCounters()
         self.status = AutopilotStatus()
         self.connected = False
         self.connects = 0
@@ -245,6 +327,9 @@ class Link:
         status.system_status = message.system_status
         status.heartbeats += 1
         if not self.connected:
+            lock = getattr(self._transport, "lock_to_last_sender", None)
+            if lock is not None:
+                lock()
             self.connected = True
             self.connects += 1
             log.info("autopilot system %d %s (heartbeat)", self.target_system,
@@ -274,6 +359,9 @@ class Link:
         now = self._clock()
         if self.connected and now - self.last_heard_s > self.silence_timeout_s:
             self.connected = False
+            unlock = getattr(self._transport, "unlock", None)
+            if unlock is not None:
+                unlock()
             self._attitude = self._position = None
             log.warning("autopilot silent for %.1f s: link lost, setpoint stream stopped; "
                         "waiting for its heartbeat", now - self.last_heard_s)

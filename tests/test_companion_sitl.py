@@ -351,10 +351,35 @@ def test_unsigned_setpoints_are_ignored_when_signing_is_on(sitl_factory, tmp_pat
         hostile.close()
     assert sitl.wait_companions(timeout=30) == {1: 0}
     assert_safe_and_converged(sitl, duration)
-    assert sitl.summary(1)["link"]["unsigned"] >= 100
+    # The fake telemetry came from another address than the autopilot's: dropped unread.
+    assert sitl.summary(1)["link"]["other_address"] >= 100
     # The autopilot counted the unsigned frames as signing failures (SYS_STATUS.errors_count2).
     tlog = mavutil.mavlink_connection(str(sitl.run / "mavlink_1.tlog"))
     failures = 0
     while (status := tlog.recv_match(type="SYS_STATUS")) is not None:
         failures = max(failures, status.errors_count2)
     assert failures >= 100
+
+
+def test_a_stalled_and_resumed_companion_never_steps_on_stale_neighbour_data(sitl_factory):
+    """SIGSTOP one companion for 0.6 s in TRACK, then SIGCONT: its first act is the fail-safe
+    evaluation, so every setpoint it ever sent used neighbour data younger than the timeout;
+    its neighbours, which lost it, hold too."""
+    sitl = sitl_factory(paper(vehicle_ids=(1, 2), duration=30.0), speed=1.0, companion={"end_action": "hold"})
+    timeout_ms = 1e3 * sitl.mission["companion"].get("neighbour_timeout_s", 0.2)
+    sitl.start_all()
+    wait_for(lambda: sitl.tracking(1) and sitl.tracking(2), 30, "tracking")
+    wait_for(lambda: len(sitl.controller(1)["t_s"]) > 100, 10, "a second of tracking rows")
+    stalled = sitl.companions[1]
+    stalled.send_signal(signal.SIGSTOP)
+    try:       # (event kinds are logged as "<kind>: <detail>")
+        wait_for(lambda: "neighbour_lost:" in sitl.companion_log(2), 5, "vehicle 2 losing vehicle 1")
+    finally:
+        stalled.send_signal(signal.SIGCONT)
+    wait_for(lambda: "failsafe:" in sitl.companion_log(1), 10, "vehicle 1's fail-safe")
+    for process in sitl.companions.values():
+        process.send_signal(signal.SIGTERM)
+    assert sitl.wait_companions(timeout=30) == {1: 1, 2: 1}       # both left for a fail-safe
+    ages = sitl.controller(1)["neighbour_age_max_ms"]
+    assert len(ages) > 100 and np.nanmax(ages) <= timeout_ms
+    assert sitl.events(1, "failsafe") and sitl.events(2, "failsafe")

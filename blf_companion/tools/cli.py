@@ -55,6 +55,12 @@ def _fleet_parser() -> argparse.ArgumentParser:
                           "loop serves them). Needs the router, so applies above 5 vehicles. "
                           "Default 1: one process per vehicle, as on real vehicles")
     run.add_argument("--quiet", action="store_true", help="no live status")
+    run.add_argument("--key-file", type=Path, default=None, metavar="PATH",
+                     help="key (32 raw bytes or 64 hex digits) that signs MAVLink and authenticates the "
+                          "neighbour records; default: a fresh key per run, RUN/fleet.key (mode 0600)")
+    run.add_argument("--unsigned", action="store_true",
+                     help="no MAVLink signing, no record authentication (a warning says so): any "
+                          "process on the machine can then command the vehicles")
 
     sim = sub.add_parser(
         "simulate", help="fly the mission offline: the companions' own flight logic over sim_plant, in lockstep",
@@ -234,7 +240,8 @@ def _simulate(args) -> int:
 
 
 def _run(args) -> int:
-    from .fleet import run_fleet
+    from ..signing import SigningKeyError
+    from .fleet import PortsTaken, run_fleet
 
     mission, _ = _load(args.config)
     if mission is None:
@@ -245,10 +252,18 @@ def _run(args) -> int:
     if args.vehicles_per_process < 1:
         print("error: --vehicles-per-process must be >= 1", file=sys.stderr)
         return EXIT_BAD_INPUT
+    if args.unsigned and args.key_file is not None:
+        print("error: --unsigned and --key-file exclude each other", file=sys.stderr)
+        return EXIT_BAD_INPUT
     out = args.out or _default_run_dir(mission, "run")
-    return run_fleet(mission, args.config, out, speed=args.speed, port_base=args.port_base,
-                     compare_offline=not args.no_compare, quiet=args.quiet,
-                     vehicles_per_process=args.vehicles_per_process)
+    try:
+        return run_fleet(mission, args.config, out, speed=args.speed, port_base=args.port_base,
+                         compare_offline=not args.no_compare, quiet=args.quiet,
+                         vehicles_per_process=args.vehicles_per_process, key_file=args.key_file,
+                         unsigned=args.unsigned)
+    except (PortsTaken, SigningKeyError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return EXIT_BAD_INPUT
 
 
 def _validate(args) -> int:

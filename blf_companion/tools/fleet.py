@@ -38,7 +38,9 @@ from .. import assembly
 from ..bus import BusConfig, NeighbourState, StatusFlags, build_zenoh_config, state_key
 from ..flight import EXIT_FAILED, EXIT_OK
 from ..mission import Mission
-from ..protocol import COMPANION_PORT_BASE
+from ..neighbours import DecodeError
+from ..protocol import COMPANION_PORT_BASE, GCS_PORT
+from ..record_seal import RecordSeal, load_fleet_key, new_key_file
 from ..runlog import CONFIG_FILE, EventKind, FlightStatus, fleet_outcome, make_event, write_run_info
 
 MESH_MAX_VEHICLES = 5          # above this, a router instead of a full mesh of peers
@@ -46,6 +48,39 @@ STOP_GRACE_S = 20.0            # wall time a companion gets to hold/land and exi
 STATUS_PERIOD_S = 1.0          # live status refresh [s; wall]
 ROUTER_START_TIMEOUT_S = 15.0  # the router must accept connections within this [s; wall]
 EXIT_INTERRUPTED = 130
+KEY_FILE = "fleet.key"          # the run's key in the run folder (mode 0600)
+
+
+class PortsTaken(RuntimeError):
+    """A port the fleet needs is bound by another process (another fleet on the same
+    --port-base?): nothing has been started."""
+
+
+def taken_udp_ports(ports) -> list[int]:
+    """Which of ``ports`` cannot be bound on 127.0.0.1 right now (UDP, exclusively)."""
+    taken = []
+    for port in ports:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+            try:
+                probe.bind(("127.0.0.1", port))
+            except OSError:
+                taken.append(port)
+    return taken
+
+
+def gcs_port(port_base: int, vehicles: int) -> int:
+    """The ground station port the plant streams to: PX4's 14550 beside the default base (i.e.
+    port_base + 10, free while the fleet has at most 10 companion ports), else just above the
+    plant's listen ports. Moves with --port-base, so two fleets never share one."""
+    if vehicles <= GCS_PORT - COMPANION_PORT_BASE:
+        return port_base + GCS_PORT - COMPANION_PORT_BASE
+    return _plant_listen_base(port_base, vehicles) + vehicles
+
+
+def _plant_listen_base(port_base: int, vehicles: int) -> int:
+    # PX4 SITL layout: companions on port_base+i, the plant on port_base+40+i (above 40
+    # vehicles the two ranges would overlap, so the plant's moves up).
+    return port_base + max(40, vehicles)
 
 
 def free_tcp_ports(count: int) -> list[int]:
@@ -115,6 +150,9 @@ class FleetPlan:
     watch_bus: BusConfig
     router_port: int | None = None
     """the router's TCP port on 127.0.0.1 (None: a mesh of peers)"""
+    network: dict = field(default_factory=dict)
+    """what binds which UDP port on 127.0.0.1: {"companions": {id: port}, "plant": {id: port}},
+    plus "gcs" (the port the plant streams to) and "zenoh" (id or "router" -> endpoint)"""
 
 
     @property
@@ -147,9 +185,11 @@ def _wait_for_router(plan: FleetPlan, timeout_s: float = ROUTER_START_TIMEOUT_S)
 
 
 def plan_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: float,
-               port_base: int, vehicles_per_process: int = 1) -> FleetPlan:
+               port_base: int, vehicles_per_process: int = 1, key_file: Path | None = None) -> FleetPlan:
     """The processes of a run: Zenoh layout, the plant (SITL missions) and the companions (one
-    process per vehicle; with a router, up to ``vehicles_per_process`` vehicles per process)."""
+    process per vehicle; with a router, up to ``vehicles_per_process`` vehicles per process).
+    ``key_file``: the run's key, signing MAVLink (plant and companions) and authenticating the
+    neighbour records (None: unsigned)."""
     python = sys.executable
     ids = mission.vehicle_ids
     ports = free_tcp_ports(len(ids) + 1)
@@ -165,17 +205,24 @@ def plan_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: fl
         zenoh_args = {vid: ["--zenoh-listen", endpoints[vid]]
                       + [a for j in ids if j != vid for a in ("--zenoh-connect", endpoints[j])] for vid in ids}
         watch = BusConfig(connect=list(endpoints.values()), mode="peer")
+    key_args = [] if key_file is None else ["--signing-key-file", str(key_file)]
+    network: dict = {"zenoh": {"router": router_endpoint} if router else endpoints}
     plant = None
     urls = {v.id: v.autopilot_url for v in mission.vehicles}
     if mission.autopilots == "sitl":
-        # PX4 SITL layout: companions on port_base+i, the plant on port_base+40+i (above 40
-        # vehicles the two ranges would overlap, so the plant's moves up).
-        listen_base = port_base + max(40, len(ids))
+        listen_base = _plant_listen_base(port_base, len(ids))
         plant = Child("plant", [python, "-m", "sim_plant.cli", "--config", str(mission_path),
                                 "--speed", repr(speed), "--companion-port-base", str(port_base),
-                                "--listen-port-base", str(listen_base), "--log-dir", str(run_dir)],
+                                "--listen-port-base", str(listen_base),
+                                "--gcs-port", str(gcs_port(port_base, len(ids))), "--log-dir", str(run_dir),
+                                *key_args],
                       run_dir / "plant.log")
         urls = {vid: f"udpin:127.0.0.1:{port_base + i}" for i, vid in enumerate(ids)}
+        network.update(companions={vid: port_base + i for i, vid in enumerate(ids)},
+                         plant={vid: listen_base + i for i, vid in enumerate(ids)},
+                         gcs=gcs_port(port_base, len(ids)))
+    if key_file is not None:
+        key_args += ["--fleet-key-file", str(key_file)]
     per_process = vehicles_per_process if router is not None else 1
     companions = {}
     for k in range(0, len(ids), per_process):
@@ -185,10 +232,12 @@ def plan_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: fl
         url_args = ["--autopilot-url", urls[group[0]]] if len(group) == 1 else \
             [a for vid in group for a in ("--autopilot-url", f"{vid}={urls[vid]}")]
         child = Child(name, [python, "-m", "blf_companion.companion_cli", "--config", str(mission_path),
-                             *vehicle_args, *url_args, "--log-dir", str(run_dir), *zenoh_args[group[0]]],
+                             *vehicle_args, *url_args, "--log-dir", str(run_dir), *zenoh_args[group[0]],
+                             *key_args],
                       run_dir / f"{name.replace(' ', '_')}.out")
         companions.update(dict.fromkeys(group, child))
-    return FleetPlan(router, plant, companions, watch, router_port=ports[-1] if router else None)
+    return FleetPlan(router, plant, companions, watch, router_port=ports[-1] if router else None,
+                     network=network)
 
 
 @dataclass
@@ -204,6 +253,8 @@ class StatusBoard:
     """Live fleet status from the vehicles' Zenoh state records (queried once per refresh)."""
 
     mission: Mission
+    seal: RecordSeal | None = None
+    """the fleet key's seal: only authentic records are shown (None: unauthenticated fleet)"""
     views: dict[int, VehicleView] = field(default_factory=dict)
     lock: threading.Lock = field(default_factory=threading.Lock)
 
@@ -211,9 +262,12 @@ class StatusBoard:
         self.views = {vid: VehicleView() for vid in self.mission.vehicle_ids}
 
     def on_sample(self, sample: zenoh.Sample) -> None:
+        payload = bytes(sample.payload)
         try:
-            state = NeighbourState.decode(bytes(sample.payload))
-        except ValueError:
+            if self.seal is not None:
+                payload = self.seal.verify(str(sample.key_expr), payload, NeighbourState.SIZE)
+            state = NeighbourState.decode(payload)
+        except DecodeError:
             return
         with self.lock:
             view = self.views.get(state.vehicle_id)
@@ -304,18 +358,49 @@ def _wall_budget_s(mission: Mission, speed: float) -> float:
     return c.connect_timeout_s + c.fleet_timeout_s + mission_s / speed + STOP_GRACE_S
 
 
+def run_key(run_dir: Path, key_file: Path | None, unsigned: bool) -> Path | None:
+    """The key file a run signs with: ``key_file`` if given, else a fresh one in the run folder
+    (mode 0600); None with ``unsigned`` (said loudly). Raises SigningKeyError for a bad file."""
+    if unsigned:
+        print("warning: --unsigned: MAVLink and the neighbour records are NOT authenticated; any "
+              "process on this machine can command the vehicles and forge their neighbours' states",
+              file=sys.stderr)
+        return None
+    if key_file is not None:
+        load_fleet_key(key_file)              # fails here, before anything starts, if unreadable
+        return key_file.resolve()
+    path = run_dir / KEY_FILE
+    path.unlink(missing_ok=True)              # a re-used run folder gets a new key
+    new_key_file(path)
+    return path.resolve()
+
+
 def run_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: float = 1.0,
               port_base: int = COMPANION_PORT_BASE, compare_offline: bool = True, quiet: bool = False,
-              vehicles_per_process: int = 1) -> int:
-    """Fly ``mission`` with real processes; write the run folder and the report; return the exit status."""
+              vehicles_per_process: int = 1, key_file: Path | None = None, unsigned: bool = False) -> int:
+    """Fly ``mission`` with real processes; write the run folder and the report; return the exit status.
+
+    Signed by default: MAVLink and the neighbour records use ``key_file``, else a fresh per-run
+    key (see run_key). Raises PortsTaken, before starting anything, if a UDP port the fleet
+    binds is in use."""
     from .report import REAL_TIME_TOLERANCE, write_report
     from .simulate import simulate
 
     run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / CONFIG_FILE).write_text(yaml.safe_dump(mission.raw, sort_keys=False))
+    key_path = run_key(run_dir, key_file, unsigned)
     plan = plan_fleet(mission, mission_path.resolve(), run_dir.resolve(), speed=speed, port_base=port_base,
-                      vehicles_per_process=vehicles_per_process)
-    board = StatusBoard(mission)
+                      vehicles_per_process=vehicles_per_process, key_file=key_path)
+    bound = [*plan.network.get("companions", {}).values(), *plan.network.get("plant", {}).values()]
+    taken = taken_udp_ports(bound)
+    if taken:
+        raise PortsTaken(f"UDP port{'s' if len(taken) > 1 else ''} {', '.join(map(str, taken))} on 127.0.0.1 "
+                         f"already in use (another fleet on --port-base {port_base}?); nothing was started")
+    (run_dir / CONFIG_FILE).write_text(yaml.safe_dump(mission.raw, sort_keys=False))
+    write_run_info(run_dir, {**assembly.run_info(mission, mode="sitl", variant=mission.controller.variant,
+                                                 status=FlightStatus.RUNNING.value, events=[]),
+                             "network": plan.network, "signed": key_path is not None})
+    seal = RecordSeal(load_fleet_key(key_path)) if key_path is not None else None
+    board = StatusBoard(mission, seal)
     events: list = []
     interrupted = False
     tty = sys.stdout.isatty() and not quiet
@@ -376,8 +461,9 @@ def run_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: flo
         if session is not None:
             session.close()
     status = _fleet_status(plan, run_dir, events)
-    write_run_info(run_dir, assembly.run_info(mission, mode="sitl", variant=mission.controller.variant,
-                                              status=status, events=events))
+    write_run_info(run_dir, {**assembly.run_info(mission, mode="sitl", variant=mission.controller.variant,
+                                                 status=status, events=events),
+                             "network": plan.network, "signed": key_path is not None})
     if compare_offline:
         simulate(mission, run_dir / "variants" / "offline")
     metrics = write_report(run_dir)

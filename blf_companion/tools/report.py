@@ -394,6 +394,34 @@ def _neighbour_drop_ratio(run: RunLogs) -> float | None:
     return dropped / total if total else None
 
 
+_NOT_REJECTIONS = {"accepted", "datagrams", "setpoints_sent", "send_errors", "handler_errors"}
+
+
+def _summed(counter_dicts) -> dict[str, int]:
+    """Counter dicts added key by key, without the counts of accepted or sent traffic."""
+    total: dict[str, int] = {}
+    for counters in counter_dicts:
+        for key, value in counters.items():
+            if key not in _NOT_REJECTIONS:
+                total[key] = total.get(key, 0) + int(value)
+    return total
+
+
+@metric("rejected_input", modes=("sitl",))
+def _rejected_input(run: RunLogs) -> dict:
+    """What the fleet refused, summed over the vehicles, per reason: neighbour records (the
+    receivers' filters, incl. ``missed``: sequence gaps), mission-start records, MAVLink frames
+    at the companions (``other_address``: datagrams from anyone but the autopilot) and at the
+    plant (unsigned, forged, replayed, malformed)."""
+    summaries = _companion_summaries(run)
+    records = _summed(s.get("bus", {}) for s in summaries)
+    plant = _plant_summary(run)
+    return {"neighbour_records": {k: v for k, v in records.items() if k != "rejected_starts"},
+            "mission_starts": records.get("rejected_starts", 0),
+            "companion_mavlink": _summed(s.get("link", {}) for s in summaries),
+            "plant_mavlink": _summed(v["link"] for v in plant["vehicles"].values()) if plant else {}}
+
+
 def _plant_summary(run: RunLogs) -> dict | None:
     path = run.run_dir / PLANT_SUMMARY_FILE
     return json.loads(path.read_text()) if path.is_file() else None
@@ -674,7 +702,7 @@ _FORMATTED = {
     "saturation_events", "saturation_events_by_kind", "controller_step_us_p50",
     "controller_step_us_p99", "first_breach_t_s", "loop_latency_ms_p50", "loop_latency_ms_p99",
     "setpoint_rate_hz", "deadline_miss_ratio", "neighbour_drop_ratio", "mavlink_bad_packets",
-    "real_time_factor", "plant_cpu_cores", "companion_cpu_per_step_ms",
+    "real_time_factor", "plant_cpu_cores", "companion_cpu_per_step_ms", "rejected_input",
 }
 REAL_TIME_TOLERANCE = 0.95
 """below this share of its target speed, report.md says the SITL did not keep up"""
@@ -760,6 +788,13 @@ def render_markdown(run: RunLogs, metrics: dict, variants: dict[str, dict]) -> s
             f"- Pace: real-time factor {_fmt(metrics['real_time_factor'])} (target {_fmt(speed)}); "
             f"CPU: sim_plant {_fmt(metrics['plant_cpu_cores'], 'cores')}, companions {cpu} ms per step",
         ]
+        rejected = metrics["rejected_input"]
+        lines += ["", "## Input the fleet refused (counts over every vehicle)", ""]
+        for label, key in (("Neighbour records", "neighbour_records"), ("MAVLink at the companions", "companion_mavlink"),
+                           ("MAVLink at the plant", "plant_mavlink")):
+            nonzero = {k: v for k, v in rejected[key].items() if v}
+            lines.append(f"- {label}: " + (", ".join(f"{k} {v}" for k, v in sorted(nonzero.items())) or "none"))
+        lines.append(f"- Mission-start records: {rejected['mission_starts'] or 'none'}")
         rtf = metrics["real_time_factor"]
         if rtf is not None and speed is not None and rtf < REAL_TIME_TOLERANCE * speed:
             lines += [f"- **The SITL fell behind:** it ran at {rtf:.2f}x wall time instead of "
