@@ -149,8 +149,8 @@ def main(argv: list[str] | None = None) -> int:
         return run_several(mission, options, stop=stop)
     except OSError as error:        # e.g. an autopilot URL's port is taken: nothing has flown
         urls = ", ".join(o.autopilot_url for o in options.values())
-        log.error("cannot open the autopilot link(s) %s: %s", urls, error)
-        print(f"blf-companion: cannot open the autopilot link(s) {urls}: {error}", file=sys.stderr)
+        # One line on stderr (the log's stream handler) and in companion_<id>.log.
+        log.error("cannot open the autopilot link(s) %s: %s", urls, error.strerror or error)
         return EXIT_BAD_INPUT
 
 

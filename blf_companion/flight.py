@@ -39,7 +39,9 @@ that end first hold and exit); the policy is ``hold``, ``land`` or ``continue`` 
 terms are dropped, loudly). In WAIT_START and TRACK this is evaluated before every control step,
 so no setpoint is ever computed from a sample older than neighbour_timeout_s (after a stall of
 the process, the first thing that runs is this evaluation); in every phase a step leaves out a
-neighbour sample that old.
+neighbour sample that old, and one from a neighbour not yet engaged (still taking off: its error
+is relative to a reference it does not fly yet; a slow engage once pulled a waiting fleet 0.8 m
+down through the pair terms).
 
 Logs (``log_dir``): controller_<id>.csv (runlog.CONTROLLER_COLUMNS) and, on close,
 companion_<id>.json (status, events, counters, latency).
@@ -96,6 +98,9 @@ class Phase(enum.Enum):
 FLYING_PHASES = (Phase.ENGAGE, Phase.WAIT_START, Phase.TRACK)
 """phases in which the companion may be streaming setpoints"""
 _STOPPED = StatusFlags.HOLD | StatusFlags.LANDING
+_ENGAGED = StatusFlags.TRACKING | StatusFlags.HOLD
+"""a neighbour's error means something to our step only once it flies the formation or waits,
+engaged, for the start (before that it is relative to a reference it is not flying)"""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -336,7 +341,8 @@ class VehicleFlight:
         timeout_s = self.settings.neighbour_timeout_s
         for j in self.neighbours:
             state = states[j]
-            if state is not None and received_ages[j] <= timeout_s and not self._stale(state, t):
+            if (state is not None and state.flags & _ENGAGED and received_ages[j] <= timeout_s
+                    and not self._stale(state, t)):
                 age_s = t - state.sample_time
                 e_j, de_j = predict_neighbour_error(state.error, state.error_rate, age_s)
                 neighbours.append((j, e_j, de_j))

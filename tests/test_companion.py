@@ -163,6 +163,7 @@ class FakeBus:
         self.alive_ids = set(neighbours)
         self.published = []
         self.start = None
+        self.received_ages = {}                   # id -> seconds since its latest sample arrived
 
     def latest(self, vehicle_id):
         return self.states.get(vehicle_id)
@@ -174,13 +175,14 @@ class FakeBus:
         return vehicle_id in self.alive_ids
 
     def ages(self):
-        return {j: 0.0 if j in self.states else math.inf for j in self.neighbour_ids}
+        return {j: self.received_ages.get(j, 0.0) if j in self.states else math.inf for j in self.neighbour_ids}
 
     def neighbours_ready(self):
         return all(j in self.alive_ids and j in self.states for j in self.neighbour_ids)
 
-    def lost(self):
-        return {j: LossReason.TOKEN_GONE for j in self.neighbour_ids if j not in self.alive_ids}
+    def lost(self):                            # as NeighbourBus.lost, with a 0.2 s timeout
+        lost = {j: LossReason.TIMEOUT for j, age in self.ages().items() if age > 0.2}
+        return lost | {j: LossReason.TOKEN_GONE for j in self.neighbour_ids if j not in self.alive_ids}
 
     def publish(self, t, position, velocity, error, error_rate, flags):
         self.published.append((t, tuple(error), flags))
@@ -269,14 +271,49 @@ def test_a_lost_neighbour_triggers_hold_or_land(tmp_path, policy, expected_mode)
     flight.fly_to_tracking()
     flight.neighbour_states()
     flight.step(n=5)
-    flight.bus.alive_ids.discard(3)            # vehicle 3's token disappears
-    flight.step()                              # (its setpoint left before the loss was seen)
     sent = len(flight.link.setpoints)
+    flight.bus.alive_ids.discard(3)            # vehicle 3's token disappears
+    flight.step()                              # seen before the step: no setpoint leaves
+    assert len(flight.link.setpoints) == sent
     assert modes(flight.link)[-1] == expected_mode
     assert flight.companion.status == "failsafe" and flight.companion.exit_code == 1
     flight.step(n=5)
     assert len(flight.link.setpoints) == sent  # no setpoint after the fail-safe
     assert [e["kind"] for e in flight.companion.events][-3:] == ["neighbour_lost", "failsafe", "failsafe_ack"]
+
+
+@pytest.mark.parametrize("stale", ["sample time", "receive time"])
+def test_no_setpoint_is_computed_from_a_stale_neighbour_sample(tmp_path, stale):
+    """After a stall the ring may still hold what arrived before it (old sample times), or
+    nothing new may have arrived (old receive times): either way the fail-safe comes first."""
+    flight = Flight(tmp_path)
+    flight.fly_to_tracking()
+    for _ in range(80):                        # 0.8 s of tracking
+        flight.neighbour_states()
+        flight.step()
+    sent = len(flight.link.setpoints)
+    t = flight.companion.mission_time_s
+    if stale == "sample time":
+        flight.neighbour_states(t=t - 0.6)     # 0.6 s behind our clock, read just now
+    else:
+        flight.bus.received_ages[2] = 0.25     # > neighbour_timeout_s (0.2 s)
+    flight.step()
+    assert len(flight.link.setpoints) == sent
+    assert modes(flight.link)[-1] == (PX4_AUTO, PX4_AUTO_LOITER)
+    assert [e["kind"] for e in flight.companion.events][-3:] == ["neighbour_lost", "failsafe", "failsafe_ack"]
+
+
+def test_a_neighbour_not_yet_engaged_adds_no_pair_terms(tmp_path):
+    """Before it engages, a neighbour's error is relative to a reference it does not fly."""
+    flight = Flight(tmp_path)
+    flight.neighbour_states(StatusFlags.HOLD, t=0.0)
+    flight.bus.states[3] = state(3, 0.0, StatusFlags(0), error=(0.0, 0.0, -0.8))   # taking off
+    for _ in range(300):
+        flight.step()
+        if flight.link.setpoints:
+            break
+    assert flight.link.setpoints[-1][0][:2] == pytest.approx((0.0, 0.0), abs=1e-9)
+    assert flight.link.setpoints[-1][2] == pytest.approx(1.0 * 9.81 / 20.0)
 
 
 def test_continue_policy_drops_the_lost_neighbours_terms_and_flies_on(tmp_path):

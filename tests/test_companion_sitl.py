@@ -372,10 +372,12 @@ def test_a_stalled_and_resumed_companion_never_steps_on_stale_neighbour_data(sit
     wait_for(lambda: len(sitl.controller(1)["t_s"]) > 100, 10, "a second of tracking rows")
     stalled = sitl.companions[1]
     stalled.send_signal(signal.SIGSTOP)
-    try:       # (event kinds are logged as "<kind>: <detail>")
-        wait_for(lambda: "neighbour_lost:" in sitl.companion_log(2), 5, "vehicle 2 losing vehicle 1")
+    try:
+        time.sleep(0.6)      # the stimulus: a 0.6 s stall (as an overloaded board might)
     finally:
         stalled.send_signal(signal.SIGCONT)
+    # (event kinds are logged as "<kind>: <detail>")
+    wait_for(lambda: "neighbour_lost:" in sitl.companion_log(2), 5, "vehicle 2 losing vehicle 1")
     wait_for(lambda: "failsafe:" in sitl.companion_log(1), 10, "vehicle 1's fail-safe")
     for process in sitl.companions.values():
         process.send_signal(signal.SIGTERM)

@@ -419,7 +419,7 @@ def _rejected_input(run: RunLogs) -> dict:
     return {"neighbour_records": {k: v for k, v in records.items() if k != "rejected_starts"},
             "mission_starts": records.get("rejected_starts", 0),
             "companion_mavlink": _summed(s.get("link", {}) for s in summaries),
-            "plant_mavlink": _summed(v["link"] for v in plant["vehicles"].values()) if plant else {}}
+            "plant_mavlink": _summed(v.get("link", {}) for v in plant["vehicles"].values()) if plant else {}}
 
 
 def _plant_summary(run: RunLogs) -> dict | None:
