@@ -2,13 +2,13 @@
 
 Flies configs/paper_3quads.yaml with `blf-fleet run` (signed, real time, three companions on
 loopback). Once the fleet tracks, one junk byte is sent to vehicle 1's companion port from each of
---sources source ports, as fast as this process can (bounded by --sources and 30 s); the flood is
-repeated for --flood-s seconds. Vehicle 1's setpoints as the plant received them
+--sources source ports, as fast as this process can; with --flood-s the rounds repeat for that
+long (default 0: one round, the attack of issue 11). Vehicle 1's setpoints as the plant received them
 (setpoints_1.csv, kernel receive timestamps) give, inside the flood window and outside it: the
 setpoint rate [Hz], the loop latency p50/p99 [ms] and the missed deadlines; the companions'
 counters give how many datagrams were dropped as `other_address`.
 
-    .venv/bin/python bench/port_flood.py [--sources 12000] [--flood-s 4] [--out DIR]
+    .venv/bin/python bench/port_flood.py [--sources 12000] [--flood-s 0] [--out DIR]
 
 Goal (issue 11): during the flood, setpoint rate >= 99 Hz and loop latency p99 <= 2 ms.
 """
@@ -40,18 +40,17 @@ def tracking_time(run: Path) -> float:
     return float(lines[-2].split(",")[0]) if len(lines) > 3 else -1.0
 
 
-def flood(port: int, sources: int, until_s: float) -> int:
-    """One byte to ``port`` from up to ``sources`` fresh source ports per round, rounds until
-    ``until_s`` (monotonic); returns the datagrams sent."""
-    sent = 0
-    while time.monotonic() < until_s:
+def flood(port: int, sources: int, repeat_s: float) -> int:
+    """Rounds of one byte to ``port`` from each of ``sources`` fresh source ports, until
+    ``repeat_s`` have passed (at least one round); returns the datagrams sent."""
+    sent, until = 0, time.monotonic() + repeat_s
+    while True:
         for _ in range(sources):
             with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
                 sock.sendto(b"\xfd", ("127.0.0.1", port))
-            sent += 1
-            if time.monotonic() >= until_s:
-                break
-    return sent
+        sent += sources
+        if time.monotonic() >= until:
+            return sent
 
 
 def window_figures(setpoints, t0: float, t1: float) -> str:
@@ -68,13 +67,13 @@ def window_figures(setpoints, t0: float, t1: float) -> str:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--sources", type=int, default=12000, help="source ports per flood round")
-    parser.add_argument("--flood-s", type=float, default=4.0, help="how long to flood [s]")
+    parser.add_argument("--flood-s", type=float, default=0.0, help="repeat the rounds this long [s]")
     parser.add_argument("--out", type=Path, default=None, help="run folder (default: a temp dir)")
     args = parser.parse_args()
     work = Path(tempfile.mkdtemp(prefix="port-flood-"))
     run = args.out or work / "run"
     mission = yaml.safe_load(PAPER.read_text())
-    mission["duration_s"] = 8.0 + args.flood_s
+    mission["duration_s"] = 9.0 + args.flood_s
     mission["companion"]["end_action"] = "hold"
     path = work / "mission.yaml"
     path.write_text(yaml.safe_dump(mission))
@@ -91,13 +90,15 @@ def main() -> int:
         time.sleep(0.1)
     port = json.loads((run / "run.json").read_text())["network"]["companions"]["1"]
     t_start = tracking_time(run)
-    sent = flood(port, args.sources, time.monotonic() + args.flood_s)
-    t_end = tracking_time(run)
+    began = time.monotonic()
+    sent = flood(port, args.sources, args.flood_s)
+    flood_s = time.monotonic() - began
+    t_end = max(tracking_time(run), t_start + 0.5)      # at least half a second after the start
     launcher.wait(timeout=120)
     setpoints = load_log(run / "setpoints_1.csv")
     rejected = json.loads((run / "metrics.json").read_text())["rejected_input"]["companion_mavlink"]
     print(f"port flood at vehicle 1's companion (udp {port}): {sent} datagrams from fresh source ports "
-          f"in {args.flood_s:g} s, mission time {t_start:.1f}-{t_end:.1f} s; dropped as other_address: "
+          f"in {flood_s:.2f} s, mission time {t_start:.1f}-{t_end:.1f} s; dropped as other_address: "
           f"{rejected.get('other_address', 0)}")
     print(f"  before the flood (1.0 s to {t_start:.1f} s): {window_figures(setpoints, 1.0, t_start)}")
     print(f"  during the flood:                  {window_figures(setpoints, t_start, t_end)}")

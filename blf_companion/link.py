@@ -54,6 +54,7 @@ COMMAND_TRIES = 3            # sends per command, the first included
 HEARTBEAT_INTERVAL_S = 1.0   # the companion's own HEARTBEAT
 AUTOPILOT_COMPONENT = M.MAV_COMP_ID_AUTOPILOT1
 COMPANION_COMPONENT = M.MAV_COMP_ID_ONBOARD_COMPUTER
+RECEIVE_BUFFER_BYTES = 1 << 22  # udpin socket receive buffer requested [bytes]
 
 # ---------------------------------------------------------------------------------------------
 # Signing key and tlog
@@ -108,6 +109,9 @@ class UdpPeerSocket:
     def __init__(self, host: str, port: int, counters: LinkCounters):
         family = socket.AF_INET6 if ":" in host else socket.AF_INET
         self.sock = socket.socket(family, socket.SOCK_DGRAM)
+        # Room for bursts (a flood of junk must not push the autopilot's telemetry out of a full
+        # buffer before the next poll drains it); the kernel caps it at net.core.rmem_max.
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER_BYTES)
         try:
             self.sock.bind((host, port))
         except OSError:

@@ -6,6 +6,9 @@ import os
 import select
 import socket
 import stat
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 
@@ -16,6 +19,7 @@ from blf_companion.neighbours import (MISSED, DecodeError, DropReason, LossReaso
 from blf_companion.record_seal import TRAILER_SIZE, RecordSeal, load_fleet_key, new_key_file
 from blf_companion.tools.fleet import gcs_port, taken_udp_ports
 
+ROOT = Path(__file__).resolve().parent.parent
 KEY = bytes(range(32))
 KEY_EXPR = "blf/test/2/state"
 
@@ -247,3 +251,43 @@ def test_the_gcs_port_moves_with_the_port_base_and_avoids_the_fleets_ports():
         companion_ports = set(range(15000, 15000 + vehicles))
         plant_ports = set(range(15000 + max(40, vehicles), 15000 + max(40, vehicles) + vehicles))
         assert gcs_port(15000, vehicles) not in companion_ports | plant_ports
+
+
+def test_a_second_companion_on_a_taken_port_exits_2_with_one_line(tmp_path):
+    holder = udp()
+    port = holder.getsockname()[1]
+    try:
+        done = subprocess.run(
+            [sys.executable, "-m", "blf_companion.companion_cli", "--config", str(ROOT / "configs" / "paper_3quads.yaml"),
+             "--vehicle", "1", "--autopilot-url", f"udpin:127.0.0.1:{port}", "--log-dir", str(tmp_path)],
+            capture_output=True, text=True, timeout=60)
+    finally:
+        holder.close()
+    assert done.returncode == 2
+    errors = [line for line in done.stderr.splitlines() if " ERROR " in line or "Traceback" in line]
+    assert len(errors) == 1 and "Traceback" not in done.stderr
+
+
+def test_the_peer_lock_opens_again_only_while_the_autopilot_is_lost():
+    counters = LinkCounters()
+    transport = open_transport("udpin:127.0.0.1:0", counters, source_system=1, source_component=191)
+    port = transport.sock.getsockname()[1]
+    first, restarted = udp(), udp()
+    try:
+        first.sendto(b"hb", ("127.0.0.1", port))
+        assert wait_readable(transport) and transport.recv(100) == b"hb"
+        transport.lock_to_last_sender()
+        restarted.sendto(b"hb2", ("127.0.0.1", port))
+        first.sendto(b"hb1", ("127.0.0.1", port))
+        assert wait_readable(transport) and transport.recv(100) == b"hb1"      # the restart is not heard
+        transport.unlock()                                  # the link lost the autopilot
+        restarted.sendto(b"hb3", ("127.0.0.1", port))
+        assert wait_readable(transport) and transport.recv(100) == b"hb3"
+        transport.lock_to_last_sender()
+        transport.write(b"setpoint")
+        restarted.settimeout(2.0)
+        assert restarted.recv(100) == b"setpoint"
+    finally:
+        for sock in (first, restarted):
+            sock.close()
+        transport.close()
