@@ -125,7 +125,7 @@ class FleetSim:
 
     # ---- commands --------------------------------------------------------------------------------
     def execute(self, i: int, command: int, p) -> tuple[int, str] | None:
-        """The flight commands (arm/disarm, mode, takeoff, land, release) for vehicle i, params
+        """The flight commands (arm/disarm, mode, takeoff, land, RTL, release) for vehicle i, params
         ``p`` = param1..param7; returns (MAV_RESULT, reason), or None for a command that is not
         one of them (the transport's own: message intervals, requests)."""
         ap, t = self.autopilot, self.t
@@ -140,6 +140,8 @@ class FleetSim:
             return ap.takeoff(i, t, altitude)
         if command == M.MAV_CMD_NAV_LAND:
             return ap.land(i, t)
+        if command == M.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            return ap.return_to_launch(i, t)
         if command == RELEASE_COMMAND:
             if p[0] != 1:
                 return DENIED, "release: param1 must be 1"

@@ -28,11 +28,23 @@ TEMPORARILY_REJECTED before the release. time_boot_ms itself counts from plant s
 jumps. Mission time = (time_boot_ms − REL_MS) / 1000 s.
 
 Commands handled (COMMAND_LONG or COMMAND_INT, each answered by a COMMAND_ACK addressed to its
-sender): COMPONENT_ARM_DISARM, DO_SET_MODE, NAV_TAKEOFF, NAV_LAND, SET_MESSAGE_INTERVAL,
-GET_MESSAGE_INTERVAL, REQUEST_MESSAGE (AUTOPILOT_VERSION, HOME_POSITION, any streamed message,
-REL_MS), REQUEST_AUTOPILOT_CAPABILITIES, USER_1 (release). Anything else: UNSUPPORTED. Denials
-also go out as a STATUSTEXT with the reason, as PX4 does. TIMESYNC requests are answered with
-the plant clock [ns].
+sender): COMPONENT_ARM_DISARM, DO_SET_MODE, NAV_TAKEOFF, NAV_LAND, NAV_RETURN_TO_LAUNCH,
+SET_MESSAGE_INTERVAL, GET_MESSAGE_INTERVAL, REQUEST_MESSAGE (AUTOPILOT_VERSION, HOME_POSITION,
+any streamed message, REL_MS), REQUEST_AUTOPILOT_CAPABILITIES, USER_1 (release). Anything else:
+UNSUPPORTED. Denials, rejected setpoints and the autopilot's notices (takeoff altitude clamps)
+go out as STATUSTEXT, as PX4 does, in 50-character chunks (id, chunk_seq) when longer; a
+rejection repeated within ``STATUSTEXT_REPEAT_S`` is only counted. TIMESYNC requests are
+answered with the plant clock [ns].
+
+Offboard setpoints: SET_ATTITUDE_TARGET, SET_POSITION_TARGET_LOCAL_NED (frames LOCAL_NED and
+BODY_NED: velocity and acceleration turned by the heading, position relative to the vehicle)
+and SET_POSITION_TARGET_GLOBAL_INT (GLOBAL_INT: altitude AMSL; GLOBAL_RELATIVE_ALT_INT: above
+home), see sim_plant.autopilot for the type_mask rules.
+
+Parameters (sim_plant.params): PARAM_REQUEST_LIST, PARAM_REQUEST_READ (by index or name) and
+PARAM_SET are answered with PARAM_VALUE; a set takes effect at once on every vehicle and is
+announced by every vehicle's PARAM_VALUE. MAVLink FTP requests (MAVProxy's parameter download)
+get a NAK (file not found), so the client falls back to the parameter protocol at once.
 
 Counters: SYS_STATUS.errors_comm = frames dropped by the link (malformed, unknown, signing),
 errors_count1 = setpoints rejected, errors_count2 = signing failures.
@@ -67,7 +79,9 @@ from sim_plant.autopilot import ACCEPTED, DENIED, AutopilotParams
 from sim_plant.dynamics import FleetState, QuadcopterFleet
 from sim_plant.fleet_sim import FleetSim
 from sim_plant.endpoint import HEADER_LEN, Endpoint, MessageSigning
-from sim_plant.telemetry import RELEASE_INTERVAL_S, Home, MessageBuilder, Snapshot, StreamSchedule
+from sim_plant.params import ParameterStore
+from sim_plant.telemetry import (FTP_ERROR_FILE_NOT_FOUND, RELEASE_INTERVAL_S, Home, MessageBuilder, Snapshot,
+                                 StreamSchedule, local_ned)
 
 log = logging.getLogger("sim_plant")
 M = mavlink
@@ -78,6 +92,9 @@ LOG_LINES_PER_WINDOW = 20  # window of wall time, so a flood of bad commands can
 _THRUST_BODY = struct.Struct("<3f")
 _THRUST_BODY_OFFSET = 39    # SET_ATTITUDE_TARGET extension field thrust_body (MAVLink 2 only)
 _SET_ATTITUDE_TARGET_FULL_LEN = _THRUST_BODY_OFFSET + _THRUST_BODY.size
+STATUSTEXT_REPEAT_S = 1.0   # the same rejection text at most once per this wall time per vehicle
+_GLOBAL_FRAMES_AMSL = (M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_INT)
+_GLOBAL_FRAMES_RELATIVE = (M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
 
 
 @dataclass(frozen=True)
@@ -162,6 +179,9 @@ class Plant(FleetSim):
         self.real_time_factor = math.nan                    # over the last status interval
         self._load_permille = 0
         self._warned: set[tuple[int, str]] = set()
+        self._statustext_sent: dict[tuple[int, str], float] = {}   # (vehicle, text) -> wall time [s]
+        self._statustext_id = 0
+        self.parameters = ParameterStore(self.autopilot, self._announce_parameter)
         self._log_budget = [[-math.inf, 0] for _ in range(n)]    # per vehicle: window start, lines
         self._suppressed_lines = 0
         self._heard: set[tuple[int, int, int]] = set()
@@ -179,8 +199,12 @@ class Plant(FleetSim):
             M.MAVLINK_MSG_ID_COMMAND_INT: self._on_command_int,
             M.MAVLINK_MSG_ID_TIMESYNC: self._on_timesync,
             M.MAVLINK_MSG_ID_HEARTBEAT: self._on_heartbeat,
-            M.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED: self._on_unsupported_setpoint,
-            M.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT: self._on_unsupported_setpoint,
+            M.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED: self._on_position_target_local,
+            M.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT: self._on_position_target_global,
+            M.MAVLINK_MSG_ID_PARAM_REQUEST_LIST: self._on_param_request_list,
+            M.MAVLINK_MSG_ID_PARAM_REQUEST_READ: self._on_param_request_read,
+            M.MAVLINK_MSG_ID_PARAM_SET: self._on_param_set,
+            M.MAVLINK_MSG_ID_FILE_TRANSFER_PROTOCOL: self._on_ftp,
         }
         frozen = int(self.fleet.frozen.sum())
         log.info("%d vehicle(s), %d spawned in flight (frozen until release); physics %g Hz, "
@@ -222,6 +246,7 @@ class Plant(FleetSim):
                 if now - target > MAX_LAG_S:               # CPU-bound: run as fast as we can
                     wall0, sim0 = now, self.t
             measured = self.step()
+            self._send_notices()
             self._send_telemetry(self.t, measured)
             now = self._last_step_wall_s = time.monotonic()
             if now - status_wall >= cfg.status_interval_s:
@@ -288,10 +313,10 @@ class Plant(FleetSim):
         builder, ap = self.builder, self.autopilot
         r_hb, r_sys, r_ext, r_home = (rows[M.MAVLINK_MSG_ID_HEARTBEAT], rows[M.MAVLINK_MSG_ID_SYS_STATUS],
                                       rows[M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE], rows[M.MAVLINK_MSG_ID_HOME_POSITION])
-        r_att, r_quat, r_local, r_global, r_rel = (
+        r_att, r_quat, r_local, r_global, r_gps, r_rel = (
             rows[M.MAVLINK_MSG_ID_ATTITUDE], rows[M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION],
             rows[M.MAVLINK_MSG_ID_LOCAL_POSITION_NED], rows[M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT],
-            rows[M.MAVLINK_MSG_ID_NAMED_VALUE_INT])
+            rows[M.MAVLINK_MSG_ID_GPS_RAW_INT], rows[M.MAVLINK_MSG_ID_NAMED_VALUE_INT])
         landed = ap.landed_state() if due[r_ext].any() else None
         due_t = due.T.tolist()
         for i in np.flatnonzero(due.any(axis=0)).tolist():
@@ -307,6 +332,8 @@ class Plant(FleetSim):
                 queue(builder.fill_local_position(i, time_ms, snapshot))
             if d[r_global]:
                 queue(builder.fill_global_position(i, time_ms, snapshot))
+            if d[r_gps]:
+                queue(builder.fill_gps_raw(i, time_us, snapshot))
             if d[r_hb]:
                 queue(self._heartbeat(i))
             if d[r_ext]:
@@ -371,7 +398,7 @@ class Plant(FleetSim):
             if reason is None:
                 self._record_loop_latency(i, msg.time_boot_ms)
         if reason is not None:
-            self._warn_once(i, f"SET_ATTITUDE_TARGET rejected: {reason}")
+            self._reject_notice(i, f"SET_ATTITUDE_TARGET rejected: {reason}")
 
     def _record_loop_latency(self, i: int, sample_ms: int) -> None:
         """Count a setpoint; if it names a recent telemetry sample, log how long the loop took:
@@ -409,9 +436,10 @@ class Plant(FleetSim):
                               command, header.srcSystem, header.srcComponent, result,
                               f": {reason}" if reason else "")
             if reason:
-                queue(MessageBuilder.statustext(M.MAV_SEVERITY_WARNING, reason))
+                self._queue_statustext(i, M.MAV_SEVERITY_WARNING, reason)
         for reply in replies:          # what the command asked for follows its ACK
             queue(reply)
+        self._send_notices()
 
     def _execute(self, i: int, command: int, p) -> tuple[int, str, list]:
         """Run one command for vehicle i; returns (MAV_RESULT, reason, messages to send after the ACK)."""
@@ -446,16 +474,125 @@ class Plant(FleetSim):
             self._log_limited(i, logging.INFO, "vehicle %d: heartbeat from system %d component %d",
                               self.vehicles[i].vehicle_id, *key[1:])
 
-    def _on_unsupported_setpoint(self, i: int, msg, frame: bytes) -> None:
-        self.autopilot.reject_setpoint(i, "unsupported")
-        self._warn_once(i, f"{msg.get_type()} is not supported (offboard takes SET_ATTITUDE_TARGET only)")
+    def _on_position_target_local(self, i: int, msg, frame: bytes) -> None:
+        """SET_POSITION_TARGET_LOCAL_NED in LOCAL_NED or BODY_NED (PX4's two frames)."""
+        ap = self.autopilot
+        if not self._for_us(i, msg.target_system, msg.target_component):
+            reason = ap.reject_setpoint(i, "addressed to another system")
+        elif msg.coordinate_frame == M.MAV_FRAME_LOCAL_NED:
+            reason = self._position_target(i, msg, (msg.x, msg.y, msg.z))
+        elif msg.coordinate_frame == M.MAV_FRAME_BODY_NED:
+            # Heading frame (x forward, y right, z down) around the vehicle: turned by the yaw.
+            yaw_ned = math.pi / 2 - ap.euler[i, 2]
+            c, s = math.cos(yaw_ned), math.sin(yaw_ned)
 
-    def _warn_once(self, i: int, text: str) -> None:
-        """Log ``text`` (a fixed phrase) the first time it happens to vehicle i."""
+            def turn(x, y, z):
+                return (c * x - s * y, s * x + c * y, z)
+            here = frames.enu_to_ned(ap.position[i])
+            offset = turn(msg.x, msg.y, msg.z)
+            reason = self._position_target(i, msg, tuple(h + o for h, o in zip(here, offset)),
+                                           turn(msg.vx, msg.vy, msg.vz), turn(msg.afx, msg.afy, msg.afz))
+        else:
+            reason = ap.reject_setpoint(i, f"coordinate frame {msg.coordinate_frame} unsupported")
+        if reason is not None:
+            self._reject_notice(i, f"SET_POSITION_TARGET_LOCAL_NED rejected: {reason}")
+
+    def _on_position_target_global(self, i: int, msg, frame: bytes) -> None:
+        """SET_POSITION_TARGET_GLOBAL_INT: altitude AMSL (GLOBAL[_INT]) or above home (RELATIVE_ALT)."""
+        ap = self.autopilot
+        if not self._for_us(i, msg.target_system, msg.target_component):
+            reason = ap.reject_setpoint(i, "addressed to another system")
+        elif msg.coordinate_frame in _GLOBAL_FRAMES_AMSL + _GLOBAL_FRAMES_RELATIVE:
+            alt = msg.alt
+            if msg.coordinate_frame in _GLOBAL_FRAMES_RELATIVE:
+                alt += self.builder.home_alt_mm[i] / 1000.0
+            position = tuple(local_ned(msg.lat_int / 1e7, msg.lon_int / 1e7, alt, self.config.home).tolist())
+            reason = self._position_target(i, msg, position)
+        else:
+            reason = ap.reject_setpoint(i, f"coordinate frame {msg.coordinate_frame} unsupported")
+        if reason is not None:
+            self._reject_notice(i, f"SET_POSITION_TARGET_GLOBAL_INT rejected: {reason}")
+
+    def _position_target(self, i: int, msg, position_ned, velocity_ned=None, acceleration_ned=None) -> str | None:
+        """Hand a position target in the local NED frame to the autopilot (ENU there)."""
+        velocity_ned = (msg.vx, msg.vy, msg.vz) if velocity_ned is None else velocity_ned
+        acceleration_ned = (msg.afx, msg.afy, msg.afz) if acceleration_ned is None else acceleration_ned
+        return self.autopilot.position_target(
+            i, self.t, msg.type_mask, frames.ned_to_enu_tuple(position_ned), frames.ned_to_enu_tuple(velocity_ned),
+            frames.ned_to_enu_tuple(acceleration_ned), math.pi / 2 - msg.yaw, -msg.yaw_rate)
+
+    # ---- parameters -------------------------------------------------------------------------------
+    def _on_param_request_list(self, i: int, msg, frame: bytes) -> None:
+        if self._for_us(i, msg.target_system, msg.target_component):
+            for index in range(len(self.parameters)):
+                self._queue_param_value(i, index)
+
+    def _on_param_request_read(self, i: int, msg, frame: bytes) -> None:
+        if not self._for_us(i, msg.target_system, msg.target_component):
+            return
+        index = msg.param_index if msg.param_index >= 0 else self.parameters.index(_param_name(msg.param_id))
+        if index is not None and 0 <= index < len(self.parameters):
+            self._queue_param_value(i, index)
+
+    def _on_param_set(self, i: int, msg, frame: bytes) -> None:
+        if not self._for_us(i, msg.target_system, msg.target_component):
+            return
+        name = _param_name(msg.param_id)
+        index, error = self.parameters.set(name, float(msg.param_value))
+        if error:
+            self._queue_statustext(i, M.MAV_SEVERITY_WARNING, f"parameter refused: {error}")
+            self._log_limited(i, logging.WARNING, "vehicle %d: %s", self.vehicles[i].vehicle_id, error)
+            if index is not None:              # the unchanged value tells the client it did not take
+                self._queue_param_value(i, index)
+
+    def _announce_parameter(self, name: str, value: float) -> None:
+        """A parameter changed: every vehicle says so (they share the settings)."""
+        log.info("parameter %s = %g", name, value)
+        index = self.parameters.index(name)
+        for k, endpoint in enumerate(self.endpoints):
+            self._queue_param_value(k, index)
+            endpoint.flush()
+
+    def _queue_param_value(self, i: int, index: int) -> None:
+        name = self.parameters.name(index)
+        self.endpoints[i].queue(MessageBuilder.param_value(name, self.parameters.get(index), len(self.parameters),
+                                                           index))
+
+    def _on_ftp(self, i: int, msg, frame: bytes) -> None:
+        if self._for_us(i, msg.target_system, msg.target_component):
+            header = msg._header
+            self.endpoints[i].queue(MessageBuilder.ftp_nak(msg.payload, FTP_ERROR_FILE_NOT_FOUND,
+                                                           header.srcSystem, header.srcComponent))
+
+    # ---- operator messages --------------------------------------------------------------------------
+    def _queue_statustext(self, i: int, severity: int, text: str) -> None:
+        """STATUSTEXT(s) for vehicle i: ``text`` whole, in chunks when longer than 50 characters."""
+        self._statustext_id = self._statustext_id % 0xFFFF + 1
+        for message in MessageBuilder.statustext(severity, text, self._statustext_id):
+            self.endpoints[i].queue(message)
+
+    def _send_notices(self) -> None:
+        """The autopilot's notices out as STATUSTEXT."""
+        if not self.autopilot.notices:
+            return
+        touched = set()
+        for i, severity, text in self.autopilot.take_notices():
+            self._queue_statustext(i, severity, text)
+            touched.add(i)
+        for i in touched:
+            self.endpoints[i].flush()
+
+    def _reject_notice(self, i: int, text: str) -> None:
+        """A rejected setpoint: log ``text`` (a fixed phrase) the first time it happens to vehicle
+        i, and tell the operator by STATUSTEXT at most once per STATUSTEXT_REPEAT_S."""
         if (i, text) not in self._warned:
             self._warned.add((i, text))
             self._log_limited(i, logging.WARNING, "vehicle %d: %s (further ones only counted)",
                               self.vehicles[i].vehicle_id, text)
+        now = time.monotonic()
+        if now - self._statustext_sent.get((i, text), -math.inf) >= STATUSTEXT_REPEAT_S:
+            self._statustext_sent[(i, text)] = now
+            self._queue_statustext(i, M.MAV_SEVERITY_WARNING, text)
 
     def _log_limited(self, i: int, level: int, fmt: str, *args) -> None:
         budget = self._log_budget[i]
@@ -527,3 +664,10 @@ class Plant(FleetSim):
         tmp.write_text(json.dumps(summary, indent=2, default=float) + "\n")
         tmp.replace(path)
 
+
+
+def _param_name(param_id) -> str:
+    """PARAM_* param_id (16 bytes, NUL-padded; pymavlink may give str or bytes) as text."""
+    if isinstance(param_id, bytes):
+        param_id = param_id.decode("ascii", "replace")
+    return param_id.split("\0", 1)[0]

@@ -4,14 +4,20 @@ Streams (default rates; MAV_CMD_SET_MESSAGE_INTERVAL changes them per vehicle an
 
     HEARTBEAT 1 Hz, SYS_STATUS 1 Hz, EXTENDED_SYS_STATE 5 Hz, HOME_POSITION 0.5 Hz,
     ATTITUDE, ATTITUDE_QUATERNION, LOCAL_POSITION_NED at the telemetry rate (100 Hz),
-    GLOBAL_POSITION_INT 10 Hz, NAMED_VALUE_INT "REL_MS" 1 Hz once the mission is released.
+    GLOBAL_POSITION_INT 10 Hz, GPS_RAW_INT 5 Hz, NAMED_VALUE_INT "REL_MS" 1 Hz once the
+    mission is released.
 
 Intervals are in plant (simulation) time, like every time stamp: time_boot_ms / time_usec count
 from plant start, so a plant running faster than real time speeds its clients up consistently.
 
 Frames: LOCAL_POSITION_NED is the mission's world frame converted to NED (its origin is the
 configured home, shared by all vehicles, so positions of different vehicles are comparable);
-GLOBAL_POSITION_INT maps it to latitude/longitude/altitude around that home (flat earth).
+GLOBAL_POSITION_INT maps it to latitude/longitude/altitude around that home (flat earth);
+GPS_RAW_INT carries the same latitude/longitude/altitude (one function, :func:`geodetic`, and
+its inverse :func:`local_ned` for SET_POSITION_TARGET_GLOBAL_INT): a 3D fix, 10 satellites.
+SYS_STATUS reports the sensors present, enabled and healthy, with the pre-arm check passed
+(MAV_SYS_STATUS_PREARM_CHECK: MAVSDK's ``health.is_armable``), since the simulated autopilot
+never refuses to arm.
 HOME_POSITION is each vehicle's start point. Attitude is NED/FRD; body rates are FRD.
 
 The builders fill one shared pymavlink message object per message type and return it; the
@@ -40,11 +46,18 @@ DEFAULT_INTERVALS_S = {
     M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: None,
     M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: None,
     M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 0.1,
+    M.MAVLINK_MSG_ID_GPS_RAW_INT: 0.2,
     M.MAVLINK_MSG_ID_NAMED_VALUE_INT: math.inf,    # switched to 1 s at release
 }
 RELEASE_INTERVAL_S = 1.0
 _STATE_STREAMS = (M.MAVLINK_MSG_ID_ATTITUDE, M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
-                  M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT)
+                  M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+                  M.MAVLINK_MSG_ID_GPS_RAW_INT)
+FTP_NAK = 129                  # MAVLink FTP opcodes and error codes
+FTP_ERROR_FILE_NOT_FOUND = 10
+STATUSTEXT_CHUNK = 50          # characters per STATUSTEXT; longer texts go in chunks (id, chunk_seq)
+GPS_SATELLITES = 10
+GPS_EPH_EPV = (70, 100)        # HDOP, VDOP × 100 of a good 3D fix [-]
 
 PX4_FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255    # "1.15.0 release"
 CAPABILITIES = (M.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
@@ -54,7 +67,7 @@ _SENSORS = (M.MAV_SYS_STATUS_SENSOR_3D_GYRO | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL
             | M.MAV_SYS_STATUS_SENSOR_GPS | M.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
             | M.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION | M.MAV_SYS_STATUS_SENSOR_YAW_POSITION
             | M.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL | M.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
-            | M.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS)
+            | M.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | M.MAV_SYS_STATUS_PREARM_CHECK)
 # PX4's base_mode flags per mode family (besides CUSTOM_MODE_ENABLED and SAFETY_ARMED).
 _BASE_FLAGS_AUTO = M.MAV_MODE_FLAG_AUTO_ENABLED | M.MAV_MODE_FLAG_STABILIZE_ENABLED | M.MAV_MODE_FLAG_GUIDED_ENABLED
 _BASE_FLAGS_POSCTL = (M.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED | M.MAV_MODE_FLAG_STABILIZE_ENABLED
@@ -152,6 +165,9 @@ class Snapshot:
         self.lon_e7 = np.round(lon * 1e7).astype(np.int64).tolist()
         self.alt_mm = np.round(alt * 1e3).astype(np.int64).tolist()
         self.vel_cm_s = np.clip(np.round(vel_ned * 100.0), -32767, 32767).astype(np.int64).tolist()
+        self.ground_speed_cm_s = np.round(np.hypot(vel_ned[:, 0], vel_ned[:, 1]) * 100.0).astype(np.int64).tolist()
+        cog = np.degrees(np.arctan2(vel_ned[:, 1], vel_ned[:, 0])) % 360.0
+        self.course_cdeg = (np.round(cog * 100.0).astype(np.int64) % 36000).tolist()
         self.heading_cdeg = (np.round(np.degrees(euler_ned[:, 2]) * 100.0).astype(np.int64) % 36000).tolist()
 
 
@@ -161,6 +177,14 @@ def geodetic(pos_ned, home: Home):
     lat = home.lat_deg + np.degrees(pos_ned[..., 0] / EARTH_RADIUS_M)
     lon = home.lon_deg + np.degrees(pos_ned[..., 1] / (EARTH_RADIUS_M * math.cos(math.radians(home.lat_deg))))
     return lat, lon, home.alt_m - pos_ned[..., 2]
+
+
+def local_ned(lat_deg, lon_deg, alt_m, home: Home):
+    """The inverse of :func:`geodetic`: (lat [deg], lon [deg], alt [m AMSL]) → NED [m] around ``home``."""
+    north = np.radians(np.asarray(lat_deg, dtype=float) - home.lat_deg) * EARTH_RADIUS_M
+    east = (np.radians(np.asarray(lon_deg, dtype=float) - home.lon_deg)
+            * EARTH_RADIUS_M * math.cos(math.radians(home.lat_deg)))
+    return np.stack([north, east, home.alt_m - np.asarray(alt_m, dtype=float)], axis=-1)
 
 
 def base_mode(armed: bool, mode_main: int) -> int:
@@ -185,6 +209,8 @@ class MessageBuilder:
         self.attitude_quaternion = M.MAVLink_attitude_quaternion_message(0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
         self.local_position = M.MAVLink_local_position_ned_message(0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
         self.global_position = M.MAVLink_global_position_int_message(0, 0, 0, 0, 0, 0, 0, 0, 0)
+        self.gps_raw = M.MAVLink_gps_raw_int_message(0, M.GPS_FIX_TYPE_3D_FIX, 0, 0, 0, *GPS_EPH_EPV, 0, 0,
+                                                     GPS_SATELLITES, 0, 300, 500, 100, 0, 0)
         self.sys_status = M.MAVLink_sys_status_message(_SENSORS, _SENSORS, _SENSORS, 0, 16000, -1, 100,
                                                        0, 0, 0, 0, 0, 0)
         self.extended_sys_state = M.MAVLink_extended_sys_state_message(M.MAV_VTOL_STATE_UNDEFINED, 0)
@@ -230,6 +256,15 @@ class MessageBuilder:
         msg.hdg = s.heading_cdeg[i]
         return msg
 
+    def fill_gps_raw(self, i: int, time_us: int, s: Snapshot):
+        """GPS_RAW_INT from the same latitude/longitude/altitude as GLOBAL_POSITION_INT."""
+        msg = self.gps_raw
+        msg.time_usec = time_us
+        msg.lat, msg.lon, msg.alt = s.lat_e7[i], s.lon_e7[i], s.alt_mm[i]
+        msg.alt_ellipsoid = s.alt_mm[i]
+        msg.vel, msg.cog = s.ground_speed_cm_s[i], s.course_cdeg[i]
+        return msg
+
     def fill_sys_status(self, load_permille: int, errors_comm: int, rejected_setpoints: int,
                         signing_failures: int):
         msg = self.sys_status
@@ -263,5 +298,27 @@ class MessageBuilder:
             CAPABILITIES, PX4_FLIGHT_SW_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, system_id)
 
     @staticmethod
-    def statustext(severity: int, text: str):
-        return M.MAVLink_statustext_message(severity, text[:50].encode("ascii", "replace"))
+    def statustext(severity: int, text: str, text_id: int) -> list:
+        """STATUSTEXT message(s) for ``text``: one if it fits in 50 characters, else chunks of 50
+        sharing ``text_id`` (1..65535) with chunk_seq 0, 1, ...; the last chunk is shorter than
+        50 (an empty one follows a text of a whole number of chunks), as MAVLink specifies."""
+        data = text.encode("ascii", "replace")
+        if len(data) <= STATUSTEXT_CHUNK:
+            return [M.MAVLink_statustext_message(severity, data)]
+        chunks = [data[k:k + STATUSTEXT_CHUNK] for k in range(0, len(data) + 1, STATUSTEXT_CHUNK)]
+        return [M.MAVLink_statustext_message(severity, chunk, text_id, seq) for seq, chunk in enumerate(chunks)]
+
+    @staticmethod
+    def param_value(name: str, value: float, count: int, index: int):
+        return M.MAVLink_param_value_message(name.encode("ascii"), value, M.MAV_PARAM_TYPE_REAL32, count, index)
+
+    @staticmethod
+    def ftp_nak(request_payload, error: int, target_system: int, target_component: int):
+        """FILE_TRANSFER_PROTOCOL NAK answering ``request_payload`` (MAVLink FTP: seq+1, opcode
+        129, req_opcode, size 1, data[0] = error), so a client falls back to the parameter protocol."""
+        seq = request_payload[0] | request_payload[1] << 8
+        payload = [0] * 251
+        payload[0], payload[1] = (seq + 1) & 0xFF, ((seq + 1) >> 8) & 0xFF
+        payload[2], payload[3], payload[4], payload[5] = request_payload[2], FTP_NAK, 1, request_payload[3]
+        payload[12] = error
+        return M.MAVLink_file_transfer_protocol_message(0, target_system, target_component, payload)

@@ -11,6 +11,8 @@ from sim_plant.autopilot import AutopilotParams, FleetAutopilot, FlightMode, pos
 from sim_plant.cli import DEFAULT_ATTITUDE, ground_fleet
 
 ACCEPTED, DENIED = mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_DENIED
+POSITION_ONLY = 8 | 16 | 32 | 64 | 128 | 256 | 2048     # MAVSDK set_position_ned: position + yaw
+VELOCITY_ONLY = 1 | 2 | 4 | 64 | 128 | 256 | 2048       # MAVSDK set_velocity_ned: velocity + yaw
 LEVEL_Q = (1.0, 0.0, 0.0, 0.0)
 DT = 0.002
 
@@ -44,26 +46,28 @@ def test_px4_custom_mode_encoding_matches_px4_union():
     assert FlightMode.from_px4(4, 4) is None           # AUTO MISSION: not simulated
 
 
-def test_offboard_denied_until_stream_faster_than_2hz():
+def test_offboard_accepted_right_after_one_setpoint_as_px4():
+    """PX4's offboardCheck: OFFBOARD needs a setpoint younger than COM_OF_LOSS_T, nothing more
+    (MAVSDK sets one setpoint and starts at once)."""
     ap = make_autopilot()
     step(ap, 0.0)
     assert ap.set_mode(0, 0.0, FlightMode.OFFBOARD)[0] == DENIED
-    for k in range(2):                                   # 2 setpoints: no rate can be judged yet
-        assert ap.attitude_target(0, 0.1 * k, 7, LEVEL_Q, (0, 0, 0), 0.0, (0, 0, 0)) is None
-    assert ap.set_mode(0, 0.15, FlightMode.OFFBOARD)[0] == DENIED
-    ap.attitude_target(0, 0.2, 7, LEVEL_Q, (0, 0, 0), 0.0, (0, 0, 0))   # 3 within 0.2 s: 10 Hz
-    assert ap.set_mode(0, 0.25, FlightMode.OFFBOARD) == (ACCEPTED, "")
+    assert ap.attitude_target(0, 0.1, 7, LEVEL_Q, (0, 0, 0), 0.0, (0, 0, 0)) is None
+    assert ap.set_mode(0, 0.1, FlightMode.OFFBOARD) == (ACCEPTED, "")
     assert ap.flight_mode(0) == FlightMode.OFFBOARD
 
 
-def test_slow_or_stale_stream_does_not_count():
-    ap = make_autopilot()
-    for t in (0.0, 0.6, 1.2):                            # 1.67 Hz: three setpoints span 1.2 s
-        ap.attitude_target(0, t, 7, LEVEL_Q, (0, 0, 0), 0.0, (0, 0, 0))
-    assert ap.set_mode(0, 1.2, FlightMode.OFFBOARD)[0] == DENIED
-    for t in (2.0, 2.1, 2.2):                            # fast, but the newest is 0.6 s old
-        ap.attitude_target(0, t, 7, LEVEL_Q, (0, 0, 0), 0.0, (0, 0, 0))
-    assert ap.set_mode(0, 2.8, FlightMode.OFFBOARD)[0] == DENIED
+@pytest.mark.parametrize("kind", ["attitude", "position"])
+def test_offboard_denied_once_the_newest_setpoint_is_older_than_com_of_loss_t(kind):
+    ap = make_autopilot(offboard_loss_timeout_s=0.5)
+    if kind == "attitude":
+        ap.attitude_target(0, 1.0, 7, LEVEL_Q, (0, 0, 0), 0.0, (0, 0, 0))
+    else:
+        assert ap.position_target(0, 1.0, VELOCITY_ONLY, (0, 0, 0), (0, 0, 1.0), (0, 0, 0), 0.0, 0.0) is None
+    assert ap.set_mode(0, 1.49, FlightMode.OFFBOARD)[0] == ACCEPTED
+    ap.set_mode(0, 1.49, FlightMode.AUTO_LOITER)
+    reply = ap.set_mode(0, 1.51, FlightMode.OFFBOARD)
+    assert reply[0] == DENIED and "COM_OF_LOSS_T" in reply[1]
 
 
 @pytest.mark.parametrize("q, thrust, mask, why", [
@@ -209,8 +213,95 @@ def test_position_control_hover_and_tilt_direction():
     axis = np.array([math.cos(psi) * math.sin(pitch) * math.cos(roll) + math.sin(psi) * math.sin(roll),
                      math.sin(psi) * math.sin(pitch) * math.cos(roll) - math.cos(psi) * math.sin(roll),
                      math.cos(pitch) * math.cos(roll)])
-    acc = params.velocity_gain_1_s * params.position_gain_1_s * 1.0       # unsaturated: kv * kp * error
+    acc = params.velocity_gain_xy_1_s * params.position_gain_xy_1_s * 1.0       # unsaturated: kv * kp * error
     force = mass[1] * np.array([acc, 0.0, g])
     assert axis == pytest.approx(force / np.linalg.norm(force), abs=1e-9)
     assert thrust[1] == pytest.approx(np.linalg.norm(force))
     assert psi == pytest.approx(math.pi / 2)
+
+
+def fly(ap, fleet, seconds, t0=0.0, each_step=None):
+    """Step autopilot and dynamics together for ``seconds`` [s]; returns the end time."""
+    t = t0
+    for _ in range(round(seconds / DT)):
+        if each_step is not None:
+            each_step(t)
+        s = fleet.state
+        thrust, torque = ap.step(DT, t, s.position, s.velocity, s.euler, s.euler_rate, fleet.on_ground)
+        for _ in range(2):
+            fleet.step(DT / 2, thrust, torque)
+        t += DT
+    return t
+
+
+def flying_autopilot(**params):
+    fleet, loop, _ = ground_fleet(1, 0, DEFAULT_ATTITUDE)
+    p, start = fleet.params, fleet.state
+    ap = FleetAutopilot(p.mass_kg, p.max_thrust_n, p.gravity_mps2, start.position, start.euler,
+                        fleet.on_ground, loop, AutopilotParams(**params))
+    assert ap.arm(0, 0.0, True)[0] == ACCEPTED
+    return ap, fleet
+
+
+def test_velocity_setpoint_climbs_at_the_commanded_rate():
+    ap, fleet = flying_autopilot()
+
+    def setpoint(t):                                     # 1 m/s up, heading kept (ENU yaw 0)
+        ap.position_target(0, t, VELOCITY_ONLY, (0, 0, 0), (0.0, 0.0, 1.0), (0, 0, 0), 0.0, 0.0)
+    setpoint(0.0)
+    assert ap.set_mode(0, 0.0, FlightMode.OFFBOARD)[0] == ACCEPTED
+    fly(ap, fleet, 3.0, each_step=setpoint)
+    assert fleet.state.velocity[0, 2] == pytest.approx(1.0, rel=0.02)
+    assert abs(fleet.state.velocity[0, 0]) < 0.02 and abs(fleet.state.position[0, 0]) < 0.05
+
+
+def test_position_setpoint_reached_with_yaw_and_rejected_masks():
+    ap, fleet = flying_autopilot()
+    target = (1.0, -0.5, 2.0)
+
+    def setpoint(t):
+        assert ap.position_target(0, t, POSITION_ONLY, target, (0, 0, 0), (0, 0, 0), 0.5, 0.0) is None
+    setpoint(0.0)
+    ap.set_mode(0, 0.0, FlightMode.OFFBOARD)
+    fly(ap, fleet, 12.0, each_step=setpoint)
+    assert np.linalg.norm(fleet.state.position[0] - target) < 0.05
+    assert fleet.state.euler[0, 2] == pytest.approx(0.5, abs=0.02)
+    assert ap.flight_mode(0) == FlightMode.OFFBOARD
+    rejected = ap.rejected_setpoints[0]
+    everything_ignored = POSITION_ONLY | 1 | 2 | 4
+    assert "axis" in ap.position_target(0, 12.0, everything_ignored, target, (0, 0, 0), (0, 0, 0), 0.0, 0.0)
+    assert "force" in ap.position_target(0, 12.0, POSITION_ONLY | 512, target, (0, 0, 0), (0, 0, 0), 0.0, 0.0)
+    assert "inf" in ap.position_target(0, 12.0, POSITION_ONLY, (math.inf, 0, 0), (0, 0, 0), (0, 0, 0), 0.0, 0.0)
+    assert ap.rejected_setpoints[0] == rejected + 3
+
+
+def test_takeoff_altitude_below_home_is_raised_and_never_hangs():
+    ap, fleet = flying_autopilot(takeoff_altitude_m=1.2)
+    assert ap.takeoff(0, 0.0, -5.0)[0] == ACCEPTED          # below home (z = 0)
+    assert ap.take_notices() == [(0, mavlink.MAV_SEVERITY_CRITICAL, "Using minimum takeoff altitude: 1.2 m")]
+    t = fly(ap, fleet, 5.0)
+    assert ap.flight_mode(0) == FlightMode.AUTO_LOITER
+    assert fleet.state.position[0, 2] == pytest.approx(1.2, abs=0.15)
+    assert ap.takeoff(0, t, 0.5)[0] == ACCEPTED             # between home and here: stays
+    assert "Already higher" in ap.take_notices()[0][2]
+    fly(ap, fleet, 0.1, t0=t)
+    assert ap.flight_mode(0) == FlightMode.AUTO_LOITER
+
+
+def test_rtl_climbs_returns_lands_and_disarms():
+    ap, fleet = flying_autopilot(rtl_return_altitude_m=3.0, land_disarm_delay_s=0.5)
+    ap.takeoff(0, 0.0, 2.0)
+    t = fly(ap, fleet, 4.0)
+
+    def away(t):
+        ap.position_target(0, t, POSITION_ONLY, (3.0, 2.0, 2.0), (0, 0, 0), (0, 0, 0), 0.0, 0.0)
+    away(t)
+    ap.set_mode(0, t, FlightMode.OFFBOARD)
+    t = fly(ap, fleet, 8.0, t0=t, each_step=away)
+    assert np.linalg.norm(fleet.state.position[0] - (3.0, 2.0, 2.0)) < 0.1
+    assert ap.return_to_launch(0, t)[0] == ACCEPTED
+    top = []
+    t = fly(ap, fleet, 25.0, t0=t, each_step=lambda t: top.append(fleet.state.position[0, 2]))
+    assert max(top) == pytest.approx(3.0, abs=0.2)          # climbed to RTL_RETURN_ALT first
+    assert not ap.armed[0] and fleet.on_ground[0]
+    assert np.hypot(*fleet.state.position[0, :2]) < 0.35     # home (the start point)

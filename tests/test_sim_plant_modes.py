@@ -1,7 +1,7 @@
 """Commands, modes and fail-safes through MAVLink against a real sim-plant process.
 
 One vehicle on the ground (``--vehicles 1``) at 4x speed: message intervals and requests,
-OFFBOARD denied without a setpoint stream, NAV_TAKEOFF to Hold, OFFBOARD with a stream (which
+OFFBOARD denied without a recent setpoint (COM_OF_LOSS_T), NAV_TAKEOFF to Hold, OFFBOARD with a stream (which
 releases the mission), then the setpoint-loss fail-safe: Hold after COM_OF_LOSS_T, Land after
 --failsafe-land-after, disarm once landed. Times are checked in the plant clock (time_boot_ms).
 """
@@ -104,7 +104,9 @@ def test_offboard_denied_without_a_setpoint_stream(session):
     assert c.set_mode(*OFFBOARD).result == M.MAV_RESULT_DENIED
     text = wait_until([c], lambda: c.history["STATUSTEXT"][statustexts:], 5, "STATUSTEXT")[0].text
     assert "offboard" in text.lower()
-    c.send(c.attitude_target(thrust=HOVER))                  # a single setpoint is no stream
+    c.send(c.attitude_target(thrust=HOVER))                  # one setpoint, then older than COM_OF_LOSS_T
+    sent_ms = plant_ms(c)
+    wait_until([c], lambda: plant_ms(c) - sent_ms > 1000 * LOSS_TIMEOUT_S + 100, 5, "setpoint gone stale")
     assert c.set_mode(*OFFBOARD).result == M.MAV_RESULT_DENIED
     wait_until([c], lambda: c.armed, 5, "armed")
     assert c.main_sub_mode == HOLD
