@@ -2,9 +2,9 @@
 binding; no mavsdk_server process), an independent MAVLink client that knows PX4.
 
 MAVSDK listens (udpin) where a PX4 SITL vehicle sends; the plant is started with its companion
-port pointing there. The test discovers the autopilot, reads the telemetry the issue lists, arms,
-streams offboard attitude setpoints (MAVSDK resends them at 20 Hz), climbs with thrust above
-hover, descends with thrust below it, then lands and disarms through ``action``.
+port pointing there. The tests run MAVSDK's own example flows: telemetry and health before
+arming, takeoff and land (with ``set_takeoff_altitude``), offboard attitude (set, then start at
+once, as MAVSDK's examples do), offboard velocity and position, parameters.
 """
 import math
 import socket
@@ -14,8 +14,9 @@ import pytest
 mavsdk = pytest.importorskip("mavsdk")
 from mavsdk import ComponentType, Configuration, Mavsdk  # noqa: E402
 from mavsdk.plugins.action import Action  # noqa: E402
-from mavsdk.plugins.offboard import Attitude, Offboard, OffboardError  # noqa: E402
-from mavsdk.plugins.telemetry import FlightMode, LandedState, Telemetry  # noqa: E402
+from mavsdk.plugins.offboard import Attitude, Offboard, PositionNedYaw, VelocityNedYaw  # noqa: E402
+from mavsdk.plugins.param import Param  # noqa: E402
+from mavsdk.plugins.telemetry import FixType, FlightMode, LandedState, Telemetry  # noqa: E402
 
 from sim_plant.client import start_plant  # noqa: E402
 from waiting import wait_for  # noqa: E402
@@ -66,17 +67,9 @@ def test_mavsdk_discovers_arms_flies_offboard_lands_and_disarms(mavsdk_and_plant
     action.arm()
     wait_for(telemetry.armed, 10, "armed")
 
-    # Climb: thrust above hover. OFFBOARD needs the setpoint stream to be flowing first (> 2 Hz).
+    # Climb: thrust above hover. MAVSDK's example order: one setpoint, then start at once.
     offboard.set_attitude(Attitude(0.0, 0.0, 90.0, HOVER + 0.15))
-
-    def start_offboard():
-        try:
-            offboard.start()
-            return True
-        except OffboardError:
-            return False
-
-    wait_for(start_offboard, 10, "offboard start accepted")
+    offboard.start()                                   # raises OffboardError if denied
     wait_for(lambda: telemetry.flight_mode() == FlightMode.OFFBOARD, 10, "flight mode OFFBOARD")
     wait_for(lambda: telemetry.landed_state() == LandedState.IN_AIR, 10, "in air")
     climbing = wait_for(lambda: (lambda p: p if p.position.down_m < -1.0 else None)(
@@ -99,3 +92,101 @@ def test_mavsdk_discovers_arms_flies_offboard_lands_and_disarms(mavsdk_and_plant
     wait_for(lambda: not telemetry.armed(), 10, "disarmed")
     final = telemetry.position_velocity_ned()
     assert abs(final.position.down_m) < 0.01 and math.hypot(final.position.north_m, final.position.east_m) < 0.5
+
+
+def ready(sdk):
+    """The first autopilot, on the ground and in Hold, and its plugins."""
+    system = sdk.first_autopilot(15.0)
+    assert system is not None
+    telemetry, action, offboard = Telemetry(system), Action(system), Offboard(system)
+    wait_for(lambda: telemetry.landed_state() == LandedState.ON_GROUND, 10, "landed state")
+    wait_for(lambda: telemetry.flight_mode() == FlightMode.HOLD, 10, "flight mode HOLD")
+    return system, telemetry, action, offboard
+
+
+def height(telemetry) -> float:
+    return -telemetry.position_velocity_ned().position.down_m
+
+
+def test_mavsdk_gps_and_health_before_arming(mavsdk_and_plant):
+    system, telemetry, action, _ = ready(mavsdk_and_plant)
+    gps = wait_for(lambda: (lambda g: g if g.num_satellites else None)(telemetry.gps_info()), 10, "gps_info")
+    assert gps.fix_type == FixType.FIX_3D and gps.num_satellites >= 6
+    raw = telemetry.raw_gps()
+    position = telemetry.position()
+    assert raw.latitude_deg == pytest.approx(position.latitude_deg, abs=1e-6)     # one origin for both
+    assert raw.longitude_deg == pytest.approx(position.longitude_deg, abs=1e-6)
+    health = wait_for(lambda: (lambda h: h if h.is_armable else None)(telemetry.health()), 10, "is_armable")
+    assert health.is_gyrometer_calibration_ok and health.is_accelerometer_calibration_ok
+    assert not telemetry.armed()
+    action.arm()                                     # is_armable told the truth
+    wait_for(telemetry.armed, 10, "armed")
+
+
+def test_mavsdk_takeoff_to_set_takeoff_altitude_and_land(mavsdk_and_plant):
+    system, telemetry, action, _ = ready(mavsdk_and_plant)
+    action.set_takeoff_altitude(5.0)
+    assert action.get_takeoff_altitude() == pytest.approx(5.0)
+    action.arm()
+    action.takeoff()
+    wait_for(lambda: telemetry.flight_mode() == FlightMode.HOLD and height(telemetry) > 4.8, 30, "takeoff to 5 m")
+    wait_for(lambda: abs(height(telemetry) - 5.0) < 0.05, 20, "5 m held")
+    action.land()
+    wait_for(lambda: not telemetry.armed(), 40, "landed and disarmed by itself")
+    assert abs(height(telemetry)) < 0.01
+
+
+def offboard_in_the_air(sdk, setpoint):
+    """MAVSDK's offboard examples: arm, set a setpoint, start at once."""
+    system, telemetry, action, offboard = ready(sdk)
+    action.arm()
+    wait_for(telemetry.armed, 10, "armed")
+    setpoint(offboard)
+    offboard.start()
+    wait_for(lambda: telemetry.flight_mode() == FlightMode.OFFBOARD, 10, "flight mode OFFBOARD")
+    return telemetry, action, offboard
+
+
+def test_mavsdk_offboard_velocity_climbs_at_the_commanded_rate(mavsdk_and_plant):
+    climb = VelocityNedYaw(0.0, 0.0, -1.0, 90.0)                 # 1 m/s up, facing east
+    telemetry, action, offboard = offboard_in_the_air(mavsdk_and_plant, lambda o: o.set_velocity_ned(climb))
+    wait_for(lambda: height(telemetry) > 1.0, 20, "1 m of climb")
+    rates = []
+    wait_for(lambda: rates.append(-telemetry.position_velocity_ned().velocity.down_m_s) or height(telemetry) > 3.0,
+             20, "3 m of climb")
+    assert sum(rates) / len(rates) == pytest.approx(1.0, rel=0.1)
+    offboard.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 90.0))
+    wait_for(lambda: abs(telemetry.position_velocity_ned().velocity.down_m_s) < 0.05, 10, "stopped")
+    offboard.stop()
+    action.land()
+    wait_for(lambda: not telemetry.armed(), 40, "landed and disarmed")
+
+
+def test_mavsdk_offboard_position_reaches_the_point(mavsdk_and_plant):
+    start = None
+
+    def first(offboard):
+        offboard.set_position_ned(PositionNedYaw(0.0, 0.0, 0.0, 90.0))
+    telemetry, action, offboard = offboard_in_the_air(mavsdk_and_plant, first)
+    start = telemetry.position_velocity_ned().position
+    target = (start.north_m + 2.0, start.east_m - 1.0, -3.0)
+    offboard.set_position_ned(PositionNedYaw(*target, 45.0))
+
+    def error():
+        p = telemetry.position_velocity_ned().position
+        return math.dist((p.north_m, p.east_m, p.down_m), target)
+    wait_for(lambda: error() < 0.2 and abs(telemetry.attitude_euler().yaw_deg - 45.0) < 2.0, 30, "the point")
+    offboard.stop()                                   # PX4: stop → Hold
+    wait_for(lambda: telemetry.flight_mode() == FlightMode.HOLD, 10, "HOLD")
+
+
+def test_mavsdk_parameters_and_rtl_altitude(mavsdk_and_plant):
+    system, telemetry, action, _ = ready(mavsdk_and_plant)
+    param = Param(system)
+    assert param.get_param_float("COM_OF_LOSS_T") == pytest.approx(1.0)
+    param.set_param_float("MPC_XY_VEL_MAX", 2.5)
+    assert param.get_param_float("MPC_XY_VEL_MAX") == pytest.approx(2.5)
+    names = {p.name for p in param.get_all_params().float_params}
+    assert {"COM_OF_LOSS_T", "MIS_TAKEOFF_ALT", "RTL_RETURN_ALT", "MPC_TILTMAX_AIR", "BLF_ATT_K7"} <= names
+    action.set_return_to_launch_altitude(4.0)
+    assert action.get_return_to_launch_altitude() == pytest.approx(4.0)
