@@ -112,6 +112,78 @@ def test_offboard_denied_without_a_setpoint_stream(session):
     assert c.main_sub_mode == HOLD
 
 
+def statustexts_since(c, count):
+    """Whole texts of the STATUSTEXTs after the first ``count``: chunks (id != 0) joined by id."""
+    texts, chunks = [], {}
+    for msg in c.history["STATUSTEXT"][count:]:
+        text = msg.text if isinstance(msg.text, str) else msg.text.decode()
+        if msg.id == 0:
+            texts.append(text)
+        else:
+            chunks.setdefault(msg.id, []).append((msg.chunk_seq, text))
+            if len(text) < 50:                       # the last chunk
+                texts.append("".join(t for _, t in sorted(chunks.pop(msg.id))))
+    return texts
+
+
+def test_rejected_setpoint_answered_by_a_whole_statustext_in_chunks(session):
+    c = session
+    count = len(c.history["STATUSTEXT"])
+    c.send(M.MAVLink_set_position_target_local_ned_message(0, 1, 1, 99, 0xFF8, 1, 2, -3, 0, 0, 0, 0, 0, 0, 0, 0))
+    expected = "SET_POSITION_TARGET_LOCAL_NED rejected: coordinate frame 99 unsupported"
+    texts = wait_until([c], lambda: statustexts_since(c, count), 5, "STATUSTEXT")
+    assert texts == [expected] and len(expected) > 50
+    chunks = c.history["STATUSTEXT"][count:]
+    assert [m.chunk_seq for m in chunks] == [0, 1] and chunks[0].id == chunks[1].id != 0
+
+
+def test_parameters_listed_read_set_live_and_ftp_refused(session):
+    from sim_plant.params import PARAMETERS
+    c = session
+    c.record |= {"PARAM_VALUE", "FILE_TRANSFER_PROTOCOL"}
+    c.send(M.MAVLink_param_request_list_message(1, 1))
+    values = wait_until([c], lambda: (lambda v: v if len(v) >= len(PARAMETERS) else None)(c.history["PARAM_VALUE"]),
+                        5, "every PARAM_VALUE")
+    names = {v.param_id: v for v in values}
+    assert set(names) == {p.name for p in PARAMETERS}
+    assert all(v.param_count == len(PARAMETERS) and v.param_type == M.MAV_PARAM_TYPE_REAL32 for v in values)
+    assert names["COM_OF_LOSS_T"].param_value == pytest.approx(LOSS_TIMEOUT_S)
+    assert names["MPC_TILTMAX_AIR"].param_value == pytest.approx(35.0)          # degrees, as PX4
+    count = len(c.history["PARAM_VALUE"])
+    c.send(M.MAVLink_param_set_message(1, 1, b"MPC_LAND_SPEED", 0.5, M.MAV_PARAM_TYPE_REAL32))
+    echo = wait_until([c], lambda: c.history["PARAM_VALUE"][count:], 5, "PARAM_VALUE echo")[0]
+    assert (echo.param_id, echo.param_value) == ("MPC_LAND_SPEED", pytest.approx(0.5))
+    count = len(c.history["PARAM_VALUE"])
+    c.send(M.MAVLink_param_set_message(1, 1, b"MPC_LAND_SPEED", -1.0, M.MAV_PARAM_TYPE_REAL32))
+    refused = wait_until([c], lambda: c.history["PARAM_VALUE"][count:], 5, "unchanged value")[0]
+    assert refused.param_value == pytest.approx(0.5)
+    count = len(c.history["PARAM_VALUE"])
+    c.send(M.MAVLink_param_set_message(1, 1, b"MPC_LAND_SPEED", 0.7, M.MAV_PARAM_TYPE_REAL32))  # as before
+    wait_until([c], lambda: c.history["PARAM_VALUE"][count:], 5, "PARAM_VALUE echo")
+    count = len(c.history["PARAM_VALUE"])
+    c.send(M.MAVLink_param_request_read_message(1, 1, b"MIS_TAKEOFF_ALT", -1))
+    read = wait_until([c], lambda: c.history["PARAM_VALUE"][count:], 5, "PARAM_VALUE read")[-1]
+    assert (read.param_id, read.param_value) == ("MIS_TAKEOFF_ALT", pytest.approx(TAKEOFF_ALT_M))
+    request = [0] * 251
+    request[0], request[3] = 7, 4                              # seq 7, OpenFileRO
+    c.send(M.MAVLink_file_transfer_protocol_message(0, 1, 1, request))
+    nak = wait_until([c], lambda: c.history["FILE_TRANSFER_PROTOCOL"], 5, "FTP answer")[0]
+    assert (nak.payload[0], nak.payload[3], nak.payload[5]) == (8, 129, 4)   # seq + 1, NAK, to OpenFileRO
+    assert (nak.target_system, nak.target_component) == (245, 190)
+
+
+def test_gps_raw_int_is_a_3d_fix_at_the_global_position(session):
+    c = session
+    gps = wait_until([c], lambda: c.latest.get("GPS_RAW_INT"), 5, "GPS_RAW_INT")
+    position = c.latest["GLOBAL_POSITION_INT"]
+    assert gps.fix_type == M.GPS_FIX_TYPE_3D_FIX and gps.satellites_visible >= 6
+    assert (gps.lat, gps.lon, gps.alt) == (position.lat, position.lon, position.alt)   # at rest: same sample
+    status = c.latest["SYS_STATUS"]
+    for field in ("onboard_control_sensors_present", "onboard_control_sensors_enabled",
+                  "onboard_control_sensors_health"):
+        assert getattr(status, field) & M.MAV_SYS_STATUS_PREARM_CHECK
+
+
 def test_takeoff_climbs_to_takeoff_altitude_then_holds(session):
     c = session
     assert c.command(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, math.nan).result \
