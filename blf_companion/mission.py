@@ -1,10 +1,16 @@
 """Mission file: YAML -> typed, frozen, validated configuration.
 
 ``load_mission(path)`` reads a mission YAML (see ``configs/paper_3quads.yaml`` for an annotated
-example) and returns a :class:`Mission`. Any problem raises :class:`MissionError`, whose ``str`` is
-one line naming the file, the key path and the reason::
+example) and returns a :class:`Mission`. Problems raise :class:`MissionError`; it carries every
+problem found (``problems``, ``lines()``), each one line naming the file, the key path and the
+reason (``str`` is the first)::
 
     configs/x.yaml: controller.gains.z.k_pos: must be > 0 (got -1)
+    configs/x.yaml: vehicles[2].mass_kg: missing required key (give it here or in vehicle_defaults)
+
+Every schema problem is found in one pass; the cross-field checks run once the schema holds.
+A key a vehicle inherits from ``vehicle_defaults`` is named there: its problem is reported once,
+at ``vehicle_defaults.<key>``.
 
 How it works, in three steps:
 
@@ -27,6 +33,7 @@ x, pitch about y, yaw about z). Angles are degrees in the YAML, radians in the t
 from __future__ import annotations
 
 import copy
+import dataclasses
 import enum
 import math
 import re
@@ -48,12 +55,25 @@ AXES = ("x", "y", "z")
 
 
 class MissionError(ValueError):
-    """An invalid mission file; ``str`` is one line: ``<file>: <key path>: <reason>``."""
+    """An invalid mission file: ``source``, ``path`` and ``reason`` of its first problem and
+    ``problems``, every problem found (MissionErrors of one problem each, itself when alone).
+    ``str`` is the first problem's line, ``<file>: <key path>: <reason>``; :meth:`lines` all."""
 
-    def __init__(self, source: str, path: str, reason: str):
+    def __init__(self, source: str, path: str, reason: str, problems: list[MissionError] | None = None):
         self.source, self.path = source, path
         self.reason = " ".join(reason.split())  # always one line
+        self.problems = list(problems) if problems else [self]
         super().__init__(f"{source}: {path}: {self.reason}" if path else f"{source}: {self.reason}")
+
+    def lines(self) -> list[str]:
+        """One line per problem."""
+        return [str(p) for p in self.problems]
+
+    @classmethod
+    def of(cls, problems: list[MissionError]) -> MissionError:
+        """One error carrying all ``problems`` (at least one)."""
+        first = problems[0]
+        return problems[0] if len(problems) == 1 else cls(first.source, first.path, first.reason, problems)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -364,6 +384,8 @@ class Mission:
     simulation: SimulationConfig
     companion: CompanionConfig
     raw: dict = field(repr=False)
+    notes: tuple[str, ...] = ()
+    """one-line remarks of the validation, e.g. a value it implied (``validate`` prints them)"""
     """the resolved config as plain data (defaults filled in), e.g. to write a run's config.yaml"""
 
     @property
@@ -555,6 +577,8 @@ class ListOf:
     min_length: int = 1
 
 
+GROUND_TOLERANCE_M = 0.01
+"""a ground start's vehicles stand within this of simulation.ground_z_m [m]"""
 DEFAULT_RATES_HZ = {"control_hz": 100.0, "attitude_hz": 500.0, "physics_hz": 1000.0}
 """the loops' rates when a mission gives none (the SITL's defaults too)"""
 _GAINS = Section({"k_pos": Key(positive), "k_vel": Key(positive)})
@@ -682,59 +706,62 @@ def _has_required(node: Key | Section | Tagged | ListOf) -> bool:
 
 
 def _resolve(node: Key | Section | Tagged | ListOf, value: Any, path: str, source: str,
-             partial: bool = False) -> Any:
+             problems: list[MissionError], partial: bool = False) -> Any:
     """Check ``value`` against ``node``; return it as plain data with defaults filled in.
 
     ``value`` is ``_ABSENT`` for a key missing from the file. Returns ``_ABSENT`` for a key left
-    out of a partial (template) section.
+    out of a partial (template) section, and for a value with a problem: the problem is appended
+    to ``problems`` and the walk goes on, so one pass finds them all.
     """
+    def problem(at: str, reason: str):
+        problems.append(MissionError(source, at, reason))
+        return _ABSENT
+
     if isinstance(node, Key):
         if value is _ABSENT:
             if partial:
                 return _ABSENT
             if node.default is _REQUIRED:
-                raise MissionError(source, path, "missing required key")
+                return problem(path, "missing required key")
             return copy.deepcopy(node.default)
         try:
             return node.check(value)
         except _Invalid as error:
-            raise MissionError(source, path + error.subpath, error.reason) from None
+            return problem(path + error.subpath, error.reason)
 
     if value is _ABSENT:
         if partial or (isinstance(node, Section) and node.partial):
             return _ABSENT
         if _has_required(node):
-            raise MissionError(source, path, "missing required section")
+            return problem(path, "missing required section")
         value = {}
     if isinstance(node, ListOf):
         if not isinstance(value, list):
-            raise MissionError(source, path, f"expected a list, got {_describe(value)}")
+            return problem(path, f"expected a list, got {_describe(value)}")
         if len(value) < node.min_length:
-            raise MissionError(source, path, f"must list at least {node.min_length} entry")
-        return [_resolve(node.item, entry, f"{path}[{index}]", source, partial)
+            return problem(path, f"must list at least {node.min_length} entry")
+        return [_resolve(node.item, entry, f"{path}[{index}]", source, problems, partial)
                 for index, entry in enumerate(value)]
 
     if value is None:  # an empty YAML section (``wind:``) means "all defaults"
         value = {}
     if not isinstance(value, dict):
-        raise MissionError(source, path, f"expected a mapping, got {_describe(value)}")
+        return problem(path, f"expected a mapping, got {_describe(value)}")
     if isinstance(node, Tagged):
         tag_path = _child(path, node.tag)
         if node.tag not in value:
-            raise MissionError(source, tag_path, "missing required key")
+            return problem(tag_path, "missing required key")
         tag = value[node.tag]
         if not isinstance(tag, str) or tag not in node.options:
-            raise MissionError(source, tag_path, f"must be one of {', '.join(node.options)} "
-                                                 f"(got {_describe(tag)})")
+            return problem(tag_path, f"must be one of {', '.join(node.options)} (got {_describe(tag)})")
         keys = {node.tag: Key(lambda tag_value: tag_value), **node.options[tag].keys}
     else:
         keys = node.keys
         partial = partial or node.partial
     for key in value:
         if key not in keys:
-            raise MissionError(source, _child(path, key),
-                               f"unknown key (expected one of: {', '.join(keys)})")
-    resolved = {key: _resolve(child, value.get(key, _ABSENT), _child(path, key), source, partial)
+            problem(_child(path, key), f"unknown key (expected one of: {', '.join(keys)})")
+    resolved = {key: _resolve(child, value.get(key, _ABSENT), _child(path, key), source, problems, partial)
                 for key, child in keys.items()}
     return {key: entry for key, entry in resolved.items() if entry is not _ABSENT}
 
@@ -790,16 +817,54 @@ def _deep_merge(defaults: dict, entry: dict) -> dict:
     return merged
 
 
-def _apply_vehicle_defaults(document: dict, source: str) -> dict:
-    """The document with ``vehicle_defaults`` (checked first) merged under each vehicle entry."""
-    defaults = _resolve(SCHEMA.keys["vehicle_defaults"], document.get("vehicle_defaults", _ABSENT),
-                        "vehicle_defaults", source)
-    vehicles = document.get("vehicles")
-    if defaults is _ABSENT or not isinstance(vehicles, list):
+def _apply_vehicle_defaults(document: dict) -> dict:
+    """The document with ``vehicle_defaults`` (as written; checked with the rest) merged under
+    each vehicle entry."""
+    defaults, vehicles = document.get("vehicle_defaults"), document.get("vehicles")
+    if not isinstance(defaults, dict) or not isinstance(vehicles, list):
         return document
     merged = [_deep_merge(defaults, entry) if isinstance(entry, dict) else entry
               for entry in vehicles]
     return {**document, "vehicles": merged}
+
+
+_VEHICLE_PATH = re.compile(r"vehicles\[(\d+)\]\.([A-Za-z0-9_.]+)(.*)")
+
+
+def _point_at_vehicle_defaults(problems: list[MissionError], document: dict) -> list[MissionError]:
+    """Vehicle problems in terms of ``vehicle_defaults``: a bad value a vehicle inherits is
+    reported once, at ``vehicle_defaults.<key>`` (the walk checks it there too), and a missing
+    required vehicle key says where it may be given."""
+    defaults = document.get("vehicle_defaults")
+    defaults = defaults if isinstance(defaults, dict) else {}
+    vehicles = document.get("vehicles") if isinstance(document.get("vehicles"), list) else []
+    reported = {p.path for p in problems}
+    kept = []
+    for p in problems:
+        match = _VEHICLE_PATH.fullmatch(p.path)
+        if match is None:
+            kept.append(p)
+            continue
+        index, key_path = int(match.group(1)), match.group(2)
+        own = vehicles[index] if index < len(vehicles) and isinstance(vehicles[index], dict) else {}
+        if _lookup(defaults, key_path) is not _ABSENT and _lookup(own, key_path) is _ABSENT:
+            inherited = f"vehicle_defaults.{key_path}{match.group(3)}"
+            if inherited not in reported:
+                kept.append(MissionError(p.source, p.path, f"{p.reason} (inherited from {inherited})"))
+        elif p.reason == "missing required key" and "." not in key_path:
+            kept.append(MissionError(p.source, p.path, f"{p.reason} (give it here or in vehicle_defaults)"))
+        else:
+            kept.append(p)
+    return kept
+
+
+def _lookup(document: Any, key_path: str) -> Any:
+    """The value at dotted ``key_path`` in nested mappings, or _ABSENT."""
+    for key in key_path.split("."):
+        if not isinstance(document, dict) or key not in document:
+            return _ABSENT
+        document = document[key]
+    return document
 
 
 def load_mission(path: str | Path) -> Mission:
@@ -817,26 +882,70 @@ def mission_from_document(document: Any, source: str) -> Mission:
     if not isinstance(document, dict):
         raise MissionError(source, "", f"expected a mapping at the top level, "
                                        f"got {_describe(document)}")
-    raw = _resolve(SCHEMA, _apply_vehicle_defaults(document, source), "", source)
-    _check_rates(raw["rates"], source)
-    _check_vehicles(raw, source)
-    ids = {vehicle["id"] for vehicle in raw["vehicles"]}
-    for index, fault in enumerate(raw["simulation"]["faults"]):
-        if fault["vehicle"] not in ids:
-            raise MissionError(source, f"simulation.faults[{index}].vehicle", f"no vehicle {fault['vehicle']}")
-    edges = _graph_edges(raw, source)
+    problems: list[MissionError] = []
+    raw = _resolve(SCHEMA, _apply_vehicle_defaults(document), "", source, problems)
+    if problems:
+        raise MissionError.of(_point_at_vehicle_defaults(problems, document))
+    results = []
+    for check in (lambda: _check_rates(raw["rates"], source), lambda: _check_vehicles(raw, source),
+                  lambda: _check_faults(raw, source), lambda: _check_companion(raw["companion"], source),
+                  lambda: _check_ground(raw, source), lambda: _graph_edges(raw, source)):
+        try:
+            results.append(check())
+        except MissionError as error:
+            problems.extend(error.problems)
+    if problems:
+        raise MissionError.of(problems)
+    *_, ground_note, edges = results
     mission = _build_mission(raw, edges, source)
-    _check_companion(raw["companion"], source)
+    if ground_note:
+        mission = dataclasses.replace(mission, notes=(ground_note,))
     index_of = {vehicle.id: index for index, vehicle in enumerate(mission.vehicles)}
     initial = {vehicle.id: vehicle.initial.position_m for vehicle in mission.vehicles}
     # With a join the reference starts at each vehicle's hover point, so every error starts at 0.
     violations = [] if mission.companion.join_s > 0 else _barrier_violations(mission, initial, 0.0)
     if violations:
-        vehicle_id, message = violations[0]
         more = f" (and {len(violations) - 1} more)" if len(violations) > 1 else ""
-        raise MissionError(source, f"vehicles[{index_of[vehicle_id]}].initial.position_m",
-                           f"barrier precondition violated at t = 0: {message}{more}")
+        raise MissionError.of([MissionError(source, f"vehicles[{index_of[vehicle_id]}].initial.position_m",
+                                            f"barrier precondition violated at t = 0: {message}{more if k == 0 else ''}")
+                               for k, (vehicle_id, message) in enumerate(violations)])
     return mission
+
+
+def _check_faults(raw: dict, source: str) -> None:
+    ids = {vehicle["id"] for vehicle in raw["vehicles"]}
+    problems = [MissionError(source, f"simulation.faults[{index}].vehicle", f"no vehicle {fault['vehicle']}")
+                for index, fault in enumerate(raw["simulation"]["faults"]) if fault["vehicle"] not in ids]
+    if problems:
+        raise MissionError.of(problems)
+
+
+def _check_ground(raw: dict, source: str) -> str | None:
+    """A ground start (companion.takeoff_altitude_m) needs a ground under every vehicle: without
+    simulation.ground_z_m the simulators spawn the vehicles in flight, frozen until the release,
+    and their takeoff never ends. Vehicles all at one height imply the ground there (set in
+    ``raw``; the returned note says so); at different heights the ground must be given."""
+    if raw["companion"]["takeoff_altitude_m"] is None:
+        return None
+    ground_z = raw["simulation"]["ground_z_m"]
+    heights = [vehicle["initial"]["position_m"][2] for vehicle in raw["vehicles"]]
+    if ground_z is None:
+        if max(heights) - min(heights) > GROUND_TOLERANCE_M:
+            raise MissionError(source, "simulation.ground_z_m",
+                               f"required with companion.takeoff_altitude_m (a ground start) when the vehicles "
+                               f"start at different heights ({min(heights):g} to {max(heights):g} m): give the "
+                               f"height they stand on; without a ground they spawn in flight, frozen, and the "
+                               f"takeoff never completes")
+        raw["simulation"]["ground_z_m"] = heights[0]
+        return (f"{source}: simulation.ground_z_m: not given; a ground start (companion.takeoff_altitude_m) "
+                f"implies the ground at the vehicles' height z = {heights[0]:g} m")
+    problems = [MissionError(source, f"vehicles[{index}].initial.position_m",
+                             f"z = {z:g} m is not on the ground (simulation.ground_z_m = {ground_z:g} m): a "
+                             f"ground start (companion.takeoff_altitude_m) takes off from the ground")
+                for index, z in enumerate(heights) if abs(z - ground_z) > GROUND_TOLERANCE_M]
+    if problems:
+        raise MissionError.of(problems)
+    return None
 
 
 def _companion_config(companion: dict) -> CompanionConfig:
