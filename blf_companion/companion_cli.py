@@ -14,6 +14,7 @@ from .flight import VehicleTag
 from .flight import EXIT_BAD_INPUT
 from .mission import MissionError, load_mission
 from .signing import SigningKeyError
+from .tools.cli import package_version
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -29,6 +30,7 @@ def build_parser() -> argparse.ArgumentParser:
                "(the vehicle is first handed to companion.stop_action, Hold by default), 1 the "
                "mission failed (fail-safe, timeout, "
                "link lost), 2 bad input.")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {package_version()}")
     parser.add_argument("--config", type=Path, required=True, metavar="MISSION.yaml",
                         help="mission file (vehicles, graph, gains, reference, companion settings)")
     parser.add_argument("--vehicle", type=int, required=True, action="append", metavar="ID",

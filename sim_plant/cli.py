@@ -34,6 +34,7 @@ from blf_companion.control.attitude import InnerAttitudeLoop
 from blf_companion.mission import DEFAULT_RATES_HZ
 from blf_companion.protocol import AUTOPILOT_PORT_BASE, COMPANION_PORT_BASE, GCS_PORT
 from blf_companion.signing import KEY_FILE_ENV, KEY_HEX_ENV, load_signing_key
+from blf_companion.tools.cli import package_version
 from sim_plant.autopilot import AutopilotParams
 from sim_plant.dynamics import FleetParams, FleetState, QuadcopterFleet
 from sim_plant.plant import NetworkConfig, Plant, PlantConfig, VehicleIdentity
@@ -69,6 +70,7 @@ class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescrip
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="sim-plant", description=__doc__.replace("``", ""),
                                 formatter_class=_HelpFormatter)
+    p.add_argument("--version", action="version", version=f"%(prog)s {package_version()}")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--config", type=Path, metavar="MISSION.yaml",
                      help="mission file: vehicles, initial states (in flight: frozen until release), "

@@ -1,12 +1,14 @@
 """Console entry point ``blf-fleet`` (run / simulate / validate / report).
 
 Thin shells over library functions; exit status 0 = success, 1 = the mission ran but failed
-(breach, abort), 2 = bad input (nothing ran).
+(breach, abort), 2 = bad input (nothing ran). Errors are one line each, ``blf-fleet: <message>``
+(as blf-companion and sim-plant write theirs); figures are printed rounded (:func:`figure`).
 """
 from __future__ import annotations
 
 import argparse
 import copy
+import logging
 import math
 import re
 import sys
@@ -22,14 +24,41 @@ from ..runlog import EventKind, FlightStatus
 
 ROUTINE_EVENTS = (EventKind.FLEET_READY, EventKind.START, EventKind.END)
 """events of every healthy flight: ``simulate`` prints the others"""
+PROG = "blf-fleet"
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
 
+
+def package_version() -> str:
+    """This package's version (what ``--version`` prints)."""
+    from importlib.metadata import PackageNotFoundError, version
+    try:
+        return version("blf-formation")
+    except PackageNotFoundError:       # run from a source tree that was never installed
+        return "unknown (not installed)"
+
+
+def figure(value, digits: int = 4) -> str:
+    """A measured figure for a printed line: ``digits`` significant digits; n/a for None or NaN."""
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "n/a"
+    return f"{value:.{digits}g}" if isinstance(value, float) else str(value)
+
+
+def error(message: str) -> None:
+    """Print one error line in the tools' common style."""
+    print(f"{PROG}: {message}", file=sys.stderr)
 
 
 def _fleet_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="blf-fleet",
+        prog=PROG,
         description="Fly a quadcopter formation with the distributed BLF law "
                     "(Sadeghzadeh-Nokhodberiz et al. 2024) and report on it.")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {package_version()}")
+    parser.add_argument("-v", "--verbose", action="count", default=0,
+                        help="log more: -v INFO (what each step does), -vv DEBUG")
+    parser.add_argument("--log-level", choices=LOG_LEVELS, default=None,
+                        help="log level of the tool's own log lines on stderr (default WARNING; overrides -v)")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     run = sub.add_parser(
@@ -148,14 +177,17 @@ def _load(path: Path, *, quiet_feasibility: bool = False):
     try:
         mission = load_mission(path)
     except MissionError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        for line in exc.lines():              # every problem, one line each
+            error(line)
         return None, None
+    for note in mission.notes:
+        print(note)
     report = check_feasibility(mission)      # the same check every companion's preflight makes
     for line in report.lines():
         if not quiet_feasibility or line.startswith("refuse"):
             print(f"{path}: {line}", file=sys.stderr if line.startswith("refuse") else sys.stdout)
     if report.level == "refuse":
-        print(f"error: {path}: infeasible: a barrier breach is certain (see 'refuse' above)", file=sys.stderr)
+        error(f"{path}: infeasible: a barrier breach is certain (see 'refuse' above)")
         return None, report.level
     return mission, report.level
 
@@ -199,15 +231,15 @@ def _simulate(args) -> int:
     if mission is None:
         return EXIT_BAD_INPUT
     if args.duration is not None and not args.duration > 0:
-        print("error: --duration must be > 0", file=sys.stderr)
+        error("--duration must be > 0")
         return EXIT_BAD_INPUT
     try:
         faults = [parse_fault(text, mission) for text in args.fault]
         mission = _with_flags(mission, ("simulation", "neighbour_link"),
                               {"delay_s": args.neighbour_delay, "drop_probability": args.neighbour_drop},
                               "--neighbour-delay/--neighbour-drop")
-    except (ValueError, MissionError) as error:
-        print(f"error: {error}", file=sys.stderr)
+    except (ValueError, MissionError) as exc:
+        error(str(exc))
         return EXIT_BAD_INPUT
     out = args.out or _default_run_dir(mission, "simulate")
     variant = args.variant or mission.controller.variant
@@ -222,13 +254,13 @@ def _simulate(args) -> int:
                           progress=progress)
         for event in result.events:
             if event["kind"] not in ROUTINE_EVENTS and not event["detail"].startswith(FlightStatus.COMPLETED):
-                print(f"{name}: vehicle {event['vehicle']}: {event['kind']} at t={event['t_s']:.3f} s: "
+                print(f"{name}: vehicle {event['vehicle']}: {event['kind']} at t={figure(event['t_s'])} s: "
                       f"{event['detail']}", file=sys.stderr)
         main_status = main_status or result.status
     metrics = write_report(out)
-    print(f"variant {variant}: {metrics['status']}; rmse {metrics['rmse_m']} m, steady-state error "
-          f"{metrics['steady_state_error_m']} m, settling {metrics['settling_time_s']} s, "
-          f"min barrier margin {metrics['min_barrier_margin']}")
+    print(f"variant {variant}: {metrics['status']}; rmse {figure(metrics['rmse_m'])} m, steady-state error "
+          f"{figure(metrics['steady_state_error_m'])} m, settling {figure(metrics['settling_time_s'])} s, "
+          f"min barrier margin {figure(metrics['min_barrier_margin'])}")
     print(f"report: {out / 'report.md'}")
     return EXIT_OK if main_status is FlightStatus.COMPLETED else EXIT_FAILED
 
@@ -240,10 +272,10 @@ def _run(args) -> int:
     if mission is None:
         return EXIT_BAD_INPUT
     if not (args.speed > 0 and args.speed < 1000):
-        print("error: --speed must be in (0, 1000)", file=sys.stderr)
+        error("--speed must be in (0, 1000)")
         return EXIT_BAD_INPUT
     if args.vehicles_per_process < 1:
-        print("error: --vehicles-per-process must be >= 1", file=sys.stderr)
+        error("--vehicles-per-process must be >= 1")
         return EXIT_BAD_INPUT
     out = args.out or _default_run_dir(mission, "run")
     return run_fleet(mission, args.config, out, speed=args.speed, port_base=args.port_base,
@@ -257,7 +289,7 @@ def _validate(args) -> int:
         return EXIT_BAD_INPUT
     verdict = "ok" if level == "ok" else "ok with warnings"
     print(f"{args.config}: {verdict} ({len(mission.vehicles)} vehicles, {len(mission.edges)} edges, "
-          f"variant {mission.controller.variant}, {mission.duration_s:g} s)")
+          f"variant {mission.controller.variant}, {figure(mission.duration_s)} s)")
     return EXIT_OK
 
 
@@ -266,7 +298,7 @@ def _report(args) -> int:
     from ..runlog import RUN_INFO_FILE
 
     if not (args.run_dir / RUN_INFO_FILE).is_file():
-        print(f"error: {args.run_dir}: not a run folder (no {RUN_INFO_FILE})", file=sys.stderr)
+        error(f"{args.run_dir}: not a run folder (no {RUN_INFO_FILE})")
         return EXIT_BAD_INPUT
     write_report(args.run_dir)
     print(f"report: {args.run_dir / 'report.md'}")
@@ -288,8 +320,8 @@ def _campaign(args) -> int:
             raise ValueError("--duration must be a number > 0")
         mission = _with_flags(mission, ("campaign",), {name: getattr(args, name) for name in names},
                               "the campaign flags")
-    except (ValueError, MissionError) as error:
-        print(f"error: {error}", file=sys.stderr)
+    except (ValueError, MissionError) as exc:
+        error(str(exc))
         return EXIT_BAD_INPUT
     out = args.out or _default_run_dir(mission, "campaign")
     summary = run_campaign(mission, out, runs=args.runs, seed=args.seed, jobs=args.jobs or default_jobs(),
@@ -302,9 +334,24 @@ def _campaign(args) -> int:
     return EXIT_OK if summary["breaches"] == 0 else EXIT_FAILED
 
 
+def _log_to_stderr(level: str) -> None:
+    """The tool's log lines at ``level`` and up on stderr (the handler filters, so a run log that
+    lowers the root logger's level for its file does not flood the terminal)."""
+    root = logging.getLogger()
+    if _STDERR_LOG not in root.handlers:
+        _STDERR_LOG.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+        root.addHandler(_STDERR_LOG)
+    _STDERR_LOG.setLevel(level)
+    root.setLevel(level)
+
+
+_STDERR_LOG = logging.StreamHandler(sys.stderr)
+
+
 def fleet(argv: list[str] | None = None) -> int:
     """``blf-fleet`` as a function (for tests): returns the exit status."""
     args = _fleet_parser().parse_args(argv)
+    _log_to_stderr(args.log_level or LOG_LEVELS[max(2 - args.verbose, 0)])
     commands = {"run": _run, "simulate": _simulate, "campaign": _campaign, "validate": _validate, "report": _report}
     return commands[args.command](args)
 
