@@ -449,6 +449,13 @@ def number(*, gt: float | None = None, ge: float | None = None,
         if lt is not None and not value < lt:
             raise _Invalid(f"must be < {lt:g} (got {value})")
         return float(value)
+    bounds = {"exclusiveMinimum": gt, "minimum": ge, "exclusiveMaximum": lt}
+    return _described(check, {"type": "number", **{k: v for k, v in bounds.items() if v is not None}})
+
+
+def _described(check: Callable[[Any], Any], json_schema: dict) -> Callable[[Any], Any]:
+    """``check`` with the JSON Schema of the values it accepts attached (:func:`json_schema`)."""
+    check.json_schema = json_schema
     return check
 
 
@@ -469,6 +476,14 @@ def fault_entry(value: Any) -> dict:
     return entry
 
 
+fault_entry.json_schema = {
+    "type": "object", "additionalProperties": False, "required": ["kind", "vehicle", "at_s"],
+    "properties": {"kind": {"enum": [k.value for k in FaultKind]}, "vehicle": {"type": "integer", "minimum": 1},
+                   "at_s": {"type": "number", "minimum": 0},
+                   "for_s": {"type": "number", "exclusiveMinimum": 0,
+                             "description": f"{FaultKind.AUTOPILOT_SILENT.value} only"}}}
+
+
 def integer(*, ge: int | None = None, le: int | None = None) -> Callable[[Any], int]:
     """An integer within the given bounds (booleans are not integers here)."""
     def check(value: Any) -> int:
@@ -478,7 +493,8 @@ def integer(*, ge: int | None = None, le: int | None = None) -> Callable[[Any], 
             raise _Invalid(f"must be in {ge if ge is not None else '-inf'}.."
                            f"{le if le is not None else 'inf'} (got {value})")
         return value
-    return check
+    bounds = {"minimum": ge, "maximum": le}
+    return _described(check, {"type": "integer", **{k: v for k, v in bounds.items() if v is not None}})
 
 
 def text(pattern: str) -> Callable[[Any], str]:
@@ -489,7 +505,7 @@ def text(pattern: str) -> Callable[[Any], str]:
         if not re.fullmatch(pattern, value):
             raise _Invalid(f"must match {pattern} (got {value!r})")
         return value
-    return check
+    return _described(check, {"type": "string", "pattern": f"^(?:{pattern})$"})
 
 
 def choice(*options: str) -> Callable[[Any], str]:
@@ -498,7 +514,7 @@ def choice(*options: str) -> Callable[[Any], str]:
         if not isinstance(value, str) or value not in options:
             raise _Invalid(f"must be one of {', '.join(options)} (got {_describe(value)})")
         return value
-    return check
+    return _described(check, {"enum": list(options)})
 
 
 def boolean(value: Any) -> bool:
@@ -508,9 +524,13 @@ def boolean(value: Any) -> bool:
     return value
 
 
+boolean.json_schema = {"type": "boolean"}
+
+
 def nullable(check: Callable[[Any], Any]) -> Callable[[Any], Any]:
     """null, or a value passing ``check``."""
-    return lambda value: None if value is None else check(value)
+    return _described(lambda value: None if value is None else check(value),
+                      {"anyOf": [{"type": "null"}, check.json_schema]})
 
 
 def list_of(item: Callable[[Any], Any], *, length: int | None = None,
@@ -530,7 +550,9 @@ def list_of(item: Callable[[Any], Any], *, length: int | None = None,
             except _Invalid as error:
                 raise _Invalid(error.reason, f"[{index}]{error.subpath}") from None
         return checked
-    return check
+    sizes = {"minItems": length, "maxItems": length} if length is not None else (
+        {"minItems": min_length} if min_length else {})
+    return _described(check, {"type": "array", "items": item.json_schema, **sizes})
 
 
 finite = number()
@@ -703,6 +725,45 @@ def _has_required(node: Key | Section | Tagged | ListOf) -> bool:
     if isinstance(node, Section):
         return not node.partial and any(_has_required(child) for child in node.keys.values())
     return True
+
+
+def json_schema() -> dict:
+    """A JSON Schema (draft 2020-12) of the mission file, generated from ``SCHEMA``: editors
+    complete and check mission files with it. What it cannot say: keys a vehicle inherits from
+    ``vehicle_defaults`` (only ``id`` is required in a vehicle entry) and the cross-field checks."""
+    document = _node_schema(SCHEMA, partial=False)
+    vehicle = document["properties"]["vehicles"]["items"]
+    vehicle["required"] = ["id"]
+    vehicle["description"] = "other keys may come from vehicle_defaults"
+    return {"$schema": "https://json-schema.org/draft/2020-12/schema",
+            "title": "blf-formation mission file", "description": __doc__.split("\n\n")[0], **document}
+
+
+def _node_schema(node: Key | Section | Tagged | ListOf, partial: bool) -> dict:
+    if isinstance(node, Key):
+        schema = dict(node.check.json_schema)
+        if node.default is not _REQUIRED:
+            schema["default"] = node.default
+        return schema
+    if isinstance(node, ListOf):
+        return {"type": "array", "items": _node_schema(node.item, partial), "minItems": node.min_length}
+    if isinstance(node, Tagged):
+        return {"type": "object", "required": [node.tag], "oneOf": [
+            _section_schema(option, partial, {node.tag: {"const": name}}, [node.tag])
+            for name, option in node.options.items()]}
+    return _section_schema(node, partial or node.partial)
+
+
+def _section_schema(section: Section, partial: bool, extra: dict | None = None,
+                    required: list | None = None) -> dict:
+    properties = {**(extra or {}), **{key: _node_schema(child, partial) for key, child in section.keys.items()}}
+    required = list(required or []) + ([] if partial else [key for key, child in section.keys.items()
+                                                           if _has_required(child)])
+    schema = {"type": ["object", "null"] if not required else "object", "additionalProperties": False,
+              "properties": properties}
+    if required:
+        schema["required"] = required
+    return schema
 
 
 def _resolve(node: Key | Section | Tagged | ListOf, value: Any, path: str, source: str,

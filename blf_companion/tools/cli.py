@@ -159,6 +159,13 @@ def _fleet_parser() -> argparse.ArgumentParser:
                                      "(warnings included), 2 if not or if a barrier breach is certain.")
     val.add_argument("config", type=Path, help="mission YAML file")
 
+    sch = sub.add_parser("schema", help="print the mission file's JSON Schema (for editors)",
+                         description="Print the JSON Schema of the mission file, generated from the one "
+                                     "schema the loader checks (configs/mission.schema.json is this output; "
+                                     "point your editor's YAML support at it, e.g. a first line "
+                                     "'# yaml-language-server: $schema=mission.schema.json').")
+    sch.add_argument("--out", type=Path, default=None, help="write it to this file instead of stdout")
+
     rep = sub.add_parser("report", help="re-render the report of a run folder",
                          description="Recompute metrics.json, the plots and report.md from the logs in RUN_DIR.")
     rep.add_argument("run_dir", type=Path, help="a run folder written by simulate (or run)")
@@ -293,6 +300,19 @@ def _validate(args) -> int:
     return EXIT_OK
 
 
+def _schema(args) -> int:
+    import json
+    from ..mission import json_schema
+
+    text_ = json.dumps(json_schema(), indent=2) + "\n"
+    if args.out is None:
+        sys.stdout.write(text_)
+    else:
+        args.out.write_text(text_)
+        print(f"schema: {args.out}")
+    return EXIT_OK
+
+
 def _report(args) -> int:
     from .report import write_report
     from ..runlog import RUN_INFO_FILE
@@ -352,7 +372,8 @@ def fleet(argv: list[str] | None = None) -> int:
     """``blf-fleet`` as a function (for tests): returns the exit status."""
     args = _fleet_parser().parse_args(argv)
     _log_to_stderr(args.log_level or LOG_LEVELS[max(2 - args.verbose, 0)])
-    commands = {"run": _run, "simulate": _simulate, "campaign": _campaign, "validate": _validate, "report": _report}
+    commands = {"run": _run, "simulate": _simulate, "campaign": _campaign, "validate": _validate,
+                "schema": _schema, "report": _report}
     return commands[args.command](args)
 
 
