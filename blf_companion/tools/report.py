@@ -32,6 +32,10 @@ STEADY_STATE_WINDOW_S = 10.0    # steady-state error: max |p - p_d| over the las
 U1_FINAL_WINDOW_S = 5.0         # u1_final_n: mean u1 over the last 5 s [s]
 PLOT_MAX_POINTS = 2000          # lines are decimated to at most this many points
 FORMATION_SNAPSHOTS = 5         # formation snapshots in fig8
+MIN_Y_SPAN = 0.02               # a time plot's y axis spans at least this (in its unit), so an
+                                # almost constant signal reads 1.73, not an offset 1e-5+1.732
+ACTUAL_STYLE = dict(linewidth=1.8, alpha=0.75, zorder=2)    # measured lines, under ...
+DESIRED_STYLE = dict(linestyle="--", linewidth=1.2, zorder=3)  # ... the dashed references
 
 POSITION = ("x_m", "y_m", "z_m")
 REFERENCE = ("xd_m", "yd_m", "zd_m")
@@ -472,14 +476,42 @@ def _colour(k: int) -> str:
     return f"C{k % 10}"
 
 
-def _time_axes(fig: Figure, labels: Sequence[str], title: str) -> list:
+def _time_axes(fig: Figure, labels: Sequence[str], title: str, run: RunLogs) -> list:
+    """Stacked time plots over the mission span (:func:`_span`), plain tick labels (no offset)."""
     axes = fig.subplots(len(labels), 1, sharex=True, squeeze=False)[:, 0]
     for ax, label in zip(axes, labels):
         ax.set_ylabel(label)
         ax.grid(True, alpha=0.3)
+        ax.ticklabel_format(useOffset=False)
     axes[-1].set_xlabel("mission time t [s]")
+    axes[-1].set_xlim(*_span(run))
     fig.suptitle(title)
     return list(axes)
+
+
+def _span(run: RunLogs) -> tuple[float, float]:
+    """The mission time every time plot shows [s]: the controller logs' span (the tracking
+    phase), so Figs. 3-6 and 9 cover the same interval (the plant logs go on through the landing)."""
+    logs = [log for log in _controller_logs(run) if len(log)]
+    if not logs:
+        return 0.0, 1.0
+    start, end = min(float(log["t_s"][0]) for log in logs), max(float(log["t_s"][-1]) for log in logs)
+    return start, max(end, start + 1e-3)
+
+
+def _within(log: np.ndarray, span: tuple[float, float]) -> np.ndarray:
+    """The rows of ``log`` inside ``span`` [s], decimated for plotting."""
+    return _decimated(log[(log["t_s"] >= span[0]) & (log["t_s"] <= span[1])])
+
+
+def _readable_y(axes) -> None:
+    """Widen a linear y axis to at least MIN_Y_SPAN around its data, so an almost constant
+    signal is drawn flat with plain ticks."""
+    for ax in axes:
+        low, high = ax.get_ylim()
+        if high - low < MIN_Y_SPAN:
+            middle = 0.5 * (low + high)
+            ax.set_ylim(middle - MIN_Y_SPAN / 2, middle + MIN_Y_SPAN / 2)
 
 
 def _edges(run: RunLogs) -> list[tuple[int, int]]:
@@ -494,49 +526,55 @@ def _plot_distances(run: RunLogs, fig: Figure) -> None:
     _, reference = aligned(run, REFERENCE)
     index = {v: k for k, v in enumerate(run.vehicle_ids)}
     step = max(1, math.ceil(len(grid) / PLOT_MAX_POINTS))
-    (ax,) = _time_axes(fig, ["distance [m]"], "Fig. 3 - inter-agent distances |p_i - p_j|")
+    (ax,) = _time_axes(fig, ["distance [m]"], "Fig. 3 - inter-agent distances |p_i - p_j|", run)
     for n, (i, j) in enumerate(_edges(run)):
         a, b = index[i], index[j]
         d = np.linalg.norm(actual[a] - actual[b], axis=1)[::step]
         d_ref = np.linalg.norm(reference[a] - reference[b], axis=1)[::step]
-        ax.plot(grid[::step], d, color=_colour(n), label=f"{i}-{j}")
-        ax.plot(grid[::step], d_ref, color=_colour(n), linestyle="--", label=f"{i}-{j} desired")
+        ax.plot(grid[::step], d, color=_colour(n), label=f"{i}-{j}", **ACTUAL_STYLE)
+        ax.plot(grid[::step], d_ref, color=_colour(n), label=f"{i}-{j} desired", **DESIRED_STYLE)
+    _readable_y([ax])
     if ax.get_legend_handles_labels()[0]:
         ax.legend(loc="best", fontsize="small", ncol=2)
 
 
 def _plot_attitude(run: RunLogs, fig: Figure) -> None:
     labels = ["roll phi [rad]", "pitch theta [rad]", "yaw psi [rad]"]
-    axes = _time_axes(fig, labels, "Fig. 4 - attitude (plant) vs desired (controller, Eq. 29)")
+    axes = _time_axes(fig, labels, "Fig. 4 - attitude (plant) vs desired (controller, Eq. 29)", run)
+    span = _span(run)
     for k, v in enumerate(run.vehicle_ids):
-        ctrl = _decimated(run.controller[v])
-        plant = _decimated(run.plant[v]) if len(run.plant[v]) else ctrl
+        ctrl = _within(run.controller[v], span)
+        plant = _within(run.plant[v], span) if len(run.plant[v]) else ctrl
         for ax, angle in zip(axes, ("roll", "pitch", "yaw")):
-            ax.plot(plant["t_s"], plant[f"{angle}_rad"], color=_colour(k), label=f"vehicle {v}")
-            ax.plot(ctrl["t_s"], ctrl[f"{angle}_d_rad"], color=_colour(k), linestyle="--",
-                    label=f"vehicle {v} desired")
+            ax.plot(plant["t_s"], plant[f"{angle}_rad"], color=_colour(k), label=f"vehicle {v}", **ACTUAL_STYLE)
+            ax.plot(ctrl["t_s"], ctrl[f"{angle}_d_rad"], color=_colour(k), label=f"vehicle {v} desired",
+                    **DESIRED_STYLE)
+    _readable_y(axes)
     axes[0].legend(loc="best", fontsize="small", ncol=2)
 
 
 def _plot_position_errors(run: RunLogs, fig: Figure) -> None:
     labels = ["e_x [m]", "e_y [m]", "e_z [m]"]
-    axes = _time_axes(fig, labels, "Fig. 5 - position tracking errors e = p - p_d")
+    axes = _time_axes(fig, labels, "Fig. 5 - position tracking errors e = p - p_d", run)
     for k, v in enumerate(run.vehicle_ids):
         ctrl = _decimated(run.controller[v])
         for ax, name in zip(axes, ERROR):
             ax.plot(ctrl["t_s"], ctrl[name], color=_colour(k), label=f"vehicle {v}")
+    _readable_y(axes)
     axes[0].legend(loc="best", fontsize="small")
 
 
 def _plot_inputs(run: RunLogs, fig: Figure) -> None:
     labels = ["u1 thrust [N]", "u2 tau_x [N m]", "u3 tau_y [N m]", "u4 tau_z [N m]"]
-    axes = _time_axes(fig, labels, "Fig. 6 - control inputs (u1 companion, u2..u4 inner loop)")
+    axes = _time_axes(fig, labels, "Fig. 6 - control inputs (u1 companion, u2..u4 inner loop)", run)
+    span = _span(run)
     for k, v in enumerate(run.vehicle_ids):
-        ctrl = _decimated(run.controller[v])
-        plant = _decimated(run.plant[v])
+        ctrl = _within(run.controller[v], span)
+        plant = _within(run.plant[v], span)
         axes[0].plot(ctrl["t_s"], ctrl["u1_n"], color=_colour(k), label=f"vehicle {v}")
         for ax, name in zip(axes[1:], ("tau_x_nm", "tau_y_nm", "tau_z_nm")):
             ax.plot(plant["t_s"], plant[name], color=_colour(k), label=f"vehicle {v}")
+    _readable_y(axes)
     axes[0].legend(loc="best", fontsize="small")
 
 
@@ -544,9 +582,9 @@ def _plot_paths(run: RunLogs, fig: Figure) -> None:
     ax = fig.add_subplot(projection="3d")
     for k, v in enumerate(run.vehicle_ids):
         ctrl = _decimated(run.controller[v])
-        ax.plot(ctrl["x_m"], ctrl["y_m"], ctrl["z_m"], color=_colour(k), label=f"vehicle {v}")
-        ax.plot(ctrl["xd_m"], ctrl["yd_m"], ctrl["zd_m"], color=_colour(k), linestyle="--",
-                label=f"vehicle {v} reference")
+        ax.plot(ctrl["x_m"], ctrl["y_m"], ctrl["z_m"], color=_colour(k), label=f"vehicle {v}", **ACTUAL_STYLE)
+        ax.plot(ctrl["xd_m"], ctrl["yd_m"], ctrl["zd_m"], color=_colour(k), label=f"vehicle {v} reference",
+                **DESIRED_STYLE)
     ax.set_xlabel("x east [m]")
     ax.set_ylabel("y north [m]")
     ax.set_zlabel("z up [m]")
@@ -564,30 +602,35 @@ def _formation_panel(ax, run: RunLogs, grid: np.ndarray, actual: np.ndarray,
     for k, vid in enumerate(run.vehicle_ids):
         ax.plot(actual[k, ::step, h], actual[k, ::step, v], color=_colour(k), alpha=0.35,
                 linewidth=0.8, label=f"vehicle {vid} path")
-    snapshots = np.linspace(0, len(grid) - 1, FORMATION_SNAPSHOTS).astype(int) if len(grid) else []
-    for n in snapshots:
+    for n, shade in zip(_snapshots(grid), np.linspace(0.3, 1.0, FORMATION_SNAPSHOTS)):
+        # Later snapshots darker; their times go in the panel title (labels beside the
+        # snapshots overlapped wherever the formation stood still).
         for i, j in _edges(run):
             a, b = index[i], index[j]
-            ax.plot(actual[[a, b], n, h], actual[[a, b], n, v], color="0.2", linewidth=1.0)
+            ax.plot(actual[[a, b], n, h], actual[[a, b], n, v], color="0.2", linewidth=1.0, alpha=shade)
         for k in range(len(run.vehicle_ids)):
-            ax.plot(actual[k, n, h], actual[k, n, v], "o", color=_colour(k))
+            ax.plot(actual[k, n, h], actual[k, n, v], "o", color=_colour(k), alpha=shade)
             ax.plot(reference[k, n, h], reference[k, n, v], "o", markerfacecolor="none",
-                    markersize=10, color=_colour(k))
-        ax.annotate(f"t={grid[n]:.1f} s", actual[:, n, [h, v]].mean(axis=0), fontsize="small",
-                    xytext=(6, 6), textcoords="offset points")
+                    markersize=10, color=_colour(k), alpha=shade)
     names = ("x east [m]", "y north [m]", "z up [m]")
     ax.set_xlabel(names[h])
     ax.set_ylabel(names[v])
     ax.grid(True, alpha=0.3)
 
 
+def _snapshots(grid: np.ndarray) -> np.ndarray:
+    """Indices into ``grid`` of the FORMATION_SNAPSHOTS formation snapshots (evenly spaced)."""
+    return np.linspace(0, len(grid) - 1, FORMATION_SNAPSHOTS).astype(int) if len(grid) else np.zeros(0, int)
+
+
 def _plot_formation(run: RunLogs, fig: Figure) -> None:
     grid, actual = aligned(run, POSITION)
     _, reference = aligned(run, REFERENCE)
     top, side = fig.subplots(1, 2)
+    times = ", ".join(f"{grid[n]:.1f}" for n in _snapshots(grid))
     _formation_panel(top, run, grid, actual, reference, (0, 1))
     top.set_aspect("equal", adjustable="datalim")
-    top.set_title("top view")
+    top.set_title(f"top view; snapshots at t = {times} s (later darker)", fontsize="medium")
     _formation_panel(side, run, grid, actual, reference, (0, 2))
     side.set_title("side view")
     top.plot([], [], "o", color="0.4", label="position (snapshot)")
@@ -598,7 +641,7 @@ def _plot_formation(run: RunLogs, fig: Figure) -> None:
 
 
 def _plot_error_norm(run: RunLogs, fig: Figure) -> None:
-    (ax,) = _time_axes(fig, ["|p - p_d| [m]"], "Fig. 9 - tracking error norm")
+    (ax,) = _time_axes(fig, ["|p - p_d| [m]"], "Fig. 9 - tracking error norm", run)
     ax.set_yscale("log")
     any_positive = False
     for k, v in enumerate(run.vehicle_ids):
