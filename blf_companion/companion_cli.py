@@ -14,7 +14,7 @@ from .flight import VehicleTag
 from .flight import EXIT_BAD_INPUT
 from .mission import MissionError, load_mission
 from .signing import SigningKeyError
-from .tools.cli import package_version
+from .version import package_version
 
 
 def build_parser() -> argparse.ArgumentParser:

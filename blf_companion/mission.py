@@ -965,11 +965,11 @@ def mission_from_document(document: Any, source: str) -> Mission:
     initial = {vehicle.id: vehicle.initial.position_m for vehicle in mission.vehicles}
     # With a join the reference starts at each vehicle's hover point, so every error starts at 0.
     violations = [] if mission.companion.join_s > 0 else _barrier_violations(mission, initial, 0.0)
-    if violations:
+    if violations:        # one problem (the start), its first violation named, the others counted
+        vehicle_id, message = violations[0]
         more = f" (and {len(violations) - 1} more)" if len(violations) > 1 else ""
-        raise MissionError.of([MissionError(source, f"vehicles[{index_of[vehicle_id]}].initial.position_m",
-                                            f"barrier precondition violated at t = 0: {message}{more if k == 0 else ''}")
-                               for k, (vehicle_id, message) in enumerate(violations)])
+        raise MissionError(source, f"vehicles[{index_of[vehicle_id]}].initial.position_m",
+                           f"barrier precondition violated at t = 0: {message}{more}")
     return mission
 
 

@@ -34,7 +34,7 @@ from blf_companion.control.attitude import InnerAttitudeLoop
 from blf_companion.mission import DEFAULT_RATES_HZ
 from blf_companion.protocol import AUTOPILOT_PORT_BASE, COMPANION_PORT_BASE, GCS_PORT
 from blf_companion.signing import KEY_FILE_ENV, KEY_HEX_ENV, load_signing_key
-from blf_companion.tools.cli import package_version
+from blf_companion.version import package_version
 from sim_plant.autopilot import AutopilotParams
 from sim_plant.dynamics import FleetParams, FleetState, QuadcopterFleet
 from sim_plant.plant import NetworkConfig, Plant, PlantConfig, VehicleIdentity

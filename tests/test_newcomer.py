@@ -14,6 +14,7 @@ import yaml
 from blf_companion import companion_cli
 from blf_companion.mission import json_schema, load_mission
 from blf_companion.tools import cli
+from blf_companion.version import package_version
 from sim_plant import cli as plant_cli
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -168,7 +169,7 @@ def test_every_tool_has_version(parser, capsys):
     with pytest.raises(SystemExit) as info:
         parser().parse_args(["--version"])
     assert info.value.code == 0
-    assert capsys.readouterr().out.strip() == f"{parser().prog} {cli.package_version()}"
+    assert capsys.readouterr().out.strip() == f"{parser().prog} {package_version()}"
 
 
 def test_figures_are_rounded():

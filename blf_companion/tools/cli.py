@@ -21,20 +21,12 @@ from ..control.formation import PAPER, REGULARIZED, VARIANTS
 from ..mission import FaultConfig, FaultKind, MissionError, load_mission, mission_from_document
 from ..protocol import COMPANION_PORT_BASE
 from ..runlog import EventKind, FlightStatus
+from ..version import package_version
 
 ROUTINE_EVENTS = (EventKind.FLEET_READY, EventKind.START, EventKind.END)
 """events of every healthy flight: ``simulate`` prints the others"""
 PROG = "blf-fleet"
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
-
-
-def package_version() -> str:
-    """This package's version (what ``--version`` prints)."""
-    from importlib.metadata import PackageNotFoundError, version
-    try:
-        return version("blf-formation")
-    except PackageNotFoundError:       # run from a source tree that was never installed
-        return "unknown (not installed)"
 
 
 def figure(value, digits: int = 4) -> str:
