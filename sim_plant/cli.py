@@ -79,8 +79,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="N default vehicles on the ground (z = 0), 2 m apart along east")
     p.add_argument("--speed", type=float, default=1.0,
                    help="plant time per wall time; above 1 runs faster than real time where the CPU allows. "
-                        "Every rate and timeout (telemetry, HEARTBEAT, the > 2 Hz offboard rule, "
-                        "COM_OF_LOSS_T) is in plant time: at speed X a companion sending at R Hz is seen at R/X Hz")
+                        "Every rate and timeout (telemetry, HEARTBEAT, COM_OF_LOSS_T, the parameters' times) is in "
+                        "plant time: at speed X a companion sending at R Hz is seen at R/X Hz")
     p.add_argument("--seed", type=int, default=None, help="random seed for wind and sensor noise "
                    "(default: the mission's simulation.seed, else 0)")
     p.add_argument("--duration", type=float, default=None, metavar="S",
@@ -102,7 +102,9 @@ def build_parser() -> argparse.ArgumentParser:
     fs.add_argument("--failsafe-land-after", type=float, default=AutopilotParams.failsafe_land_after_s, metavar="S",
                     help="fail-safe HOLD lasting S s -> LAND (then disarm once landed)")
     fs.add_argument("--takeoff-alt", type=float, default=AutopilotParams.takeoff_altitude_m, metavar="M",
-                    help="NAV_TAKEOFF without altitude climbs M metres above the start point")
+                    help="MIS_TAKEOFF_ALT: NAV_TAKEOFF without an altitude climbs M metres (a requested altitude "
+                         "below home: to M above home). This and the other PX4 parameters can be changed "
+                         "while running with the MAVLink parameter protocol (sim_plant/params.py)")
     net = p.add_argument_group("network (vehicle i uses base + i)")
     net.add_argument("--bind-host", default="127.0.0.1", help="address the vehicles listen on")
     net.add_argument("--listen-port-base", type=int, default=AUTOPILOT_PORT_BASE,

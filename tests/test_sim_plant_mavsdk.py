@@ -4,7 +4,7 @@ binding; no mavsdk_server process), an independent MAVLink client that knows PX4
 MAVSDK listens (udpin) where a PX4 SITL vehicle sends; the plant is started with its companion
 port pointing there. The tests run MAVSDK's own example flows: telemetry and health before
 arming, takeoff and land (with ``set_takeoff_altitude``), offboard attitude (set, then start at
-once, as MAVSDK's examples do), offboard velocity and position, parameters.
+once, as MAVSDK's examples do), offboard velocity and position, return to launch, parameters.
 """
 import math
 import socket
@@ -163,8 +163,6 @@ def test_mavsdk_offboard_velocity_climbs_at_the_commanded_rate(mavsdk_and_plant)
 
 
 def test_mavsdk_offboard_position_reaches_the_point(mavsdk_and_plant):
-    start = None
-
     def first(offboard):
         offboard.set_position_ned(PositionNedYaw(0.0, 0.0, 0.0, 90.0))
     telemetry, action, offboard = offboard_in_the_air(mavsdk_and_plant, first)
@@ -178,6 +176,17 @@ def test_mavsdk_offboard_position_reaches_the_point(mavsdk_and_plant):
     wait_for(lambda: error() < 0.2 and abs(telemetry.attitude_euler().yaw_deg - 45.0) < 2.0, 30, "the point")
     offboard.stop()                                   # PX4: stop → Hold
     wait_for(lambda: telemetry.flight_mode() == FlightMode.HOLD, 10, "HOLD")
+
+    # RTL: climb to RTL_RETURN_ALT (4 m) above home, return, land, disarm.
+    action.set_return_to_launch_altitude(4.0)
+    action.return_to_launch()
+    wait_for(lambda: telemetry.flight_mode() == FlightMode.RETURN_TO_LAUNCH, 10, "RTL")
+    top = []
+    wait_for(lambda: top.append(height(telemetry)) or not telemetry.armed(), 60, "landed and disarmed")
+    assert max(top) == pytest.approx(4.0, abs=0.2)
+    home = telemetry.position_velocity_ned().position
+    assert math.hypot(home.north_m - start.north_m, home.east_m - start.east_m) < 0.35
+    assert abs(home.down_m - start.down_m) < 0.01
 
 
 def test_mavsdk_parameters_and_rtl_altitude(mavsdk_and_plant):

@@ -196,7 +196,7 @@ def parse_fault(text: str, mission) -> FaultConfig:
     match = re.fullmatch(r"([a-z_]+):(\d+)@([0-9.]+)(?:\+([0-9.]+))?", text.strip())
     kinds = [k.value for k in FaultKind]
     if match is None or match.group(1) not in kinds:
-        raise ValueError(f"--fault {text!r}: expected KIND:VEHICLE@T[+S] with KIND one of {kinds}")
+        raise ValueError(f"--fault {text!r}: expected KIND:VEHICLE@T[+S] with KIND one of {', '.join(kinds)}")
     kind, vehicle, at_s = FaultKind(match.group(1)), int(match.group(2)), float(match.group(3))
     if vehicle not in mission.vehicle_ids:
         raise ValueError(f"--fault {text!r}: no vehicle {vehicle} in the mission")
