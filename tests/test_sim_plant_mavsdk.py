@@ -14,7 +14,8 @@ import pytest
 mavsdk = pytest.importorskip("mavsdk")
 from mavsdk import ComponentType, Configuration, Mavsdk  # noqa: E402
 from mavsdk.plugins.action import Action  # noqa: E402
-from mavsdk.plugins.offboard import Attitude, Offboard, PositionNedYaw, VelocityNedYaw  # noqa: E402
+from mavsdk.plugins.offboard import (Attitude, Offboard, PositionGlobalYaw, PositionNedYaw,  # noqa: E402
+                                     VelocityBodyYawspeed, VelocityNedYaw)
 from mavsdk.plugins.param import Param  # noqa: E402
 from mavsdk.plugins.telemetry import FixType, FlightMode, LandedState, Telemetry  # noqa: E402
 
@@ -157,6 +158,10 @@ def test_mavsdk_offboard_velocity_climbs_at_the_commanded_rate(mavsdk_and_plant)
     assert sum(rates) / len(rates) == pytest.approx(1.0, rel=0.1)
     offboard.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 90.0))
     wait_for(lambda: abs(telemetry.position_velocity_ned().velocity.down_m_s) < 0.05, 10, "stopped")
+    offboard.set_velocity_body(VelocityBodyYawspeed(1.0, 0.0, 0.0, 0.0))   # BODY_NED: forward = east here
+    velocity = wait_for(lambda: (lambda v: v if v.east_m_s > 0.95 else None)(
+        telemetry.position_velocity_ned().velocity), 10, "1 m/s forward")
+    assert abs(velocity.north_m_s) < 0.05 and abs(velocity.down_m_s) < 0.05
     offboard.stop()
     action.land()
     wait_for(lambda: not telemetry.armed(), 40, "landed and disarmed")
@@ -174,6 +179,13 @@ def test_mavsdk_offboard_position_reaches_the_point(mavsdk_and_plant):
         p = telemetry.position_velocity_ned().position
         return math.dist((p.north_m, p.east_m, p.down_m), target)
     wait_for(lambda: error() < 0.2 and abs(telemetry.attitude_euler().yaw_deg - 45.0) < 2.0, 30, "the point")
+    # SET_POSITION_TARGET_GLOBAL_INT: 1.5 m north of home, 2 m above it.
+    home = telemetry.home()
+    north = math.degrees(1.5 / 6_378_137.0)
+    offboard.set_position_global(PositionGlobalYaw(home.latitude_deg + north, home.longitude_deg, 2.0, 0.0,
+                                                   PositionGlobalYaw.AltitudeType.REL_HOME))
+    target = (start.north_m + 1.5, start.east_m, -2.0)
+    wait_for(lambda: error() < 0.2, 30, "the global point")
     offboard.stop()                                   # PX4: stop → Hold
     wait_for(lambda: telemetry.flight_mode() == FlightMode.HOLD, 10, "HOLD")
 
