@@ -10,6 +10,9 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[test]'
+	# MAVProxy for its smoke test, without the map/camera modules' opencv and vtk (~850 MB).
+	$(PY) -m pip install --quiet --no-deps 'MAVProxy>=1.8'
+	$(PY) -m pip install --quiet pynmeagps defusedxml pyserial
 	touch $(STAMP)
 
 demo: $(STAMP)

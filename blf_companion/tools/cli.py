@@ -284,7 +284,7 @@ def _run(args) -> int:
         error("--vehicles-per-process must be >= 1")
         return EXIT_BAD_INPUT
     if args.unsigned and args.key_file is not None:
-        print("error: --unsigned and --key-file exclude each other", file=sys.stderr)
+        error("--unsigned and --key-file exclude each other")
         return EXIT_BAD_INPUT
     out = args.out or _default_run_dir(mission, "run")
     try:
@@ -292,8 +292,8 @@ def _run(args) -> int:
                          compare_offline=not args.no_compare, quiet=args.quiet,
                          vehicles_per_process=args.vehicles_per_process, key_file=args.key_file,
                          unsigned=args.unsigned)
-    except (PortsTaken, SigningKeyError) as error:
-        print(f"error: {error}", file=sys.stderr)
+    except (PortsTaken, SigningKeyError) as problem:
+        error(str(problem))
         return EXIT_BAD_INPUT
 
 

@@ -383,6 +383,7 @@ def run_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: flo
     Signed by default: MAVLink and the neighbour records use ``key_file``, else a fresh per-run
     key (see run_key). Raises PortsTaken, before starting anything, if a UDP port the fleet
     binds is in use."""
+    from .cli import figure
     from .report import REAL_TIME_TOLERANCE, write_report
     from .simulate import simulate
 
@@ -476,8 +477,9 @@ def run_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: flo
               f"of a slowed-down fleet (try {remedy}--speed {max(rtf * 0.8, 0.01):.2g} or fewer vehicles)",
               file=sys.stderr)
     if not quiet:
-        print(f"fleet run: {status}; rmse {metrics.get('rmse_m')} m, loop latency p99 "
-              f"{metrics.get('loop_latency_ms_p99')} ms, min barrier margin {metrics.get('min_barrier_margin')}")
+        print(f"fleet run: {status}; rmse {figure(metrics.get('rmse_m'))} m, loop latency p99 "
+              f"{figure(metrics.get('loop_latency_ms_p99'))} ms, min barrier margin "
+              f"{figure(metrics.get('min_barrier_margin'))}")
         print(f"report: {run_dir / 'report.md'}")
     if interrupted:
         return EXIT_INTERRUPTED
