@@ -12,6 +12,7 @@ from pathlib import Path
 from .companion import log, resolve_options, run, run_several
 from .flight import VehicleTag
 from .flight import EXIT_BAD_INPUT
+from .link_urls import parse_link_url
 from .mission import MissionError, load_mission
 from .signing import SigningKeyError
 
@@ -36,8 +37,11 @@ def build_parser() -> argparse.ArgumentParser:
                              "fly several vehicles from one process, for SITL fleets too large for "
                              "a process each (they need a Zenoh router)")
     parser.add_argument("--autopilot-url", metavar="URL", action="append", default=None,
-                        help="pymavlink connection to the autopilot, e.g. udpin:127.0.0.1:14540 or "
-                             "/dev/ttyACM0,921600; with several --vehicle, ID=URL, repeated "
+                        help="connection to the autopilot, MAVSDK's or pymavlink's form: "
+                             "serial:///dev/ttyAMA0:921600, serial_flowcontrol:///dev/ttyUSB0:921600 "
+                             "(RTS/CTS), udpin://0.0.0.0:14540, udpout://HOST:PORT, tcpout://HOST:PORT, "
+                             "udpin:127.0.0.1:14540, /dev/ttyACM0,921600; with several --vehicle, "
+                             "ID=URL, repeated "
                              "(default: the vehicle's autopilot_url, else "
                              "udpin:127.0.0.1:<14540 + its index>)")
     parser.add_argument("--zenoh-listen", action="append", metavar="ENDPOINT", default=None,
@@ -119,6 +123,8 @@ def main(argv: list[str] | None = None) -> int:
             zenoh_connect=args.zenoh_connect, zenoh_config=args.zenoh_config, zenoh_mode=args.zenoh_mode,
             log_dir=args.log_dir, duration_s=args.duration, signing_key_file=args.signing_key_file)
             for vid in vehicle_ids}
+        for option in options.values():
+            parse_link_url(option.autopilot_url)      # a malformed URL is bad input, before anything opens
     except (MissionError, SigningKeyError, ValueError) as error:
         print(f"blf-companion: {error}", file=sys.stderr)
         return EXIT_BAD_INPUT

@@ -8,7 +8,8 @@ Layers, from small to large:
 - :class:`~blf_companion.interfaces.Command` (one COMMAND_LONG), retried like MAVSDK (0.5 s timeout, 3 tries, the
   ``confirmation`` field counting retransmissions); commands with the same id are sent one at a
   time (a COMMAND_ACK names only the command id).
-- :class:`Link`: transport by pymavlink URL (``udpin:``, ``udpout:``, ``tcp:``, serial), codec,
+- :class:`Link`: transport by URL (MAVSDK's or pymavlink's forms, serial with baud and flow
+  control: :mod:`blf_companion.link_urls`), codec,
   signing, autopilot status from HEARTBEAT, telemetry pairing, setpoints, silence detection.
 
 The hand-over state machine that runs over it is :mod:`blf_companion.offboard`.
@@ -38,6 +39,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
 from . import frames
+from .link_urls import DEFAULT_SERIAL_BAUD, parse_link_url
 from .protocol import REL_MS_NAME, px4_mode, px4_mode_name
 from .interfaces import AutopilotStatus, Command, CommandResult, LinkCounters, Telemetry
 from .signing import MessageSigning, signing_clock_now
@@ -86,11 +88,24 @@ class Tlog:
 # ---------------------------------------------------------------------------------------------
 
 
+def open_transport(url: str, source_system: int, source_component: int):
+    """Open the autopilot connection named by ``url`` (MAVSDK's or pymavlink's forms,
+    :mod:`blf_companion.link_urls`): a serial port at its baud rate (RTS/CTS when asked), a UDP
+    or TCP socket. Raises ValueError for a malformed URL, OSError when it cannot be opened."""
+    target = parse_link_url(url)
+    transport = mavutil.mavlink_connection(target.device, baud=target.baud or DEFAULT_SERIAL_BAUD,
+                                           source_system=source_system, source_component=source_component)
+    if target.flow_control:
+        transport.set_rtscts(True)
+    return transport
+
+
 class Link:
     """The companion's MAVLink 2 connection to one autopilot (system ``target_system``, comp 1).
 
-    ``url`` is a pymavlink connection string (``udpin:127.0.0.1:14540``, ``udpout:host:port``,
-    ``tcp:host:port``, ``/dev/ttyACM0,921600``); tests may pass ``transport`` (anything with
+    ``url`` is a link URL in MAVSDK's or pymavlink's form (``serial:///dev/ttyAMA0:921600``,
+    ``udpin://0.0.0.0:14540``, ``tcpout://host:port``, ``udpin:127.0.0.1:14540``,
+    ``/dev/ttyACM0,921600``; :mod:`blf_companion.link_urls`); tests may pass ``transport`` (anything with
     ``recv(n)``, ``write(bytes)``, ``fd`` and ``close()``) instead. ``clock`` (monotonic seconds)
     drives every timeout; tests inject a fake one and poll with timeout 0.
 
@@ -113,8 +128,8 @@ class Link:
         self.silence_timeout_s = silence_timeout_s
         self.stream_intervals_us = dict(stream_intervals_us or {})
         self._clock = clock
-        self._transport = transport if transport is not None else mavutil.mavlink_connection(
-            url, source_system=source_system, source_component=source_component)
+        self._transport = transport if transport is not None else open_transport(
+            url, source_system, source_component)
         self._tx = M.MAVLink(None, srcSystem=source_system, srcComponent=source_component)
         self._rx = M.MAVLink(None)           # decoder only: signatures are checked below
         self._rx.robust_parsing = True

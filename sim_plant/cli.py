@@ -37,6 +37,7 @@ from blf_companion.signing import KEY_FILE_ENV, KEY_HEX_ENV, load_signing_key
 from sim_plant.autopilot import AutopilotParams
 from sim_plant.dynamics import FleetParams, FleetState, QuadcopterFleet
 from sim_plant.plant import NetworkConfig, Plant, PlantConfig, VehicleIdentity
+from sim_plant.serial_port import SerialPort
 from sim_plant.telemetry import Home
 
 log = logging.getLogger("sim_plant")
@@ -111,6 +112,11 @@ def build_parser() -> argparse.ArgumentParser:
     net.add_argument("--gcs-port", type=int, default=GCS_PORT, help="ground station port (0: none)")
     net.add_argument("--home", default="47.397742,8.545594,488.0", metavar="LAT,LON,ALT",
                      help="geodetic origin of the local frame [deg, deg, m AMSL] for GLOBAL_POSITION_INT")
+    net.add_argument("--serial-pty", action="append", default=[], metavar="ID=PATH[:BAUD]",
+                     help="expose vehicle ID's companion link as a serial device: a pseudo-terminal "
+                          "linked at PATH (like a flight controller on USB), BAUD default 921600; "
+                          "the companion opens serial://PATH:BAUD. That vehicle's companion UDP port "
+                          "is taken by the bridge. Repeat for more vehicles")
     p.add_argument("--signing-key-file", type=Path, default=None, metavar="PATH",
                    help=f"MAVLink 2 signing key (32 raw bytes or 64 hex digits); else ${KEY_FILE_ENV} "
                         f"(a path) or ${KEY_HEX_ENV} (hex). With a key, only correctly signed "
@@ -219,10 +225,41 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, request_stop)
     signal.signal(signal.SIGTERM, request_stop)
     try:
+        serial_ports = open_serial_ports(plant, args.serial_pty)
+    except UsageError as exc:
+        plant.close()
+        print(f"sim-plant: {exc}", file=sys.stderr)
+        return 2
+    try:
         plant.run(stop, until_s=args.duration)
     finally:
+        for port in serial_ports:
+            port.close()
         plant.close()
     return 0
+
+
+def open_serial_ports(plant: Plant, specs: list[str]) -> list[SerialPort]:
+    """``--serial-pty ID=PATH[:BAUD]`` values -> started pty bridges (sim_plant.serial_port)."""
+    net = plant.config.network
+    index = {v.vehicle_id: i for i, v in enumerate(plant.vehicles)}
+    ports: list[SerialPort] = []
+    try:
+        for spec in specs:
+            head, sep, tail = spec.partition("=")
+            path, _, baud = tail.rpartition(":") if tail.rpartition(":")[2].isdigit() else (tail, "", "921600")
+            if not sep or not head.strip().isdigit() or int(head) not in index or not path:
+                raise UsageError(f"--serial-pty {spec!r}: need ID=PATH[:BAUD] with ID one of {sorted(index)}")
+            i = index[int(head)]
+            ports.append(SerialPort(path, int(baud), plant.endpoints[i].listen_address,
+                                    (net.companion_host, net.companion_port_base + i)))
+    except (OSError, ValueError, UsageError) as exc:
+        for port in ports:
+            port.close()
+        raise exc if isinstance(exc, UsageError) else UsageError(f"--serial-pty: {exc}") from None
+    for port in ports:
+        port.start()
+    return ports
 
 
 if __name__ == "__main__":
