@@ -7,6 +7,7 @@ mission, are :mod:`sim_plant.build`).
 from __future__ import annotations
 
 from .control.formation import AxisParams, FormationController, VehicleLawParams
+from .control.hover_thrust import HoverThrustMap
 from .mission import Mission
 
 
@@ -27,6 +28,17 @@ def law_params(mission: Mission, vehicle_id: int, variant: str | None = None) ->
 def formation_controller(mission: Mission, vehicle_id: int, variant: str | None = None) -> FormationController:
     """A fresh per-vehicle controller."""
     return FormationController(law_params(mission, vehicle_id, variant))
+
+
+def hover_thrust_map(mission: Mission, vehicle_id: int) -> HoverThrustMap | None:
+    """The vehicle's in-flight hover-thrust map (companion.hover_thrust), or None when the
+    mission keeps the fixed u1 / max_thrust_n map."""
+    settings = mission.companion.hover_thrust
+    if not settings.estimate:
+        return None
+    vehicle = mission.vehicle(vehicle_id)
+    return HoverThrustMap(vehicle.mass_kg, mission.gravity_mps2, vehicle.max_thrust_n,
+                          settings.initial, settings.process_noise)
 
 
 def run_info(mission: Mission, *, mode: str, variant: str, status: str, events: list) -> dict:

@@ -186,6 +186,8 @@ class VehicleFlight:
         self.clock, self.wall_clock, self.stopwatch = clock, wall_clock, stopwatch
         self.offboard = Offboard(link, clock)
         self.controller = assembly.formation_controller(mission, vehicle_id)
+        self.hover_thrust = assembly.hover_thrust_map(mission, vehicle_id)
+        """the newtons-to-command map learnt in flight (None: the law's u1 / max_thrust_n)"""
         self.reference = mission.vehicle_reference(vehicle_id)
         self.neighbours = set(mission.neighbours(vehicle_id))
         """neighbours whose barrier terms are used (``continue`` drops lost ones)"""
@@ -304,6 +306,8 @@ class VehicleFlight:
             "link": self.link.counters.as_dict(), "bus": self.bus.counts(),
             "neighbours_used_at_end": sorted(self.neighbours),
         }
+        if self.hover_thrust is not None:
+            summary["hover_thrust"] = self.hover_thrust.summary()
         path = self.log_dir / f"companion_{self.vehicle_id}.json"
         path.write_text(json.dumps(summary, indent=2, default=float) + "\n")
         log.info("latency telemetry -> setpoint: %s; link %s; bus %s", summary["latency"],
@@ -343,6 +347,8 @@ class VehicleFlight:
             return None
         compute_us = (stopwatch() - step_start) * 1e6 if stopwatch else math.nan
         rate_ff = frames.euler_rates_to_body_rates_tuple(out.euler_d, out.euler_rate_d)
+        if self.hover_thrust is not None:
+            out = out._replace(thrust_norm=self.hover_thrust.command(out.thrust_n))
         sent = self.offboard.streaming and self.fault is None
         latency_ms = math.nan
         if sent:
@@ -366,6 +372,11 @@ class VehicleFlight:
                                           a.p_d, a.v_d, out, a.rate_ff, a.compute_us, a.latency_ms,
                                           a.neighbour_age_max_ms))
             self._watch_barriers(out)
+        if self.hover_thrust is not None:
+            if a.logged:
+                self.hover_thrust.observe(sample.time_s, sample.velocity_mps[2], sample.euler_rad, out.thrust_norm)
+            else:
+                self.hover_thrust.interrupt()
         self._prefetch_reference(a.t)
 
     def _reference_at(self, t: float) -> tuple:

@@ -230,6 +230,22 @@ class CompanionConfig:
     """end_action land: stop waiting for the disarm after this time [s]"""
     margin_warning: float
     """warn when the smallest barrier margin (Omega - d)/Omega falls below this [-]"""
+    hover_thrust: HoverThrustConfig
+    """the newtons-to-command map: learnt in flight, or fixed by max_thrust_n"""
+
+
+@dataclass(frozen=True)
+class HoverThrustConfig:
+    """``companion.hover_thrust``: the in-flight hover-thrust estimator (control/hover_thrust.py)."""
+
+    estimate: bool
+    """map u1 [N] to the normalised command through the estimated hover thrust h (h·u1/(m g));
+    False: u1 / max_thrust_n, today's fixed map"""
+    initial: float | None
+    """h before it is learnt [-] (PX4's MPC_THR_HOVER); None: m g / max_thrust_n"""
+    process_noise: float
+    """how fast h may drift [-/s] (PX4's HTE_HT_NOISE, 0.0036 there; the default 0.02 follows a
+    battery sagging over minutes with a lag of about 1 % of full command)"""
 
 
 @dataclass(frozen=True, eq=False)
@@ -335,6 +351,22 @@ class SimulationConfig:
     neighbour_link: NeighbourLinkConfig
     faults: tuple[FaultConfig, ...]
     """injected by the offline simulator only"""
+    rotors: RotorConfig
+    """what the plant's rotors give for a command (defaults: ideal, today's numbers)"""
+
+
+@dataclass(frozen=True)
+class RotorConfig:
+    """``simulation.rotors``: the simulated rotors' thrust against the autopilot's command."""
+
+    thrust_model_factor: float
+    """the motors' thrust curve f (PX4's THR_MDL_FAC), uncompensated: thrust = max((1-f)u + f u^2) [-]"""
+    max_thrust_scale: float
+    """the rotors' real maximum thrust / each vehicle's max_thrust_n [-] (1: the file is right)"""
+    battery_voltage_sag: float
+    """fraction of the battery voltage lost, linearly, over battery_sag_duration_s [-]; thrust ~ V^2"""
+    battery_sag_duration_s: float | None
+    """[s of plant time]; None: the mission's duration_s"""
 
 
 @dataclass(frozen=True, eq=False)
@@ -635,6 +667,10 @@ SCHEMA = Section({
         "neighbour_link": Section({"delay_s": Key(non_negative, 0.0),
                                    "drop_probability": Key(number(ge=0, lt=1), 0.0)}),
         "faults": Key(list_of(fault_entry), []),
+        "rotors": Section({"thrust_model_factor": Key(number(ge=0, lt=1), 0.0),
+                           "max_thrust_scale": Key(positive, 1.0),
+                           "battery_voltage_sag": Key(number(ge=0, lt=1), 0.0),
+                           "battery_sag_duration_s": Key(nullable(positive), None)}),
     }),
     "campaign": Section({   # blf-fleet campaign's perturbation envelope (tools/campaign.py)
         "track_fraction": Key(number(ge=0, lt=1), 0.6),        # |e_i| <= this x Omega
@@ -664,6 +700,9 @@ SCHEMA = Section({
         "fleet_timeout_s": Key(positive, 60.0),
         "land_timeout_s": Key(positive, 60.0),
         "margin_warning": Key(number(gt=0, lt=1), 0.05),
+        "hover_thrust": Section({"estimate": Key(boolean, False),
+                                 "initial": Key(nullable(number(ge=0.1, lt=0.9)), None),
+                                 "process_noise": Key(positive, 0.02)}),
     }),
 })
 """Every key of a mission file. A key with no default is required."""
@@ -845,7 +884,8 @@ def _companion_config(companion: dict) -> CompanionConfig:
                               "neighbour_loss_policy": LossPolicy(companion["neighbour_loss_policy"]),
                               "end_action": HandBack(companion["end_action"]),
                               "stop_action": HandBack(companion["stop_action"]),
-                              "link_loss": LinkLoss(companion["link_loss"])})
+                              "link_loss": LinkLoss(companion["link_loss"]),
+                              "hover_thrust": HoverThrustConfig(**companion["hover_thrust"])})
 
 
 def _check_companion(companion: dict, source: str) -> None:
@@ -994,6 +1034,7 @@ def _build_mission(raw: dict, edges: tuple[tuple[int, int], ...], source: str) -
         neighbour_link=NeighbourLinkConfig(**sim["neighbour_link"]),
         faults=tuple(FaultConfig(FaultKind(f["kind"]), f["vehicle"], f["at_s"], f.get("for_s", math.inf))
                      for f in sim["faults"]),
+        rotors=RotorConfig(**sim["rotors"]),
     )
     return Mission(
         source=source, fleet=raw["fleet"], duration_s=raw["duration_s"],

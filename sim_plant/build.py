@@ -16,13 +16,17 @@ def fleet_params(mission: Mission) -> FleetParams:
     """Physical parameters of every vehicle, in mission order."""
     vs = mission.vehicles
     sim = mission.simulation
+    rotors = sim.rotors
+    max_thrust = np.array([v.max_thrust_n for v in vs])
     return FleetParams(
         mass_kg=np.array([v.mass_kg for v in vs]),
         inertia_kgm2=np.array([v.inertia_kgm2 for v in vs]),
-        max_thrust_n=np.array([v.max_thrust_n for v in vs]),
+        max_thrust_n=max_thrust if rotors.max_thrust_scale == 1.0 else rotors.max_thrust_scale * max_thrust,
         max_torque_nm=np.array([v.max_torque_nm for v in vs]),
         gravity_mps2=mission.gravity_mps2, ground_z_m=sim.ground_z_m,
-        drag_n_s_per_m=sim.wind.drag_n_s_per_m)
+        drag_n_s_per_m=sim.wind.drag_n_s_per_m, thrust_model_factor=rotors.thrust_model_factor,
+        battery_voltage_sag=rotors.battery_voltage_sag,
+        battery_sag_duration_s=rotors.battery_sag_duration_s or mission.duration_s)
 
 
 def initial_fleet_state(mission: Mission) -> FleetState:

@@ -67,6 +67,22 @@ def _read_only(array: np.ndarray) -> np.ndarray:
     return array
 
 
+def battery_thrust_scale(t_s: float, voltage_sag: float, sag_duration_s: float) -> float:
+    """Thrust of a fixed command relative to a full battery [-] at time ``t_s`` [s]: the voltage
+    falls linearly by ``voltage_sag`` over ``sag_duration_s`` and the thrust with its square."""
+    voltage = 1.0 - voltage_sag * min(t_s / sag_duration_s, 1.0)
+    return voltage * voltage
+
+
+def rotor_thrust(thrust_n, max_thrust_n, model_factor: float, scale: float):
+    """The collective thrust [N] the rotors give for a commanded ``thrust_n`` [N] in
+    [0, max_thrust_n] (the autopilot's linear reading of its normalised command u):
+    max · scale · ((1 − f)·u + f·u²), u = thrust_n / max_thrust_n (PX4's THR_MDL_FAC model).
+    Floats or numpy arrays."""
+    u = thrust_n / max_thrust_n
+    return max_thrust_n * scale * ((1.0 - model_factor) * u + model_factor * u * u)
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class FleetParams:
     """Physical parameters of N vehicles (arrays are copied and made read-only)."""
@@ -85,6 +101,14 @@ class FleetParams:
     """ENU height [m] of a flat ground plane; None means no ground."""
     drag_n_s_per_m: float = 0.0
     """Linear drag coefficient c [N·s/m]: drag force = −c·(v − wind), same for all vehicles."""
+    thrust_model_factor: float = 0.0
+    """The rotors' thrust curve f (PX4's THR_MDL_FAC) left uncompensated by the autopilot's mixer
+    [-, 0..1]: a command u = thrust_n / max_thrust_n gives max·((1 − f)·u + f·u²); 0 = linear."""
+    battery_voltage_sag: float = 0.0
+    """Fraction of the battery voltage lost, linearly over ``battery_sag_duration_s`` [-, 0..1);
+    the thrust of a given command scales with the voltage squared (rotor speed ∝ voltage)."""
+    battery_sag_duration_s: float = math.inf
+    """Time over which the voltage sags by ``battery_voltage_sag`` [s of simulation time]."""
 
     def __post_init__(self) -> None:
         mass = np.array(self.mass_kg, dtype=float).reshape(-1)
@@ -108,6 +132,17 @@ class FleetParams:
             raise ValueError("FleetParams.ground_z_m must be finite or None")
         if not (math.isfinite(self.drag_n_s_per_m) and self.drag_n_s_per_m >= 0.0):
             raise ValueError("FleetParams.drag_n_s_per_m must be finite and >= 0")
+        if not 0.0 <= self.thrust_model_factor <= 1.0:
+            raise ValueError("FleetParams.thrust_model_factor must be in [0, 1]")
+        if not 0.0 <= self.battery_voltage_sag < 1.0:
+            raise ValueError("FleetParams.battery_voltage_sag must be in [0, 1)")
+        if not self.battery_sag_duration_s > 0.0:
+            raise ValueError("FleetParams.battery_sag_duration_s must be > 0")
+
+    @property
+    def shapes_thrust(self) -> bool:
+        """The rotors are not the linear, full-battery ideal (thrust curve or voltage sag)."""
+        return self.thrust_model_factor != 0.0 or self.battery_voltage_sag != 0.0
 
     @property
     def n_vehicles(self) -> int:
@@ -438,6 +473,7 @@ class QuadcopterFleet:
         self._frozen = np.zeros(n, dtype=bool)
         self._on_ground = np.zeros(n, dtype=bool) if ground is None else y[2] <= ground
         self._thrust_clip_count = np.zeros(n, dtype=np.int64)
+        self._thrust_scale: float | None = None
         self._torque_clip_count = np.zeros(n, dtype=np.int64)
 
         # Per-vehicle constants precomputed for the RK4 derivative.
@@ -533,7 +569,8 @@ class QuadcopterFleet:
     def step(self, dt: float, thrust_n, torque_nm) -> None:
         """Advance every vehicle by one RK4 step of `dt` [s] (1 ms for the default 1 kHz rate).
 
-        thrust_n: (N,) collective thrust [N] along body +z, clipped to [0, max_thrust_n].
+        thrust_n: (N,) collective thrust [N] along body +z, clipped to [0, max_thrust_n]; with
+        a thrust curve or battery sag (FleetParams) the rotors then give `rotor_thrust` of it.
         torque_nm: (N,3) torques [N·m] about the FLU body axes, clipped to ±max_torque_nm.
         Inputs are held constant over the step.
 
@@ -549,6 +586,10 @@ class QuadcopterFleet:
         if thrust.shape != (n,) or torque.shape != (n, 3):
             raise ValueError(f"need thrust_n ({n},) and torque_nm ({n}, 3), "
                              f"got {thrust.shape} and {torque.shape}")
+        p = self._params
+        # The battery's thrust scale during this step [-]; None: ideal rotors (the numbers stay bit-exact)
+        self._thrust_scale = (battery_thrust_scale(self.time(), p.battery_voltage_sag, p.battery_sag_duration_s)
+                              if p.shapes_thrust else None)
         if self._scalar:
             self._step_floats(dt, thrust.tolist(), torque.tolist())
         else:
@@ -570,6 +611,7 @@ class QuadcopterFleet:
         wind = self._wind_now.T.tolist() if self._drag_over_mass is not None else None
         jobs = []
         resting_now = []
+        scale, model_factor = self._thrust_scale, self._params.thrust_model_factor
         for i, (max_thrust, (mx, my, mz), inv_mass, (jx, jy, jz), (a1, a3, a5), weight,
                 drag) in enumerate(self._vehicle_constants):
             if frozen[i]:
@@ -582,6 +624,8 @@ class QuadcopterFleet:
                 u_used = max_thrust
             if u_used != u:
                 self._thrust_clip_count[i] += 1
+            if scale is not None:
+                u_used = rotor_thrust(u_used, max_thrust, model_factor, scale)
             tx_used = -mx if tx < -mx else tx
             if tx_used > mx:
                 tx_used = mx
@@ -632,6 +676,8 @@ class QuadcopterFleet:
         torque_used = np.minimum(np.maximum(torque, -p.max_torque_nm), p.max_torque_nm)
         moving = ~self._frozen
         self._thrust_clip_count += (thrust_used != thrust) & moving
+        if self._thrust_scale is not None:
+            thrust_used = rotor_thrust(thrust_used, p.max_thrust_n, p.thrust_model_factor, self._thrust_scale)
         self._torque_clip_count += (torque_used != torque).any(axis=1) & moving
 
         resting = self._on_ground & (thrust_used <= self._weight_n) & moving
