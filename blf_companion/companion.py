@@ -98,7 +98,7 @@ def default_link(mission: Mission, vehicle_id: int, options: Options) -> Link:
     return Link(options.autopilot_url, vehicle.mavlink_system_id,
                 source_system=vehicle.mavlink_system_id, source_component=COMPANION_COMPONENT,
                 signing_key=options.signing_key, tlog_path=options.log_dir / f"mavlink_{vehicle_id}.tlog",
-                silence_timeout_s=mission.companion.link_timeout_s,
+                silence_timeout_s=mission.companion.link_timeout_s, fleet_origin=mission.frame_origin,
                 # ATTITUDE rather than ATTITUDE_QUATERNION: its conversion is the cheaper one.
                 stream_intervals_us={mavlink.MAVLINK_MSG_ID_ATTITUDE: interval_us,
                                      mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: interval_us,

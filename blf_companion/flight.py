@@ -454,6 +454,11 @@ class VehicleFlight:
             log.info("start: %s (%s)", self.start_mode, "the autopilot announces its release (REL_MS)"
                      if self.start_mode is StartMode.PLANT else "agreed on the Zenoh bus")
         if link.latest is None:
+            # A link with a fleet frame (link.Link) emits no sample until the autopilot's EKF origin is known.
+            if getattr(link, "awaiting_origin", False) and now - self.started_s > self.settings.connect_timeout_s:
+                self.finish(FlightStatus.REFUSED, EXIT_BAD_INPUT, "the autopilot's EKF origin is unknown (no "
+                            f"GPS_GLOBAL_ORIGIN or HOME_POSITION within {self.settings.connect_timeout_s:g} s): its "
+                            "positions cannot be put in the fleet frame (frame.origin), refusing to start")
             return
         if self._precondition_refused({self.vehicle_id: link.latest.position_m}):
             return

@@ -192,3 +192,139 @@ def body_rates_to_euler_rates(euler, body_rate):
     cp, tp = np.cos(euler[..., 1]), np.tan(euler[..., 1])
     p, q, r = w[..., 0], w[..., 1], w[..., 2]
     return np.stack([p + (sr * q + cr * r) * tp, cr * q - sr * r, (sr * q + cr * r) / cp], axis=-1)
+
+
+# ---- geodetic: one frame for the fleet (WGS-84) -----------------------------------------------
+#
+# Each autopilot reports positions (LOCAL_POSITION_NED) relative to its own EKF origin; a fleet
+# flies in one ENU frame at a geodetic origin named by the mission. The conversion between two
+# such tangent-plane frames is exact (through Earth-centred, Earth-fixed coordinates), not flat
+# earth: p_to = R p_from + t (:class:`FrameChange`), R a rotation (a few µrad from identity for
+# origins tens of metres apart), t the from-origin's position in the to-frame.
+
+WGS84_A_M = 6_378_137.0                   # semi-major axis [m]
+WGS84_F = 1.0 / 298.257223563             # flattening [-]
+WGS84_E2 = WGS84_F * (2.0 - WGS84_F)      # first eccentricity squared [-]
+
+
+class Geodetic(tuple):
+    """A point on the WGS-84 ellipsoid: (latitude [deg], longitude [deg], altitude [m above the
+    ellipsoid; MAVLink's AMSL altitudes are used as such, the geoid's offset being common to
+    points this close])."""
+
+    __slots__ = ()
+
+    def __new__(cls, lat_deg: float, lon_deg: float, alt_m: float):
+        lat_deg, lon_deg, alt_m = float(lat_deg), float(lon_deg), float(alt_m)
+        if not (math.isfinite(lat_deg) and math.isfinite(lon_deg) and math.isfinite(alt_m)
+                and -90.0 < lat_deg < 90.0 and -180.0 <= lon_deg <= 180.0):
+            raise ValueError(f"geodetic point ({lat_deg}, {lon_deg}, {alt_m}) out of range "
+                             f"(latitude in (-90, 90), longitude in [-180, 180] deg)")
+        return super().__new__(cls, (lat_deg, lon_deg, alt_m))
+
+    lat_deg = property(lambda self: self[0])
+    lon_deg = property(lambda self: self[1])
+    alt_m = property(lambda self: self[2])
+
+
+def geodetic_to_ecef(point: Geodetic) -> tuple:
+    """WGS-84 (lat [deg], lon [deg], alt [m]) -> ECEF (x, y, z) [m]."""
+    lat, lon = math.radians(point[0]), math.radians(point[1])
+    sin_lat, cos_lat = math.sin(lat), math.cos(lat)
+    normal = WGS84_A_M / math.sqrt(1.0 - WGS84_E2 * sin_lat * sin_lat)   # prime vertical radius
+    r = (normal + point[2]) * cos_lat
+    return r * math.cos(lon), r * math.sin(lon), (normal * (1.0 - WGS84_E2) + point[2]) * sin_lat
+
+
+def ecef_to_geodetic(xyz) -> Geodetic:
+    """ECEF (x, y, z) [m] -> WGS-84 Geodetic (fixed-point iteration on the latitude; converges to
+    below 1e-12 rad in a few steps anywhere off the poles)."""
+    x, y, z = (float(c) for c in xyz)
+    p = math.hypot(x, y)
+    lat = math.atan2(z, p * (1.0 - WGS84_E2))
+    for _ in range(8):
+        sin_lat = math.sin(lat)
+        normal = WGS84_A_M / math.sqrt(1.0 - WGS84_E2 * sin_lat * sin_lat)
+        lat = math.atan2(z + WGS84_E2 * normal * sin_lat, p)
+    sin_lat = math.sin(lat)
+    normal = WGS84_A_M / math.sqrt(1.0 - WGS84_E2 * sin_lat * sin_lat)
+    alt = p / math.cos(lat) - normal
+    return Geodetic(math.degrees(lat), math.degrees(math.atan2(y, x)), alt)
+
+
+def ecef_to_enu_rotation(origin: Geodetic) -> tuple:
+    """Rows (east, north, up) of the tangent plane at ``origin``, in ECEF: enu = R (ecef − ecef₀)."""
+    lat, lon = math.radians(origin[0]), math.radians(origin[1])
+    sl, cl, so, co = math.sin(lat), math.cos(lat), math.sin(lon), math.cos(lon)
+    return ((-so, co, 0.0), (-sl * co, -sl * so, cl), (cl * co, cl * so, sl))
+
+
+def _rotate(rows, v) -> tuple:
+    return tuple(r[0] * v[0] + r[1] * v[1] + r[2] * v[2] for r in rows)
+
+
+def _transpose(rows) -> tuple:
+    return tuple(zip(*rows))
+
+
+def geodetic_to_enu(point: Geodetic, origin: Geodetic) -> tuple:
+    """A geodetic point -> its position (x east, y north, z up) [m; ENU at ``origin``]."""
+    p, o = geodetic_to_ecef(point), geodetic_to_ecef(origin)
+    return _rotate(ecef_to_enu_rotation(origin), (p[0] - o[0], p[1] - o[1], p[2] - o[2]))
+
+
+def enu_to_geodetic(position_enu, origin: Geodetic) -> Geodetic:
+    """A position [m; ENU at ``origin``] -> the geodetic point there."""
+    o = geodetic_to_ecef(origin)
+    d = _rotate(_transpose(ecef_to_enu_rotation(origin)), position_enu)
+    return ecef_to_geodetic((o[0] + d[0], o[1] + d[1], o[2] + d[2]))
+
+
+class FrameChange:
+    """From the ENU frame at one geodetic origin to the ENU frame at another (exact).
+
+    ``position(p)`` = R p + t [m], ``vector(v)`` = R v (velocities), ``yaw(ψ)`` = ψ + the
+    from-frame's east axis heading in the to-frame [rad]. One vehicle, plain floats (the
+    companion's per-step path); :meth:`inverse` goes back. Roll and pitch are referred to the
+    local vertical of each frame; the two verticals differ by (distance / Earth radius),
+    1.6e-5 rad at 100 m, which is left out of the attitude.
+    """
+
+    def __init__(self, from_origin: Geodetic, to_origin: Geodetic):
+        self.from_origin, self.to_origin = from_origin, to_origin
+        rotation_to = ecef_to_enu_rotation(to_origin)
+        from_axes = _transpose(ecef_to_enu_rotation(from_origin))       # columns: e, n, u in ECEF
+        self.rotation = tuple(tuple(sum(rotation_to[i][k] * from_axes[k][j] for k in range(3))
+                                    for j in range(3)) for i in range(3))
+        self.offset_m = geodetic_to_enu(from_origin, to_origin)
+        self.yaw_offset_rad = math.atan2(self.rotation[1][0], self.rotation[0][0])
+
+    def position(self, p) -> tuple:
+        """Position [m; ENU at from_origin] -> [m; ENU at to_origin]."""
+        r, t = self.rotation, self.offset_m
+        return tuple(r[i][0] * p[0] + r[i][1] * p[1] + r[i][2] * p[2] + t[i] for i in range(3))
+
+    def vector(self, v) -> tuple:
+        """A free vector (velocity [m/s]) from the from-frame's axes to the to-frame's."""
+        return _rotate(self.rotation, v)
+
+    def yaw(self, yaw_rad: float) -> float:
+        """A heading [rad; ENU, from east counter-clockwise] in the from-frame -> the to-frame's."""
+        return wrap_angle(yaw_rad + self.yaw_offset_rad)
+
+    def inverse(self) -> FrameChange:
+        return FrameChange(self.to_origin, self.from_origin)
+
+
+def ekf_origin_from_home(home: Geodetic, home_local_ned) -> Geodetic:
+    """The EKF (LOCAL_POSITION_NED) origin from HOME_POSITION: the home's geodetic position and
+    its local position (x north, y east, z down) [m]. The origin is where the home's local
+    position, read in the origin's own tangent plane, leads back from (solved by fixed-point
+    iteration: the tangent planes at home and origin differ by a few µrad)."""
+    home_enu = ned_to_enu_tuple(home_local_ned)
+    origin = enu_to_geodetic(tuple(-c for c in home_enu), home)
+    for _ in range(3):
+        seen = geodetic_to_enu(home, origin)                  # home as the origin's frame sees it
+        error = tuple(home_enu[i] - seen[i] for i in range(3))
+        origin = enu_to_geodetic(tuple(-c for c in error), origin)
+    return origin

@@ -50,6 +50,7 @@ M = mavlink
 COMMAND_TIMEOUT_S = 0.5      # MAVSDK's default command timeout
 COMMAND_TRIES = 3            # sends per command, the first included
 HEARTBEAT_INTERVAL_S = 1.0   # the companion's own HEARTBEAT
+ORIGIN_WAIT_S = 1.0          # GPS_GLOBAL_ORIGIN expected this soon after its request's ACK [s]
 AUTOPILOT_COMPONENT = M.MAV_COMP_ID_AUTOPILOT1
 COMPANION_COMPONENT = M.MAV_COMP_ID_ONBOARD_COMPUTER
 
@@ -112,6 +113,12 @@ class Link:
     Telemetry: a :class:`Telemetry` is emitted once both an attitude (ATTITUDE, or
     ATTITUDE_QUATERNION) and a LOCAL_POSITION_NED have arrived since the last one; its time is
     the later time_boot_ms.
+    With ``fleet_origin`` (the mission's frame.origin), positions, velocities and yaw are
+    converted from the autopilot's local frame into the fleet's (frames.FrameChange) and the yaw
+    of setpoints back; the autopilot's EKF origin comes from GPS_GLOBAL_ORIGIN (or, failing that,
+    HOME_POSITION's geodetic and local positions, when GPS_GLOBAL_ORIGIN is refused or has not
+    come ORIGIN_WAIT_S after its ACK), both requested on connect. Until it is known
+    no Telemetry is emitted (``awaiting_origin``): a vehicle never flies in an unknown frame.
     ``connected`` turns False when nothing arrives from the autopilot for ``silence_timeout_s``
     and True again on its next HEARTBEAT; the configured stream rates are (re)sent on every
     connect.
@@ -121,6 +128,7 @@ class Link:
                  source_component: int = COMPANION_COMPONENT, signing_key: bytes | None = None,
                  tlog_path: str | os.PathLike | None = None, silence_timeout_s: float = 1.0,
                  stream_intervals_us: dict[int, float] | None = None,
+                 fleet_origin: frames.Geodetic | None = None,
                  clock: Callable[[], float] = time.monotonic, transport=None):
         self.url = url
         self.target_system = target_system
@@ -148,6 +156,13 @@ class Link:
         """the newest complete sample"""
         self.last_heard_s = -math.inf
         """[s; link clock] last frame from the autopilot"""
+        self.fleet_origin = fleet_origin
+        """the fleet frame's origin; None: positions stay in the autopilot's local frame"""
+        self.ekf_origin: frames.Geodetic | None = None
+        """the autopilot's EKF (LOCAL_POSITION_NED) origin, once reported"""
+        self._to_fleet: frames.FrameChange | None = None   # local ENU -> fleet ENU, once known
+        self._origin_request: Command | None = None        # REQUEST_MESSAGE GPS_GLOBAL_ORIGIN
+        self._origin_from_home: frames.Geodetic | None = None   # the fallback, from HOME_POSITION
         self._attitude: tuple | None = None   # (time_boot_ms, NED/FRD Euler (3) or quaternion (4))
         self._position: tuple | None = None   # (time_boot_ms, pos_ned, vel_ned)
         self._commands: dict[int, collections.deque[Command]] = collections.defaultdict(collections.deque)
@@ -235,7 +250,31 @@ class Link:
             self.status.altitude_amsl_m = message.alt / 1000.0
         elif msg_id == M.MAVLINK_MSG_ID_STATUSTEXT:
             log.info("autopilot says: %s", message.text)
+        elif self.fleet_origin is not None:
+            if msg_id == M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN:
+                self._set_ekf_origin(frames.Geodetic(message.latitude * 1e-7, message.longitude * 1e-7,
+                                                     message.altitude * 1e-3), "GPS_GLOBAL_ORIGIN")
+            elif msg_id == M.MAVLINK_MSG_ID_HOME_POSITION and self.ekf_origin is None:
+                home = frames.Geodetic(message.latitude * 1e-7, message.longitude * 1e-7, message.altitude * 1e-3)
+                self._origin_from_home = frames.ekf_origin_from_home(home, (message.x, message.y, message.z))
         return None
+
+    @property
+    def awaiting_origin(self) -> bool:
+        """A fleet frame is configured but the autopilot's EKF origin is not known yet."""
+        return self.fleet_origin is not None and self._to_fleet is None
+
+    def _set_ekf_origin(self, origin: frames.Geodetic, source: str) -> None:
+        """The first origin reported is used for the whole flight (a moved origin would move
+        every position; it is logged, not applied)."""
+        if self.ekf_origin is None:
+            self.ekf_origin = origin
+            self._to_fleet = frames.FrameChange(origin, self.fleet_origin)
+            log.info("EKF origin from %s: %.7f deg, %.7f deg, %.3f m; in the fleet frame at %s m", source,
+                     *origin, [round(c, 3) for c in self._to_fleet.offset_m])
+        elif max(abs(c) for c in frames.geodetic_to_enu(origin, self.ekf_origin)) > 0.01:
+            log.warning("autopilot reports another EKF origin (%s: %.7f, %.7f, %.3f); keeping %s",
+                        source, *origin, self.ekf_origin)
 
     def _complete(self, received_s: float) -> Telemetry | None:
         attitude, position = self._attitude, self._position
@@ -244,9 +283,16 @@ class Link:
         self._attitude = self._position = None
         euler = (frames.euler_ned_frd_to_euler_enu_flu_tuple(attitude[1]) if len(attitude[1]) == 3
                  else frames.quat_ned_frd_to_euler_enu_flu_tuple(attitude[1]))
+        position_m, velocity_mps = frames.ned_to_enu_tuple(position[1]), frames.ned_to_enu_tuple(position[2])
+        if self.fleet_origin is not None:
+            to_fleet = self._to_fleet
+            if to_fleet is None:
+                return None          # never a position in an unknown frame
+            position_m, velocity_mps = to_fleet.position(position_m), to_fleet.vector(velocity_mps)
+            euler = (euler[0], euler[1], to_fleet.yaw(euler[2]))
         sample = Telemetry(
-            time_s=max(attitude[0], position[0]) / 1000.0, position_m=frames.ned_to_enu_tuple(position[1]),
-            velocity_mps=frames.ned_to_enu_tuple(position[2]), euler_rad=euler, received_s=received_s)
+            time_s=max(attitude[0], position[0]) / 1000.0, position_m=position_m,
+            velocity_mps=velocity_mps, euler_rad=euler, received_s=received_s)
         self.latest = sample
         return sample
 
@@ -268,6 +314,10 @@ class Link:
                 self.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, interval_us,
                              label=f"stream {M.mavlink_map[msg_id].msgname} every {interval_us:g} us"
                              if msg_id in M.mavlink_map else f"stream {msg_id}")
+            if self.awaiting_origin:
+                self._origin_request = self.request_message(M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN,
+                                                            "request GPS_GLOBAL_ORIGIN")
+                self.request_message(M.MAVLINK_MSG_ID_HOME_POSITION, "request HOME_POSITION")
 
     def _on_command_ack(self, message) -> None:
         if (message.target_system, message.target_component) not in (
@@ -287,6 +337,11 @@ class Link:
     # ---- timers -------------------------------------------------------------------------------
     def _run_timers(self) -> None:
         now = self._clock()
+        request = self._origin_request
+        if (self.awaiting_origin and self._origin_from_home is not None and request is not None and request.done
+                and (not request.accepted or now - request.done_at_s > ORIGIN_WAIT_S)):
+            # No GPS_GLOBAL_ORIGIN (refused, or lost after its ACK): the origin HOME_POSITION implies.
+            self._set_ekf_origin(self._origin_from_home, "HOME_POSITION")
         if self.connected and now - self.last_heard_s > self.silence_timeout_s:
             self.connected = False
             self._attitude = self._position = None
@@ -376,6 +431,8 @@ class Link:
         message = self._setpoint
         stamp_s = self._clock() - self._boot_s if sample_time_s is None else sample_time_s
         message.time_boot_ms = int(round(stamp_s * 1000)) & 0xFFFFFFFF
+        if self._to_fleet is not None:     # the setpoint's yaw back into the autopilot's frame
+            euler_rad = (euler_rad[0], euler_rad[1], euler_rad[2] - self._to_fleet.yaw_offset_rad)
         message.q = list(frames.euler_enu_flu_to_quat_ned_frd_tuple(euler_rad))
         message.body_roll_rate, message.body_pitch_rate, message.body_yaw_rate = (
             frames.flu_to_frd_tuple(body_rate_flu_rad_s))

@@ -39,6 +39,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from blf_companion import frames
 from blf_companion.protocol import COMPANION_PORT_BASE
 from blf_companion.trajectory import Helix, Hover, Line, Offset, Trajectory, Waypoints
 
@@ -186,11 +187,15 @@ class VehicleConfig:
     max_torque_nm: np.ndarray
     """torque limits about body x, y, z (3,) [N m; FLU body]"""
     autopilot_url: str
-    """pymavlink connection string of its autopilot; default udpin:127.0.0.1:<14540 + index>"""
+    """its autopilot's link URL (MAVSDK's or pymavlink's form, blf_companion.link_urls); default
+    udpin:127.0.0.1:<14540 + index>"""
     zenoh: ZenohConfig
     signing_key_file: str | None
     """MAVLink 2 signing key (32 raw bytes or 64 hex digits); None: $BLF_MAVLINK_KEY_FILE or
     $BLF_MAVLINK_KEY if set, else no signing"""
+    ekf_origin_offset_m: np.ndarray
+    """sim-plant only: where this vehicle's EKF (LOCAL_POSITION_NED) origin lies (3,) [m; ENU
+    world]; (0, 0, 0): at the plant's datum, shared with the others"""
 
 
 @dataclass(frozen=True)
@@ -395,6 +400,10 @@ class Mission:
     vehicles: tuple[VehicleConfig, ...]
     simulation: SimulationConfig
     companion: CompanionConfig
+    frame_origin: frames.Geodetic | None
+    """the fleet frame's geodetic origin (``frame.origin``): every position of the mission is ENU
+    at it and each companion converts its autopilot's local positions into it; None: the
+    autopilots' local frames are used as they are (they must share one origin)"""
     raw: dict = field(repr=False)
     """the resolved config as plain data (defaults filled in), e.g. to write a run's config.yaml"""
 
@@ -609,6 +618,7 @@ _VEHICLE_BODY = {  # the keys ``vehicle_defaults`` may give for every vehicle
                       "config_file": Key(nullable(text(r".+")), None),
                       "mode": Key(nullable(choice("peer", "client", "router")), None)}),
     "signing_key_file": Key(nullable(text(r".+")), None),
+    "ekf_origin_offset_m": Key(vector3, _ZERO3),    # sim-plant: this vehicle's own EKF origin [m; ENU]
 }
 
 SCHEMA = Section({
@@ -617,6 +627,8 @@ SCHEMA = Section({
     "gravity_mps2": Key(positive, 9.81),
     "compare_with_paper": Key(boolean, False),   # report shows the paper's Table 1 beside the run
     "autopilots": Key(choice("sitl", "external"), "sitl"),  # blf-fleet run: start sim-plant, or not
+    # The fleet frame: [latitude deg, longitude deg, altitude m AMSL], or null (local frames as they are)
+    "frame": Section({"origin": Key(nullable(vector3), None)}),
     "controller": Section({
         "variant": Key(choice("compensated", "regularized", "paper"), "regularized"),
         # Only the compensated variant reads these (control/compensated.py).
@@ -1021,7 +1033,8 @@ def _build_mission(raw: dict, edges: tuple[tuple[int, int], ...], source: str) -
             zenoh=ZenohConfig(listen=tuple(v["zenoh"]["listen"]),
                               connect=tuple(v["zenoh"]["connect"]),
                               config_file=v["zenoh"]["config_file"], mode=v["zenoh"]["mode"]),
-            signing_key_file=v["signing_key_file"])
+            signing_key_file=v["signing_key_file"],
+            ekf_origin_offset_m=_frozen_array(v["ekf_origin_offset_m"]))
         for v in raw["vehicles"])
     sim = raw["simulation"]
     simulation = SimulationConfig(
@@ -1042,8 +1055,18 @@ def _build_mission(raw: dict, edges: tuple[tuple[int, int], ...], source: str) -
         autopilots=raw["autopilots"],
         controller=controller,
         rates=RatesConfig(**raw["rates"]), edges=edges, reference=reference, vehicles=vehicles,
-        simulation=simulation, companion=_companion_config(raw["companion"]), raw=raw,
+        simulation=simulation, companion=_companion_config(raw["companion"]),
+        frame_origin=_frame_origin(raw["frame"]["origin"], source), raw=raw,
     )
+
+
+def _frame_origin(origin: list | None, source: str) -> frames.Geodetic | None:
+    if origin is None:
+        return None
+    try:
+        return frames.Geodetic(*origin)
+    except ValueError as error:
+        raise MissionError(source, "frame.origin", str(error)) from None
 
 
 # ---------------------------------------------------------------------------------------------

@@ -110,8 +110,10 @@ def build_parser() -> argparse.ArgumentParser:
     net.add_argument("--companion-port-base", type=int, default=COMPANION_PORT_BASE, help="vehicle i sends to this + i")
     net.add_argument("--gcs-host", default="127.0.0.1", help="ground station host")
     net.add_argument("--gcs-port", type=int, default=GCS_PORT, help="ground station port (0: none)")
-    net.add_argument("--home", default="47.397742,8.545594,488.0", metavar="LAT,LON,ALT",
-                     help="geodetic origin of the local frame [deg, deg, m AMSL] for GLOBAL_POSITION_INT")
+    net.add_argument("--home", default=None, metavar="LAT,LON,ALT",
+                     help="geodetic origin of the plant's frame [deg, deg, m AMSL] for GLOBAL_POSITION_INT "
+                          "(default: the mission's frame.origin, else PX4 SITL's 47.397742,8.545594,488.0); "
+                          "a vehicle's ekf_origin_offset_m moves its own LOCAL_POSITION_NED origin from it")
     net.add_argument("--serial-pty", action="append", default=[], metavar="ID=PATH[:BAUD]",
                      help="expose vehicle ID's companion link as a serial device: a pseudo-terminal "
                           "linked at PATH (like a flight controller on USB), BAUD default 921600; "
@@ -160,12 +162,15 @@ def mission_fleet(path: Path, seed: int | None, gains: dict):
     simulation = mission.simulation if seed is None else dataclasses.replace(mission.simulation, seed=seed)
     mission = dataclasses.replace(mission, simulation=simulation, controller=dataclasses.replace(
         mission.controller, attitude=attitude))
-    identities = [VehicleIdentity(vehicle_id=v.id, system_id=v.mavlink_system_id) for v in mission.vehicles]
+    identities = [VehicleIdentity(vehicle_id=v.id, system_id=v.mavlink_system_id,
+                                  ekf_origin_offset_m=tuple(v.ekf_origin_offset_m)) for v in mission.vehicles]
     return (build.quadcopter_fleet(mission), build.inner_attitude_loop(mission), identities,
-            mission.rates)
+            mission.rates, mission.frame_origin)
 
 
-def _home(text: str) -> Home:
+def _home(text: str | None, mission_origin=None) -> Home:
+    if text is None:
+        return Home(*mission_origin) if mission_origin is not None else Home()
     try:
         lat, lon, alt = (float(x) for x in text.split(","))
     except ValueError:
@@ -185,9 +190,10 @@ def build_plant(args: argparse.Namespace) -> Plant:
     gains = {key: value for key, value in (("k_att", args.k_att), ("k_rate", args.k_rate),
                                            ("omega_rad", args.omega7)) if value is not None}
     physics_hz, attitude_hz = DEFAULT_RATES_HZ["physics_hz"], DEFAULT_RATES_HZ["attitude_hz"]
+    frame_origin = None
     try:
         if args.config is not None:
-            fleet, loop, identities, rates = mission_fleet(args.config, args.seed, gains)
+            fleet, loop, identities, rates, frame_origin = mission_fleet(args.config, args.seed, gains)
             physics_hz, attitude_hz = rates.physics_hz, rates.attitude_hz
         else:
             fleet, loop, identities = ground_fleet(args.vehicles, args.seed or 0, {**DEFAULT_ATTITUDE, **gains})
@@ -198,7 +204,7 @@ def build_plant(args: argparse.Namespace) -> Plant:
                                     failsafe_land_after_s=args.failsafe_land_after,
                                     takeoff_altitude_m=args.takeoff_alt)
         config = PlantConfig(physics_hz=args.physics_hz or physics_hz, attitude_hz=args.attitude_hz or attitude_hz,
-                             telemetry_hz=args.telemetry_hz, speed=args.speed, home=_home(args.home),
+                             telemetry_hz=args.telemetry_hz, speed=args.speed, home=_home(args.home, frame_origin),
                              autopilot=autopilot, network=network,
                              signing_key=load_signing_key(args.signing_key_file), log_dir=args.log_dir)
         return Plant(fleet, loop, identities, config)

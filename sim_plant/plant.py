@@ -67,7 +67,7 @@ from sim_plant.autopilot import ACCEPTED, DENIED, AutopilotParams
 from sim_plant.dynamics import FleetState, QuadcopterFleet
 from sim_plant.fleet_sim import FleetSim
 from sim_plant.endpoint import HEADER_LEN, Endpoint, MessageSigning
-from sim_plant.telemetry import RELEASE_INTERVAL_S, Home, MessageBuilder, Snapshot, StreamSchedule
+from sim_plant.telemetry import RELEASE_INTERVAL_S, Home, LocalFrames, MessageBuilder, Snapshot, StreamSchedule
 
 log = logging.getLogger("sim_plant")
 M = mavlink
@@ -88,6 +88,8 @@ class VehicleIdentity:
     """id used in logs and file names (the mission's vehicle id)"""
     system_id: int
     """MAVLink system id (the component is always 1, the autopilot)"""
+    ekf_origin_offset_m: tuple = (0.0, 0.0, 0.0)
+    """where its EKF (LOCAL_POSITION_NED) origin lies [m; ENU world] (telemetry.LocalFrames)"""
 
 
 @dataclass(frozen=True)
@@ -145,7 +147,9 @@ class Plant(FleetSim):
         self.vehicles = list(vehicles)
         start = fleet.state
         self.schedule = StreamSchedule(n, 1.0 / config.telemetry_hz, 1.0 / config.attitude_hz)
-        self.builder = MessageBuilder(config.home, frames.enu_to_ned(start.position))
+        offsets = [v.ekf_origin_offset_m for v in vehicles]
+        self.local_frames = LocalFrames(config.home, offsets) if np.any(offsets) else None
+        self.builder = MessageBuilder(config.home, frames.enu_to_ned(start.position), self.local_frames)
         self.endpoints: list[Endpoint] = []
         try:
             for i, vehicle in enumerate(vehicles):
@@ -282,7 +286,7 @@ class Plant(FleetSim):
         rows = self.schedule.row
         if due[self.schedule.state_rows].any():
             self._snapshot = Snapshot(measured.position, measured.velocity, measured.euler,
-                                      measured.euler_rate, self.config.home)
+                                      measured.euler_rate, self.config.home, self.local_frames)
         snapshot = self._snapshot
         time_ms, time_us = round(t * 1000), round(t * 1e6)
         builder, ap = self.builder, self.autopilot
@@ -337,6 +341,8 @@ class Plant(FleetSim):
             return ACCEPTED, [MessageBuilder.autopilot_version(self.vehicles[i].system_id)]
         if msg_id == M.MAVLINK_MSG_ID_HOME_POSITION:
             return ACCEPTED, [self.builder.fill_home_position(i, round(t * 1e6))]
+        if msg_id == M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN:
+            return ACCEPTED, [self.builder.gps_global_origin(i, round(t * 1e6))]
         if msg_id == M.MAVLINK_MSG_ID_NAMED_VALUE_INT:
             if self.release_time_s is None:
                 return M.MAV_RESULT_TEMPORARILY_REJECTED, []

@@ -10,7 +10,9 @@ Intervals are in plant (simulation) time, like every time stamp: time_boot_ms / 
 from plant start, so a plant running faster than real time speeds its clients up consistently.
 
 Frames: LOCAL_POSITION_NED is the mission's world frame converted to NED (its origin is the
-configured home, shared by all vehicles, so positions of different vehicles are comparable);
+configured home, shared by all vehicles, so positions of different vehicles are comparable),
+unless the vehicles have EKF origins of their own (:class:`LocalFrames`, answered as
+GPS_GLOBAL_ORIGIN on request);
 GLOBAL_POSITION_INT maps it to latitude/longitude/altitude around that home (flat earth).
 HOME_POSITION is each vehicle's start point. Attitude is NED/FRD; body rates are FRD.
 
@@ -68,6 +70,32 @@ class Home:
     lat_deg: float = 47.397742    # PX4 SITL's default home (Zurich)
     lon_deg: float = 8.545594
     alt_m: float = 488.0          # AMSL
+
+
+class LocalFrames:
+    """Each vehicle's EKF origin, the origin of its LOCAL_POSITION_NED (PX4 SITL instances and
+    real vehicles each have their own): vehicle i's origin lies at ``offsets_enu_m[i]`` [m; ENU
+    world, the plant's frame at ``home``]. Its local position is exactly R_i p + t_i and its
+    local yaw ψ + δψ_i (:class:`blf_companion.frames.FrameChange`, the same conversion a
+    companion applies the other way). GLOBAL_POSITION_INT and HOME_POSITION's latitude and
+    longitude stay absolute; GPS_GLOBAL_ORIGIN names each vehicle's origin."""
+
+    def __init__(self, home: Home, offsets_enu_m):
+        datum = frames.Geodetic(home.lat_deg, home.lon_deg, home.alt_m)
+        self.origins = [frames.enu_to_geodetic(tuple(offset), datum) for offset in np.asarray(offsets_enu_m, float)]
+        """each vehicle's EKF origin (frames.Geodetic)"""
+        changes = [frames.FrameChange(datum, origin) for origin in self.origins]
+        self.rotation = np.array([c.rotation for c in changes])            # (N,3,3)
+        self.offset_m = np.array([c.offset_m for c in changes])            # (N,3) [m]
+        self.yaw_offset_rad = np.array([c.yaw_offset_rad for c in changes])  # (N,) [rad]
+
+    def position(self, position_enu):
+        """(N,3) world positions [m; ENU at home] -> each vehicle's local ENU position [m]."""
+        return np.einsum("nij,nj->ni", self.rotation, position_enu) + self.offset_m
+
+    def vector(self, vector_enu):
+        """(N,3) world vectors (velocities) -> each vehicle's local ENU axes."""
+        return np.einsum("nij,nj->ni", self.rotation, vector_enu)
 
 
 class StreamSchedule:
@@ -137,13 +165,19 @@ class StreamSchedule:
 class Snapshot:
     """Telemetry quantities of all vehicles at one instant, as Python lists for cheap indexing."""
 
-    def __init__(self, position_enu, velocity_enu, euler_enu, euler_rate, home: Home):
+    def __init__(self, position_enu, velocity_enu, euler_enu, euler_rate, home: Home,
+                 local_frames: LocalFrames | None = None):
         pos_ned = frames.enu_to_ned(position_enu)
         vel_ned = frames.enu_to_ned(velocity_enu)
-        euler_ned = frames.euler_enu_flu_to_euler_ned_frd(euler_enu)
         rates_frd = frames.flu_to_frd(frames.euler_rates_to_body_rates(euler_enu, euler_rate))
-        self.pos_ned = pos_ned.tolist()
-        self.vel_ned = vel_ned.tolist()
+        if local_frames is not None:        # each vehicle's own EKF origin (absolute positions below stay world)
+            euler_enu = np.column_stack([euler_enu[:, :2], euler_enu[:, 2] + local_frames.yaw_offset_rad])
+            self.pos_ned = frames.enu_to_ned(local_frames.position(position_enu)).tolist()
+            self.vel_ned = frames.enu_to_ned(local_frames.vector(velocity_enu)).tolist()
+        else:
+            self.pos_ned = pos_ned.tolist()
+            self.vel_ned = vel_ned.tolist()
+        euler_ned = frames.euler_enu_flu_to_euler_ned_frd(euler_enu)
         self.euler_ned = euler_ned.tolist()
         self.quat = frames.euler_to_quat(euler_ned).tolist()
         self.rates_frd = rates_frd.tolist()
@@ -172,9 +206,15 @@ def base_mode(armed: bool, mode_main: int) -> int:
 class MessageBuilder:
     """Fills the shared message objects for vehicle i from a :class:`Snapshot` and plant status."""
 
-    def __init__(self, home: Home, home_position_ned):
+    def __init__(self, home: Home, home_position_ned, local_frames: LocalFrames | None = None):
         self.home = home
-        self.home_ned = np.asarray(home_position_ned, dtype=float).tolist()
+        self.home_ned = (np.asarray(home_position_ned, dtype=float) if local_frames is None else frames.enu_to_ned(
+            local_frames.position(frames.ned_to_enu(home_position_ned)))).tolist()
+        """each vehicle's home in its local frame (HOME_POSITION x, y, z) [m; NED]"""
+        origins = (local_frames.origins if local_frames is not None
+                   else [frames.Geodetic(home.lat_deg, home.lon_deg, home.alt_m)] * len(self.home_ned))
+        self.origin_e7_mm = [(round(o.lat_deg * 1e7), round(o.lon_deg * 1e7), round(o.alt_m * 1e3)) for o in origins]
+        """each vehicle's EKF origin for GPS_GLOBAL_ORIGIN: (lat [1e-7 deg], lon [1e-7 deg], alt [mm])"""
         h_lat, h_lon, h_alt = geodetic(home_position_ned, home)
         self.home_lat_e7 = np.round(h_lat * 1e7).astype(np.int64).tolist()
         self.home_lon_e7 = np.round(h_lon * 1e7).astype(np.int64).tolist()
@@ -250,6 +290,10 @@ class MessageBuilder:
         msg.x, msg.y, msg.z = self.home_ned[i]
         msg.time_usec = time_us
         return msg
+
+    def gps_global_origin(self, i: int, time_us: int):
+        """GPS_GLOBAL_ORIGIN: vehicle i's EKF origin (its LOCAL_POSITION_NED's)."""
+        return M.MAVLink_gps_global_origin_message(*self.origin_e7_mm[i], time_us)
 
     def fill_release(self, time_ms: int, release_ms: int):
         msg = self.release
