@@ -233,7 +233,8 @@ def _serve_vehicles(mission, options, link_factory, bus_factory, stop) -> int:
             with serving(flight.vehicle_id):
                 flight.finish(FlightStatus.ABORTED, EXIT_FAILED, "the process stopped")
                 flight.close()
-    return max(f.exit_code for f in flights)
+    codes = {f.exit_code for f in flights}
+    return EXIT_FAILED if EXIT_FAILED in codes else max(codes)   # one failed flight fails the process
 
 
 def _guarded(flight: VehicleFlight, method: Callable, *args):

@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import os
 import signal
 import sys
 import threading
@@ -17,6 +18,22 @@ from .mission import MissionError, load_mission
 from .signing import SigningKeyError
 
 
+VEHICLE_ENV = "BLF_VEHICLE_ID"
+"""the vehicle this drone flies, when --vehicle is not given (e.g. from a systemd unit's environment)"""
+
+
+def vehicle_ids_from(args_vehicle: list[int] | None, environ) -> list[int]:
+    """--vehicle values, else $BLF_VEHICLE_ID; ValueError naming what is missing or wrong."""
+    if args_vehicle:
+        return args_vehicle
+    text = environ.get(VEHICLE_ENV, "").strip()
+    if not text:
+        raise ValueError(f"--vehicle: give the vehicle id, or set ${VEHICLE_ENV}")
+    if not text.isdigit():
+        raise ValueError(f"${VEHICLE_ENV}={text!r}: not a vehicle id")
+    return [int(text)]
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="blf-companion",
@@ -28,12 +45,14 @@ def build_parser() -> argparse.ArgumentParser:
                "$BLF_MAVLINK_KEY_FILE (a path), else $BLF_MAVLINK_KEY (64 hex digits); never on "
                "the command line. Exit status: 0 mission completed or stopped by SIGINT/SIGTERM "
                "(the vehicle is first handed to companion.stop_action, Hold by default), 1 the "
-               "mission failed (fail-safe, timeout, "
-               "link lost), 2 bad input.")
+               "mission failed (fail-safe, timeout, link lost), 2 bad input or refused before "
+               "arming, 3 gave up before commanding the vehicle at all (no autopilot heartbeat, "
+               "fleet not ready): the only one deploy/blf-companion@.service restarts.")
     parser.add_argument("--config", type=Path, required=True, metavar="MISSION.yaml",
                         help="mission file (vehicles, graph, gains, reference, companion settings)")
-    parser.add_argument("--vehicle", type=int, required=True, action="append", metavar="ID",
-                        help="id of the vehicle to fly (vehicles[].id in the mission); repeat it to "
+    parser.add_argument("--vehicle", type=int, action="append", metavar="ID", default=None,
+                        help="id of the vehicle to fly (vehicles[].id in the mission), so one mission "
+                             f"file serves the whole fleet (default: ${VEHICLE_ENV}); repeat it to "
                              "fly several vehicles from one process, for SITL fleets too large for "
                              "a process each (they need a Zenoh router)")
     parser.add_argument("--autopilot-url", metavar="URL", action="append", default=None,
@@ -107,8 +126,8 @@ def autopilot_urls(values: list[str] | None, vehicle_ids: list[int]) -> dict[int
 def main(argv: list[str] | None = None) -> int:
     """``blf-companion`` as a function: parse, load, install signal handlers, run."""
     args = build_parser().parse_args(argv)
-    vehicle_ids = args.vehicle
     try:
+        vehicle_ids = vehicle_ids_from(args.vehicle, os.environ)
         mission = load_mission(args.config)
         if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
             raise ValueError("--duration must be a number > 0")

@@ -70,6 +70,8 @@ from .trajectory import septic_smoothstep
 log = logging.getLogger("blf_companion.flight")
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2   # process exit statuses (every CLI of the project)
+EXIT_NOT_STARTED = 3     # the companion gave up before it commanded the vehicle at all (no autopilot
+                         # heartbeat, fleet not ready, crashed in preflight): the one a service may retry
 PREFETCH_MATCH_S = 1e-6      # a prefetched reference serves a sample this close in time [s]
 END_GRACE_S = 0.1            # the fleet's vehicles end within a telemetry period of each other [s]
 STOP_TIMEOUT_S = 3.0          # on a signal, wait this long for Hold/Land to be confirmed [s]
@@ -88,6 +90,8 @@ class Phase(enum.Enum):
     DONE = "done"
 
 
+PRE_ENGAGE_PHASES = (Phase.PREFLIGHT, Phase.WAIT_FLEET)
+"""phases before the companion commands anything: a failure there is EXIT_NOT_STARTED"""
 FLYING_PHASES = (Phase.ENGAGE, Phase.WAIT_START, Phase.TRACK)
 """phases in which the companion may be streaming setpoints"""
 _STOPPED = StatusFlags.HOLD | StatusFlags.LANDING
@@ -259,6 +263,8 @@ class VehicleFlight:
 
     def finish(self, status: FlightStatus, exit_code: int, detail: str = "") -> None:
         """End the run (the loop stops at its next iteration)."""
+        if exit_code == EXIT_FAILED and self.phase in PRE_ENGAGE_PHASES:
+            exit_code = EXIT_NOT_STARTED        # nothing was armed or commanded: safe to start again
         if self.status is FlightStatus.RUNNING:
             self.status, self.exit_code = status, exit_code
             self.event(EventKind.FINISH, f"{status.value}{': ' + detail if detail else ''}",

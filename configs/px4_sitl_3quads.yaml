@@ -9,19 +9,25 @@
 # which starts only the Zenoh side and the companions ("autopilots: external").
 #
 # Differences from sim-plant that matter:
-#   * max_thrust_n maps newtons to PX4's normalised thrust: set it to mass * g / MPC_THR_HOVER
-#     of your airframe (iris: 1.5 kg, hover thrust ~0.6 -> ~24.5 N); a wrong value shows up as a
-#     steady altitude error, not as a crash;
+#   * thrust: the companion learns each vehicle's hover thrust in flight (companion.hover_thrust,
+#     PX4's hover-thrust estimator run on the companion) and maps newtons through it, so
+#     max_thrust_n needs no tuning: a rough figure (about twice the weight) is the law's thrust
+#     limit and the estimator's first guess (mass * g / max_thrust_n);
 #   * PX4 publishes no release (REL_MS): mission time zero is agreed on the Zenoh bus
 #     (companion.start: bus) once every vehicle is airborne in OFFBOARD;
 #   * PX4's own attitude controller replaces the paper's Eq. 30 (our attitude gains are unused);
-#   * the vehicles' local frames must share one origin (same home) for the formation offsets to
-#     mean what they say; PX4 SITL instances spawn apart, so their LOCAL_POSITION_NED origins
-#     differ by the spawn offsets: give each vehicle's offset_m relative to its own spawn point.
+#   * one frame for the fleet: each PX4 instance's LOCAL_POSITION_NED is relative to its own EKF
+#     origin (its spawn point: sitl_multiple_run.sh spawns instance i at y = 3 i m), so every
+#     companion converts its vehicle's positions into the ENU frame at frame.origin (PX4 SITL's
+#     default home; on a real field, any point near it) from the autopilot's GPS_GLOBAL_ORIGIN.
+#     offset_m and the reference are in that frame; initial is where each vehicle stands in it
+#     (for blf-fleet validate / simulate).
 # Only the loopback addresses below are used; nothing leaves the machine.
 
 fleet: px4sitl
 autopilots: external
+frame:
+  origin: [47.397742, 8.545594, 488.0]   # [deg, deg, m AMSL]: PX4 SITL's (Gazebo's) default home
 duration_s: 40
 gravity_mps2: 9.81
 
@@ -60,7 +66,7 @@ reference:
 vehicle_defaults:
   mass_kg: 1.5
   inertia_kgm2: [0.029, 0.029, 0.055]
-  max_thrust_n: 24.5
+  max_thrust_n: 30.0               # rough (about 2 x weight): hover thrust is learnt in flight
   max_torque_nm: [2.0, 2.0, 0.5]
 
 vehicles:
@@ -73,12 +79,14 @@ vehicles:
     mavlink_system_id: 2
     autopilot_url: udpin:127.0.0.1:14541
     offset_m: [-0.5, 0.866, 0.0]
-    initial: {position_m: [0.0, 1.0, 0.0]}
+    initial: {position_m: [0.0, 3.0, 0.0]}
+    ekf_origin_offset_m: [0.0, 3.0, 0.0]   # sim-plant: its EKF origin at its spawn point, as PX4's
   - id: 3
     mavlink_system_id: 3
     autopilot_url: udpin:127.0.0.1:14542
     offset_m: [-0.5, -0.866, 0.0]
-    initial: {position_m: [0.0, -1.0, 0.0]}
+    initial: {position_m: [0.0, 6.0, 0.0]}
+    ekf_origin_offset_m: [0.0, 6.0, 0.0]
 
 companion:
   start: bus                       # PX4 has no release message: agree on time zero over Zenoh
@@ -86,6 +94,10 @@ companion:
   join_s: 8.0
   end_action: land
   connect_timeout_s: 60
+  hover_thrust: {estimate: true}   # u1 -> PX4 thrust through the hover thrust learnt in flight
 
 simulation:
   ground_z_m: 0.0
+  # Simulated (blf-fleet simulate, sim-plant --config) the rotors are not what max_thrust_n says:
+  # an iris-like 24.5 N maximum (the autopilot knows it; the companion learns it).
+  rotors: {max_thrust_scale: 0.8167}

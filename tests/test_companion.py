@@ -464,7 +464,8 @@ def test_invalid_mission_exits_2(tmp_path, capsys):
     assert "companion.neighbour_loss_policy" in capsys.readouterr().err
 
 
-def test_no_autopilot_exits_1_after_the_connect_timeout(tmp_path):
+def test_no_autopilot_exits_3_after_the_connect_timeout(tmp_path):
+    """Nothing was commanded: EXIT_NOT_STARTED, the exit a service unit may restart."""
     probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     probe.bind(("127.0.0.1", 0))
     port = probe.getsockname()[1]
@@ -474,7 +475,7 @@ def test_no_autopilot_exits_1_after_the_connect_timeout(tmp_path):
     result = subprocess.run([sys.executable, "-m", "blf_companion.companion_cli", "--config", str(config),
                              "--vehicle", "1", "--autopilot-url", f"udpin:127.0.0.1:{port}",
                              "--log-dir", str(tmp_path / "run")], capture_output=True, text=True, timeout=60)
-    assert result.returncode == 1
+    assert result.returncode == F.EXIT_NOT_STARTED == 3
     assert "no HEARTBEAT from system 1" in result.stderr
     assert time.monotonic() - started < 30
     summary = (tmp_path / "run" / "companion_1.json").read_text()
@@ -550,7 +551,8 @@ def test_a_vehicle_whose_loop_raises_is_aborted_and_the_others_fly_on(tmp_path):
     status = C.run_several(mission, options, link_factory=lambda m, vid, o: links[vid],
                            bus_factory=lambda m, vid, o: FakeBus(m.neighbours(vid)), stop=stop)
     summaries = {vid: json.loads((tmp_path / f"companion_{vid}.json").read_text()) for vid in links}
-    assert summaries[2]["status"] == "aborted" and summaries[2]["exit_code"] == 1
+    # It crashed before commanding anything: not started (a service may retry it).
+    assert summaries[2]["status"] == "aborted" and summaries[2]["exit_code"] == F.EXIT_NOT_STARTED
     assert any("RuntimeError: decoder bug" in e["detail"] for e in summaries[2]["events"])
     assert summaries[1]["status"] == "stopped" and summaries[1]["exit_code"] == 0   # the stop, not the crash
-    assert status == 1                        # the worst of the two
+    assert status == F.EXIT_NOT_STARTED       # the worse of the two (0 and 3)
