@@ -285,7 +285,7 @@ class FrameChange:
 
     ``position(p)`` = R p + t [m], ``vector(v)`` = R v (velocities), ``yaw(ψ)`` = ψ + the
     from-frame's east axis heading in the to-frame [rad]. One vehicle, plain floats (the
-    companion's per-step path); :meth:`inverse` goes back. Roll and pitch are referred to the
+    companion's per-step path); swap the origins to go back. Roll and pitch are referred to the
     local vertical of each frame; the two verticals differ by (distance / Earth radius),
     1.6e-5 rad at 100 m, which is left out of the attitude.
     """
@@ -311,9 +311,6 @@ class FrameChange:
     def yaw(self, yaw_rad: float) -> float:
         """A heading [rad; ENU, from east counter-clockwise] in the from-frame -> the to-frame's."""
         return wrap_angle(yaw_rad + self.yaw_offset_rad)
-
-    def inverse(self) -> FrameChange:
-        return FrameChange(self.to_origin, self.from_origin)
 
 
 def ekf_origin_from_home(home: Geodetic, home_local_ned) -> Geodetic:

@@ -47,15 +47,12 @@ class LinkTarget:
     kind: str
     """'serial', 'udpin' (we listen), 'udpout' (we send first), 'tcpout' (we connect), 'tcpin'"""
     device: str
-    """pymavlink connection string: 'udpin:0.0.0.0:14540', 'tcp:host:port', or a serial device path"""
+    """pymavlink connection string: 'udpin:HOST:PORT', 'udpout:HOST:PORT', 'tcp:HOST:PORT',
+    'tcpin:HOST:PORT' (one prefix per kind), or a serial device path"""
     baud: int | None = None
     """serial baud rate [bit/s]; None for network links"""
     flow_control: bool = False
     """serial RTS/CTS hardware flow control"""
-
-    @property
-    def is_serial(self) -> bool:
-        return self.kind == "serial"
 
 
 def parse_link_url(url: str) -> LinkTarget:
@@ -77,7 +74,7 @@ def parse_link_url(url: str) -> LinkTarget:
     for prefix, kind in _PYMAVLINK_PREFIXES.items():
         if url.startswith(prefix):
             host, port = _host_port(url, url[len(prefix):], default_host=None)
-            return LinkTarget(kind, f"{prefix}{host}:{port}")
+            return LinkTarget(kind, f"{_SCHEMES[kind][0]}{host}:{port}")   # udp: is pymavlink's udpin:
     if url.startswith("/dev/") or re.match(r"^COM\d+(,|$)", url):
         fields = url.split(",")
         if len(fields) > 3 or (len(fields) == 3 and fields[2].lower() != "rtscts"):

@@ -50,7 +50,7 @@ def test_round_trips():
         other = frames.enu_to_geodetic(tuple(rng.uniform(-80, 80, 3)), origin)
         change = FrameChange(origin, other)
         p = tuple(rng.uniform(-50, 50, 3))
-        assert change.inverse().position(change.position(p)) == pytest.approx(p, abs=1e-9)
+        assert FrameChange(other, origin).position(change.position(p)) == pytest.approx(p, abs=1e-9)
         # The change between frames is the geodetic truth: a point's position in one frame,
         # changed, is its position in the other.
         assert change.position(frames.geodetic_to_enu(point, origin)) == pytest.approx(

@@ -22,7 +22,7 @@ from blf_companion.link_urls import DEFAULT_SERIAL_BAUD, LinkTarget, parse_link_
     ("tcpin://:5760", LinkTarget("tcpin", "tcpin:0.0.0.0:5760")),
     ("UDPIN://127.0.0.1:14540", LinkTarget("udpin", "udpin:127.0.0.1:14540")),
     ("udpin:127.0.0.1:14540", LinkTarget("udpin", "udpin:127.0.0.1:14540")),
-    ("udp:127.0.0.1:14540", LinkTarget("udpin", "udp:127.0.0.1:14540")),
+    ("udp:127.0.0.1:14540", LinkTarget("udpin", "udpin:127.0.0.1:14540")),
     ("udpout:127.0.0.1:14580", LinkTarget("udpout", "udpout:127.0.0.1:14580")),
     ("tcp:127.0.0.1:5760", LinkTarget("tcpout", "tcp:127.0.0.1:5760")),
 ])
