@@ -59,7 +59,12 @@ def test_a_companion_flies_over_a_pseudo_terminal_at_921600_baud(sitl_factory, t
     assert sitl.wait_companions(timeout=60) == {1: 0}
     summary = sitl.summary(1)
     assert summary["status"] == "completed"
-    assert summary["link"]["bad_data"] == 0 and summary["link"]["accepted"] > 0
+    # The bytes queued on the line before the companion opened it may begin mid-frame (as on a
+    # UART): only that first fragment is junk (a few bad-data events at most, for the start
+    # markers its payload may hold); every frame after it decodes.
+    assert summary["link"]["bad_data"] <= 3
+    # ATTITUDE and LOCAL_POSITION_NED at 100 Hz for the whole flight came over the line.
+    assert summary["link"]["accepted"] > 2 * 100 * duration
     assert f"serial://{device}:{BAUD}" in sitl.companion_log(1)
     log = sitl.controller(1)
     assert np.all(log["margin_min"] > 0) and not np.any(log["breach"])
