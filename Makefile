@@ -12,7 +12,7 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet -e '.[test]'
 	# MAVProxy for its smoke test, without the map/camera modules' opencv and vtk (~850 MB).
 	$(PY) -m pip install --quiet --no-deps 'MAVProxy>=1.8'
-	$(PY) -m pip install --quiet pynmeagps defusedxml pyserial
+	$(PY) -m pip install --quiet pynmeagps defusedxml
 	touch $(STAMP)
 
 demo: $(STAMP)

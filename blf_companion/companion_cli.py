@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import os
 import signal
 import sys
 import threading
@@ -12,9 +13,26 @@ from pathlib import Path
 from .companion import log, resolve_options, run, run_several
 from .flight import VehicleTag
 from .flight import EXIT_BAD_INPUT
+from .link_urls import parse_link_url
 from .mission import MissionError, load_mission
 from .signing import SigningKeyError
 from .version import package_version
+
+
+VEHICLE_ENV = "BLF_VEHICLE_ID"
+"""the vehicle this drone flies, when --vehicle is not given (e.g. from a systemd unit's environment)"""
+
+
+def vehicle_ids_from(args_vehicle: list[int] | None, environ) -> list[int]:
+    """--vehicle values, else $BLF_VEHICLE_ID; ValueError naming what is missing or wrong."""
+    if args_vehicle:
+        return args_vehicle
+    text = environ.get(VEHICLE_ENV, "").strip()
+    if not text:
+        raise ValueError(f"--vehicle: give the vehicle id, or set ${VEHICLE_ENV}")
+    if not text.isdigit():
+        raise ValueError(f"${VEHICLE_ENV}={text!r}: not a vehicle id")
+    return [int(text)]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -30,18 +48,23 @@ def build_parser() -> argparse.ArgumentParser:
                "$BLF_FLEET_KEY_FILE, else $BLF_FLEET_KEY; keys are never on the command line, "
                "only paths. Exit status: 0 mission completed or stopped by SIGINT/SIGTERM "
                "(the vehicle is first handed to companion.stop_action, Hold by default), 1 the "
-               "mission failed (fail-safe, timeout, "
-               "link lost), 2 bad input.")
+               "mission failed (fail-safe, timeout, link lost), 2 bad input or refused before "
+               "arming, 3 gave up before commanding the vehicle at all (no autopilot heartbeat, "
+               "fleet not ready): the only one deploy/blf-companion@.service restarts.")
     parser.add_argument("--version", action="version", version=f"%(prog)s {package_version()}")
     parser.add_argument("--config", type=Path, required=True, metavar="MISSION.yaml",
                         help="mission file (vehicles, graph, gains, reference, companion settings)")
-    parser.add_argument("--vehicle", type=int, required=True, action="append", metavar="ID",
-                        help="id of the vehicle to fly (vehicles[].id in the mission); repeat it to "
+    parser.add_argument("--vehicle", type=int, action="append", metavar="ID", default=None,
+                        help="id of the vehicle to fly (vehicles[].id in the mission), so one mission "
+                             f"file serves the whole fleet (default: ${VEHICLE_ENV}); repeat it to "
                              "fly several vehicles from one process, for SITL fleets too large for "
                              "a process each (they need a Zenoh router)")
     parser.add_argument("--autopilot-url", metavar="URL", action="append", default=None,
-                        help="pymavlink connection to the autopilot, e.g. udpin:127.0.0.1:14540 or "
-                             "/dev/ttyACM0,921600; with several --vehicle, ID=URL, repeated "
+                        help="connection to the autopilot, MAVSDK's or pymavlink's form: "
+                             "serial:///dev/ttyAMA0:921600, serial_flowcontrol:///dev/ttyUSB0:921600 "
+                             "(RTS/CTS), udpin://0.0.0.0:14540, udpout://HOST:PORT, tcpout://HOST:PORT, "
+                             "udpin:127.0.0.1:14540, /dev/ttyACM0,921600; with several --vehicle, "
+                             "ID=URL, repeated "
                              "(default: the vehicle's autopilot_url, else "
                              "udpin:127.0.0.1:<14540 + its index>)")
     parser.add_argument("--zenoh-listen", action="append", metavar="ENDPOINT", default=None,
@@ -111,8 +134,8 @@ def autopilot_urls(values: list[str] | None, vehicle_ids: list[int]) -> dict[int
 def main(argv: list[str] | None = None) -> int:
     """``blf-companion`` as a function: parse, load, install signal handlers, run."""
     args = build_parser().parse_args(argv)
-    vehicle_ids = args.vehicle
     try:
+        vehicle_ids = vehicle_ids_from(args.vehicle, os.environ)
         mission = load_mission(args.config)
         if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
             raise ValueError("--duration must be a number > 0")
@@ -128,6 +151,8 @@ def main(argv: list[str] | None = None) -> int:
             log_dir=args.log_dir, duration_s=args.duration, signing_key_file=args.signing_key_file,
             fleet_key_file=args.fleet_key_file)
             for vid in vehicle_ids}
+        for option in options.values():
+            parse_link_url(option.autopilot_url)      # a malformed URL is bad input, before anything opens
     except (MissionError, SigningKeyError, ValueError) as error:
         print(f"blf-companion: {error}", file=sys.stderr)
         return EXIT_BAD_INPUT

@@ -77,6 +77,8 @@ from .trajectory import septic_smoothstep
 log = logging.getLogger("blf_companion.flight")
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2   # process exit statuses (every CLI of the project)
+EXIT_NOT_STARTED = 3     # the companion gave up before it commanded the vehicle at all (no autopilot
+                         # heartbeat, fleet not ready, crashed in preflight): the one a service may retry
 PREFETCH_MATCH_S = 1e-6      # a prefetched reference serves a sample this close in time [s]
 END_GRACE_S = 0.1            # the fleet's vehicles end within a telemetry period of each other [s]
 STOP_TIMEOUT_S = 3.0          # on a signal, wait this long for Hold/Land to be confirmed [s]
@@ -95,6 +97,8 @@ class Phase(enum.Enum):
     DONE = "done"
 
 
+PRE_ENGAGE_PHASES = (Phase.PREFLIGHT, Phase.WAIT_FLEET)
+"""phases before the companion commands anything: a failure there is EXIT_NOT_STARTED"""
 FLYING_PHASES = (Phase.ENGAGE, Phase.WAIT_START, Phase.TRACK)
 """phases in which the companion may be streaming setpoints"""
 _STOPPED = StatusFlags.HOLD | StatusFlags.LANDING
@@ -196,6 +200,8 @@ class VehicleFlight:
         self.clock, self.wall_clock, self.stopwatch = clock, wall_clock, stopwatch
         self.offboard = Offboard(link, clock)
         self.controller = assembly.formation_controller(mission, vehicle_id)
+        self.hover_thrust = assembly.hover_thrust_map(mission, vehicle_id)
+        """the newtons-to-command map learnt in flight (None: the law's u1 / max_thrust_n)"""
         self.reference = mission.vehicle_reference(vehicle_id)
         self.neighbours = set(mission.neighbours(vehicle_id))
         """neighbours whose barrier terms are used (``continue`` drops lost ones)"""
@@ -267,6 +273,8 @@ class VehicleFlight:
 
     def finish(self, status: FlightStatus, exit_code: int, detail: str = "") -> None:
         """End the run (the loop stops at its next iteration)."""
+        if exit_code == EXIT_FAILED and self.phase in PRE_ENGAGE_PHASES:
+            exit_code = EXIT_NOT_STARTED        # nothing was armed or commanded: safe to start again
         if self.status is FlightStatus.RUNNING:
             self.status, self.exit_code = status, exit_code
             self.event(EventKind.FINISH, f"{status.value}{': ' + detail if detail else ''}",
@@ -314,6 +322,8 @@ class VehicleFlight:
             "link": self.link.counters.as_dict(), "bus": self.bus.counts(),
             "neighbours_used_at_end": sorted(self.neighbours),
         }
+        if self.hover_thrust is not None:
+            summary["hover_thrust"] = self.hover_thrust.summary()
         path = self.log_dir / f"companion_{self.vehicle_id}.json"
         path.write_text(json.dumps(summary, indent=2, default=float) + "\n")
         log.info("latency telemetry -> setpoint: %s; link %s; bus %s", summary["latency"],
@@ -358,6 +368,8 @@ class VehicleFlight:
             return None
         compute_us = (stopwatch() - step_start) * 1e6 if stopwatch else math.nan
         rate_ff = frames.euler_rates_to_body_rates_tuple(out.euler_d, out.euler_rate_d)
+        if self.hover_thrust is not None:
+            out = out._replace(thrust_norm=self.hover_thrust.command(out.thrust_n))
         sent = self.offboard.streaming and self.fault is None
         latency_ms = math.nan
         if sent:
@@ -381,6 +393,11 @@ class VehicleFlight:
                                           a.p_d, a.v_d, out, a.rate_ff, a.compute_us, a.latency_ms,
                                           a.neighbour_age_max_ms))
             self._watch_barriers(out)
+        if self.hover_thrust is not None:
+            if a.logged:
+                self.hover_thrust.observe(sample.time_s, sample.velocity_mps[2], sample.euler_rad, out.thrust_norm)
+            else:
+                self.hover_thrust.interrupt()
         self._prefetch_reference(a.t)
 
     def _reference_at(self, t: float) -> tuple:
@@ -458,6 +475,11 @@ class VehicleFlight:
             log.info("start: %s (%s)", self.start_mode, "the autopilot announces its release (REL_MS)"
                      if self.start_mode is StartMode.PLANT else "agreed on the Zenoh bus")
         if link.latest is None:
+            # A link with a fleet frame (link.Link) emits no sample until the autopilot's EKF origin is known.
+            if getattr(link, "awaiting_origin", False) and now - self.started_s > self.settings.connect_timeout_s:
+                self.finish(FlightStatus.REFUSED, EXIT_BAD_INPUT, "the autopilot's EKF origin is unknown (no "
+                            f"GPS_GLOBAL_ORIGIN or HOME_POSITION within {self.settings.connect_timeout_s:g} s): its "
+                            "positions cannot be put in the fleet frame (frame.origin), refusing to start")
             return
         if self._precondition_refused({self.vehicle_id: link.latest.position_m}):
             return

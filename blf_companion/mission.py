@@ -46,6 +46,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from blf_companion import frames
 from blf_companion.protocol import COMPANION_PORT_BASE
 from blf_companion.trajectory import Helix, Hover, Line, Offset, Trajectory, Waypoints
 
@@ -206,11 +207,15 @@ class VehicleConfig:
     max_torque_nm: np.ndarray
     """torque limits about body x, y, z (3,) [N m; FLU body]"""
     autopilot_url: str
-    """pymavlink connection string of its autopilot; default udpin:127.0.0.1:<14540 + index>"""
+    """its autopilot's link URL (MAVSDK's or pymavlink's form, blf_companion.link_urls); default
+    udpin:127.0.0.1:<14540 + index>"""
     zenoh: ZenohConfig
     signing_key_file: str | None
     """MAVLink 2 signing key (32 raw bytes or 64 hex digits); None: $BLF_MAVLINK_KEY_FILE or
     $BLF_MAVLINK_KEY if set, else no signing"""
+    ekf_origin_offset_m: np.ndarray
+    """sim-plant only: where this vehicle's EKF (LOCAL_POSITION_NED) origin lies (3,) [m; ENU
+    world]; (0, 0, 0): at the plant's datum, shared with the others"""
 
 
 @dataclass(frozen=True)
@@ -257,6 +262,22 @@ class CompanionConfig:
     """limits a neighbour's successive states must respect (assembly.neighbour_plausibility):
     max_speed_mps [m/s], accel_margin [-] on thrust/mass + g, position_tolerance_m [m],
     velocity_tolerance_mps [m/s], jitter_s [s], faulty_after [samples in a row]"""
+    hover_thrust: HoverThrustConfig
+    """the newtons-to-command map: learnt in flight, or fixed by max_thrust_n"""
+
+
+@dataclass(frozen=True)
+class HoverThrustConfig:
+    """``companion.hover_thrust``: the in-flight hover-thrust estimator (control/hover_thrust.py)."""
+
+    estimate: bool
+    """map u1 [N] to the normalised command through the estimated hover thrust h (h·u1/(m g));
+    False: u1 / max_thrust_n, today's fixed map"""
+    initial: float | None
+    """h before it is learnt [-] (PX4's MPC_THR_HOVER); None: m g / max_thrust_n"""
+    process_noise: float
+    """how fast h may drift [-/s] (PX4's HTE_HT_NOISE, 0.0036 there; the default 0.02 follows a
+    battery sagging over minutes with a lag of about 1 % of full command)"""
 
 
 @dataclass(frozen=True, eq=False)
@@ -362,6 +383,22 @@ class SimulationConfig:
     neighbour_link: NeighbourLinkConfig
     faults: tuple[FaultConfig, ...]
     """injected by the offline simulator only"""
+    rotors: RotorConfig
+    """what the plant's rotors give for a command (defaults: ideal, today's numbers)"""
+
+
+@dataclass(frozen=True)
+class RotorConfig:
+    """``simulation.rotors``: the simulated rotors' thrust against the autopilot's command."""
+
+    thrust_model_factor: float
+    """the motors' thrust curve f (PX4's THR_MDL_FAC), uncompensated: thrust = max((1-f)u + f u^2) [-]"""
+    max_thrust_scale: float
+    """the rotors' real maximum thrust / each vehicle's max_thrust_n [-] (1: the file is right)"""
+    battery_voltage_sag: float
+    """fraction of the battery voltage lost, linearly, over battery_sag_duration_s [-]; thrust ~ V^2"""
+    battery_sag_duration_s: float | None
+    """[s of plant time]; None: the mission's duration_s"""
 
 
 @dataclass(frozen=True, eq=False)
@@ -390,6 +427,10 @@ class Mission:
     vehicles: tuple[VehicleConfig, ...]
     simulation: SimulationConfig
     companion: CompanionConfig
+    frame_origin: frames.Geodetic | None
+    """the fleet frame's geodetic origin (``frame.origin``): every position of the mission is ENU
+    at it and each companion converts its autopilot's local positions into it; None: the
+    autopilots' local frames are used as they are (they must share one origin)"""
     raw: dict = field(repr=False)
     notes: tuple[str, ...] = ()
     """one-line remarks of the validation, e.g. a value it implied (``validate`` prints them)"""
@@ -630,6 +671,7 @@ _VEHICLE_BODY = {  # the keys ``vehicle_defaults`` may give for every vehicle
                       "config_file": Key(nullable(text(r".+")), None),
                       "mode": Key(nullable(choice("peer", "client", "router")), None)}),
     "signing_key_file": Key(nullable(text(r".+")), None),
+    "ekf_origin_offset_m": Key(vector3, _ZERO3),    # sim-plant: this vehicle's own EKF origin [m; ENU]
 }
 
 SCHEMA = Section({
@@ -638,6 +680,8 @@ SCHEMA = Section({
     "gravity_mps2": Key(positive, 9.81),
     "compare_with_paper": Key(boolean, False),   # report shows the paper's Table 1 beside the run
     "autopilots": Key(choice("sitl", "external"), "sitl"),  # blf-fleet run: start sim-plant, or not
+    # The fleet frame: [latitude deg, longitude deg, altitude m AMSL], or null (local frames as they are)
+    "frame": Section({"origin": Key(nullable(vector3), None)}),
     "controller": Section({
         "variant": Key(choice("compensated", "regularized", "paper"), "regularized"),
         # Only the compensated variant reads these (control/compensated.py).
@@ -688,6 +732,10 @@ SCHEMA = Section({
         "neighbour_link": Section({"delay_s": Key(non_negative, 0.0),
                                    "drop_probability": Key(number(ge=0, lt=1), 0.0)}),
         "faults": Key(list_of(fault_entry), []),
+        "rotors": Section({"thrust_model_factor": Key(number(ge=0, lt=1), 0.0),
+                           "max_thrust_scale": Key(positive, 1.0),
+                           "battery_voltage_sag": Key(number(ge=0, lt=1), 0.0),
+                           "battery_sag_duration_s": Key(nullable(positive), None)}),
     }),
     "campaign": Section({   # blf-fleet campaign's perturbation envelope (tools/campaign.py)
         "track_fraction": Key(number(ge=0, lt=1), 0.6),        # |e_i| <= this x Omega
@@ -724,6 +772,9 @@ SCHEMA = Section({
                                  "velocity_tolerance_mps": Key(positive, 0.5),
                                  "jitter_s": Key(non_negative, 0.02),
                                  "faulty_after": Key(integer(ge=1), 5)}),
+        "hover_thrust": Section({"estimate": Key(boolean, False),
+                                 "initial": Key(nullable(number(ge=0.1, lt=0.9)), None),
+                                 "process_noise": Key(positive, 0.02)}),
     }),
 })
 """Every key of a mission file. A key with no default is required."""
@@ -1029,7 +1080,8 @@ def _companion_config(companion: dict) -> CompanionConfig:
                               "neighbour_loss_policy": LossPolicy(companion["neighbour_loss_policy"]),
                               "end_action": HandBack(companion["end_action"]),
                               "stop_action": HandBack(companion["stop_action"]),
-                              "link_loss": LinkLoss(companion["link_loss"])})
+                              "link_loss": LinkLoss(companion["link_loss"]),
+                              "hover_thrust": HoverThrustConfig(**companion["hover_thrust"])})
 
 
 def _check_companion(companion: dict, source: str) -> None:
@@ -1165,7 +1217,8 @@ def _build_mission(raw: dict, edges: tuple[tuple[int, int], ...], source: str) -
             zenoh=ZenohConfig(listen=tuple(v["zenoh"]["listen"]),
                               connect=tuple(v["zenoh"]["connect"]),
                               config_file=v["zenoh"]["config_file"], mode=v["zenoh"]["mode"]),
-            signing_key_file=v["signing_key_file"])
+            signing_key_file=v["signing_key_file"],
+            ekf_origin_offset_m=_frozen_array(v["ekf_origin_offset_m"]))
         for v in raw["vehicles"])
     sim = raw["simulation"]
     simulation = SimulationConfig(
@@ -1178,6 +1231,7 @@ def _build_mission(raw: dict, edges: tuple[tuple[int, int], ...], source: str) -
         neighbour_link=NeighbourLinkConfig(**sim["neighbour_link"]),
         faults=tuple(FaultConfig(FaultKind(f["kind"]), f["vehicle"], f["at_s"], f.get("for_s", math.inf))
                      for f in sim["faults"]),
+        rotors=RotorConfig(**sim["rotors"]),
     )
     return Mission(
         source=source, fleet=raw["fleet"], duration_s=raw["duration_s"],
@@ -1185,8 +1239,18 @@ def _build_mission(raw: dict, edges: tuple[tuple[int, int], ...], source: str) -
         autopilots=raw["autopilots"],
         controller=controller,
         rates=RatesConfig(**raw["rates"]), edges=edges, reference=reference, vehicles=vehicles,
-        simulation=simulation, companion=_companion_config(raw["companion"]), raw=raw,
+        simulation=simulation, companion=_companion_config(raw["companion"]),
+        frame_origin=_frame_origin(raw["frame"]["origin"], source), raw=raw,
     )
+
+
+def _frame_origin(origin: list | None, source: str) -> frames.Geodetic | None:
+    if origin is None:
+        return None
+    try:
+        return frames.Geodetic(*origin)
+    except ValueError as error:
+        raise MissionError(source, "frame.origin", str(error)) from None
 
 
 # ---------------------------------------------------------------------------------------------

@@ -38,6 +38,7 @@ from blf_companion.version import package_version
 from sim_plant.autopilot import AutopilotParams
 from sim_plant.dynamics import FleetParams, FleetState, QuadcopterFleet
 from sim_plant.plant import NetworkConfig, Plant, PlantConfig, VehicleIdentity
+from sim_plant.serial_port import SerialPort
 from sim_plant.telemetry import Home
 
 log = logging.getLogger("sim_plant")
@@ -113,8 +114,15 @@ def build_parser() -> argparse.ArgumentParser:
     net.add_argument("--companion-port-base", type=int, default=COMPANION_PORT_BASE, help="vehicle i sends to this + i")
     net.add_argument("--gcs-host", default="127.0.0.1", help="ground station host")
     net.add_argument("--gcs-port", type=int, default=GCS_PORT, help="ground station port (0: none)")
-    net.add_argument("--home", default="47.397742,8.545594,488.0", metavar="LAT,LON,ALT",
-                     help="geodetic origin of the local frame [deg, deg, m AMSL] for GLOBAL_POSITION_INT")
+    net.add_argument("--home", default=None, metavar="LAT,LON,ALT",
+                     help="geodetic origin of the plant's frame [deg, deg, m AMSL] for GLOBAL_POSITION_INT "
+                          "(default: the mission's frame.origin, else PX4 SITL's 47.397742,8.545594,488.0); "
+                          "a vehicle's ekf_origin_offset_m moves its own LOCAL_POSITION_NED origin from it")
+    net.add_argument("--serial-pty", action="append", default=[], metavar="ID=PATH[:BAUD]",
+                     help="expose vehicle ID's companion link as a serial device: a pseudo-terminal "
+                          "linked at PATH (like a flight controller on USB), BAUD default 921600; "
+                          "the companion opens serial://PATH:BAUD. That vehicle's companion UDP port "
+                          "is taken by the bridge. Repeat for more vehicles")
     p.add_argument("--signing-key-file", type=Path, default=None, metavar="PATH",
                    help=f"MAVLink 2 signing key (32 raw bytes or 64 hex digits); else ${KEY_FILE_ENV} "
                         f"(a path) or ${KEY_HEX_ENV} (hex). With a key, only correctly signed "
@@ -158,12 +166,15 @@ def mission_fleet(path: Path, seed: int | None, gains: dict):
     simulation = mission.simulation if seed is None else dataclasses.replace(mission.simulation, seed=seed)
     mission = dataclasses.replace(mission, simulation=simulation, controller=dataclasses.replace(
         mission.controller, attitude=attitude))
-    identities = [VehicleIdentity(vehicle_id=v.id, system_id=v.mavlink_system_id) for v in mission.vehicles]
+    identities = [VehicleIdentity(vehicle_id=v.id, system_id=v.mavlink_system_id,
+                                  ekf_origin_offset_m=tuple(v.ekf_origin_offset_m)) for v in mission.vehicles]
     return (build.quadcopter_fleet(mission), build.inner_attitude_loop(mission), identities,
-            mission.rates)
+            mission.rates, mission.frame_origin)
 
 
-def _home(text: str) -> Home:
+def _home(text: str | None, mission_origin=None) -> Home:
+    if text is None:
+        return Home(*mission_origin) if mission_origin is not None else Home()
     try:
         lat, lon, alt = (float(x) for x in text.split(","))
     except ValueError:
@@ -183,9 +194,10 @@ def build_plant(args: argparse.Namespace) -> Plant:
     gains = {key: value for key, value in (("k_att", args.k_att), ("k_rate", args.k_rate),
                                            ("omega_rad", args.omega7)) if value is not None}
     physics_hz, attitude_hz = DEFAULT_RATES_HZ["physics_hz"], DEFAULT_RATES_HZ["attitude_hz"]
+    frame_origin = None
     try:
         if args.config is not None:
-            fleet, loop, identities, rates = mission_fleet(args.config, args.seed, gains)
+            fleet, loop, identities, rates, frame_origin = mission_fleet(args.config, args.seed, gains)
             physics_hz, attitude_hz = rates.physics_hz, rates.attitude_hz
         else:
             fleet, loop, identities = ground_fleet(args.vehicles, args.seed or 0, {**DEFAULT_ATTITUDE, **gains})
@@ -196,7 +208,7 @@ def build_plant(args: argparse.Namespace) -> Plant:
                                     failsafe_land_after_s=args.failsafe_land_after,
                                     takeoff_altitude_m=args.takeoff_alt)
         config = PlantConfig(physics_hz=args.physics_hz or physics_hz, attitude_hz=args.attitude_hz or attitude_hz,
-                             telemetry_hz=args.telemetry_hz, speed=args.speed, home=_home(args.home),
+                             telemetry_hz=args.telemetry_hz, speed=args.speed, home=_home(args.home, frame_origin),
                              autopilot=autopilot, network=network,
                              signing_key=load_signing_key(args.signing_key_file), log_dir=args.log_dir)
         return Plant(fleet, loop, identities, config)
@@ -223,10 +235,41 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, request_stop)
     signal.signal(signal.SIGTERM, request_stop)
     try:
+        serial_ports = open_serial_ports(plant, args.serial_pty)
+    except UsageError as exc:
+        plant.close()
+        print(f"sim-plant: {exc}", file=sys.stderr)
+        return 2
+    try:
         plant.run(stop, until_s=args.duration)
     finally:
+        for port in serial_ports:
+            port.close()
         plant.close()
     return 0
+
+
+def open_serial_ports(plant: Plant, specs: list[str]) -> list[SerialPort]:
+    """``--serial-pty ID=PATH[:BAUD]`` values -> started pty bridges (sim_plant.serial_port)."""
+    net = plant.config.network
+    index = {v.vehicle_id: i for i, v in enumerate(plant.vehicles)}
+    ports: list[SerialPort] = []
+    try:
+        for spec in specs:
+            head, sep, tail = spec.partition("=")
+            path, _, baud = tail.rpartition(":") if tail.rpartition(":")[2].isdigit() else (tail, "", "921600")
+            if not sep or not head.strip().isdigit() or int(head) not in index or not path:
+                raise UsageError(f"--serial-pty {spec!r}: need ID=PATH[:BAUD] with ID one of {sorted(index)}")
+            i = index[int(head)]
+            ports.append(SerialPort(path, int(baud), plant.endpoints[i].listen_address,
+                                    (net.companion_host, net.companion_port_base + i)))
+    except (OSError, ValueError, UsageError) as exc:
+        for port in ports:
+            port.close()
+        raise exc if isinstance(exc, UsageError) else UsageError(f"--serial-pty: {exc}") from None
+    for port in ports:
+        port.start()
+    return ports
 
 
 if __name__ == "__main__":
