@@ -186,6 +186,14 @@ def udp(port=0):
     return sock
 
 
+def free_udp_port() -> int:
+    probe = udp()
+    try:
+        return probe.getsockname()[1]
+    finally:
+        probe.close()
+
+
 def drain(sock):
     try:
         return sock.recv(65535)
@@ -199,7 +207,8 @@ def wait_readable(transport, timeout_s=2.0):
 
 def test_udpin_binds_exclusively_and_answers_only_its_peer():
     counters = LinkCounters()
-    transport = open_transport("udpin:127.0.0.1:0", counters, source_system=1, source_component=191)
+    transport = open_transport(f"udpin://127.0.0.1:{free_udp_port()}", counters, source_system=1,
+                               source_component=191)
     try:
         assert isinstance(transport, UdpPeerSocket)
         port = transport.sock.getsockname()[1]
@@ -270,7 +279,8 @@ def test_a_second_companion_on_a_taken_port_exits_2_with_one_line(tmp_path):
 
 def test_the_peer_lock_opens_again_only_while_the_autopilot_is_lost():
     counters = LinkCounters()
-    transport = open_transport("udpin:127.0.0.1:0", counters, source_system=1, source_component=191)
+    transport = open_transport(f"udpin:127.0.0.1:{free_udp_port()}", counters, source_system=1,
+                               source_component=191)
     port = transport.sock.getsockname()[1]
     first, restarted = udp(), udp()
     try:
