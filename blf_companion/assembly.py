@@ -6,8 +6,13 @@ mission, are :mod:`sim_plant.build`).
 """
 from __future__ import annotations
 
+from .control.dmpc import DMPC, DmpcController, DmpcParams
+from .control.formation import VARIANTS as BLF_VARIANTS
 from .control.formation import AxisParams, FormationController, VehicleLawParams
 from .mission import Mission
+
+CONTROLLER_VARIANTS = (*BLF_VARIANTS, DMPC)
+"""every ``controller.variant``: the BLF laws (control/formation.py) and the DMPC baseline (control/dmpc.py)"""
 
 
 def law_params(mission: Mission, vehicle_id: int, variant: str | None = None) -> VehicleLawParams:
@@ -24,8 +29,27 @@ def law_params(mission: Mission, vehicle_id: int, variant: str | None = None) ->
         max_disturbance=ctrl.max_disturbance_mps2, shaping_speed=ctrl.shaping_speed_mps, max_dt_s=5.0 / mission.rates.control_hz)
 
 
-def formation_controller(mission: Mission, vehicle_id: int, variant: str | None = None) -> FormationController:
-    """A fresh per-vehicle controller."""
+def dmpc_params(mission: Mission, vehicle_id: int) -> DmpcParams:
+    """The per-vehicle DMPC parameters: limits as the BLF laws', offsets to every graph
+    neighbour, tuning from ``controller.dmpc``."""
+    ctrl = mission.controller
+    vehicle = mission.vehicle(vehicle_id)
+    offsets = {j: tuple(float(x) for x in vehicle.offset_m - mission.vehicle(j).offset_m)
+               for j in mission.neighbours(vehicle_id)}
+    return DmpcParams(
+        vehicle_id=vehicle_id, neighbour_offsets=offsets,
+        omega_track_m=tuple(ctrl.axes[a].omega_track_m for a in ("x", "y", "z")),
+        omega_pair_m=tuple(ctrl.axes[a].omega_pair_m for a in ("x", "y", "z")),
+        mass_kg=vehicle.mass_kg, gravity_mps2=mission.gravity_mps2, max_thrust_n=vehicle.max_thrust_n,
+        tilt_max_rad=ctrl.tilt_max_rad, yaw_rad=ctrl.yaw_rad, **ctrl.dmpc)
+
+
+def formation_controller(mission: Mission, vehicle_id: int,
+                         variant: str | None = None) -> FormationController | DmpcController:
+    """A fresh per-vehicle controller for ``variant`` (default: the mission's): a BLF law, or the
+    DMPC baseline (which also takes the neighbours' plans and gives its own: flight.py)."""
+    if (variant or mission.controller.variant) == DMPC:
+        return DmpcController(dmpc_params(mission, vehicle_id))
     return FormationController(law_params(mission, vehicle_id, variant))
 
 

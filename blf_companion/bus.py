@@ -5,6 +5,8 @@ Key expressions (DESIGN.md §3), with ``<fleet>`` the fleet name and ``<id>`` a 
     blf/<fleet>/<id>/state      NeighbourState records (binary, fixed layout); a query on it
                                 is answered with the vehicle's latest record (fleet status)
     blf/<fleet>/<id>/alive      liveliness token, present while the vehicle's session is up
+    blf/<fleet>/<id>/plan       Plan records (dmpc variant: the predicted trajectory), read
+                                through blf_companion.plans' filter
     blf/<fleet>/mission/start   MissionStart record: the agreed mission time zero
 
 The records, the hostile-input filter and the loss rule are pure and live in
@@ -33,6 +35,7 @@ import zenoh
 
 from .neighbours import (DEFAULT_STALE_AFTER_S, DecodeError, LossReason, MAX_VEHICLE_ID,
                          MissionStart, NeighbourFilter, NeighbourState, StatusFlags, lost_neighbours)
+from .plans import Plan, PlanFilter, plan_sample_time
 
 START_QUERY_PERIOD_S = 0.1  # late joiners re-ask for the mission start this often
 STATE_RING_CAPACITY = 16  # per neighbour: newest samples zenoh keeps between two reads of the bus
@@ -44,6 +47,11 @@ _FLEET_NAME = re.compile(r"[A-Za-z0-9_-]+")  # no '/', '*', '$', '?', '#': one p
 def state_key(fleet: str, vehicle_id: int | str) -> str:
     """Key expression of a vehicle's NeighbourState stream (vehicle_id "*": every vehicle's)."""
     return f"blf/{fleet}/{vehicle_id}/state"
+
+
+def plan_key(fleet: str, vehicle_id: int | str) -> str:
+    """Key expression of a vehicle's predicted-trajectory records (dmpc variant; plans.Plan)."""
+    return f"blf/{fleet}/{vehicle_id}/plan"
 
 
 def alive_key(fleet: str, vehicle_id: int | str) -> str:
@@ -144,6 +152,9 @@ class NeighbourBus:
         self._next_sequence = 0
         self._last_record: bytes | None = None  # the latest record published (answers queries)
         self._declared: list = []
+        self._plans = PlanFilter(self.neighbour_ids, stale_after_s)   # dmpc variant: neighbours' plans
+        self._plan_publisher = None       # declared by the first publish_plan
+        self._plan_rings = None           # declared by the first latest_plans
         if session is None:
             self._session = zenoh.open(build_zenoh_config(config))
             # close() closes it; so does interpreter exit if nobody did (zenoh threads calling
@@ -288,6 +299,48 @@ class NeighbourBus:
         record = self._last_record = state.encode()
         self._publisher.put(record)
         return state
+
+    def publish_plan(self, record: bytes) -> None:
+        """Publish this vehicle's predicted trajectory (an encoded plans.Plan) on its plan key.
+
+        Declared on first use (only the dmpc variant exchanges plans); the record's sample time
+        becomes the own time of the plan filter's staleness checks.
+        """
+        if self._plan_publisher is None:
+            self._plan_publisher = self._session.declare_publisher(
+                plan_key(self.fleet, self.vehicle_id), congestion_control=zenoh.CongestionControl.DROP,
+                priority=zenoh.Priority.REAL_TIME, express=True)
+            self._declared.append(self._plan_publisher)
+        with self._changed:
+            self._plans.set_own_time(plan_sample_time(record))
+        self._plan_publisher.put(record)
+
+    def latest_plans(self) -> dict[int, Plan | None]:
+        """Every neighbour's latest accepted plan (None if none yet, or its token is gone),
+        through plans.PlanFilter. Subscribes on first use."""
+        with self._changed:
+            if self._plan_rings is None:
+                self._plan_rings = {j: self._session.declare_subscriber(
+                    plan_key(self.fleet, j), zenoh.handlers.RingChannel(STATE_RING_CAPACITY))
+                    for j in sorted(self.neighbour_ids)}
+                self._declared.extend(self._plan_rings.values())
+            for sender_id, ring in self._plan_rings.items():
+                if sender_id not in self._alive:
+                    self._plans.forget(sender_id)     # a new session restarts its sequence
+                while True:
+                    try:
+                        sample = ring.try_recv()
+                    except zenoh.ZError:         # the subscriber is closed (the bus is closing)
+                        break
+                    if sample is None:
+                        break
+                    self._plans.offer(sender_id, sample.payload.to_bytes())
+            return self._plans.latest()
+
+    def plan_counts(self) -> dict[str, int]:
+        """Received plans per plans.PlanDrop and accepted."""
+        with self._changed:
+            return dict(self._plans.counts)
 
     def publish_start(self, autopilot_t0_s: float, wall_t0_s: float) -> MissionStart:
         """Announce the mission start (see MissionStart) to the fleet, this bus included."""

@@ -57,6 +57,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from . import assembly, frames
+from .control.dmpc import DMPC
 from .control.feasibility import check_feasibility
 from .control.formation import ControlOutput, predict_neighbour_error
 from .interfaces import AutopilotLink, NeighbourLink, Telemetry
@@ -186,6 +187,8 @@ class VehicleFlight:
         self.clock, self.wall_clock, self.stopwatch = clock, wall_clock, stopwatch
         self.offboard = Offboard(link, clock)
         self.controller = assembly.formation_controller(mission, vehicle_id)
+        self.exchanges_plans = mission.controller.variant == DMPC
+        """the dmpc variant: the step reads the neighbours' plans and this vehicle publishes its own"""
         self.reference = mission.vehicle_reference(vehicle_id)
         self.neighbours = set(mission.neighbours(vehicle_id))
         """neighbours whose barrier terms are used (``continue`` drops lost ones)"""
@@ -304,6 +307,8 @@ class VehicleFlight:
             "link": self.link.counters.as_dict(), "bus": self.bus.counts(),
             "neighbours_used_at_end": sorted(self.neighbours),
         }
+        if self.exchanges_plans:   # solver outcomes, fallbacks, plans received (dmpc variant)
+            summary["dmpc"] = dict(self.controller.counters, plans=self.bus.plan_counts())
         path = self.log_dir / f"companion_{self.vehicle_id}.json"
         path.write_text(json.dumps(summary, indent=2, default=float) + "\n")
         log.info("latency telemetry -> setpoint: %s; link %s; bus %s", summary["latency"],
@@ -332,11 +337,12 @@ class VehicleFlight:
                 e_j, de_j = predict_neighbour_error(state.error, state.error_rate, age_s)
                 neighbours.append((j, e_j, de_j))
                 age_max_s = max(age_max_s, age_s)
+        plans = {"plans": self.bus.latest_plans()} if self.exchanges_plans else {}
         stopwatch = self.stopwatch
         step_start = stopwatch() if stopwatch else math.nan
         try:
             out = self.controller.step(t, sample.position_m, sample.velocity_mps, sample.euler_rad,
-                                       p_d, v_d, a_d, j_d, neighbours)
+                                       p_d, v_d, a_d, j_d, neighbours, **plans)
         except ValueError as error:               # non-finite input: never sent to a motor
             if self.phase in FLYING_PHASES and self.fault is None:
                 self.fault = f"control step refused its input: {error}"
@@ -361,6 +367,8 @@ class VehicleFlight:
         flags = self._flags if out.breach is None else self._flags | StatusFlags.BREACH
         self.bus.publish(a.t if a.started else 0.0, sample.position_m, sample.velocity_mps, out.error,
                          out.error_rate, flags)
+        if self.exchanges_plans:
+            self.bus.publish_plan(self.controller.plan_record(a.t if a.started else 0.0))
         if a.logged:
             self.csv.write(controller_row(a.t, sample.position_m, sample.velocity_mps, sample.euler_rad,
                                           a.p_d, a.v_d, out, a.rate_ff, a.compute_us, a.latency_ms,

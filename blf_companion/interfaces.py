@@ -22,6 +22,7 @@ from typing import Protocol
 from pymavlink.dialects.v20 import common as mavlink
 
 from .neighbours import LossReason, MissionStart, NeighbourState, StatusFlags
+from .plans import Plan
 from .protocol import px4_mode_name
 
 M = mavlink
@@ -182,6 +183,15 @@ class NeighbourLink(Protocol):
                 error: Sequence[float], error_rate: Sequence[float],
                 flags: StatusFlags = StatusFlags.TRACKING) -> NeighbourState:
         """Publish this vehicle's state [m, m/s; ENU]; returns the record sent."""
+
+    def publish_plan(self, record: bytes) -> None:
+        """Publish this vehicle's predicted trajectory (an encoded plans.Plan; dmpc variant)."""
+
+    def latest_plans(self) -> dict[int, Plan | None]:
+        """Every neighbour's latest accepted plan (None if none yet), through plans.PlanFilter."""
+
+    def plan_counts(self) -> dict[str, int]:
+        """Received plans per plans.PlanDrop and accepted."""
 
     def publish_start(self, autopilot_t0_s: float, wall_t0_s: float) -> MissionStart:
         """Announce the mission start to the fleet."""

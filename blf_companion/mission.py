@@ -124,6 +124,8 @@ class ControllerConfig:
     """compensated variant: clamp on each component of the disturbance estimate [m/s^2]"""
     shaping_speed_mps: float = 0.5
     """compensated variant: bound V of the saturated shaping term V tanh(k1 A / V) [m/s]; 0 = k1 A"""
+    dmpc: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
+    """dmpc variant: controller.dmpc as resolved, keys = control.dmpc.DmpcParams' tuning fields"""
 
 
 @dataclass(frozen=True)
@@ -586,7 +588,20 @@ SCHEMA = Section({
     "compare_with_paper": Key(boolean, False),   # report shows the paper's Table 1 beside the run
     "autopilots": Key(choice("sitl", "external"), "sitl"),  # blf-fleet run: start sim-plant, or not
     "controller": Section({
-        "variant": Key(choice("compensated", "regularized", "paper"), "regularized"),
+        "variant": Key(choice("compensated", "regularized", "paper", "dmpc"), "regularized"),
+        # Only the dmpc variant reads these (control/dmpc.py: the distributed MPC baseline).
+        "dmpc": Section({"horizon_steps": Key(integer(ge=2, le=200), 20),
+                         "step_s": Key(number(gt=0, lt=1), 0.05),
+                         "weight_error": Key(non_negative, 100.0),
+                         "weight_rate": Key(non_negative, 10.0),
+                         "weight_consensus": Key(non_negative, 50.0),
+                         "weight_input": Key(positive, 1.0),
+                         "terminal_factor": Key(positive, 10.0),
+                         "bound_fraction": Key(number(gt=0, lt=1), 0.9),
+                         "accel_fraction": Key(number(gt=0, lt=1), 0.8),
+                         "min_separation_m": Key(non_negative, 0.3),
+                         "time_limit_s": Key(number(gt=0, lt=1), 0.005),
+                         "max_iter": Key(integer(ge=1), 1000)}),
         # Only the compensated variant reads these (control/compensated.py).
         "compensated": Section({"pair_weight": Key(positive, 0.5),
                                 "observer_gain_1_s": Key(non_negative, 2.0),
@@ -961,6 +976,7 @@ def _build_mission(raw: dict, edges: tuple[tuple[int, int], ...], source: str) -
         observer_gain_1_s=control["compensated"]["observer_gain_1_s"],
         max_disturbance_mps2=control["compensated"]["max_disturbance_mps2"],
         shaping_speed_mps=control["compensated"]["shaping_speed_mps"],
+        dmpc=MappingProxyType(dict(control["dmpc"])),
     )
     try:
         reference = _REFERENCE_BUILDERS[raw["reference"]["type"]](raw["reference"])

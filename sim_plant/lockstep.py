@@ -33,6 +33,7 @@ from blf_companion.interfaces import AutopilotStatus, Command, CommandResult, Li
 from blf_companion.mission import Mission
 from blf_companion.neighbours import (DEFAULT_STALE_AFTER_S, LossReason, MissionStart, NeighbourFilter,
                                       NeighbourState, StatusFlags, lost_neighbours)
+from blf_companion.plans import Plan, PlanFilter, plan_sample_time
 from sim_plant import build
 from sim_plant.autopilot import ACCEPTED
 from sim_plant.dynamics import FleetState
@@ -206,27 +207,31 @@ class MemoryNetwork:
         self.alive.add(vehicle_id)
         return bus
 
-    def send(self, sender_id: int, record: bytes, receivers) -> None:
+    def send(self, sender_id: int, record: bytes, receivers, plan: bool = False) -> None:
+        """Queue ``record`` (a state record, or with ``plan`` a plans.Plan record) to ``receivers``."""
         arrival = self.clock() + self.delay_s
         for receiver in receivers:
             if self.drop_probability and self._random.random() < self.drop_probability:
                 continue
-            heapq.heappush(self._queue, (arrival, self._order, receiver, sender_id, record))
+            heapq.heappush(self._queue, (arrival, self._order, receiver, sender_id, record, plan))
             self._order += 1
 
     def arrived(self, now: float) -> Iterator:
-        """Pop every record due by ``now``: (receiver, sender, record)."""
+        """Pop every record due by ``now``: (receiver, sender, record, is a plan)."""
         queue = self._queue
         while queue and queue[0][0] <= now:
-            _, _, receiver, sender, record = heapq.heappop(queue)
-            yield receiver, sender, record
+            _, _, receiver, sender, record, plan = heapq.heappop(queue)
+            yield receiver, sender, record, plan
 
     def deliver_due(self) -> None:
         now = self.clock()
-        for receiver, sender, record in self.arrived(now):
+        for receiver, sender, record, plan in self.arrived(now):
             bus = self.buses.get(receiver)
             if bus is not None and receiver in self.alive:
-                bus.filter.offer(sender, record, now)
+                if plan:
+                    bus.plans.offer(sender, record)
+                else:
+                    bus.filter.offer(sender, record, now)
 
 
 class MemoryBus:
@@ -237,6 +242,7 @@ class MemoryBus:
         self.neighbour_ids = frozenset(neighbour_ids)
         self.neighbour_timeout_s = neighbour_timeout_s
         self.filter = NeighbourFilter(self.neighbour_ids, DEFAULT_STALE_AFTER_S)
+        self.plans = PlanFilter(self.neighbour_ids, DEFAULT_STALE_AFTER_S)   # dmpc variant
         self._sequence = 0
         self._seen_alive: set[int] = set()
 
@@ -245,6 +251,7 @@ class MemoryBus:
         alive = self.network.alive & self.neighbour_ids
         for gone in self._seen_alive - alive:        # its session ended: a new one starts afresh
             self.filter.forget(gone)
+            self.plans.forget(gone)
         self._seen_alive = alive
 
     # ---- NeighbourLink ---------------------------------------------------------------------------
@@ -258,6 +265,22 @@ class MemoryBus:
             self.network.send(self.vehicle_id, state.encode(),
                               [j for j, bus in self.network.buses.items() if self.vehicle_id in bus.neighbour_ids])
         return state
+
+    def publish_plan(self, record: bytes) -> None:
+        """As NeighbourBus.publish_plan: an encoded plans.Plan to every vehicle that listens to us."""
+        self.plans.set_own_time(plan_sample_time(record))
+        if self.vehicle_id in self.network.alive:
+            self.network.send(self.vehicle_id, record,
+                              [j for j, bus in self.network.buses.items() if self.vehicle_id in bus.neighbour_ids],
+                              plan=True)
+
+    def latest_plans(self) -> dict[int, Plan | None]:
+        self._read()
+        return self.plans.latest()
+
+    def plan_counts(self) -> dict[str, int]:
+        self._read()
+        return dict(self.plans.counts)
 
     def publish_start(self, autopilot_t0_s: float, wall_t0_s: float) -> MissionStart:
         start = MissionStart(self.vehicle_id, autopilot_t0_s, wall_t0_s)

@@ -15,7 +15,9 @@ from pathlib import Path
 
 from ..flight import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK
 from ..control.feasibility import check_feasibility
-from ..control.formation import PAPER, REGULARIZED, VARIANTS
+from ..assembly import CONTROLLER_VARIANTS
+from ..control.dmpc import DMPC
+from ..control.formation import COMPENSATED, PAPER, REGULARIZED
 from ..mission import FaultConfig, FaultKind, MissionError, load_mission, mission_from_document
 from ..protocol import COMPANION_PORT_BASE
 from ..runlog import EventKind, FlightStatus
@@ -71,8 +73,9 @@ def _fleet_parser() -> argparse.ArgumentParser:
     sim.add_argument("config", type=Path, help="mission YAML file")
     sim.add_argument("--out", type=Path, default=None,
                      help="run folder to write (default: runs/<fleet>-simulate-<UTC time>)")
-    sim.add_argument("--variant", choices=VARIANTS, default=None,
-                     help="controller variant to fly (default: the mission's controller.variant)")
+    sim.add_argument("--variant", choices=CONTROLLER_VARIANTS, default=None,
+                     help="controller variant to fly (default: the mission's controller.variant); "
+                          "dmpc is the distributed MPC baseline, compared with the mission's BLF law")
     sim.add_argument("--duration", type=float, default=None, metavar="S",
                      help="mission duration [s] (default: the mission's duration_s)")
     sim.add_argument("--no-compare", action="store_true",
@@ -107,7 +110,7 @@ def _fleet_parser() -> argparse.ArgumentParser:
                       help="folder to write (default: runs/<fleet>-campaign-<UTC time>)")
     camp.add_argument("--duration", type=float, default=None, metavar="S",
                       help="mission time per run [s] (default: the mission's duration_s)")
-    camp.add_argument("--variant", choices=VARIANTS, default=None, help="controller variant (default: the mission's)")
+    camp.add_argument("--variant", choices=CONTROLLER_VARIANTS, default=None, help="controller variant (default: the mission's)")
     env = camp.add_argument_group("envelope (default: the mission's campaign section)")
     for flag, name, unit in (("--track-fraction", "track_fraction", "of each tracking Omega"),
                              ("--pair-fraction", "pair_fraction", "of each pairwise Omega_ij"),
@@ -213,7 +216,7 @@ def _simulate(args) -> int:
     variant = args.variant or mission.controller.variant
     runs = [(variant, out)]
     if not args.no_compare:
-        other = PAPER if variant == REGULARIZED else REGULARIZED
+        other = _comparison_variant(variant, mission.controller.variant)
         runs.append((other, out / "variants" / other))
     main_status = None
     for name, run_dir in runs:
@@ -231,6 +234,14 @@ def _simulate(args) -> int:
           f"min barrier margin {metrics['min_barrier_margin']}")
     print(f"report: {out / 'report.md'}")
     return EXIT_OK if main_status is FlightStatus.COMPLETED else EXIT_FAILED
+
+
+def _comparison_variant(variant: str, mission_variant: str) -> str:
+    """The variant simulate flies beside ``variant``: DMPC beside the mission's BLF law
+    (compensated if the mission itself is dmpc); a BLF law beside another BLF law."""
+    if variant == DMPC:
+        return COMPENSATED if mission_variant == DMPC else mission_variant
+    return PAPER if variant == REGULARIZED else REGULARIZED
 
 
 def _run(args) -> int:
