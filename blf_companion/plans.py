@@ -113,9 +113,12 @@ class Plan:
     def errors_at(self, times_s: np.ndarray) -> np.ndarray:
         """Predicted errors (len(times), 3) [m] at mission times ``times_s`` [s], linear between
         the points and held at the first/last point outside the horizon."""
-        index = (np.asarray(times_s, dtype=float) - self.sample_time) / self.step_s
-        grid = np.arange(self.errors.shape[0], dtype=float)
-        return np.stack([np.interp(index, grid, self.errors[:, a]) for a in range(3)], axis=1)
+        last = self.errors.shape[0] - 1
+        index = np.clip((np.asarray(times_s, dtype=float) - self.sample_time) / self.step_s, 0.0, last)
+        below = np.minimum(index.astype(int), max(last - 1, 0))
+        frac = (index - below)[:, None]
+        above = np.minimum(below + 1, last)
+        return self.errors[below] * (1.0 - frac) + self.errors[above] * frac
 
 
 def plan_sample_time(record: bytes) -> float | None:

@@ -16,6 +16,7 @@ hover, input = the acceleration beyond the reference's):
     s.t. x_0 = measured,  dynamics,
          a_lo ≤ a_d,k + u_k ≤ a_hi           tilt / thrust box (linearised Eqs. 16, 29)
          |e_k| ≤ β Ω,  |e_k − ê_j,k| ≤ β Ω_ij   the tracking and pair bounds as state constraints
+                                               (softened by an exact L1 penalty: met when they can be)
          n_ij · (p_i,k − p_j,k) ≥ d_min        linearised separation, n_ij = (L_i − L_j)/|L_i − L_j|
                                                along the formation offsets L (every axis, not only z)
 
@@ -53,6 +54,9 @@ _FAILURES = {osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE: "infeasible",
              osqp.SolverStatus.OSQP_MAX_ITER_REACHED: "max_iter",
              osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED: "time_limit"}
 _NX, _NU = 6, 3
+_SLACK_LINEAR = 1e3       # L1 weight on the state-bound slack [1/m]: above the bounds' multipliers
+_SLACK_QUADRATIC = 1e3    # and a quadratic one, so that P stays positive definite [1/m²]
+_SLACK_USED_M = 1e-3      # slack beyond this counts as a step that could not meet the bounds [m]
 
 
 class PlanExhausted(ValueError):
@@ -109,17 +113,20 @@ class DmpcParams:
 class _Problem:
     """The OSQP problem for one set of present neighbours (built once, vectors updated per step).
 
-    Variables z = (x_0 … x_N, u_0 … u_{N−1}). Rows: x_0 = measured (6), dynamics (6N), input
-    box (3N), state box on e_1 … e_N (3N; tracking and pair bounds intersected), separation
-    (N per neighbour with L_i ≠ L_j).
+    Variables z = (x_0 … x_N, u_0 … u_{N−1}, s_1 … s_N), s ≥ 0 the slack of the state bounds
+    (exact L1 penalty: zero whenever the hard bounds can be met, so a start outside them or a
+    neighbour's plan that pushes them apart leaves a solvable QP instead of none). Rows:
+    x_0 = measured (6), dynamics (6N), input box (3N), e_k − s_k ≤ hi (3N), e_k + s_k ≥ lo (3N),
+    s ≥ 0 (3N), separation (N per neighbour with L_i ≠ L_j; hard).
     """
 
     def __init__(self, p: DmpcParams, neighbours: tuple[int, ...]):
         n, h = p.horizon_steps, p.step_s
         self.neighbours = neighbours
         self.separated = tuple(j for j in neighbours if np.linalg.norm(p.neighbour_offsets[j]) > 0)
-        nx_all, nu_all = _NX * (n + 1), _NU * n
-        self.n_var = nx_all + nu_all
+        nx_all, nu_all, ns_all = _NX * (n + 1), _NU * n, 3 * n
+        self.n_var = nx_all + nu_all + ns_all
+        self.slack_columns = slice(nx_all + nu_all, self.n_var)
         # Cost: ½ zᵀ P z + qᵀ z.
         stage = np.ones(n + 1)
         stage[0] = 0.0
@@ -128,38 +135,45 @@ class _Problem:
         w_e = 2.0 * (p.weight_error + p.weight_consensus * len(neighbours)) * stage
         w_v = 2.0 * p.weight_rate * stage
         diag = np.concatenate([np.concatenate([np.full(3, w_e[k]), np.full(3, w_v[k])]) for k in range(n + 1)]
-                              + [np.full(nu_all, 2.0 * p.weight_input)])
+                              + [np.full(nu_all, 2.0 * p.weight_input), np.full(ns_all, 2.0 * _SLACK_QUADRATIC)])
         P = sparse.csc_matrix(sparse.diags(diag))
         # Dynamics: x_{k+1} − A x_k − B u_k = 0.
         a = sparse.block_array([[sparse.eye(3), h * sparse.eye(3)], [None, sparse.eye(3)]])
         b = sparse.vstack([0.5 * h * h * sparse.eye(3), h * sparse.eye(3)])
         ax = sparse.kron(sparse.eye(n + 1), sparse.eye(_NX)) - sparse.kron(sparse.eye(n + 1, k=-1), a)
         bu = sparse.kron(sparse.vstack([sparse.csc_array((1, n)), sparse.eye(n)]), -b)
-        dynamics = sparse.hstack([ax, bu])
-        inputs = sparse.hstack([sparse.csc_array((nu_all, nx_all)), sparse.eye(nu_all)])
-        pick_e = sparse.hstack([sparse.eye(3), sparse.csc_array((3, 3))])
-        states = sparse.hstack([sparse.csc_array((3 * n, _NX)), sparse.kron(sparse.eye(n), pick_e),
-                                sparse.csc_array((3 * n, nu_all))])
-        blocks = [dynamics, inputs, states]
+        dynamics = sparse.hstack([ax, bu, sparse.csc_array((nx_all, ns_all))])
+        inputs = sparse.hstack([sparse.csc_array((nu_all, nx_all)), sparse.eye(nu_all),
+                                sparse.csc_array((nu_all, ns_all))])
+        pick_e = sparse.hstack([sparse.csc_array((ns_all, _NX)),
+                                sparse.kron(sparse.eye(n), sparse.hstack([sparse.eye(3), sparse.csc_array((3, 3))])),
+                                sparse.csc_array((ns_all, nu_all))])
+        upper = sparse.hstack([pick_e, -sparse.eye(ns_all)])
+        lower = sparse.hstack([pick_e, sparse.eye(ns_all)])
+        slack = sparse.hstack([sparse.csc_array((ns_all, nx_all + nu_all)), sparse.eye(ns_all)])
+        blocks = [dynamics, inputs, upper, lower, slack]
         for j in self.separated:
             normal = np.asarray(p.neighbour_offsets[j], dtype=float)
             normal = normal / np.linalg.norm(normal)
             row = sparse.hstack([sparse.csc_array(normal.reshape(1, 3)), sparse.csc_array((1, 3))])
             blocks.append(sparse.hstack([sparse.csc_array((n, _NX)), sparse.kron(sparse.eye(n), row),
-                                         sparse.csc_array((n, nu_all))]))
+                                         sparse.csc_array((n, nu_all + ns_all))]))
         A = sparse.csc_matrix(sparse.vstack(blocks))
-        self.rows_dynamics = _NX * (n + 1)
-        self.rows_inputs = self.rows_dynamics + nu_all
-        self.rows_states = self.rows_inputs + 3 * n
-        self.n_rows = A.shape[0]
+        self.rows_inputs = slice(nx_all, nx_all + nu_all)
+        self.rows_upper = slice(self.rows_inputs.stop, self.rows_inputs.stop + ns_all)
+        self.rows_lower = slice(self.rows_upper.stop, self.rows_upper.stop + ns_all)
+        self.rows_separation = self.rows_lower.stop + ns_all
         self.q = np.zeros(self.n_var)
-        self.l = np.zeros(self.n_rows)
-        self.u = np.zeros(self.n_rows)
-        self.u[self.rows_states:] = np.inf
+        self.q[self.slack_columns] = _SLACK_LINEAR
+        self.l = np.zeros(A.shape[0])
+        self.u = np.zeros(A.shape[0])
+        self.l[self.rows_upper] = -np.inf
+        self.u[self.rows_lower.start:] = np.inf
         self.solver = osqp.OSQP()
         self.solver.setup(P, self.q, A, self.l, self.u, verbose=False, warm_starting=True, polishing=False,
                           eps_abs=1e-3, eps_rel=1e-3, rho=1.0, max_iter=p.max_iter, time_limit=p.time_limit_s,
                           adaptive_rho_interval=25, check_termination=5)
+        self.solver.solve(raise_error=False)   # OSQP counts the setup into its first solve's time limit
 
 
 class DmpcController:
@@ -173,9 +187,11 @@ class DmpcController:
         n, h = params.horizon_steps, params.step_s
         self._k_times = h * np.arange(1, n + 1)           # horizon instants after now [s]
         self._u_times = h * np.arange(n)                  # input instants [s]
+        self._track_bound = np.tile(params.bound_fraction * np.asarray(params.omega_track_m), (n, 1))   # β Ω (N, 3)
+        self._pair_bound = params.bound_fraction * np.asarray(params.omega_pair_m)                    # β Ω_ij (3,)
         self._problems: dict[tuple, _Problem] = {}
         self.counters: dict[str, int] = {"solved": 0, "infeasible": 0, "max_iter": 0, "time_limit": 0,
-                                         "other_failure": 0, "fallback_steps": 0, "exhausted": 0,
+                                         "other_failure": 0, "bounds_relaxed": 0, "fallback_steps": 0, "exhausted": 0,
                                          "iterations": 0}
         self.last_iterations = 0
         self.last_status = "none"
@@ -236,23 +252,21 @@ class DmpcController:
         l[:3], l[3:6], u[:3], u[3:6] = e, de, e, de
         # Input box about the reference acceleration, a_d(t + kh) ≈ a_d + j_d kh over the horizon.
         a_ref = a_d + np.outer(self._u_times, j_d)
-        l[problem.rows_dynamics:problem.rows_inputs] = (self._a_lo - a_ref).ravel()
-        u[problem.rows_dynamics:problem.rows_inputs] = (self._a_hi - a_ref).ravel()
-        # State box: the tracking bounds, intersected with every pair bound around ê_j,k.
-        track = p.bound_fraction * np.asarray(p.omega_track_m)
-        pair = p.bound_fraction * np.asarray(p.omega_pair_m)
-        lo = np.broadcast_to(-track, (n, 3)).copy()
-        hi = np.broadcast_to(track, (n, 3)).copy()
+        l[problem.rows_inputs] = (self._a_lo - a_ref).ravel()
+        u[problem.rows_inputs] = (self._a_hi - a_ref).ravel()
+        # State bounds: the tracking bounds, intersected with every pair bound around ê_j,k.
+        pair = self._pair_bound
+        lo, hi = -self._track_bound, self._track_bound.copy()
         consensus = np.zeros((n, 3))
         for j in problem.neighbours:
             e_j = predicted[j]
             np.maximum(lo, e_j - pair, out=lo)
             np.minimum(hi, e_j + pair, out=hi)
             consensus += e_j
-        l[problem.rows_inputs:problem.rows_states] = lo.ravel()
-        u[problem.rows_inputs:problem.rows_states] = hi.ravel()
+        u[problem.rows_upper] = hi.ravel()
+        l[problem.rows_lower] = lo.ravel()
         # Separation: n·e_i,k ≥ d_min − |L_i − L_j| + n·ê_j,k.
-        row = problem.rows_states
+        row = problem.rows_separation
         for j in problem.separated:
             offset = np.asarray(p.neighbour_offsets[j], dtype=float)
             distance = np.linalg.norm(offset)
@@ -272,7 +286,9 @@ class DmpcController:
             z = result.x
             self._plan_t = t_s
             self._plan_x = z[:_NX * (n + 1)].reshape(n + 1, _NX).copy()
-            self._plan_u = z[_NX * (n + 1):].reshape(n, _NU).copy()
+            self._plan_u = z[_NX * (n + 1):_NX * (n + 1) + _NU * n].reshape(n, _NU).copy()
+            if z[problem.slack_columns].max() > _SLACK_USED_M:
+                self.counters["bounds_relaxed"] += 1
             return self._plan_u[0]
         reason = _FAILURES.get(status, "other_failure")
         self.counters[reason] += 1
