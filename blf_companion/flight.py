@@ -170,14 +170,16 @@ class VehicleFlight:
     handed to stop_action first. Clocks: ``clock`` [s; monotonic] drives every timeout;
     ``wall_clock`` [s; UNIX epoch] is the fleet-common clock a bus start is agreed on;
     ``stopwatch`` [s] times the control step and the setpoint latency (None: not timed, the log
-    columns are NaN, as in the deterministic lockstep simulator). ``autopilot_label`` names the
-    link in messages (e.g. its URL).
+    columns are NaN, as in the deterministic lockstep simulator); ``step_stopwatch`` [s], if
+    given, times the control step alone (``blf-fleet simulate --time-steps``: the latency stays
+    untimed). ``autopilot_label`` names the link in messages (e.g. its URL).
     """
 
     def __init__(self, mission: Mission, vehicle_id: int, link: AutopilotLink, bus: NeighbourLink, *,
                  log_dir: Path, duration_s: float, stop: threading.Event | None = None,
                  clock: Callable[[], float] = time.monotonic, wall_clock: Callable[[], float] = time.time,
                  stopwatch: Callable[[], float] | None = time.perf_counter,
+                 step_stopwatch: Callable[[], float] | None = None,
                  autopilot_label: str = "the autopilot link"):
         self.mission, self.vehicle_id = mission, vehicle_id
         self.log_dir, self.duration_s, self.autopilot_label = Path(log_dir), float(duration_s), autopilot_label
@@ -185,6 +187,7 @@ class VehicleFlight:
         self.link, self.bus = link, bus
         self.stop = stop or threading.Event()
         self.clock, self.wall_clock, self.stopwatch = clock, wall_clock, stopwatch
+        self.step_stopwatch = step_stopwatch or stopwatch
         self.offboard = Offboard(link, clock)
         self.controller = assembly.formation_controller(mission, vehicle_id)
         self.exchanges_plans = mission.controller.variant == DMPC
@@ -338,8 +341,8 @@ class VehicleFlight:
                 neighbours.append((j, e_j, de_j))
                 age_max_s = max(age_max_s, age_s)
         plans = {"plans": self.bus.latest_plans()} if self.exchanges_plans else {}
-        stopwatch = self.stopwatch
-        step_start = stopwatch() if stopwatch else math.nan
+        stopwatch, step_watch = self.stopwatch, self.step_stopwatch
+        step_start = step_watch() if step_watch else math.nan
         try:
             out = self.controller.step(t, sample.position_m, sample.velocity_mps, sample.euler_rad,
                                        p_d, v_d, a_d, j_d, neighbours, **plans)
@@ -347,7 +350,7 @@ class VehicleFlight:
             if self.phase in FLYING_PHASES and self.fault is None:
                 self.fault = f"control step refused its input: {error}"
             return None
-        compute_us = (stopwatch() - step_start) * 1e6 if stopwatch else math.nan
+        compute_us = (step_watch() - step_start) * 1e6 if step_watch else math.nan
         rate_ff = frames.euler_rates_to_body_rates_tuple(out.euler_d, out.euler_rate_d)
         sent = self.offboard.streaming and self.fault is None
         latency_ms = math.nan

@@ -180,7 +180,7 @@ BAD_INPUTS = {
                                  "required when id > 255"),
     # names and choices
     "bad variant": (_set(["controller", "variant"], "fast"), "controller.variant",
-                    "must be one of compensated, regularized, paper (got string 'fast')"),
+                    "must be one of compensated, regularized, paper, dmpc (got string 'fast')"),
     "bad reference type": (_set(["reference", "type"], "spiral"), "reference.type",
                            "must be one of hover, line, helix, waypoints (got string 'spiral')"),
     "missing reference type": (_delete(["reference", "type"]), "reference.type",

@@ -248,13 +248,16 @@ def test_write_report_with_paper_row_and_breached_variant(tmp_path):
 
     text = (run / "report.md").read_text()
     rows = table_rows(text)
-    assert rows["Paper (Table 1)"] == ["50", "0.0083", "53.741", "0.0083", "reported"]
+    assert rows["Paper (Table 1), proposed BLF"] == ["50", "0.0083", "53.741", "–", "–", "0.0083", "reported"]
+    assert rows["Paper (Table 1), Kuriki & Namerikawa 2015 (DMPC)"] == [
+        "fluctuating", "0.2374", "5000", "–", "–", "0.2288", "reported"]
     this_run = rows["This run (`regularized`)"]
     assert float(this_run[0]) == pytest.approx(5 * math.log(5), abs=1e-2)
     assert float(this_run[2]) == pytest.approx(41.0)   # mean of 40, 41, 42 us
-    assert this_run[4] == "completed"
+    assert float(this_run[3]) == pytest.approx(41.0)   # their median
+    assert this_run[6] == "completed"
     assert rows["variants/paper (`paper`)"][0] == "not settled"
-    assert rows["variants/paper (`paper`)"][4] == "breach at t=3.200 s (vehicle 2: z pair barrier)"
+    assert rows["variants/paper (`paper`)"][6] == "breach at t=3.200 s (vehicle 2: z pair barrier)"
     for file_name, _, _, _ in report.PLOTS:
         assert f"(plots/{file_name})" in text
         assert_png(run / "plots" / file_name)
@@ -265,7 +268,7 @@ def test_paper_row_only_when_requested(tmp_path):
     run = make_run(tmp_path, three_vehicle_signals(t), paper_reference=False)
     report.write_report(run)
     rows = table_rows((run / "report.md").read_text())
-    assert "Paper (Table 1)" not in rows
+    assert not any(label.startswith("Paper") for label in rows)
     assert list(rows) == ["This run (`regularized`)"]
 
 
@@ -315,3 +318,23 @@ def test_sitl_pace_and_cpu_reported_and_a_slow_sitl_flagged(tmp_path, rtf, behin
     assert f"real-time factor {rtf:.5g} (target 1)" in text
     assert "companions mean 0.3 / max 0.4 ms per step" in text
     assert ("The SITL fell behind" in text) == behind
+
+
+def test_table_gives_the_blf_dmpc_compute_ratio_and_the_solver_outcomes(tmp_path):
+    t = times(4.0)
+    signals = three_vehicle_signals(t)                                   # BLF: 40, 41, 42 µs
+    dmpc = {vid: (tt, {**ctrl, "compute_us": 10.0 * ctrl["compute_us"]}, plant)
+            for vid, (tt, ctrl, plant) in signals.items()}                 # DMPC: 400, 410, 420 µs
+    run = make_run(tmp_path / "run", dmpc, variant="dmpc")
+    for vid in dmpc:
+        (run / f"companion_{vid}.json").write_text(json.dumps(
+            {"dmpc": {"solved": 70 + vid, "fallback_steps": vid, "exhausted": 0, "iterations": 500,
+                      "plans": {"accepted": 160}}}))
+    make_run(tmp_path / "run" / "variants" / "compensated", signals, variant="compensated")
+    m = report.write_report(run)
+    assert m["dmpc_solver"] == {"solved": 216, "fallback_steps": 6, "exhausted": 0, "iterations": 1500}
+    assert m["variants"]["compensated"]["dmpc_solver"] is None
+    text = (run / "report.md").read_text()
+    ratio = next(line for line in text.splitlines() if line.startswith("- Compute ratio BLF : DMPC"))
+    assert "medians 1 : 10," in ratio and "means 1 : 10 " in ratio
+    assert "solved 216, fallback_steps 6, exhausted 0" in text

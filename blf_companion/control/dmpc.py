@@ -46,7 +46,8 @@ from .barrier import GAP_FLOOR, BarrierBreach
 from .formation import AXES, ControlOutput, desired_roll_pitch, nominal_euler_rate
 
 DMPC = "dmpc"
-_SOLVED = (osqp.SolverStatus.OSQP_SOLVED,)
+_SOLVED = {osqp.SolverStatus.OSQP_SOLVED: "solved",
+           osqp.SolverStatus.OSQP_SOLVED_INACCURATE: "inaccurate"}   # within 10x the tolerances: flown, counted
 _FAILURES = {osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE: "infeasible",
              osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE_INACCURATE: "infeasible",
              osqp.SolverStatus.OSQP_DUAL_INFEASIBLE: "infeasible",
@@ -190,11 +191,12 @@ class DmpcController:
         self._track_bound = np.tile(params.bound_fraction * np.asarray(params.omega_track_m), (n, 1))   # β Ω (N, 3)
         self._pair_bound = params.bound_fraction * np.asarray(params.omega_pair_m)                    # β Ω_ij (3,)
         self._problems: dict[tuple, _Problem] = {}
-        self.counters: dict[str, int] = {"solved": 0, "infeasible": 0, "max_iter": 0, "time_limit": 0,
+        self.counters: dict[str, int] = {"solved": 0, "inaccurate": 0, "infeasible": 0, "max_iter": 0, "time_limit": 0,
                                          "other_failure": 0, "bounds_relaxed": 0, "fallback_steps": 0, "exhausted": 0,
                                          "iterations": 0}
-        self.last_iterations = 0
-        self.last_status = "none"
+        self.last_iterations = 0          # OSQP iterations of the last solve
+        self.last_solve_s = math.nan      # OSQP's own time of the last solve [s] (the step adds Python around it)
+        self.last_status = "none"         # "solved" or the failure counted
         self._sequence = 0
         self.reset()
 
@@ -279,10 +281,11 @@ class DmpcController:
         result = problem.solver.solve(raise_error=False)
         status = result.info.status_val
         self.last_iterations = int(result.info.iter)
+        self.last_solve_s = float(result.info.solve_time)
         self.counters["iterations"] += self.last_iterations
         if status in _SOLVED:
-            self.counters["solved"] += 1
-            self.last_status = "solved"
+            self.last_status = _SOLVED[status]
+            self.counters[self.last_status] += 1
             z = result.x
             self._plan_t = t_s
             self._plan_x = z[:_NX * (n + 1)].reshape(n + 1, _NX).copy()

@@ -80,6 +80,10 @@ def _fleet_parser() -> argparse.ArgumentParser:
                      help="mission duration [s] (default: the mission's duration_s)")
     sim.add_argument("--no-compare", action="store_true",
                      help="do not also fly the other variant for comparison")
+    sim.add_argument("--time-steps", action="store_true",
+                     help="time every control step with the companion's stopwatch (the report's calculation "
+                          "time and the BLF : DMPC compute ratio, both variants in this one run); the run is "
+                          "then not byte-identical")
     sim.add_argument("--fault", action="append", default=[], metavar="KIND:VEHICLE@T[+S]",
                      help="inject a fault at mission time T [s]: companion_dies:2@8 (vehicle 2's companion "
                           "stops dead, as a SIGKILL), autopilot_silent:1@5+2 (vehicle 1's autopilot link "
@@ -222,7 +226,7 @@ def _simulate(args) -> int:
     for name, run_dir in runs:
         progress = None if args.quiet else progress_bar(f"{name:>11}")
         result = simulate(mission, run_dir, variant=name, duration_s=args.duration, faults=faults,
-                          progress=progress)
+                          progress=progress, time_steps=args.time_steps)
         for event in result.events:
             if event["kind"] not in ROUTINE_EVENTS and not event["detail"].startswith(FlightStatus.COMPLETED):
                 print(f"{name}: vehicle {event['vehicle']}: {event['kind']} at t={event['t_s']:.3f} s: "

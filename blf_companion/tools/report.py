@@ -44,6 +44,15 @@ PAPER_TABLE1 = {
     "controller_step_us_mean": 53.741,   # printed as 0.000053741 s
     "steady_state_error_m": 0.0083,
 }
+# Paper, Table 1, "Kuriki and Namerikawa (2015)" row: the DMPC baseline as the paper quotes it
+# (settling printed as "Fluctuating behavior"; calculation time 0.005 s).
+PAPER_TABLE1_DMPC = {
+    "settling_time_s": None,
+    "rmse_m": 0.2374,
+    "controller_step_us_mean": 5000.0,
+    "steady_state_error_m": 0.2288,
+}
+DMPC_VARIANT = "dmpc"
 
 # ----------------------------------------------------------------------------------------
 # Pure math (arrays in, arrays out)
@@ -429,6 +438,17 @@ def _companion_cpu_per_step(run: RunLogs) -> list[float | None]:
             for s in _companion_summaries(run)]
 
 
+@metric("dmpc_solver")
+def _dmpc_solver(run: RunLogs) -> dict[str, int] | None:
+    """The DMPC variant's solver outcomes summed over the vehicles (companion_<id>.json "dmpc":
+    solved, inaccurate, each failure, fallback steps on the shifted plan, exhausted = Hold); None
+    for the BLF laws."""
+    counters = [s["dmpc"] for s in _companion_summaries(run) if s.get("dmpc")]
+    if not counters:
+        return None
+    return {k: sum(c.get(k, 0) for c in counters) for k in counters[0] if k != "plans"}
+
+
 def metrics_of(run: RunLogs) -> dict:
     """Every registered metric that applies to the run's mode, in registration order."""
     mode = run.info["mode"]
@@ -653,17 +673,40 @@ def _fmt(value: float | None, unit: str = "", missing: str = "n/a") -> str:
     return f"{value:.5g}{' ' + unit if unit else ''}"
 
 
-def _table1_row(label: str, m: dict, status: str, with_join: bool) -> str:
+def _table1_row(label: str, m: dict, status: str, with_join: bool, settling_missing: str = "not settled") -> str:
     cells = [
         label,
-        _fmt(m.get("settling_time_s"), missing="not settled"),
+        _fmt(m.get("settling_time_s"), missing=settling_missing),
         _fmt(m.get("rmse_m")),
         *([_fmt(m.get("rmse_formation_m"))] if with_join else []),
-        _fmt(m.get("controller_step_us_mean")),
+        _fmt(m.get("controller_step_us_mean"), missing="not timed"),
+        _fmt(m.get("controller_step_us_p50"), missing="–"),
+        _fmt(m.get("controller_step_us_p99"), missing="–"),
         _fmt(m.get("steady_state_error_m")),
         status,
     ]
     return "| " + " | ".join(cells) + " |"
+
+
+def compute_ratio_lines(rows: Sequence[tuple[str, dict]]) -> list[str]:
+    """Lines giving each timed DMPC row's step time against each timed BLF row's (same run
+    folder: same machine, same session), as BLF : DMPC of the medians and of the means."""
+    timed = [(label, m) for label, m in rows if m.get("controller_step_us_p50") is not None]
+    dmpc = [(label, m) for label, m in timed if m.get("variant") == DMPC_VARIANT]
+    blf = [(label, m) for label, m in timed if m.get("variant") != DMPC_VARIANT]
+    return [f"- Compute ratio BLF : DMPC, {b_label} : {d_label}: medians 1 : "
+            f"{d['controller_step_us_p50'] / b['controller_step_us_p50']:.3g}, means 1 : "
+            f"{d['controller_step_us_mean'] / b['controller_step_us_mean']:.3g} (paper: 1 : 93)"
+            for b_label, b in blf for d_label, d in dmpc]
+
+
+def dmpc_outcome_line(label: str, m: dict) -> str | None:
+    """The DMPC solver's outcomes of a run (None if it flew no DMPC)."""
+    outcomes = m.get("dmpc_solver")
+    if not outcomes:
+        return None
+    parts = ", ".join(f"{k} {v}" for k, v in outcomes.items() if k != "iterations")
+    return f"- DMPC solver, {label}: {parts} (steps over every vehicle)"
 
 
 # Metrics the report formats itself; any other key goes to "Further metrics".
@@ -674,7 +717,7 @@ _FORMATTED = {
     "saturation_events", "saturation_events_by_kind", "controller_step_us_p50",
     "controller_step_us_p99", "first_breach_t_s", "loop_latency_ms_p50", "loop_latency_ms_p99",
     "setpoint_rate_hz", "deadline_miss_ratio", "neighbour_drop_ratio", "mavlink_bad_packets",
-    "real_time_factor", "plant_cpu_cores", "companion_cpu_per_step_ms",
+    "real_time_factor", "plant_cpu_cores", "companion_cpu_per_step_ms", "dmpc_solver",
 }
 REAL_TIME_TOLERANCE = 0.95
 """below this share of its target speed, report.md says the SITL did not keep up"""
@@ -710,19 +753,24 @@ def render_markdown(run: RunLogs, metrics: dict, variants: dict[str, dict]) -> s
         "",
         f"Settling: every vehicle stays within {SETTLING_BAND_M} m of its reference. Steady-state error: "
         f"max |p - p_d| over the last {STEADY_STATE_WINDOW_S:g} s. Calculation time: mean controller step "
-        f"(not timed offline)." + (f" RMSE after the join: the formation phase, from t = {join_s:g} s (the "
+        f"(not timed offline unless `--time-steps`; p50/p99 over every step of every vehicle)." + (f" RMSE after the join: the formation phase, from t = {join_s:g} s (the "
                                    f"join's first second depends on how settled each takeoff was)."
                                    if with_join else ""),
         "",
         f"| | Settling time (s) | RMSE (m) |{' RMSE after the join (m) |' if with_join else ''} "
-        f"Average calculation time (µs) | Steady-state error (m) | Status |",
-        "|---|---|---|---|---|---|" + ("---|" if with_join else ""),
+        f"Average calculation time (µs) | step p50 (µs) | step p99 (µs) | Steady-state error (m) | Status |",
+        "|---|---|---|---|---|---|---|---|" + ("---|" if with_join else ""),
     ]
     if info.get("paper_reference"):
-        lines.append(_table1_row("Paper (Table 1)", PAPER_TABLE1, "reported", with_join))
-    lines.append(_table1_row(f"This run (`{metrics['variant']}`)", metrics, metrics["status_detail"], with_join))
-    for name, m in variants.items():
-        lines.append(_table1_row(f"variants/{name} (`{m['variant']}`)", m, m["status_detail"], with_join))
+        lines.append(_table1_row("Paper (Table 1), proposed BLF", PAPER_TABLE1, "reported", with_join))
+        lines.append(_table1_row("Paper (Table 1), Kuriki & Namerikawa 2015 (DMPC)", PAPER_TABLE1_DMPC,
+                                 "reported", with_join, settling_missing="fluctuating"))
+    rows = [(f"This run (`{metrics['variant']}`)", metrics)]
+    rows += [(f"variants/{name} (`{m['variant']}`)", m) for name, m in variants.items()]
+    lines += [_table1_row(label, m, m["status_detail"], with_join) for label, m in rows]
+    notes = compute_ratio_lines(rows) + [line for label, m in rows if (line := dmpc_outcome_line(label, m))]
+    if notes:
+        lines += [""] + notes
 
     by_kind = metrics["min_barrier_margin_by_kind"]
     sat = metrics["saturation_events_by_kind"]

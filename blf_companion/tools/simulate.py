@@ -28,6 +28,7 @@ import dataclasses
 import logging
 import math
 import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
@@ -68,12 +69,14 @@ def with_variant(mission: Mission, variant: str | None) -> Mission:
 
 def simulate(mission: Mission, run_dir: str | Path, *, variant: str | None = None,
              duration_s: float | None = None, faults: Sequence[FaultConfig] = (),
-             progress: Callable[[float, float], None] | None = None) -> SimulationResult:
+             progress: Callable[[float, float], None] | None = None, time_steps: bool = False) -> SimulationResult:
     """Fly ``mission`` offline; write the run folder (config.yaml, run.json, controller/plant CSVs,
     companion_<id>.json).
 
     ``variant`` / ``duration_s`` override the mission's; ``faults`` add to its
-    ``simulation.faults``; ``progress(t, duration)`` is called about a hundred times.
+    ``simulation.faults``; ``progress(t, duration)`` is called about a hundred times;
+    ``time_steps`` times each control step with the companion's stopwatch (time.perf_counter:
+    the compute_us column; the run is then no longer byte-identical).
     """
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -82,7 +85,7 @@ def simulate(mission: Mission, run_dir: str | Path, *, variant: str | None = Non
     (run_dir / CONFIG_FILE).write_text(yaml.safe_dump(mission.raw, sort_keys=False))
     world = LockstepWorld(mission, log_dir=run_dir)
     with _run_log(run_dir / LOG_FILE, world.time):
-        return _fly(mission, world, run_dir, duration, faults, progress)
+        return _fly(mission, world, run_dir, duration, faults, progress, time.perf_counter if time_steps else None)
 
 
 @contextlib.contextmanager
@@ -117,10 +120,11 @@ class _PlantTime(logging.Filter):
         return True
 
 
-def _fly(mission: Mission, world: LockstepWorld, run_dir: Path, duration: float, faults, progress) -> SimulationResult:
+def _fly(mission: Mission, world: LockstepWorld, run_dir: Path, duration: float, faults, progress,
+         step_stopwatch) -> SimulationResult:
     """simulate's body once the world and the log are set up."""
     flights = {vid: VehicleFlight(mission, vid, link, bus, log_dir=run_dir, duration_s=duration,
-                                  clock=world.time, wall_clock=world.time, stopwatch=None,
+                                  clock=world.time, wall_clock=world.time, stopwatch=None, step_stopwatch=step_stopwatch,
                                   autopilot_label=f"lockstep vehicle {vid}")
                for vid, link, bus in zip(mission.vehicle_ids, world.links, world.buses)}
     index = {vid: k for k, vid in enumerate(mission.vehicle_ids)}
