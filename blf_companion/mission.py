@@ -600,8 +600,8 @@ SCHEMA = Section({
                          "bound_fraction": Key(number(gt=0, lt=1), 0.9),
                          "accel_fraction": Key(number(gt=0, lt=1), 0.8),
                          "min_separation_m": Key(non_negative, 0.3),
-                         "time_limit_s": Key(number(gt=0, lt=1), 0.005),
-                         "max_iter": Key(integer(ge=1), 1000)}),
+                         "max_iter": Key(integer(ge=1), 500),
+                         "time_limit_s": Key(number(ge=0, lt=1), 0.0)}),   # 0: none
         # Only the compensated variant reads these (control/compensated.py).
         "compensated": Section({"pair_weight": Key(positive, 0.5),
                                 "observer_gain_1_s": Key(non_negative, 2.0),

@@ -194,6 +194,13 @@ def test_a_failed_solve_flies_the_shifted_plan_then_gives_up():
     assert ctrl.counters["exhausted"] == 1
 
 
+def test_a_solve_out_of_time_is_a_counted_failure():
+    ctrl = DmpcController(params(time_limit_s=1e-7))
+    with pytest.raises(PlanExhausted):                                  # and no earlier plan to fly
+        hover_step(ctrl, 0.0, e=(0.1, 0.0, 0.0))
+    assert ctrl.counters["time_limit"] == 1 and ctrl.counters["exhausted"] == 1
+
+
 def test_non_finite_input_is_refused_before_the_solver():
     ctrl = DmpcController(params())
     with pytest.raises(ValueError):
@@ -271,6 +278,15 @@ def test_paper_mission_flies_with_dmpc_and_exchanges_plans(tmp_path):
         assert summary["solved"] >= 400 and summary["exhausted"] == 0
         assert summary["plans"][ACCEPTED] >= 2 * 390                    # both neighbours' plans, every step
         assert sum(v for k, v in summary["plans"].items() if k != ACCEPTED) == 0
+
+
+def test_dmpc_flights_offline_are_deterministic(tmp_path):
+    mission = load_mission(CONFIGS / "paper_3quads.yaml")
+    for name in ("a", "b"):
+        simulate(mission, tmp_path / name, variant=DMPC, duration_s=1.5)
+    for vid in mission.vehicle_ids:
+        first = (tmp_path / "a" / f"controller_{vid}.csv").read_bytes()
+        assert first == (tmp_path / "b" / f"controller_{vid}.csv").read_bytes() and len(first) > 10_000
 
 
 def test_a_dead_neighbour_still_hands_a_dmpc_vehicle_to_hold(tmp_path, capsys):

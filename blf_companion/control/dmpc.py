@@ -87,8 +87,10 @@ class DmpcParams:
     bound_fraction: float = 0.9              # β: state constraints at this share of Ω, Ω_ij [-]
     accel_fraction: float = 0.8              # share of the tilt/thrust envelope the plan may use [-]
     min_separation_m: float = 0.3            # d_min [m]
-    time_limit_s: float = 0.005              # OSQP's wall-time limit per solve [s]
-    max_iter: int = 1000                     # OSQP iteration limit per solve (the first, cold one needs ~100)
+    max_iter: int = 500                      # OSQP iteration limit per solve: the deterministic time budget
+                                             # (warm solves take 5-20, a cold one ~100; 500 cost < 3 ms here)
+    time_limit_s: float = 0.0                # OSQP's wall-time limit per solve [s]; 0 = none (a wall-time
+                                             # limit makes offline runs depend on the machine's load)
 
     def __post_init__(self):
         if self.horizon_steps < 2 or not self.step_s > 0:
@@ -172,8 +174,9 @@ class _Problem:
         self.u[self.rows_lower.start:] = np.inf
         self.solver = osqp.OSQP()
         self.solver.setup(P, self.q, A, self.l, self.u, verbose=False, warm_starting=True, polishing=False,
-                          eps_abs=1e-3, eps_rel=1e-3, rho=1.0, max_iter=p.max_iter, time_limit=p.time_limit_s,
-                          adaptive_rho_interval=25, check_termination=5)
+                          eps_abs=1e-3, eps_rel=1e-3, rho=1.0, max_iter=p.max_iter,
+                          adaptive_rho_interval=25, check_termination=5,
+                          **({"time_limit": p.time_limit_s} if p.time_limit_s > 0 else {}))
         self.solver.solve(raise_error=False)   # OSQP counts the setup into its first solve's time limit
 
 

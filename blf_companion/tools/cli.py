@@ -13,6 +13,8 @@ import sys
 import time
 from pathlib import Path
 
+import yaml
+
 from ..flight import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK
 from ..control.feasibility import check_feasibility
 from ..assembly import CONTROLLER_VARIANTS
@@ -20,7 +22,7 @@ from ..control.dmpc import DMPC
 from ..control.formation import COMPENSATED, PAPER, REGULARIZED
 from ..mission import FaultConfig, FaultKind, MissionError, load_mission, mission_from_document
 from ..protocol import COMPANION_PORT_BASE
-from ..runlog import EventKind, FlightStatus
+from ..runlog import CONFIG_FILE, EventKind, FlightStatus
 
 ROUTINE_EVENTS = (EventKind.FLEET_READY, EventKind.START, EventKind.END)
 """events of every healthy flight: ``simulate`` prints the others"""
@@ -57,6 +59,9 @@ def _fleet_parser() -> argparse.ArgumentParser:
                           "loop serves them). Needs the router, so applies above 5 vehicles. "
                           "Default 1: one process per vehicle, as on real vehicles")
     run.add_argument("--quiet", action="store_true", help="no live status")
+    run.add_argument("--variant", choices=CONTROLLER_VARIANTS, default=None,
+                     help="controller variant to fly (default: the mission's controller.variant); the "
+                          "companions then fly RUN/config.yaml, the mission with it")
 
     sim = sub.add_parser(
         "simulate", help="fly the mission offline: the companions' own flight logic over sim_plant, in lockstep",
@@ -261,7 +266,14 @@ def _run(args) -> int:
         print("error: --vehicles-per-process must be >= 1", file=sys.stderr)
         return EXIT_BAD_INPUT
     out = args.out or _default_run_dir(mission, "run")
-    return run_fleet(mission, args.config, out, speed=args.speed, port_base=args.port_base,
+    config = args.config
+    if args.variant is not None:      # every process reads the mission file: give them the variant's
+        from .simulate import with_variant
+        mission = with_variant(mission, args.variant)
+        out.mkdir(parents=True, exist_ok=True)
+        config = out / CONFIG_FILE
+        config.write_text(yaml.safe_dump(mission.raw, sort_keys=False))
+    return run_fleet(mission, config, out, speed=args.speed, port_base=args.port_base,
                      compare_offline=not args.no_compare, quiet=args.quiet,
                      vehicles_per_process=args.vehicles_per_process)
 
