@@ -182,6 +182,15 @@ class FakeBus:
     def publish(self, t, position, velocity, error, error_rate, flags):
         self.published.append((t, tuple(error), flags))
 
+    def publish_plan(self, record):           # dmpc variant: no plans in these tests
+        raise AssertionError("a BLF flight published a plan")
+
+    def latest_plans(self):
+        return dict.fromkeys(self.neighbour_ids)
+
+    def plan_counts(self):
+        return {}
+
     def publish_start(self, autopilot_t0_s, wall_t0_s):
         self.start = MissionStart(1, autopilot_t0_s, wall_t0_s)
 

@@ -38,22 +38,18 @@ from dataclasses import dataclass
 from typing import Mapping, Sequence
 
 import numpy as np
-import osqp
-import scipy.sparse as sparse
 
 from ..plans import Plan
 from .barrier import GAP_FLOOR, BarrierBreach
 from .formation import AXES, ControlOutput, desired_roll_pitch, nominal_euler_rate
 
 DMPC = "dmpc"
-_SOLVED = {osqp.SolverStatus.OSQP_SOLVED: "solved",
-           osqp.SolverStatus.OSQP_SOLVED_INACCURATE: "inaccurate"}   # within 10x the tolerances: flown, counted
-_FAILURES = {osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE: "infeasible",
-             osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE_INACCURATE: "infeasible",
-             osqp.SolverStatus.OSQP_DUAL_INFEASIBLE: "infeasible",
-             osqp.SolverStatus.OSQP_DUAL_INFEASIBLE_INACCURATE: "infeasible",
-             osqp.SolverStatus.OSQP_MAX_ITER_REACHED: "max_iter",
-             osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED: "time_limit"}
+# OSQP's status (its info.status text) -> the outcome counted; the first two are flown.
+_OUTCOMES = {"solved": "solved", "solved inaccurate": "inaccurate",   # inaccurate: within 10x the tolerances
+             "primal infeasible": "infeasible", "primal infeasible inaccurate": "infeasible",
+             "dual infeasible": "infeasible", "dual infeasible inaccurate": "infeasible",
+             "maximum iterations reached": "max_iter", "run time limit reached": "time_limit"}
+_FLOWN = ("solved", "inaccurate")
 _NX, _NU = 6, 3
 _SLACK_LINEAR = 1e3       # L1 weight on the state-bound slack [1/m]: above the bounds' multipliers
 _SLACK_QUADRATIC = 1e3    # and a quadratic one, so that P stays positive definite [1/m²]
@@ -124,6 +120,9 @@ class _Problem:
     """
 
     def __init__(self, p: DmpcParams, neighbours: tuple[int, ...]):
+        import osqp                      # here, not at the top: only a dmpc flight pays their import
+        import scipy.sparse as sparse    # (0.2 s, on every companion's start-up otherwise)
+
         n, h = p.horizon_steps, p.step_s
         self.neighbours = neighbours
         self.separated = tuple(j for j in neighbours if np.linalg.norm(p.neighbour_offsets[j]) > 0)
@@ -282,13 +281,13 @@ class DmpcController:
         q_e[1:, :3] = -2.0 * p.weight_consensus * consensus * problem.stage[1:, None]
         problem.solver.update(q=q, l=l, u=u)
         result = problem.solver.solve(raise_error=False)
-        status = result.info.status_val
+        outcome = _OUTCOMES.get(result.info.status, "other_failure")
         self.last_iterations = int(result.info.iter)
         self.last_solve_s = float(result.info.solve_time)
         self.counters["iterations"] += self.last_iterations
-        if status in _SOLVED:
-            self.last_status = _SOLVED[status]
-            self.counters[self.last_status] += 1
+        self.last_status = outcome
+        self.counters[outcome] += 1
+        if outcome in _FLOWN:
             z = result.x
             self._plan_t = t_s
             self._plan_x = z[:_NX * (n + 1)].reshape(n + 1, _NX).copy()
@@ -296,13 +295,10 @@ class DmpcController:
             if z[problem.slack_columns].max() > _SLACK_USED_M:
                 self.counters["bounds_relaxed"] += 1
             return self._plan_u[0]
-        reason = _FAILURES.get(status, "other_failure")
-        self.counters[reason] += 1
-        self.last_status = reason
         k = int(math.floor((t_s - self._plan_t) / p.step_s + 1e-9)) if self._plan_u is not None else -1
         if not 0 <= k < n:
             self.counters["exhausted"] += 1
-            raise PlanExhausted(f"vehicle {p.vehicle_id}: DMPC solve {reason} at t={t_s:.3f} s and no "
+            raise PlanExhausted(f"vehicle {p.vehicle_id}: DMPC solve {outcome} at t={t_s:.3f} s and no "
                                 f"earlier plan covers it")
         self.counters["fallback_steps"] += 1
         return self._plan_u[k]
