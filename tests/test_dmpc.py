@@ -297,3 +297,18 @@ def test_a_dead_neighbour_still_hands_a_dmpc_vehicle_to_hold(tmp_path, capsys):
     lost = [e for e in events if e["kind"] == "neighbour_lost"]
     assert {e["vehicle"] for e in lost} == {1, 3}
     assert {e["vehicle"] for e in events if e["kind"] == "failsafe"} >= {1, 3}
+
+
+def test_run_variant_hands_the_companions_a_mission_file_with_it(tmp_path, monkeypatch):
+    import blf_companion.tools.fleet as fleet_module
+    seen = {}
+
+    def fake_run_fleet(mission, mission_path, run_dir, **options):
+        seen.update(variant=mission.controller.variant, file=load_mission(mission_path).controller.variant,
+                    path=mission_path, run_dir=run_dir)
+        return 0
+
+    monkeypatch.setattr(fleet_module, "run_fleet", fake_run_fleet)
+    assert fleet(["run", str(CONFIGS / "paper_3quads.yaml"), "--variant", "dmpc", "--out", str(tmp_path / "r"),
+                  "--quiet"]) == 0
+    assert seen["variant"] == seen["file"] == DMPC and seen["path"] == tmp_path / "r" / "config.yaml"
