@@ -64,6 +64,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from . import assembly, frames
+from .control.dmpc import DMPC
 from .control.feasibility import check_feasibility
 from .control.formation import ControlOutput, predict_neighbour_error
 from .interfaces import AutopilotLink, NeighbourLink, Telemetry
@@ -183,14 +184,16 @@ class VehicleFlight:
     handed to stop_action first. Clocks: ``clock`` [s; monotonic] drives every timeout;
     ``wall_clock`` [s; UNIX epoch] is the fleet-common clock a bus start is agreed on;
     ``stopwatch`` [s] times the control step and the setpoint latency (None: not timed, the log
-    columns are NaN, as in the deterministic lockstep simulator). ``autopilot_label`` names the
-    link in messages (e.g. its URL).
+    columns are NaN, as in the deterministic lockstep simulator); ``step_stopwatch`` [s], if
+    given, times the control step alone (``blf-fleet simulate --time-steps``: the latency stays
+    untimed). ``autopilot_label`` names the link in messages (e.g. its URL).
     """
 
     def __init__(self, mission: Mission, vehicle_id: int, link: AutopilotLink, bus: NeighbourLink, *,
                  log_dir: Path, duration_s: float, stop: threading.Event | None = None,
                  clock: Callable[[], float] = time.monotonic, wall_clock: Callable[[], float] = time.time,
                  stopwatch: Callable[[], float] | None = time.perf_counter,
+                 step_stopwatch: Callable[[], float] | None = None,
                  autopilot_label: str = "the autopilot link"):
         self.mission, self.vehicle_id = mission, vehicle_id
         self.log_dir, self.duration_s, self.autopilot_label = Path(log_dir), float(duration_s), autopilot_label
@@ -198,10 +201,13 @@ class VehicleFlight:
         self.link, self.bus = link, bus
         self.stop = stop or threading.Event()
         self.clock, self.wall_clock, self.stopwatch = clock, wall_clock, stopwatch
+        self.step_stopwatch = step_stopwatch or stopwatch
         self.offboard = Offboard(link, clock)
         self.controller = assembly.formation_controller(mission, vehicle_id)
         self.hover_thrust = assembly.hover_thrust_map(mission, vehicle_id)
         """the newtons-to-command map learnt in flight (None: the law's u1 / max_thrust_n)"""
+        self.exchanges_plans = mission.controller.variant == DMPC
+        """the dmpc variant: the step reads the neighbours' plans and this vehicle publishes its own"""
         self.reference = mission.vehicle_reference(vehicle_id)
         self.neighbours = set(mission.neighbours(vehicle_id))
         """neighbours whose barrier terms are used (``continue`` drops lost ones)"""
@@ -324,6 +330,8 @@ class VehicleFlight:
         }
         if self.hover_thrust is not None:
             summary["hover_thrust"] = self.hover_thrust.summary()
+        if self.exchanges_plans:   # solver outcomes, fallbacks, plans received (dmpc variant)
+            summary["dmpc"] = dict(self.controller.counters, plans=self.bus.plan_counts())
         path = self.log_dir / f"companion_{self.vehicle_id}.json"
         path.write_text(json.dumps(summary, indent=2, default=float) + "\n")
         log.info("latency telemetry -> setpoint: %s; link %s; bus %s", summary["latency"],
@@ -357,16 +365,17 @@ class VehicleFlight:
                 e_j, de_j = predict_neighbour_error(state.error, state.error_rate, age_s)
                 neighbours.append((j, e_j, de_j))
                 age_max_s = max(age_max_s, age_s)
-        stopwatch = self.stopwatch
-        step_start = stopwatch() if stopwatch else math.nan
+        plans = {"plans": self.bus.latest_plans()} if self.exchanges_plans else {}
+        stopwatch, step_watch = self.stopwatch, self.step_stopwatch
+        step_start = step_watch() if step_watch else math.nan
         try:
             out = self.controller.step(t, sample.position_m, sample.velocity_mps, sample.euler_rad,
-                                       p_d, v_d, a_d, j_d, neighbours)
+                                       p_d, v_d, a_d, j_d, neighbours, **plans)
         except ValueError as error:               # non-finite input: never sent to a motor
             if self.phase in FLYING_PHASES and self.fault is None:
                 self.fault = f"control step refused its input: {error}"
             return None
-        compute_us = (stopwatch() - step_start) * 1e6 if stopwatch else math.nan
+        compute_us = (step_watch() - step_start) * 1e6 if step_watch else math.nan
         rate_ff = frames.euler_rates_to_body_rates_tuple(out.euler_d, out.euler_rate_d)
         if self.hover_thrust is not None:
             out = out._replace(thrust_norm=self.hover_thrust.command(out.thrust_n))
@@ -388,6 +397,8 @@ class VehicleFlight:
         flags = self._flags if out.breach is None else self._flags | StatusFlags.BREACH
         self.bus.publish(a.t if a.started else 0.0, sample.position_m, sample.velocity_mps, out.error,
                          out.error_rate, flags)
+        if self.exchanges_plans:
+            self.bus.publish_plan(self.controller.plan_record(a.t if a.started else 0.0))
         if a.logged:
             self.csv.write(controller_row(a.t, sample.position_m, sample.velocity_mps, sample.euler_rad,
                                           a.p_d, a.v_d, out, a.rate_ff, a.compute_us, a.latency_ms,

@@ -84,24 +84,26 @@ class RecordSeal:
         body = record + _STAMP.pack(stamp)
         return body + self._tag(key_expr, body)
 
-    def verify(self, key_expr: str, payload: bytes, record_size: int) -> bytes:
+    def verify(self, key_expr: str, payload: bytes, record_size: int | None) -> bytes:
         """The record inside ``payload`` if its tag is right (no replay check: for watchers that
-        poll the latest record); raises DecodeError (UNSIGNED, WRONG_SIZE, BAD_MAC)."""
-        if len(payload) == record_size:
+        poll the latest record); raises DecodeError (UNSIGNED, WRONG_SIZE, BAD_MAC).
+        ``record_size``: the record's fixed length (a bare record of it is UNSIGNED), or None for
+        records of any length (plans)."""
+        if record_size is not None and len(payload) == record_size:
             raise DecodeError(DropReason.UNSIGNED, "no MAC")
-        if len(payload) != record_size + TRAILER_SIZE:
-            raise DecodeError(DropReason.WRONG_SIZE, f"{len(payload)} bytes, want {record_size + TRAILER_SIZE}")
+        if len(payload) <= TRAILER_SIZE or (record_size is not None and len(payload) != record_size + TRAILER_SIZE):
+            raise DecodeError(DropReason.WRONG_SIZE, f"{len(payload)} bytes")
         body, tag = payload[:-TAG_SIZE], payload[-TAG_SIZE:]
         if not hmac.compare_digest(tag, self._tag(key_expr, body)):
             raise DecodeError(DropReason.BAD_MAC, "MAC does not match the fleet key")
-        return payload[:record_size]
+        return payload[:-TRAILER_SIZE]
 
-    def open(self, key_expr: str, payload: bytes, record_size: int) -> bytes:
+    def open(self, key_expr: str, payload: bytes, record_size: int | None) -> bytes:
         """The record inside an authentic, new ``payload`` received on ``key_expr``; raises
         DecodeError (UNSIGNED, WRONG_SIZE, BAD_MAC, OLD_STAMP, OUT_OF_WINDOW). Only an accepted
-        payload advances the key's last stamp."""
+        payload advances the key's last stamp. ``record_size`` as for :meth:`verify`."""
         record = self.verify(key_expr, payload, record_size)
-        (stamp,) = _STAMP.unpack_from(payload, record_size)
+        (stamp,) = _STAMP.unpack_from(payload, len(record))
         last = self._last_stamp.get(key_expr)
         if last is not None and stamp <= last:
             raise DecodeError(DropReason.OLD_STAMP, f"stamp {stamp} not after {last}")

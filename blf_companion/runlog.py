@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import enum
 import json
+import math
 import os
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -118,6 +119,13 @@ RUN_INFO_KEYS: tuple[str, ...] = (
     "mode", "variant", "fleet", "duration_s", "gravity_mps2", "vehicles", "edges",
     "omega", "paper_reference", "status", "events",
 )
+
+
+def figure(value, digits: int = 4) -> str:
+    """A measured figure for a printed line: ``digits`` significant digits; n/a for None or NaN."""
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "n/a"
+    return f"{value:.{digits}g}" if isinstance(value, float) else str(value)
 
 
 def controller_log_path(run_dir: str | os.PathLike, vehicle_id: int) -> Path:

@@ -15,25 +15,22 @@ import sys
 import time
 from pathlib import Path
 
+import yaml
+
 from ..flight import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK
 from ..control.feasibility import check_feasibility
-from ..control.formation import PAPER, REGULARIZED, VARIANTS
+from ..assembly import CONTROLLER_VARIANTS
+from ..control.dmpc import DMPC
+from ..control.formation import COMPENSATED, PAPER, REGULARIZED
 from ..mission import FaultConfig, FaultKind, MissionError, load_mission, mission_from_document
 from ..protocol import COMPANION_PORT_BASE
-from ..runlog import EventKind, FlightStatus
+from ..runlog import CONFIG_FILE, EventKind, FlightStatus, figure
 from ..version import package_version
 
 ROUTINE_EVENTS = (EventKind.FLEET_READY, EventKind.START, EventKind.END)
 """events of every healthy flight: ``simulate`` prints the others"""
 PROG = "blf-fleet"
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
-
-
-def figure(value, digits: int = 4) -> str:
-    """A measured figure for a printed line: ``digits`` significant digits; n/a for None or NaN."""
-    if value is None or (isinstance(value, float) and math.isnan(value)):
-        return "n/a"
-    return f"{value:.{digits}g}" if isinstance(value, float) else str(value)
 
 
 def error(message: str) -> None:
@@ -76,6 +73,9 @@ def _fleet_parser() -> argparse.ArgumentParser:
                           "loop serves them). Needs the router, so applies above 5 vehicles. "
                           "Default 1: one process per vehicle, as on real vehicles")
     run.add_argument("--quiet", action="store_true", help="no live status")
+    run.add_argument("--variant", choices=CONTROLLER_VARIANTS, default=None,
+                     help="controller variant to fly (default: the mission's controller.variant); the "
+                          "companions then fly RUN/config.yaml, the mission with it")
     run.add_argument("--key-file", type=Path, default=None, metavar="PATH",
                      help="key (32 raw bytes or 64 hex digits) that signs MAVLink and authenticates the "
                           "neighbour records; default: a fresh key per run, RUN/fleet.key (mode 0600)")
@@ -98,12 +98,17 @@ def _fleet_parser() -> argparse.ArgumentParser:
     sim.add_argument("config", type=Path, help="mission YAML file")
     sim.add_argument("--out", type=Path, default=None,
                      help="run folder to write (default: runs/<fleet>-simulate-<UTC time>)")
-    sim.add_argument("--variant", choices=VARIANTS, default=None,
-                     help="controller variant to fly (default: the mission's controller.variant)")
+    sim.add_argument("--variant", choices=CONTROLLER_VARIANTS, default=None,
+                     help="controller variant to fly (default: the mission's controller.variant); "
+                          "dmpc is the distributed MPC baseline, compared with the mission's BLF law")
     sim.add_argument("--duration", type=float, default=None, metavar="S",
                      help="mission duration [s] (default: the mission's duration_s)")
     sim.add_argument("--no-compare", action="store_true",
                      help="do not also fly the other variant for comparison")
+    sim.add_argument("--time-steps", action="store_true",
+                     help="time every control step with the companion's stopwatch (the report's calculation "
+                          "time and the BLF : DMPC compute ratio, both variants in this one run); the run is "
+                          "then not byte-identical")
     sim.add_argument("--fault", action="append", default=[], metavar="KIND:VEHICLE@T[+S]",
                      help="inject a fault at mission time T [s]: companion_dies:2@8 (vehicle 2's companion "
                           "stops dead, as a SIGKILL), autopilot_silent:1@5+2 (vehicle 1's autopilot link "
@@ -134,7 +139,7 @@ def _fleet_parser() -> argparse.ArgumentParser:
                       help="folder to write (default: runs/<fleet>-campaign-<UTC time>)")
     camp.add_argument("--duration", type=float, default=None, metavar="S",
                       help="mission time per run [s] (default: the mission's duration_s)")
-    camp.add_argument("--variant", choices=VARIANTS, default=None, help="controller variant (default: the mission's)")
+    camp.add_argument("--variant", choices=CONTROLLER_VARIANTS, default=None, help="controller variant (default: the mission's)")
     env = camp.add_argument_group("envelope (default: the mission's campaign section)")
     for flag, name, unit in (("--track-fraction", "track_fraction", "of each tracking Omega"),
                              ("--pair-fraction", "pair_fraction", "of each pairwise Omega_ij"),
@@ -250,13 +255,13 @@ def _simulate(args) -> int:
     variant = args.variant or mission.controller.variant
     runs = [(variant, out)]
     if not args.no_compare:
-        other = PAPER if variant == REGULARIZED else REGULARIZED
+        other = _comparison_variant(variant, mission.controller.variant)
         runs.append((other, out / "variants" / other))
     main_status = None
     for name, run_dir in runs:
         progress = None if args.quiet else progress_bar(f"{name:>11}")
         result = simulate(mission, run_dir, variant=name, duration_s=args.duration, faults=faults,
-                          progress=progress)
+                          progress=progress, time_steps=args.time_steps)
         for event in result.events:
             if event["kind"] not in ROUTINE_EVENTS and not event["detail"].startswith(FlightStatus.COMPLETED):
                 print(f"{name}: vehicle {event['vehicle']}: {event['kind']} at t={figure(event['t_s'])} s: "
@@ -268,6 +273,14 @@ def _simulate(args) -> int:
           f"min barrier margin {figure(metrics['min_barrier_margin'])}")
     print(f"report: {out / 'report.md'}")
     return EXIT_OK if main_status is FlightStatus.COMPLETED else EXIT_FAILED
+
+
+def _comparison_variant(variant: str, mission_variant: str) -> str:
+    """The variant simulate flies beside ``variant``: DMPC beside the mission's BLF law
+    (compensated if the mission itself is dmpc); a BLF law beside another BLF law."""
+    if variant == DMPC:
+        return COMPENSATED if mission_variant == DMPC else mission_variant
+    return PAPER if variant == REGULARIZED else REGULARIZED
 
 
 def _run(args) -> int:
@@ -287,8 +300,15 @@ def _run(args) -> int:
         error("--unsigned and --key-file exclude each other")
         return EXIT_BAD_INPUT
     out = args.out or _default_run_dir(mission, "run")
+    config = args.config
+    if args.variant is not None:      # every process reads the mission file: give them the variant's
+        from .simulate import with_variant
+        mission = with_variant(mission, args.variant)
+        out.mkdir(parents=True, exist_ok=True)
+        config = out / CONFIG_FILE
+        config.write_text(yaml.safe_dump(mission.raw, sort_keys=False))
     try:
-        return run_fleet(mission, args.config, out, speed=args.speed, port_base=args.port_base,
+        return run_fleet(mission, config, out, speed=args.speed, port_base=args.port_base,
                          compare_offline=not args.no_compare, quiet=args.quiet,
                          vehicles_per_process=args.vehicles_per_process, key_file=args.key_file,
                          unsigned=args.unsigned)

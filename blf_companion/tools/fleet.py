@@ -41,7 +41,7 @@ from ..mission import Mission
 from ..neighbours import DecodeError
 from ..protocol import COMPANION_PORT_BASE, GCS_PORT
 from ..record_seal import RecordSeal, load_fleet_key, new_key_file
-from ..runlog import CONFIG_FILE, EventKind, FlightStatus, fleet_outcome, make_event, write_run_info
+from ..runlog import CONFIG_FILE, EventKind, FlightStatus, figure, fleet_outcome, make_event, write_run_info
 
 MESH_MAX_VEHICLES = 5          # above this, a router instead of a full mesh of peers
 STOP_GRACE_S = 20.0            # wall time a companion gets to hold/land and exit after SIGINT
@@ -383,7 +383,6 @@ def run_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: flo
     Signed by default: MAVLink and the neighbour records use ``key_file``, else a fresh per-run
     key (see run_key). Raises PortsTaken, before starting anything, if a UDP port the fleet
     binds is in use."""
-    from .cli import figure
     from .report import REAL_TIME_TOLERANCE, write_report
     from .simulate import simulate
 
