@@ -85,6 +85,9 @@ def flight(tmp_path_factory):
             else:
                 c.stream(lambda c=c, q=q, thrust=thrust: c.attitude_target(q=q, thrust=thrust), 50.0)
         wait_until(clients, lambda: all(c.received["HEARTBEAT"] for c in clients), 10, "heartbeats")
+        # Some frozen telemetry before the release (OFFBOARD, and so the release, can follow at once).
+        wait_until(clients, lambda: all(len(c.history["LOCAL_POSITION_NED"]) >= 3 for c in clients), 10,
+                   "positions before arming")
         before = {name: c.latest["LOCAL_POSITION_NED"] for name, c in zip(SETPOINTS, clients)}
         for c in clients:
             assert c.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == mavlink.MAV_RESULT_ACCEPTED
