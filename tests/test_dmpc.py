@@ -292,12 +292,12 @@ def test_plans_are_sealed_with_the_fleet_key_and_forgeries_counted():
         key_expr = plan_key("dmpctest", 1)
         forged = make_plan(vehicle_id=1, sequence=10**9, sample_time=0.0).encode()
         with zenoh.open(config) as attacker:
-            for _ in range(20):                                          # bounded
+            def forgery_counted():                                       # (re-sent until routed: bounded by WAIT_S)
                 attacker.put(key_expr, forged)                           # unsealed
                 attacker.put(key_expr, RecordSeal(os.urandom(32)).seal(key_expr, forged))   # wrong key
-                if b.latest_plans() is not None and b.plan_counts().get("bad_mac", 0) >= 1:
-                    break
-            wait_for(lambda: b.latest_plans() and b.plan_counts().get("bad_mac", 0) >= 1, WAIT_S, "the forgery counted")
+                return b.latest_plans() and b.plan_counts().get("bad_mac", 0) >= 2
+
+            wait_for(forgery_counted, WAIT_S, "the forgeries counted")
         assert b.latest_plans()[1].sequence < 10**9 and b.latest_plans()[1].sequence >= genuine.sequence
     finally:
         b.close()

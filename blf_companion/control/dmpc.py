@@ -33,6 +33,7 @@ accelerations [m/s²] in ENU world; attitude ZYX [rad] ENU/FLU; thrust [N]; time
 """
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 from typing import Mapping, Sequence
@@ -179,6 +180,17 @@ class _Problem:
         self.solver.solve(raise_error=False)   # OSQP counts the setup into its first solve's time limit
 
 
+PREBUILD_ALL_SETS_UP_TO = 4   # neighbours; above, only the full set and each neighbour alone
+
+
+def _prebuilt_sets(neighbours: tuple[int, ...]) -> list[tuple[int, ...]]:
+    """Every subset of ``neighbours`` (at most 2^PREBUILD_ALL_SETS_UP_TO problems), else the
+    empty, single and full sets."""
+    if len(neighbours) <= PREBUILD_ALL_SETS_UP_TO:
+        return [c for k in range(len(neighbours) + 1) for c in itertools.combinations(neighbours, k)]
+    return [(), *((j,) for j in neighbours), neighbours]
+
+
 class DmpcController:
     """Per-vehicle DMPC step (see the module doc); same call as
     :meth:`~blf_companion.control.formation.FormationController.step`, plus the neighbours'
@@ -200,6 +212,10 @@ class DmpcController:
         self.last_solve_s = math.nan      # OSQP's own time of the last solve [s] (the step adds Python around it)
         self.last_status = "none"         # "solved" or the failure counted
         self._sequence = 0
+        # Build (and warm up) now the problems of the neighbour sets a flight meets as its
+        # neighbours engage one by one and the fleet starts: a build in flight costs its step ~10 ms.
+        for present in _prebuilt_sets(tuple(sorted(params.neighbour_offsets))):
+            self._problems[present] = _Problem(params, present)
         self.reset()
 
     def reset(self) -> None:
