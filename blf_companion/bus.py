@@ -227,25 +227,32 @@ class NeighbourBus:
         while declared:
             declared.pop().undeclare()
 
+    def _received(self, ring, key_expr: str, record_size: int | None, reject: Callable[[str], None]):
+        """The payloads waiting in ``ring`` (a subscriber on ``key_expr``), opened with the fleet
+        key when there is one; those that do not open are passed to ``reject`` (their reason)."""
+        while True:
+            try:
+                sample = ring.try_recv()
+            except zenoh.ZError:         # the subscriber is closed (the bus is closing)
+                return
+            if sample is None:
+                return
+            payload = sample.payload.to_bytes()
+            if self._seal is not None:
+                try:
+                    payload = self._seal.open(key_expr, payload, record_size)
+                except DecodeError as error:
+                    reject(error.reason.value)
+                    continue
+            yield payload
+
     def _read_states(self) -> None:
         """Move every neighbour sample that has arrived into the filter (call under the lock)."""
         now = None
         for sender_id, ring in self._state_rings.items():
-            while True:
-                try:
-                    sample = ring.try_recv()
-                except zenoh.ZError:         # the subscriber is closed (the bus is closing)
-                    break
-                if sample is None:
-                    break
+            for payload in self._received(ring, self._state_keys[sender_id], NeighbourState.SIZE,
+                                          self._filter.reject):
                 now = self._clock() if now is None else now
-                payload = sample.payload.to_bytes()
-                if self._seal is not None:
-                    try:
-                        payload = self._seal.open(self._state_keys[sender_id], payload, NeighbourState.SIZE)
-                    except DecodeError as error:
-                        self._filter.reject(error.reason)
-                        continue
                 self._filter.offer(sender_id, payload, now)
 
     # -- zenoh callbacks (zenoh threads) ------------------------------------------------------
@@ -372,20 +379,7 @@ class NeighbourBus:
             for sender_id, ring in self._plan_rings.items():
                 if sender_id not in self._alive:
                     self._plans.forget(sender_id)     # a new session restarts its sequence
-                while True:
-                    try:
-                        sample = ring.try_recv()
-                    except zenoh.ZError:         # the subscriber is closed (the bus is closing)
-                        break
-                    if sample is None:
-                        break
-                    payload = sample.payload.to_bytes()
-                    if self._seal is not None:
-                        try:
-                            payload = self._seal.open(plan_key(self.fleet, sender_id), payload, None)
-                        except DecodeError as error:
-                            self._plans.reject(error.reason.value)
-                            continue
+                for payload in self._received(ring, plan_key(self.fleet, sender_id), None, self._plans.reject):
                     self._plans.offer(sender_id, payload)
             return self._plans.latest()
 

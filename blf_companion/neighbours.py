@@ -282,9 +282,10 @@ class NeighbourFilter:
         self.counts[reason.value if reason else ACCEPTED] += 1
         return reason
 
-    def reject(self, reason: DropReason) -> None:
-        """Count a payload the transport dropped before the filter (e.g. a bad MAC)."""
-        self.counts[reason.value] += 1
+    def reject(self, reason: str) -> None:
+        """Count a payload the transport dropped before the filter (a DropReason value, e.g.
+        ``bad_mac``)."""
+        self.counts[reason] += 1
 
     def _rejection(self, sender_id: int, payload: bytes, receive_time: float) -> DropReason | None:
         if sender_id not in self.neighbour_ids:
