@@ -169,7 +169,8 @@ class EventKind(enum.StrEnum):
 
 
 def fleet_outcome(vehicles: Mapping[int, tuple[int | None, Mapping[str, Any]]], run_events: Sequence[dict] = (),
-                  log_name: str = "companion_{vehicle}.log") -> tuple[FlightStatus, list[dict]]:
+                  log_name: str = "companion_{vehicle}.log",
+                  last_t_s: Mapping[int, float | None] | None = None) -> tuple[FlightStatus, list[dict]]:
     """The run's status and events from its vehicles' flights (SITL and offline alike).
 
     ``vehicles``: id -> (exit status of its flight or process, None if unknown; its
@@ -177,7 +178,8 @@ def fleet_outcome(vehicles: Mapping[int, tuple[int | None, Mapping[str, Any]]], 
     simulator's), which come first; then the vehicles', vehicle by vehicle, each in its own order.
     The run completed only if every vehicle exited 0 with a completed flight; a breach event
     anywhere makes it a breach. ``log_name``: where a vehicle without a summary left its story
-    ({vehicle}: its id).
+    ({vehicle}: its id); ``last_t_s``: per vehicle, the mission time of its last logged row [s]
+    (see last_logged_time), which dates the end of a vehicle that left no summary (0 if unknown).
     """
     status, events = FlightStatus.COMPLETED, list(run_events)
     for vehicle_id, (exit_code, summary) in vehicles.items():
@@ -187,7 +189,7 @@ def fleet_outcome(vehicles: Mapping[int, tuple[int | None, Mapping[str, Any]]], 
         if exit_code != 0 or summary.get("status") != FlightStatus.COMPLETED:
             status = FlightStatus.ABORTED
             if not summary:
-                events.append(make_event(0.0, EventKind.ABORTED, vehicle_id, f"exited {exit_code} without a "
+                events.append(make_event((last_t_s or {}).get(vehicle_id) or 0.0, EventKind.ABORTED, vehicle_id, f"exited {exit_code} without a "
                                          f"summary (see {log_name.format(vehicle=vehicle_id)})"))
     if any(e["kind"] == EventKind.BREACH for e in events):
         status = FlightStatus.BREACH
@@ -326,6 +328,23 @@ def load_log(path: str | os.PathLike) -> np.ndarray:
     for i, name in enumerate(names):
         out[name] = values[:, i]
     return out
+
+
+def last_logged_time(path: str | os.PathLike, tail_bytes: int = 4096) -> float | None:
+    """``t_s`` [s] of the last complete row of the CSV log at ``path`` (reads only its tail);
+    None if the file is missing or has no complete row."""
+    try:
+        with open(path, "rb") as f:
+            f.seek(max(0, f.seek(0, os.SEEK_END) - tail_bytes))
+            lines = f.read().split(b"\n")[:-1]      # the last element: "" or a partial row
+    except OSError:
+        return None
+    for line in reversed(lines):
+        try:
+            return float(line.split(b",", 1)[0])
+        except ValueError:                          # the header (or a cut first line of the tail)
+            continue
+    return None
 
 
 def empty_log(columns: Sequence[str]) -> np.ndarray:

@@ -70,12 +70,15 @@ def test_settling_time_uses_last_exit_from_band():
     assert report.settling_time(t[:0], t[:0], 0.01) is None
 
 
-def test_common_grid_is_union_inside_overlap():
+def test_union_grid_spans_every_series_and_resample_is_nan_outside_each():
     a = np.array([0.0, 1.0, 2.0, 3.0])
     b = np.array([0.5, 1.5, 2.5, 3.5])
-    np.testing.assert_array_equal(report.common_grid([a, b]), [0.5, 1.0, 1.5, 2.0, 2.5, 3.0])
-    np.testing.assert_array_equal(report.common_grid([a, a]), a)
-    assert len(report.common_grid([a, a[:0]])) == 0
+    np.testing.assert_array_equal(report.union_grid([a, b]), [0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5])
+    np.testing.assert_array_equal(report.union_grid([a, a[:0]]), a)
+    assert len(report.union_grid([a[:0]])) == 0
+    out = report.resample(a, a[:, None] * 2.0, report.union_grid([a, b]))[:, 0]
+    np.testing.assert_array_equal(out[:-1], [0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
+    assert math.isnan(out[-1])                       # 3.5: after a's last sample
 
 
 # ----------------------------------------------------------------------------------------

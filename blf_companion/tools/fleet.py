@@ -41,7 +41,8 @@ from ..mission import Mission
 from ..neighbours import DecodeError
 from ..protocol import COMPANION_PORT_BASE, GCS_PORT
 from ..record_seal import RecordSeal, load_fleet_key, new_key_file
-from ..runlog import CONFIG_FILE, EventKind, FlightStatus, fleet_outcome, make_event, write_run_info
+from ..runlog import (CONFIG_FILE, EventKind, FlightStatus, controller_log_path, fleet_outcome, last_logged_time,
+                      make_event, write_run_info)
 
 MESH_MAX_VEHICLES = 5          # above this, a router instead of a full mesh of peers
 STOP_GRACE_S = 20.0            # wall time a companion gets to hold/land and exit after SIGINT
@@ -293,10 +294,13 @@ class StatusBoard:
         return max(times, default=0.0)
 
     def margins(self) -> dict[int, float]:
-        """Smallest (Ω − d)/Ω per vehicle over its tracking and pair barriers (position axes)."""
+        """Smallest (Ω − d)/Ω per tracking vehicle over its tracking barriers and its pair
+        barriers with tracking neighbours (position axes). A vehicle taking off, holding or
+        landing flies no barrier (its error is against a reference it does not follow): none."""
         axes = [self.mission.controller.axes[a] for a in ("x", "y", "z")]
         with self.lock:
-            errors = {vid: v.state.error for vid, v in self.views.items() if v.state is not None}
+            errors = {vid: v.state.error for vid, v in self.views.items()
+                      if v.state is not None and _tracking(v.state)}
         margins = {vid: min((ax.omega_track_m - abs(e[k])) / ax.omega_track_m for k, ax in enumerate(axes))
                    for vid, e in errors.items()}
         for i, j in self.mission.edges:
@@ -326,20 +330,31 @@ class StatusBoard:
                 age = now - view.received_wall_s
                 heard = sum(1 for j in self.mission.neighbours(vid)
                             if self.views[j].state is not None and now - self.views[j].received_wall_s < stale_after_s)
-                err = math.sqrt(sum(e * e for e in s.error))
-                rows.append(f"{vid:>7} {_phase(s.flags):<10} {err:9.4f} {margins.get(vid, math.nan):7.3f} "
+                err, margin = ((f"{math.sqrt(sum(e * e for e in s.error)):9.4f}", f"{margins[vid]:7.3f}")
+                               if vid in margins else (f"{'-':>9}", f"{'-':>7}"))
+                rows.append(f"{vid:>7} {_phase(s):<10} {err} {margin} "
                             f"{age * 1e3:8.0f}ms {heard:>4}/{len(self.mission.neighbours(vid)):<5}  {process}")
-        progress = 0.0 if t_max == -math.inf else min(max(t_max / duration, 0.0), 1.0)
-        rows.append(f"mission time {max(t_max, 0.0):6.1f} / {duration:g} s  [{'#' * int(progress * 30):<30}]")
+        clock = min(max(t_max, 0.0), duration)          # past the end, vehicles land: the mission is over
+        rows.append(f"mission time {clock:6.1f} / {duration:g} s  [{'#' * int(clock / duration * 30):<30}]")
         return rows
 
 
-def _phase(flags: StatusFlags) -> str:
-    for flag, name in ((StatusFlags.LANDING, "landing"), (StatusFlags.HOLD, "hold"),
-                       (StatusFlags.BREACH, "BREACH"), (StatusFlags.TRACKING, "tracking")):
-        if flags & flag:
-            return name
-    return "waiting"
+def _tracking(state: NeighbourState) -> bool:
+    """The vehicle flies the formation law (started, neither holding nor landing)."""
+    return bool(state.flags & StatusFlags.TRACKING) and not state.flags & (StatusFlags.HOLD | StatusFlags.LANDING)
+
+
+def _phase(state: NeighbourState) -> str:
+    """What a vehicle is doing, from its record: BREACH only while it tracks (a vehicle taking
+    off, holding or landing computes errors against a reference it does not fly)."""
+    flags = state.flags
+    if flags & StatusFlags.LANDING:
+        return "landing"
+    if flags & StatusFlags.HOLD:
+        return "hold" if state.sample_time > 0.0 else "ready"
+    if flags & StatusFlags.TRACKING:
+        return "BREACH" if flags & StatusFlags.BREACH else "tracking"
+    return "engaging"
 
 
 def _show(lines: list[str], previous: int, tty: bool) -> int:
@@ -493,5 +508,6 @@ def _fleet_status(plan: FleetPlan, run_dir: Path, events: list) -> str:
     for vid, child in plan.companions.items():
         path = run_dir / f"companion_{vid}.json"
         vehicles[vid] = (child.returncode, json.loads(path.read_text()) if path.is_file() else {})
-    status, events[:] = fleet_outcome(vehicles, events)
+    status, events[:] = fleet_outcome(vehicles, events, last_t_s={vid: last_logged_time(controller_log_path(run_dir, vid))
+                                                                   for vid in plan.companions})
     return status

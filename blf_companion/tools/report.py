@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure
 
-from ..runlog import (PLANT_SUMMARY_FILE, SETPOINT_COLUMNS, RunLogs, empty_log, load_log, load_run,
+from ..runlog import (PLANT_SUMMARY_FILE, SETPOINT_COLUMNS, EventKind, RunLogs, empty_log, load_log, load_run,
                                   setpoint_log_path, variant_dirs)
 
 SETTLING_BAND_M = 0.01          # settling band on |p - p_d| [m] (the paper's Fig. 9 / Table 1)
@@ -87,34 +87,51 @@ def settling_time(t: np.ndarray, err: np.ndarray, band: float) -> float | None:
     return float(t[k] + fraction * (t[k + 1] - t[k]))
 
 
-def common_grid(times: Sequence[np.ndarray]) -> np.ndarray:
-    """Union of the sample times of all series inside their common span [s].
+def union_grid(times: Sequence[np.ndarray]) -> np.ndarray:
+    """Union of the sample times of all series, over every series' whole span [s].
 
-    Logs from the simulator share identical times (the grid is those times); SITL logs
-    do not, and every series is interpolated onto the union (:func:`resample`).
+    Logs from the simulator share identical times (the grid is those times); SITL logs do
+    not, and every series is interpolated onto the union (:func:`resample`), NaN where a
+    series has no samples (before its first row, after its last: a vehicle whose companion
+    died stops there, the others go on).
     """
-    if not times or any(len(t) == 0 for t in times):
-        return np.empty(0)
-    start = max(t[0] for t in times)
-    end = min(t[-1] for t in times)
-    grid = np.unique(np.concatenate(times))
-    return grid[(grid >= start) & (grid <= end)]
+    times = [t for t in times if len(t)]
+    return np.unique(np.concatenate(times)) if times else np.empty(0)
 
 
 def resample(t: np.ndarray, values: np.ndarray, grid: np.ndarray) -> np.ndarray:
-    """Linear interpolation of (n, k) ``values`` sampled at ``t`` onto ``grid``: (len(grid), k)."""
-    return np.column_stack([np.interp(grid, t, values[:, c]) for c in range(values.shape[1])])
+    """Linear interpolation of (n, k) ``values`` sampled at ``t`` onto ``grid``: (len(grid), k);
+    NaN outside [t[0], t[-1]] (no extrapolation)."""
+    if len(t) == 0:
+        return np.full((len(grid), values.shape[1]), np.nan)
+    out = np.column_stack([np.interp(grid, t, values[:, c]) for c in range(values.shape[1])])
+    out[(grid < t[0]) | (grid > t[-1])] = np.nan
+    return out
 
 
-def min_pairwise_distance(positions: np.ndarray) -> float | None:
-    """Smallest |p_i - p_j| over all pairs i < j and samples of (V, n, 3) positions [m]."""
-    vehicles, samples, _ = positions.shape
-    if vehicles < 2 or samples == 0:
+def pair_min_distance(t_a: np.ndarray, p_a: np.ndarray, t_b: np.ndarray, p_b: np.ndarray,
+                      window: tuple[float, float] = (-math.inf, math.inf)) -> float | None:
+    """Smallest |p_a - p_b| [m] of two (n, 3) position series over their overlapping span
+    inside ``window`` [s], on the union of their sample times there (interpolated); None if
+    they do not overlap."""
+    if len(t_a) == 0 or len(t_b) == 0:
         return None
-    return float(min(
-        np.linalg.norm(positions[i] - positions[j], axis=1).min()
-        for i in range(vehicles) for j in range(i + 1, vehicles)
-    ))
+    start, end = max(t_a[0], t_b[0], window[0]), min(t_a[-1], t_b[-1], window[1])
+    if start > end:
+        return None
+    grid = np.unique(np.concatenate([t_a, t_b, [start, end]]))
+    grid = grid[(grid >= start) & (grid <= end)]
+    return float(np.linalg.norm(resample(t_a, p_a, grid) - resample(t_b, p_b, grid), axis=1).min())
+
+
+def min_separation(series: Sequence[tuple[np.ndarray, np.ndarray]],
+                   window: tuple[float, float] = (-math.inf, math.inf)) -> float | None:
+    """Smallest distance [m] between any two vehicles over each pair's overlapping span inside
+    ``window`` [s]; ``series``: per vehicle (t [s], (n, 3) positions [m; ENU world]). None
+    with fewer than two vehicles or no overlap."""
+    values = [d for a in range(len(series)) for b in range(a + 1, len(series))
+              if (d := pair_min_distance(*series[a], *series[b], window)) is not None]
+    return min(values) if values else None
 
 
 # ----------------------------------------------------------------------------------------
@@ -143,9 +160,10 @@ def metric(name: str, modes: Sequence[str] | None = None) -> Callable[[MetricFn]
 
 
 def aligned(run: RunLogs, names: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
-    """Controller columns ``names`` of every vehicle on the common grid: (grid, (V, n, k))."""
+    """Controller columns ``names`` of every vehicle on the union of their sample times
+    (:func:`union_grid`; NaN where a vehicle has no row): (grid, (V, n, k))."""
     logs = [run.controller[v] for v in run.vehicle_ids]
-    grid = common_grid([log["t_s"] for log in logs])
+    grid = union_grid([log["t_s"] for log in logs])
     if len(grid) == 0:
         return grid, np.empty((len(logs), 0, len(names)))
     return grid, np.stack([resample(log["t_s"], columns(log, names), grid) for log in logs])
@@ -208,13 +226,13 @@ def _first_breach(run: RunLogs) -> float | None:
 def _status_detail(run: RunLogs) -> str:
     """Status in words: "completed", or e.g. "breach at t=12.34 s (vehicle 2: z pair barrier)".
 
-    Uses the first run.json event whose kind equals the status; for a breach without such
+    Uses the earliest run.json event whose kind equals the status; for a breach without such
     an event, the first breach-flagged controller step.
     """
     status = run.info["status"]
     if status == "completed":
         return status
-    for event in run.info.get("events", []):
+    for event in sorted(run.info.get("events", []), key=lambda e: e.get("t_s") or 0.0):
         if event.get("kind") == status:
             who = [f"vehicle {event['vehicle']}"] if event.get("vehicle") is not None else []
             what = [event["detail"]] if event.get("detail") else []
@@ -259,12 +277,86 @@ def _settling_time(run: RunLogs) -> float | None:
     return None if not times or any(t is None for t in times) else max(times)
 
 
+def flight_positions(run: RunLogs, vehicle_id: int) -> tuple[np.ndarray, np.ndarray]:
+    """A vehicle's positions over its whole flight: (t [s], (n, 3) [m; ENU world]).
+
+    The controller log's rows (what the companion flew on), extended before its first row and
+    after its last by the plant log's (the autopilot's side: the takeoff, and everything after
+    the companion stopped stepping: a hold, a landing, a killed companion's fail-safe)."""
+    ctrl, plant = run.controller[vehicle_id], run.plant[vehicle_id]
+    if len(ctrl) == 0:
+        return plant["t_s"], columns(plant, POSITION)
+    outside = (plant["t_s"] < ctrl["t_s"][0]) | (plant["t_s"] > ctrl["t_s"][-1])
+    t = np.concatenate([ctrl["t_s"], plant["t_s"][outside]])
+    order = np.argsort(t, kind="stable")
+    return t[order], np.concatenate([columns(ctrl, POSITION), columns(plant[outside], POSITION)])[order]
+
+
 @metric("min_separation_m")
 def _min_separation(run: RunLogs) -> float | None:
-    """Smallest distance between any two vehicles (controller-logged positions) on the
-    common time grid [m]."""
-    _, positions = aligned(run, POSITION)
-    return min_pairwise_distance(positions)
+    """Smallest distance between any two vehicles over each pair's overlapping span of their
+    whole flights (:func:`flight_positions`: after faults included) [m]."""
+    return min_separation([flight_positions(run, v) for v in run.vehicle_ids])
+
+
+# Event kinds that mark the start of a fault: a fault injected, a fail-safe, a lost link or
+# neighbour, a vehicle or the run aborted, a stop request.
+FAULT_EVENT_KINDS = frozenset({EventKind.FAULT, EventKind.FAILSAFE, EventKind.LINK_LOST, EventKind.NEIGHBOUR_LOST,
+                               EventKind.ABORTED, EventKind.STOP})
+
+
+@metric("first_fault_t_s")
+def _first_fault(run: RunLogs) -> float | None:
+    """Mission time of the first fault event in run.json (FAULT_EVENT_KINDS) [s]; None: none."""
+    times = [float(e["t_s"]) for e in run.info.get("events", []) if e.get("kind") in FAULT_EVENT_KINDS]
+    return min(times) if times else None
+
+
+@metric("min_separation_after_fault_m")
+def _min_separation_after_fault(run: RunLogs) -> float | None:
+    """As min_separation_m from the first fault on (None without a fault) [m]."""
+    t_fault = _first_fault(run)
+    if t_fault is None:
+        return None
+    return min_separation([flight_positions(run, v) for v in run.vehicle_ids], (t_fault, math.inf))
+
+
+def phase_spans(run: RunLogs) -> dict[str, tuple[float, float]]:
+    """The run's phases in mission time [s]: ``join`` (mission time zero to run.json
+    ``join_s``, ground starts only), ``formation`` (to the first fault or the end) and
+    ``after_fault`` (from the first fault on); a phase the run did not have is left out."""
+    join_s = float(run.info.get("join_s", 0.0))
+    t_fault = _first_fault(run)
+    spans = {"join": (-math.inf, join_s)} if join_s > 0 else {}
+    spans["formation"] = (join_s if join_s > 0 else -math.inf, math.inf if t_fault is None else t_fault)
+    if t_fault is not None:
+        spans["after_fault"] = (t_fault, math.inf)
+    return {name: span for name, span in spans.items() if span[0] < span[1]}
+
+
+def _rows_within(log: np.ndarray, span: tuple[float, float]) -> np.ndarray:
+    return log[(log["t_s"] >= span[0]) & (log["t_s"] < span[1])]
+
+
+@metric("phases")
+def _phases(run: RunLogs) -> dict[str, dict]:
+    """Per phase (:func:`phase_spans`): its span (``from_s``/``to_s`` [s]; null: open), RMSE
+    [m] and smallest position barrier margin [-] over the controller rows inside it, smallest
+    attitude margin [-] over the plant rows, minimum separation [m] over the whole flights."""
+    positions = [flight_positions(run, v) for v in run.vehicle_ids]
+    out = {}
+    for name, span in phase_spans(run).items():
+        squared = np.concatenate([error_norm(_rows_within(log, span)) ** 2 for log in _controller_logs(run)])
+        position = _pooled([_rows_within(log, span) for log in _controller_logs(run)], "margin_min")
+        attitude = _pooled([_rows_within(log, span) for log in _plant_logs(run)], "att_margin")
+        out[name] = {
+            "from_s": _finite_or_none(span[0]), "to_s": _finite_or_none(span[1]),
+            "rmse_m": float(np.sqrt(squared.mean())) if len(squared) else None,
+            "min_position_margin": float(position.min()) if len(position) else None,
+            "min_attitude_margin": float(attitude.min()) if len(attitude) else None,
+            "min_separation_m": min_separation(positions, span),
+        }
+    return out
 
 
 def _min_margins(run: RunLogs) -> dict[str, float | None]:
@@ -746,6 +838,7 @@ _FORMATTED = {
     "controller_step_us_p99", "first_breach_t_s", "loop_latency_ms_p50", "loop_latency_ms_p99",
     "setpoint_rate_hz", "deadline_miss_ratio", "neighbour_drop_ratio", "mavlink_bad_packets",
     "real_time_factor", "plant_cpu_cores", "companion_cpu_per_step_ms", "rejected_input",
+    "first_fault_t_s", "min_separation_after_fault_m", "phases",
 }
 REAL_TIME_TOLERANCE = 0.95
 """below this share of its target speed, report.md says the SITL did not keep up"""
@@ -812,6 +905,15 @@ def render_markdown(run: RunLogs, metrics: dict, variants: dict[str, dict]) -> s
         f"p99 {_fmt(metrics['controller_step_us_p99'], 'µs')}, "
         f"mean {_fmt(metrics['controller_step_us_mean'], 'µs')}",
         f"- First breach-flagged step: {_fmt(metrics['first_breach_t_s'], 's', missing='none')}",
+        f"- First fault: {_fmt(metrics['first_fault_t_s'], 's', missing='none')}"
+        + (f"; minimum separation from then on: {_fmt(metrics['min_separation_after_fault_m'], 'm')}"
+           if metrics["first_fault_t_s"] is not None else ""),
+        "- Per phase (separation over the whole flights, the plant's positions where the controller "
+        "logged none):",
+        *(f"  - {name} ({_fmt(p['from_s'], missing='start')} to {_fmt(p['to_s'], 's', missing='end')}): "
+          f"RMSE {_fmt(p['rmse_m'], 'm')}, min margin position {_fmt(p['min_position_margin'])} / attitude "
+          f"{_fmt(p['min_attitude_margin'])}, min separation {_fmt(p['min_separation_m'], 'm')}"
+          for name, p in metrics["phases"].items()),
     ]
     if metrics.get("mode") == "sitl":
         rates = ", ".join(_fmt(r, "Hz") for r in metrics["setpoint_rate_hz"])

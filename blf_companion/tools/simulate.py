@@ -38,7 +38,8 @@ import yaml
 from .. import assembly
 from ..flight import EXIT_FAILED, Phase, VehicleFlight, VehicleTag, serving
 from ..mission import FaultConfig, FaultKind, Mission
-from ..runlog import CONFIG_FILE, EventKind, FlightStatus, fleet_outcome, make_event, write_run_info
+from ..runlog import (CONFIG_FILE, EventKind, FlightStatus, controller_log_path, fleet_outcome, last_logged_time,
+                      make_event, write_run_info)
 from sim_plant.lockstep import LockstepWorld
 
 log = logging.getLogger("blf_companion.simulate")
@@ -179,7 +180,9 @@ def _fly(mission: Mission, world: LockstepWorld, run_dir: Path, duration: float,
                 flight.finish(FlightStatus.ABORTED, EXIT_FAILED, f"no end within {budget_s:g} s of plant time")
                 outcomes[flight.vehicle_id] = (flight.exit_code, flight.close())
         world.shutdown()
-    status, events = fleet_outcome({vid: outcomes[vid] for vid in mission.vehicle_ids}, run_events, log_name=LOG_FILE)
+    status, events = fleet_outcome({vid: outcomes[vid] for vid in mission.vehicle_ids}, run_events, log_name=LOG_FILE,
+                                   last_t_s={vid: last_logged_time(controller_log_path(run_dir, vid))
+                                             for vid in mission.vehicle_ids})
     end_t = world.t - world.release_time_s if world.release_time_s is not None else 0.0
     if progress is not None:
         progress(min(end_t, duration), duration)

@@ -1,0 +1,106 @@
+"""Faults told truthfully: metrics over every vehicle's whole flight (after a fault included),
+fault times from the logs, the live status per phase."""
+
+import math
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from blf_companion.bus import NeighbourState, StatusFlags
+from blf_companion.mission import FaultConfig, FaultKind, load_mission
+from blf_companion.runlog import (CONTROLLER_COLUMNS, PLANT_COLUMNS, FlightStatus, EventKind, fleet_outcome, last_logged_time,
+                                  load_log, make_event, plant_log_path)
+from blf_companion.tools import report
+from blf_companion.tools.fleet import Child, FleetPlan, StatusBoard
+from blf_companion.tools.simulate import simulate
+from test_report import make_run, times, write_log
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_separation_after_the_controller_logs_end_comes_from_the_plant_logs(tmp_path):
+    # Three vehicles 2 m apart in x. Every controller log stops at t = 8 s (the companions hold,
+    # one is dead); the plant logs go on to 20 s, where vehicle 2 drifts to 0.5 m of vehicle 1.
+    t_ctrl, t_plant = times(8.0), times(20.0)
+    drift = np.clip(t_plant - 8.0, 0.0, None) * 0.125          # 1.5 m by t = 20 s
+    run = make_run(tmp_path, {
+        1: (t_ctrl, {"x_m": 0.0, "margin_min": 0.9}, {}),
+        2: (t_ctrl, {"x_m": 2.0, "margin_min": 0.8, "ex_m": 0.01}, {}),
+        3: (t_ctrl, {"x_m": 4.0, "margin_min": 0.9}, {}),
+    }, status="aborted", events=[make_event(8.0, EventKind.FAULT, 2, "companion_dies"),
+                                 make_event(8.01, EventKind.FAILSAFE, 1, "neighbour lost -> hold")])
+    for vid, plant in {1: {"x_m": 0.0, "att_margin": 0.99}, 2: {"x_m": 2.0 - drift, "att_margin": 0.7},
+                       3: {"x_m": 4.0, "att_margin": 0.99}}.items():
+        write_log(plant_log_path(run, vid), PLANT_COLUMNS, t_plant, plant)
+    m = report.compute_metrics(run)
+    assert m["min_separation_m"] == pytest.approx(0.5)
+    assert m["first_fault_t_s"] == 8.0
+    assert m["min_separation_after_fault_m"] == pytest.approx(0.5)
+    formation, after = m["phases"]["formation"], m["phases"]["after_fault"]
+    assert formation["to_s"] == 8.0 and after["from_s"] == 8.0 and after["to_s"] is None
+    assert formation["min_separation_m"] == pytest.approx(2.0)
+    assert after["min_separation_m"] == pytest.approx(0.5)
+    assert formation["min_position_margin"] == pytest.approx(0.8) and formation["rmse_m"] > 0
+    assert after["min_attitude_margin"] == pytest.approx(0.7)
+
+
+def test_min_separation_is_over_each_pairs_overlap_not_the_shortest_log(tmp_path):
+    # Vehicle 3 logs only until 2 s; vehicles 1 and 2 close in at t = 10 s.
+    t = times(12.0)
+    gap = 1.0 + np.abs(t - 10.0)
+    run = make_run(tmp_path, {1: (t, {"y_m": 0.0}, {}), 2: (t, {"y_m": gap}, {"y_m": gap}),
+                              3: (times(2.0), {"y_m": 50.0}, {"y_m": 50.0})})
+    write_log(plant_log_path(run, 1), PLANT_COLUMNS, t, {})      # at the origin, like its controller log
+    assert report.compute_metrics(run)["min_separation_m"] == pytest.approx(1.0)
+
+
+def test_a_vehicle_that_left_no_summary_is_dated_by_its_last_logged_row(tmp_path):
+    path = tmp_path / "controller_2.csv"
+    path.write_text(",".join(CONTROLLER_COLUMNS) + "\n" + "7.5," * 10 + "\n8.0,1,2\n8.01,3")   # cut last row
+    assert last_logged_time(path) == 8.0
+    assert last_logged_time(tmp_path / "missing.csv") is None
+    status, events = fleet_outcome({1: (1, {"status": "failsafe", "events": []}), 2: (-9, {})},
+                                   last_t_s={2: last_logged_time(path)})
+    assert status is FlightStatus.ABORTED
+    (aborted,) = [e for e in events if e["kind"] == EventKind.ABORTED]
+    assert aborted["vehicle"] == 2 and aborted["t_s"] == 8.0
+
+
+def test_companion_killed_at_8_s_offline_shows_at_8_s_with_the_post_fault_separation(tmp_path):
+    mission = load_mission(ROOT / "configs" / "paper_3quads.yaml")
+    result = simulate(mission, tmp_path, duration_s=14.0,
+                      faults=[FaultConfig(FaultKind.COMPANION_DIES, 2, 8.0, 0.0)])
+    assert result.status is FlightStatus.ABORTED
+    m = report.compute_metrics(tmp_path)
+    assert m["first_fault_t_s"] == pytest.approx(8.0, abs=0.05)
+    assert "t=0.000" not in m["status_detail"] and m["status_detail"].startswith("aborted at t=7.9")
+    # Independently: the plant logs share one time grid offline; separation from t = 8 s on.
+    plant = {v: load_log(plant_log_path(tmp_path, v)) for v in mission.vehicle_ids}
+    n = min(len(p) for p in plant.values())
+    after = plant[1]["t_s"][:n] >= m["first_fault_t_s"]
+    xyz = {v: np.column_stack([p[c][:n] for c in ("x_m", "y_m", "z_m")])[after] for v, p in plant.items()}
+    expected = min(np.linalg.norm(xyz[a] - xyz[b], axis=1).min() for a, b in ((1, 2), (1, 3), (2, 3)))
+    assert m["min_separation_after_fault_m"] == pytest.approx(expected, abs=1e-3)
+    assert m["min_separation_after_fault_m"] < m["phases"]["formation"]["min_separation_m"] - 0.005
+
+
+def test_status_board_shows_no_breach_or_margin_off_the_formation_and_stops_its_clock():
+    mission = load_mission(ROOT / "configs" / "paper_3quads.yaml")    # 60 s, Ω_z 0.1
+    board = StatusBoard(mission)
+
+    def record(vid, error, flags, t):
+        state = NeighbourState(vid, 1, t, (0.0,) * 3, (0.0,) * 3, error, (0.0,) * 3, flags)
+        board.on_sample(SimpleNamespace(payload=state.encode()))
+
+    record(1, (0.0, 0.0, -0.66), StatusFlags.BREACH, 0.0)                          # taking off
+    record(2, (0.0, 0.0, 0.6), StatusFlags.HOLD | StatusFlags.BREACH, 61.0)        # holding
+    record(3, (0.0, 0.0, 0.05), StatusFlags.TRACKING, 63.5)                        # past the end
+    assert board.margins() == {3: pytest.approx(0.5)}       # no pair with a vehicle off the formation
+    plan = FleetPlan(None, None, {vid: Child(f"c{vid}", [], Path("/dev/null")) for vid in (1, 2, 3)}, None)
+    lines = board.lines(plan, stale_after_s=1.0)
+    assert "BREACH" not in "".join(lines)
+    assert "engaging" in lines[1] and "hold" in lines[2] and "tracking" in lines[3]
+    assert lines[1].split()[2:4] == ["-", "-"] and lines[2].split()[2:4] == ["-", "-"]
+    assert "60.0 / 60 s" in lines[-1] and "#" * 30 in lines[-1]
