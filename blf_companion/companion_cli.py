@@ -13,6 +13,7 @@ from pathlib import Path
 from .companion import log, resolve_options, run, run_several
 from .flight import VehicleTag
 from .flight import EXIT_BAD_INPUT
+from .outdir import COMPANION_PARTS, OutputDirError, check_output_dir, estimated_bytes
 from .link_urls import parse_link_url
 from .mission import MissionError, load_mission
 from .signing import SigningKeyError
@@ -160,7 +161,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"blf-companion: --vehicle: {error.args[0]}", file=sys.stderr)
         return EXIT_BAD_INPUT
     log_dir = options[vehicle_ids[0]].log_dir
-    log_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        check_output_dir(log_dir, estimated_bytes(mission, COMPANION_PARTS, duration_s=args.duration,
+                                                  vehicles=len(vehicle_ids), report=False), "--log-dir")
+    except OutputDirError as error:
+        print(f"blf-companion: {error}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    logging.raiseExceptions = False     # a log line the disk cannot take is dropped, never a traceback
     _configure_logging(args.log_level, vehicle_ids, log_dir)
     stop = threading.Event()
 

@@ -311,6 +311,13 @@ class VehicleFlight:
         if self.offboard.streaming or self.offboard.state is OffboardState.ENGAGED:
             self.link.set_mode(PX4_AUTO, PX4_AUTO_LOITER, "hold (companion crashed)")
 
+    def log_lost(self) -> dict:
+        """What this vehicle could not log (a full disk): controller rows, tlog frames, and why."""
+        tlog = getattr(self.link, "tlog", None)
+        errors = sorted({e for e in (self.csv.error, tlog and tlog.error) if e})
+        return {"controller_rows": self.csv.rows_lost, "tlog_frames": tlog.frames_lost if tlog else 0,
+                "errors": errors}
+
     def close(self) -> dict:
         """Close the CSV, write companion_<id>.json, close the bus and the link; returns the summary."""
         self.csv.close()
@@ -321,11 +328,16 @@ class VehicleFlight:
             "events": self.events,
             "link": self.link.counters.as_dict(), "bus": self.bus.counts(),
             "neighbours_used_at_end": sorted(self.neighbours),
+            "log_lost": self.log_lost(),
         }
         if self.hover_thrust is not None:
             summary["hover_thrust"] = self.hover_thrust.summary()
         path = self.log_dir / f"companion_{self.vehicle_id}.json"
-        path.write_text(json.dumps(summary, indent=2, default=float) + "\n")
+        try:
+            path.write_text(json.dumps(summary, indent=2, default=float) + "\n")
+        except OSError as error:           # a full disk: the flight is over, the vehicle handed back
+            log.error("cannot write %s (%s); summary: %s", path, error.strerror or error,
+                      json.dumps(summary, default=float))
         log.info("latency telemetry -> setpoint: %s; link %s; bus %s", summary["latency"],
                  summary["link"], summary["bus"])
         self.bus.close()

@@ -45,6 +45,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from . import frames
 from .link_urls import DEFAULT_SERIAL_BAUD, parse_link_url
 from .protocol import REL_MS_NAME, px4_mode, px4_mode_name
+from .runlog import FailSoftFile
 from .interfaces import AutopilotStatus, Command, CommandResult, LinkCounters, Telemetry
 from .signing import MessageSigning, signing_clock_now
 
@@ -68,25 +69,28 @@ class Tlog:
     """A ``.tlog`` file: per frame, the UNIX time [µs] as a big-endian u64, then the raw frame.
 
     Buffered; flushed when a write finds the last flush ``flush_interval_s`` old (so a crash
-    loses at most that much) and on :meth:`close`.
+    loses at most that much) and on :meth:`close`. A full disk never raises
+    (runlog.FailSoftFile): ``frames_lost`` counts the frames that may not be on disk.
     """
 
     def __init__(self, path: str | os.PathLike, flush_interval_s: float = 1.0):
         self.path = Path(path)
-        self._file = open(self.path, "wb", buffering=1 << 16)
-        self._flush_interval_s = flush_interval_s
-        self._last_flush = time.monotonic()
+        self._file = FailSoftFile(self.path, binary=True, flush_interval_s=flush_interval_s)
+
+    @property
+    def frames_lost(self) -> int:
+        return self._file.lost
+
+    @property
+    def error(self) -> str | None:
+        """Why the tlog stopped writing; None while it writes."""
+        return self._file.error
 
     def write(self, frame: bytes, unix_time_s: float) -> None:
         self._file.write(struct.pack(">Q", int(unix_time_s * 1e6)) + frame)
-        now = time.monotonic()
-        if now - self._last_flush >= self._flush_interval_s:
-            self._file.flush()
-            self._last_flush = now
 
     def close(self) -> None:
-        if not self._file.closed:
-            self._file.close()
+        self._file.close()
 
 
 # ---------------------------------------------------------------------------------------------

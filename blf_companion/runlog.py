@@ -24,14 +24,17 @@ from __future__ import annotations
 
 import enum
 import json
+import logging
 import os
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TextIO
+from typing import Any
 
 import numpy as np
+
+log = logging.getLogger(__name__)
 
 # ----------------------------------------------------------------------------------------
 # Column lists. The single place where the log columns are defined.
@@ -210,16 +213,34 @@ def make_event(t_s: float, kind: str, vehicle: int | None = None, detail: str = 
     return {"t_s": float(t_s), "kind": str(kind), "vehicle": vehicle, "detail": detail}
 
 
-def write_run_info(run_dir: str | os.PathLike, info: Mapping[str, Any]) -> Path:
-    """Write run.json atomically (temp file + rename); refuses a dict missing RUN_INFO_KEYS."""
+def write_run_info(run_dir: str | os.PathLike, info: Mapping[str, Any], *, fail_soft: bool = False) -> Path | None:
+    """Write run.json atomically (temp file + rename); refuses a dict missing RUN_INFO_KEYS.
+
+    With ``fail_soft``, an OSError (a full disk) is logged and None returned: the previous
+    run.json, if any, stays whole."""
     missing = [key for key in RUN_INFO_KEYS if key not in info]
     if missing:
         raise ValueError(f"run.json is missing keys: {', '.join(missing)}")
     path = Path(run_dir) / RUN_INFO_FILE
     tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(dict(info), indent=2) + "\n")
-    os.replace(tmp, path)
+    try:
+        tmp.write_text(json.dumps(dict(info), indent=2) + "\n")
+        os.replace(tmp, path)
+    except OSError as error:
+        if not fail_soft:
+            raise
+        log.error("cannot write %s (%s): it stays as last written", path, error.strerror or error)
+        return None
     return path
+
+
+def read_json_or_none(path: str | os.PathLike) -> Any:
+    """The JSON document at ``path``; None if it is absent, unreadable or cut short (a process
+    killed, or a disk that filled, while writing it)."""
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return None
 
 
 def read_run_info(run_dir: str | os.PathLike) -> dict:
@@ -239,13 +260,89 @@ def variant_dirs(run_dir: str | os.PathLike) -> list[Path]:
 # Writer
 # ----------------------------------------------------------------------------------------
 
+class FailSoftFile:
+    """A buffered output file that never raises once open is attempted: a full disk, an I/O
+    error or a vanished mount must not stop a flight or a plant.
+
+    The first OSError (on open, write, flush or close) stops the writing for good: it is logged
+    once, kept in ``error``, and from then on ``lost`` counts every item (row, frame) given to
+    :meth:`write`, plus those written since the last successful flush (they may not have reached
+    the disk: an upper bound). Flushed to the OS when a write finds the last flush at least
+    ``flush_interval_s`` of wall time old (``clock``: monotonic [s]), and on :meth:`close`.
+    """
+
+    def __init__(self, path: str | os.PathLike, binary: bool, flush_interval_s: float = 1.0,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.path = Path(path)
+        self.error: str | None = None
+        self.lost = 0
+        self._pending = 0
+        self._flush_interval_s = flush_interval_s
+        self._clock = clock
+        self._last_flush = clock()
+        self._file = None
+        try:
+            self._file = (open(self.path, "wb", buffering=1 << 16) if binary
+                          else open(self.path, "w", newline="", buffering=1 << 16))
+        except OSError as exc:
+            self._fail(exc)
+
+    def write(self, data: str | bytes, items: int = 1) -> None:
+        """Append ``data`` (``items`` rows or frames of it, for the count of what was lost);
+        after :meth:`close`, a ValueError as for any closed file."""
+        if self.error is not None:
+            self.lost += items
+            return
+        try:
+            self._file.write(data)
+        except OSError as exc:
+            self._fail(exc, items)
+            return
+        self._pending += items
+        if self._clock() - self._last_flush >= self._flush_interval_s:
+            self.flush()
+
+    def flush(self) -> None:
+        """Hand buffered data to the OS now."""
+        if self.error is not None or self._file.closed:
+            return
+        try:
+            self._file.flush()
+        except OSError as exc:
+            self._fail(exc)
+            return
+        self._pending = 0
+        self._last_flush = self._clock()
+
+    def close(self) -> None:
+        """Flush and close (idempotent)."""
+        self.flush()
+        if self._file is not None and not self._file.closed:
+            try:
+                self._file.close()
+            except OSError as exc:
+                self._fail(exc)
+
+    def _fail(self, exc: OSError, items: int = 0) -> None:
+        self.error = exc.strerror or str(exc)
+        self.lost += self._pending + items
+        self._pending = 0
+        log.error("%s: cannot write (%s): this log stops here; what follows is counted as lost", self.path, self.error)
+        if self._file is not None and not self._file.closed:
+            try:
+                self._file.close()                   # drops the buffer it could not write
+            except OSError:
+                pass
+
+
 class CsvLog:
     """Append-only CSV writer: header on open, one row per :meth:`write`.
 
     Rows are buffered and flushed to the OS when a write finds the last flush at least
     ``flush_interval_s`` of wall time old, and on :meth:`close`. So the rows a crash can
     lose were all written within one ``flush_interval_s`` window. ``clock`` returns wall
-    time [s] (monotonic); tests inject a fake one.
+    time [s] (monotonic); tests inject a fake one. A full disk never raises (FailSoftFile):
+    ``rows_lost`` counts the rows that may not be on disk, ``error`` says why (None: none).
     """
 
     def __init__(
@@ -260,11 +357,19 @@ class CsvLog:
         self.path = Path(path)
         self.columns = tuple(columns)
         self._index = {name: i for i, name in enumerate(self.columns)}
-        self._flush_interval_s = flush_interval_s
-        self._clock = clock
-        self._file: TextIO = open(self.path, "w", newline="", buffering=1 << 16)
-        self._file.write(",".join(self.columns) + "\n")
+        self._file = FailSoftFile(self.path, binary=False, flush_interval_s=flush_interval_s, clock=clock)
+        self._file.write(",".join(self.columns) + "\n", items=0)
         self.flush()
+
+    @property
+    def rows_lost(self) -> int:
+        """Rows given to :meth:`write` that may not be on disk (the disk filled, say)."""
+        return self._file.lost
+
+    @property
+    def error(self) -> str | None:
+        """Why the log stopped writing (an OSError's text); None while it writes."""
+        return self._file.error
 
     def write(self, row: Sequence[float] | Mapping[str, float]) -> None:
         """Append one row: a sequence in column order, or a dict with exactly the columns."""
@@ -279,19 +384,14 @@ class CsvLog:
             if len(values) != len(self.columns):
                 raise ValueError(f"row has {len(values)} values, log has {len(self.columns)} columns")
         self._file.write(",".join([repr(float(v)) for v in values]) + "\n")
-        if self._clock() - self._last_flush >= self._flush_interval_s:
-            self.flush()
 
     def flush(self) -> None:
         """Hand buffered rows to the OS now."""
         self._file.flush()
-        self._last_flush = self._clock()
 
     def close(self) -> None:
         """Flush and close (idempotent)."""
-        if not self._file.closed:
-            self.flush()
-            self._file.close()
+        self._file.close()
 
     def __enter__(self) -> CsvLog:
         return self
@@ -332,11 +432,13 @@ def load_log(path: str | os.PathLike) -> np.ndarray:
 
 def last_logged_time(path: str | os.PathLike, tail_bytes: int = 4096) -> float | None:
     """``t_s`` [s] of the last complete row of the CSV log at ``path`` (reads only its tail);
-    None if the file is missing or has no complete row."""
+    None if it is not a regular file (missing; a device) or has no complete row."""
+    if not Path(path).is_file():
+        return None
     try:
         with open(path, "rb") as f:
             f.seek(max(0, f.seek(0, os.SEEK_END) - tail_bytes))
-            lines = f.read().split(b"\n")[:-1]      # the last element: "" or a partial row
+            lines = f.read(tail_bytes).split(b"\n")[:-1]      # the last element: "" or a partial row
     except OSError:
         return None
     for line in reversed(lines):
@@ -358,7 +460,8 @@ class RunLogs:
 
     ``info`` is run.json; ``vehicle_ids`` the vehicles in run.json order; ``controller`` and
     ``plant`` map vehicle id to its log (a zero-row array when the file does not exist,
-    e.g. a process that died before its first step).
+    e.g. a process that died before its first step, or cannot be read); ``missing`` names the
+    logs that were absent or unreadable, with why.
     """
 
     run_dir: Path
@@ -366,21 +469,26 @@ class RunLogs:
     vehicle_ids: list[int]
     controller: dict[int, np.ndarray] = field(default_factory=dict)
     plant: dict[int, np.ndarray] = field(default_factory=dict)
+    missing: list[str] = field(default_factory=list)
 
 
-def load_run(run_dir: str | os.PathLike) -> RunLogs:
-    """Load run.json and every vehicle's controller and plant log from ``run_dir``."""
+def load_run(run_dir: str | os.PathLike, info: dict | None = None) -> RunLogs:
+    """Load run.json (or take ``info``) and every vehicle's controller and plant log from ``run_dir``."""
     run_dir = Path(run_dir)
-    info = read_run_info(run_dir)
+    info = read_run_info(run_dir) if info is None else info
     ids = [int(v["id"]) for v in info["vehicles"]]
+    missing: list[str] = []
 
     def load_or_empty(path: Path, columns: Sequence[str]) -> np.ndarray:
-        return load_log(path) if path.is_file() else empty_log(columns)
+        if not path.is_file():
+            missing.append(f"{path.name}: absent")
+            return empty_log(columns)
+        try:
+            return load_log(path)
+        except (OSError, ValueError) as error:      # cut before its header, or garbled
+            missing.append(f"{path.name}: unreadable ({error})")
+            return empty_log(columns)
 
-    return RunLogs(
-        run_dir=run_dir,
-        info=info,
-        vehicle_ids=ids,
-        controller={i: load_or_empty(controller_log_path(run_dir, i), CONTROLLER_COLUMNS) for i in ids},
-        plant={i: load_or_empty(plant_log_path(run_dir, i), PLANT_COLUMNS) for i in ids},
-    )
+    controller = {i: load_or_empty(controller_log_path(run_dir, i), CONTROLLER_COLUMNS) for i in ids}
+    plant = {i: load_or_empty(plant_log_path(run_dir, i), PLANT_COLUMNS) for i in ids}
+    return RunLogs(run_dir=run_dir, info=info, vehicle_ids=ids, controller=controller, plant=plant, missing=missing)

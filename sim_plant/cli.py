@@ -32,6 +32,7 @@ import numpy as np
 
 from blf_companion.control.attitude import InnerAttitudeLoop
 from blf_companion.mission import DEFAULT_RATES_HZ
+from blf_companion.outdir import PLANT_PARTS, OutputDirError, check_output_dir, estimated_bytes
 from blf_companion.protocol import AUTOPILOT_PORT_BASE, COMPANION_PORT_BASE, GCS_PORT
 from blf_companion.signing import KEY_FILE_ENV, KEY_HEX_ENV, load_signing_key
 from blf_companion.version import package_version
@@ -218,9 +219,27 @@ def build_plant(args: argparse.Namespace) -> Plant:
         raise UsageError(f"cannot open the MAVLink sockets: {exc}") from None
 
 
+def _log_bytes(args) -> int:
+    """Room the plant's logs need [B]: estimated from --config's mission (0 without one)."""
+    from blf_companion.mission import MissionError, load_mission
+    if args.config is None:
+        return 0
+    try:
+        return estimated_bytes(load_mission(args.config), PLANT_PARTS, report=False)
+    except MissionError:
+        return 0                     # build_plant says what is wrong with it
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.raiseExceptions = False     # a log line the disk cannot take is dropped, never a traceback
+    try:
+        if args.log_dir is not None:
+            check_output_dir(args.log_dir, _log_bytes(args), "--log-dir")
+    except OutputDirError as exc:
+        print(f"sim-plant: {exc}", file=sys.stderr)
+        return 2
     try:
         plant = build_plant(args)
     except UsageError as exc:

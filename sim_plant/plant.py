@@ -632,8 +632,8 @@ class Plant(FleetSim):
             except (KeyError, ValueError):
                 pass
             endpoint.close()
-        for csv_log in self._setpoint_logs:
-            csv_log.close()
+        for csv_log in self._setpoint_logs + self._csv_logs:
+            csv_log.close()                  # before the summary, which counts the rows they lost
         if self.config.log_dir is not None:
             self._write_summary()
         self.shutdown()
@@ -664,11 +664,17 @@ class Plant(FleetSim):
                                 "setpoints_late": int(self.setpoints_late[i]),
                                 "setpoints_rejected": int(self.autopilot.rejected_setpoints[i])}
             for i, v in enumerate(self.vehicles)}}
-        self.config.log_dir.mkdir(parents=True, exist_ok=True)
+        summary["log_lost"] = {csv_log.path.name: csv_log.rows_lost
+                               for csv_log in self._setpoint_logs + self._csv_logs if csv_log.rows_lost}
         path = self.config.log_dir / PLANT_SUMMARY_FILE
         tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(summary, indent=2, default=float) + "\n")
-        tmp.replace(path)
+        try:
+            self.config.log_dir.mkdir(parents=True, exist_ok=True)
+            tmp.write_text(json.dumps(summary, indent=2, default=float) + "\n")
+            tmp.replace(path)
+        except OSError as error:            # a full disk: say it, keep the figures in the log
+            log.error("cannot write %s (%s); summary: %s", path, error.strerror or error,
+                      json.dumps(summary, default=float))
 
 
 

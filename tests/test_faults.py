@@ -1,7 +1,6 @@
 """Faults told truthfully: metrics over every vehicle's whole flight (after a fault included),
 fault times from the logs, the live status per phase."""
 
-import math
 from pathlib import Path
 from types import SimpleNamespace
 

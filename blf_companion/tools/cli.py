@@ -12,6 +12,7 @@ import logging
 import math
 import re
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -19,6 +20,7 @@ from ..flight import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK
 from ..control.feasibility import check_feasibility
 from ..control.formation import PAPER, REGULARIZED, VARIANTS
 from ..mission import FaultConfig, FaultKind, MissionError, load_mission, mission_from_document
+from ..outdir import REPORT_BYTES, SIM_PARTS, SITL_PARTS, OutputDirError, check_output_dir, estimated_bytes
 from ..protocol import COMPANION_PORT_BASE
 from ..runlog import EventKind, FlightStatus
 from ..version import package_version
@@ -228,6 +230,16 @@ def _with_flags(mission, section: tuple[str, ...], values: dict, flags: str):
     return mission_from_document(raw, f"{mission.source} with {flags}")
 
 
+def _output_dir_ok(path: Path, needed_bytes: int, flag: str = "--out") -> bool:
+    """check_output_dir, its refusal printed as the tool's one error line (then exit 2)."""
+    try:
+        check_output_dir(path, needed_bytes, flag)
+    except OutputDirError as problem:
+        error(str(problem))
+        return False
+    return True
+
+
 def _simulate(args) -> int:
     from .report import write_report
     from .simulate import progress_bar, simulate
@@ -252,6 +264,8 @@ def _simulate(args) -> int:
     if not args.no_compare:
         other = PAPER if variant == REGULARIZED else REGULARIZED
         runs.append((other, out / "variants" / other))
+    if not _output_dir_ok(out, len(runs) * estimated_bytes(mission, SIM_PARTS, duration_s=args.duration)):
+        return EXIT_BAD_INPUT
     main_status = None
     for name, run_dir in runs:
         progress = None if args.quiet else progress_bar(f"{name:>11}")
@@ -261,13 +275,16 @@ def _simulate(args) -> int:
             if event["kind"] not in ROUTINE_EVENTS and not event["detail"].startswith(FlightStatus.COMPLETED):
                 print(f"{name}: vehicle {event['vehicle']}: {event['kind']} at t={figure(event['t_s'])} s: "
                       f"{event['detail']}", file=sys.stderr)
+        for vehicle, rows in result.controller_rows_lost.items():
+            print(f"{name}: vehicle {vehicle}: {rows} controller rows not logged (the disk refused them)",
+                  file=sys.stderr)
         main_status = main_status or result.status
     metrics = write_report(out)
     print(f"variant {variant}: {metrics['status']}; rmse {figure(metrics['rmse_m'])} m, steady-state error "
           f"{figure(metrics['steady_state_error_m'])} m, settling {figure(metrics['settling_time_s'])} s, "
           f"min barrier margin {figure(metrics['min_barrier_margin'])}")
-    print(f"report: {out / 'report.md'}")
-    return EXIT_OK if main_status is FlightStatus.COMPLETED else EXIT_FAILED
+    report_written(metrics, out)
+    return EXIT_OK if main_status is FlightStatus.COMPLETED and not metrics["unwritten"] else EXIT_FAILED
 
 
 def _run(args) -> int:
@@ -287,6 +304,9 @@ def _run(args) -> int:
         error("--unsigned and --key-file exclude each other")
         return EXIT_BAD_INPUT
     out = args.out or _default_run_dir(mission, "run")
+    needed = estimated_bytes(mission, SITL_PARTS) + (0 if args.no_compare else estimated_bytes(mission, SIM_PARTS))
+    if not _output_dir_ok(out, needed):
+        return EXIT_BAD_INPUT
     try:
         return run_fleet(mission, args.config, out, speed=args.speed, port_base=args.port_base,
                          compare_offline=not args.no_compare, quiet=args.quiet,
@@ -294,6 +314,9 @@ def _run(args) -> int:
                          unsigned=args.unsigned)
     except (PortsTaken, SigningKeyError) as problem:
         error(str(problem))
+        return EXIT_BAD_INPUT
+    except OSError as problem:        # writing the run folder's first files (key, config): nothing started
+        error(f"--out {out}: {problem.strerror or problem}")
         return EXIT_BAD_INPUT
 
 
@@ -322,14 +345,26 @@ def _schema(args) -> int:
 
 def _report(args) -> int:
     from .report import write_report
-    from ..runlog import RUN_INFO_FILE
 
-    if not (args.run_dir / RUN_INFO_FILE).is_file():
-        error(f"{args.run_dir}: not a run folder (no {RUN_INFO_FILE})")
+    if not args.run_dir.is_dir():
+        error(f"{args.run_dir}: no such folder")
         return EXIT_BAD_INPUT
-    write_report(args.run_dir)
-    print(f"report: {args.run_dir / 'report.md'}")
-    return EXIT_OK
+    try:
+        metrics = write_report(args.run_dir)
+    except ValueError as problem:            # neither run.json nor config.yaml
+        error(str(problem))
+        return EXIT_BAD_INPUT
+    report_written(metrics, args.run_dir)
+    return EXIT_OK if not metrics["unwritten"] else EXIT_FAILED
+
+
+def report_written(metrics: dict, run_dir: Path) -> None:
+    """Print where the report is, what of the folder is missing, and what could not be written."""
+    for line in metrics["missing"]:
+        print(f"report: missing: {line}", file=sys.stderr)
+    for name, why in metrics["unwritten"].items():
+        error(f"{run_dir / name}: not written: {why}")
+    print(f"report: {run_dir / 'report.md'}")
 
 
 def _campaign(args) -> int:
@@ -351,7 +386,13 @@ def _campaign(args) -> int:
         error(str(exc))
         return EXIT_BAD_INPUT
     out = args.out or _default_run_dir(mission, "campaign")
-    summary = run_campaign(mission, out, runs=args.runs, seed=args.seed, jobs=args.jobs or default_jobs(),
+    jobs = args.jobs or default_jobs()
+    # Each worker flies its run in a temporary folder (deleted after); the campaign folder gets the summary.
+    if not (_output_dir_ok(out, REPORT_BYTES) and _output_dir_ok(
+            Path(tempfile.gettempdir()), min(jobs, args.runs) * estimated_bytes(mission, SIM_PARTS, duration_s=args.duration,
+                                                                                report=False), "the temporary folder")):
+        return EXIT_BAD_INPUT
+    summary = run_campaign(mission, out, runs=args.runs, seed=args.seed, jobs=jobs,
                            envelope=Envelope.of(mission), duration_s=args.duration, variant=args.variant,
                            progress=None if args.quiet else progress_counter())
     low, high = summary["breach_rate_95ci"]
@@ -378,6 +419,7 @@ _STDERR_LOG = logging.StreamHandler(sys.stderr)
 def fleet(argv: list[str] | None = None) -> int:
     """``blf-fleet`` as a function (for tests): returns the exit status."""
     args = _fleet_parser().parse_args(argv)
+    logging.raiseExceptions = False     # a log line the disk cannot take is dropped, never a traceback
     _log_to_stderr(args.log_level or LOG_LEVELS[max(2 - args.verbose, 0)])
     commands = {"run": _run, "simulate": _simulate, "campaign": _campaign, "validate": _validate,
                 "schema": _schema, "report": _report}

@@ -20,7 +20,6 @@ input, 130 when interrupted.
 from __future__ import annotations
 
 import ctypes
-import json
 import math
 import signal
 import socket
@@ -42,7 +41,7 @@ from ..neighbours import DecodeError
 from ..protocol import COMPANION_PORT_BASE, GCS_PORT
 from ..record_seal import RecordSeal, load_fleet_key, new_key_file
 from ..runlog import (CONFIG_FILE, EventKind, FlightStatus, controller_log_path, fleet_outcome, last_logged_time,
-                      make_event, write_run_info)
+                      make_event, read_json_or_none, write_run_info)
 
 MESH_MAX_VEHICLES = 5          # above this, a router instead of a full mesh of peers
 STOP_GRACE_S = 20.0            # wall time a companion gets to hold/land and exit after SIGINT
@@ -293,6 +292,14 @@ class StatusBoard:
             times = [v.state.sample_time for v in self.views.values() if v.state is not None]
         return max(times, default=0.0)
 
+    def progress(self) -> dict:
+        """run.json ``progress``: the latest mission time [s], each vehicle's phase (as the live
+        status shows it; "starting" before its first record) and the wall time of this update [s; UNIX]."""
+        with self.lock:
+            phases = {str(vid): "starting" if v.state is None else _phase(v.state) for vid, v in self.views.items()}
+        return {"mission_time_s": min(self.mission_time(), self.mission.duration_s), "vehicles": phases,
+                "updated_unix_s": time.time()}
+
     def margins(self) -> dict[int, float]:
         """Smallest (Ω − d)/Ω per tracking vehicle over its tracking barriers and its pair
         barriers with tracking neighbours (position axes). A vehicle taking off, holding or
@@ -412,12 +419,18 @@ def run_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: flo
         raise PortsTaken(f"UDP port{'s' if len(taken) > 1 else ''} {', '.join(map(str, taken))} on 127.0.0.1 "
                          f"already in use (another fleet on --port-base {port_base}?); nothing was started")
     (run_dir / CONFIG_FILE).write_text(yaml.safe_dump(mission.raw, sort_keys=False))
-    write_run_info(run_dir, {**assembly.run_info(mission, mode="sitl", variant=mission.controller.variant,
-                                                 status=FlightStatus.RUNNING.value, events=[]),
-                             "network": plan.network, "signed": key_path is not None})
+    events: list = []
+
+    def note_run(status: str, progress: dict | None = None) -> None:
+        """run.json as it stands (fail-soft: a full disk leaves the last one written)."""
+        write_run_info(run_dir, {**assembly.run_info(mission, mode="sitl", variant=mission.controller.variant,
+                                                     status=status, events=events),
+                                 "network": plan.network, "signed": key_path is not None,
+                                 **({"progress": progress} if progress else {})}, fail_soft=True)
+
+    note_run(FlightStatus.RUNNING.value)
     seal = RecordSeal(load_fleet_key(key_path)) if key_path is not None else None
     board = StatusBoard(mission, seal)
-    events: list = []
     interrupted = False
     tty = sys.stdout.isatty() and not quiet
     children = [c for c in (plan.router, plan.plant) if c is not None] + plan.companion_processes
@@ -449,7 +462,8 @@ def run_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: flo
                 events.append(make_event(board.mission_time(), EventKind.ABORTED, None,
                                          "the run exceeded its wall-time budget"))
                 break
-            now = time.monotonic()
+            note_run(FlightStatus.RUNNING.value, board.progress())   # once per refresh: a killed launcher
+            now = time.monotonic()                                  # leaves a readable folder
             if not quiet and (tty or now >= next_line):
                 shown = _show(board.lines(plan, mission.companion.neighbour_timeout_s * 5), shown, tty)
                 next_line = now + 10.0
@@ -477,12 +491,17 @@ def run_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: flo
         if session is not None:
             session.close()
     status = _fleet_status(plan, run_dir, events)
-    write_run_info(run_dir, {**assembly.run_info(mission, mode="sitl", variant=mission.controller.variant,
-                                                 status=status, events=events),
-                             "network": plan.network, "signed": key_path is not None})
+    note_run(status, board.progress())
     if compare_offline:
         simulate(mission, run_dir / "variants" / "offline")
     metrics = write_report(run_dir)
+    for name, why in metrics["unwritten"].items():
+        print(f"blf-fleet: {run_dir / name}: not written: {why}", file=sys.stderr)
+    lost = metrics["log_lost"]
+    if lost["controller_rows"] or lost["tlog_frames"] or lost["plant_rows"]:
+        print(f"blf-fleet: logs lost (the disk refused them): {lost['controller_rows']} controller rows "
+              f"(about {lost['seconds']:.2f} s), {lost['tlog_frames']} tlog frames, {lost['plant_rows']} plant rows",
+              file=sys.stderr)
     rtf = metrics.get("real_time_factor")
     if rtf is not None and rtf < REAL_TIME_TOLERANCE * speed:
         remedy = (f"--vehicles-per-process {min(25, len(mission.vehicles))}, "
@@ -498,7 +517,7 @@ def run_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: flo
         print(f"report: {run_dir / 'report.md'}")
     if interrupted:
         return EXIT_INTERRUPTED
-    return EXIT_OK if status is FlightStatus.COMPLETED else EXIT_FAILED
+    return EXIT_OK if status is FlightStatus.COMPLETED and not metrics["unwritten"] else EXIT_FAILED
 
 
 def _fleet_status(plan: FleetPlan, run_dir: Path, events: list) -> str:
@@ -506,8 +525,7 @@ def _fleet_status(plan: FleetPlan, run_dir: Path, events: list) -> str:
     companions' events to ``events``."""
     vehicles = {}
     for vid, child in plan.companions.items():
-        path = run_dir / f"companion_{vid}.json"
-        vehicles[vid] = (child.returncode, json.loads(path.read_text()) if path.is_file() else {})
+        vehicles[vid] = (child.returncode, read_json_or_none(run_dir / f"companion_{vid}.json") or {})
     status, events[:] = fleet_outcome(vehicles, events, last_t_s={vid: last_logged_time(controller_log_path(run_dir, vid))
                                                                    for vid in plan.companions})
     return status

@@ -24,8 +24,8 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure
 
-from ..runlog import (PLANT_SUMMARY_FILE, SETPOINT_COLUMNS, EventKind, RunLogs, empty_log, load_log, load_run,
-                                  setpoint_log_path, variant_dirs)
+from ..runlog import (CONFIG_FILE, PLANT_SUMMARY_FILE, RUN_INFO_FILE, SETPOINT_COLUMNS, EventKind, FlightStatus, RunLogs,
+                      empty_log, load_log, load_run, read_json_or_none, read_run_info, setpoint_log_path, variant_dirs)
 
 SETTLING_BAND_M = 0.01          # settling band on |p - p_d| [m] (the paper's Fig. 9 / Table 1)
 STEADY_STATE_WINDOW_S = 10.0    # steady-state error: max |p - p_d| over the last 10 s [s]
@@ -232,6 +232,11 @@ def _status_detail(run: RunLogs) -> str:
     status = run.info["status"]
     if status == "completed":
         return status
+    if status == FlightStatus.RUNNING:
+        return ("unfinished: run.json still says running (the launcher was killed, or the run is still "
+                "going); the logs end where shown")
+    if status == UNKNOWN_STATUS:
+        return "unknown: no run.json (rebuilt from config.yaml); the logs end where shown"
     for event in sorted(run.info.get("events", []), key=lambda e: e.get("t_s") or 0.0):
         if event.get("kind") == status:
             who = [f"vehicle {event['vehicle']}"] if event.get("vehicle") is not None else []
@@ -473,8 +478,8 @@ def _deadline_miss_ratio(run: RunLogs) -> float | None:
 
 
 def _companion_summaries(run: RunLogs) -> list[dict]:
-    paths = (run.run_dir / f"companion_{v}.json" for v in run.vehicle_ids)
-    return [json.loads(p.read_text()) for p in paths if p.is_file()]
+    summaries = (read_json_or_none(run.run_dir / f"companion_{v}.json") for v in run.vehicle_ids)
+    return [s for s in summaries if isinstance(s, dict)]
 
 
 @metric("neighbour_drop_ratio", modes=("sitl",))
@@ -519,8 +524,8 @@ def _rejected_input(run: RunLogs) -> dict:
 
 
 def _plant_summary(run: RunLogs) -> dict | None:
-    path = run.run_dir / PLANT_SUMMARY_FILE
-    return json.loads(path.read_text()) if path.is_file() else None
+    summary = read_json_or_none(run.run_dir / PLANT_SUMMARY_FILE)
+    return summary if isinstance(summary, dict) else None
 
 
 @metric("mavlink_bad_packets", modes=("sitl",))
@@ -553,15 +558,72 @@ def _companion_cpu_per_step(run: RunLogs) -> list[float | None]:
             for s in _companion_summaries(run)]
 
 
+@metric("missing")
+def _missing(run: RunLogs) -> list[str]:
+    """What this run folder lacks, one line each: run.json (rebuilt), logs absent or unreadable,
+    per-vehicle summaries (a killed companion leaves none), and in SITL runs the tlogs, the
+    setpoint logs and the plant's summary."""
+    lines = [] if not run.info.get("rebuilt") else [f"{RUN_INFO_FILE}: absent (rebuilt from {CONFIG_FILE})"]
+    lines += run.missing
+    expected = [f"companion_{v}.json" for v in run.vehicle_ids]
+    if run.info["mode"] == "sitl":
+        expected += [f"mavlink_{v}.tlog" for v in run.vehicle_ids]
+        expected += [setpoint_log_path(run.run_dir, v).name for v in run.vehicle_ids] + [PLANT_SUMMARY_FILE]
+    lines += [f"{name}: absent" for name in expected if not (run.run_dir / name).is_file()]
+    return lines
+
+
+@metric("log_lost")
+def _log_lost(run: RunLogs) -> dict:
+    """What the writers could not log (a full disk), from the companions' and the plant's
+    summaries: rows and frames counted, and ``seconds``: the most controller rows one vehicle
+    lost times the control period (the median step of the controller logs) [s]."""
+    steps = np.concatenate([np.diff(log["t_s"]) for log in _controller_logs(run)] or [np.empty(0)])
+    period = float(np.median(steps)) if len(steps) else 0.0      # the control period, as logged [s]
+    lost = [summary.get("log_lost", {}) for summary in _companion_summaries(run)]
+    rows = [int(v.get("controller_rows", 0)) for v in lost]
+    controller_rows, tlog_frames = sum(rows), sum(int(v.get("tlog_frames", 0)) for v in lost)
+    seconds = max(rows, default=0) * period
+    plant = _plant_summary(run) or {}
+    return {"controller_rows": controller_rows, "tlog_frames": tlog_frames,
+            "plant_rows": int(sum(plant.get("log_lost", {}).values())), "seconds": seconds}
+
+
 def metrics_of(run: RunLogs) -> dict:
     """Every registered metric that applies to the run's mode, in registration order."""
     mode = run.info["mode"]
     return {m.name: m.fn(run) for m in _METRICS if m.modes is None or mode in m.modes}
 
 
+UNKNOWN_STATUS = "unknown"
+
+
+def load_any_run(run_dir: str | os.PathLike) -> RunLogs:
+    """:func:`load_run` of any run folder, a partial one too: without a readable run.json its
+    description is rebuilt from config.yaml (status "unknown", no events, ``rebuilt``: True; the
+    mode guessed from the files: a SITL run leaves plant.log). Raises ValueError if the folder has
+    neither."""
+    from .. import assembly
+    from ..mission import MissionError, load_mission
+
+    run_dir = Path(run_dir)
+    try:
+        return load_run(run_dir, read_run_info(run_dir))
+    except (OSError, ValueError) as error:
+        problem = f"{RUN_INFO_FILE}: {error.strerror if isinstance(error, OSError) else error}"
+    try:
+        mission = load_mission(run_dir / CONFIG_FILE)
+    except (OSError, MissionError):
+        raise ValueError(f"{run_dir}: not a run folder ({problem}; no readable {CONFIG_FILE} either)") from None
+    mode = "sitl" if (run_dir / "plant.log").is_file() else "simulate"
+    info = {**assembly.run_info(mission, mode=mode, variant=mission.controller.variant, status=UNKNOWN_STATUS,
+                                events=[]), "rebuilt": True}
+    return load_run(run_dir, info)
+
+
 def compute_metrics(run_dir: str | os.PathLike) -> dict:
     """Metrics of the run folder ``run_dir`` (see the module docstring for the keys)."""
-    return metrics_of(load_run(run_dir))
+    return metrics_of(load_any_run(run_dir))
 
 
 def _to_json(value: Any) -> Any:
@@ -838,7 +900,7 @@ _FORMATTED = {
     "controller_step_us_p99", "first_breach_t_s", "loop_latency_ms_p50", "loop_latency_ms_p99",
     "setpoint_rate_hz", "deadline_miss_ratio", "neighbour_drop_ratio", "mavlink_bad_packets",
     "real_time_factor", "plant_cpu_cores", "companion_cpu_per_step_ms", "rejected_input",
-    "first_fault_t_s", "min_separation_after_fault_m", "phases",
+    "first_fault_t_s", "min_separation_after_fault_m", "phases", "missing", "log_lost",
 }
 REAL_TIME_TOLERANCE = 0.95
 """below this share of its target speed, report.md says the SITL did not keep up"""
@@ -945,6 +1007,14 @@ def render_markdown(run: RunLogs, metrics: dict, variants: dict[str, dict]) -> s
             lines += [f"- **The SITL fell behind:** it ran at {rtf:.2f}x wall time instead of "
                       f"{speed:g}x, so this machine could not fly the fleet at this speed; the "
                       f"latencies above are from a slowed-down loop."]
+    lost = metrics["log_lost"]
+    if metrics["missing"] or any(lost[k] for k in ("controller_rows", "tlog_frames", "plant_rows")):
+        lines += ["", "## Missing from this run folder", ""]
+        lines += [f"- {line}" for line in metrics["missing"]]
+        if any(lost[k] for k in ("controller_rows", "tlog_frames", "plant_rows")):
+            lines.append(f"- Not logged (the disk refused them): {lost['controller_rows']} controller rows "
+                         f"(about {lost['seconds']:.2f} s), {lost['tlog_frames']} tlog frames, "
+                         f"{lost['plant_rows']} plant rows")
     further = {k: v for k, v in metrics.items() if k not in _FORMATTED and k != "variants"}
     if further:
         lines += ["", "## Further metrics", ""]
@@ -965,16 +1035,27 @@ def write_report(run_dir: str | os.PathLike) -> dict:
     """Write metrics.json, plots/*.png and report.md into ``run_dir``; return its metrics.
 
     Each ``variants/<name>/`` sub-run gets its own metrics.json and a row in the Table-1
-    comparison; the returned (and written) metrics carry them under ``"variants"``.
+    comparison; the returned (and written) metrics carry them under ``"variants"``. Any run
+    folder, a partial one too (:func:`load_any_run`). A file the disk cannot take is skipped:
+    the returned metrics list it under ``"unwritten"`` (file: why); the others are still written.
     """
-    run = load_run(run_dir)
+    run = load_any_run(run_dir)
     metrics = metrics_of(run)
+    unwritten: dict[str, str] = {}
+
+    def attempt(name: str, write: Callable[[], object]) -> None:
+        try:
+            write()
+        except OSError as error:
+            unwritten[name] = error.strerror or str(error)
+
     variants = {}
     for sub_dir in variant_dirs(run.run_dir):
         variants[sub_dir.name] = compute_metrics(sub_dir)
-        _write_metrics(sub_dir, variants[sub_dir.name])
-    render_plots(run)
-    (run.run_dir / "report.md").write_text(render_markdown(run, metrics, variants) + "\n")
+        attempt(f"variants/{sub_dir.name}/metrics.json", lambda: _write_metrics(sub_dir, variants[sub_dir.name]))
+    attempt("plots/", lambda: render_plots(run))
+    attempt("report.md", lambda: (run.run_dir / "report.md").write_text(render_markdown(run, metrics, variants) + "\n"))
     metrics["variants"] = variants
-    _write_metrics(run.run_dir, metrics)
+    attempt("metrics.json", lambda: _write_metrics(run.run_dir, metrics))
+    metrics["unwritten"] = unwritten
     return metrics

@@ -57,6 +57,8 @@ class SimulationResult:
     status: FlightStatus  # of the run: COMPLETED, BREACH or ABORTED
     events: list          # run.json events
     end_time_s: float     # mission time reached [s]
+    controller_rows_lost: dict[int, int] = dataclasses.field(default_factory=dict)
+    """per vehicle: controller rows its log could not take (a full disk); nonzero entries only"""
 
 
 def with_variant(mission: Mission, variant: str | None) -> Mission:
@@ -80,7 +82,13 @@ def simulate(mission: Mission, run_dir: str | Path, *, variant: str | None = Non
     run_dir.mkdir(parents=True, exist_ok=True)
     mission = with_variant(mission, variant)
     duration = mission.duration_s if duration_s is None else float(duration_s)
-    (run_dir / CONFIG_FILE).write_text(yaml.safe_dump(mission.raw, sort_keys=False))
+    try:
+        (run_dir / CONFIG_FILE).write_text(yaml.safe_dump(mission.raw, sort_keys=False))
+    except OSError as error:                         # a full disk: fly anyway, the logs say what they lost
+        log.error("cannot write %s (%s)", run_dir / CONFIG_FILE, error.strerror or error)
+    # From the first moment, a folder the report can read (status running until the end).
+    write_run_info(run_dir, assembly.run_info(mission, mode="simulate", variant=mission.controller.variant,
+                                              status=FlightStatus.RUNNING.value, events=[]), fail_soft=True)
     world = LockstepWorld(mission, log_dir=run_dir)
     with _run_log(run_dir / LOG_FILE, world.time):
         return _fly(mission, world, run_dir, duration, faults, progress)
@@ -90,7 +98,7 @@ def simulate(mission: Mission, run_dir: str | Path, *, variant: str | None = Non
 def _run_log(path: Path, plant_time: Callable[[], float]):
     """INFO and up from the flight logic and the plant into ``path`` while the block runs (and
     not to stderr: the CLI prints the run's events)."""
-    handler = logging.FileHandler(path, mode="w")
+    handler = logging.FileHandler(path, mode="w", delay=True)   # opened at the first line (a full disk: dropped)
     handler.addFilter(VehicleTag("-"))
     handler.addFilter(_PlantTime(plant_time))
     handler.setFormatter(logging.Formatter("t=%(plant_t_s).3f %(levelname)s vehicle %(vehicle)s %(name)s: %(message)s"))
@@ -103,7 +111,10 @@ def _run_log(path: Path, plant_time: Callable[[], float]):
     finally:
         root.removeHandler(handler)
         root.setLevel(previous_level)
-        handler.close()
+        try:
+            handler.close()
+        except OSError:                              # a full disk: the lines it could not take are lost
+            pass
 
 
 class _PlantTime(logging.Filter):
@@ -187,8 +198,10 @@ def _fly(mission: Mission, world: LockstepWorld, run_dir: Path, duration: float,
     if progress is not None:
         progress(min(end_t, duration), duration)
     write_run_info(run_dir, assembly.run_info(mission, mode="simulate", variant=mission.controller.variant,
-                                              status=status, events=events))
-    return SimulationResult(run_dir, status, events, end_t)
+                                              status=status, events=events), fail_soft=True)
+    lost = {vid: summary["log_lost"]["controller_rows"] for vid, (_, summary) in outcomes.items()
+            if summary and summary["log_lost"]["controller_rows"]}
+    return SimulationResult(run_dir, status, events, end_t, lost)
 
 
 def _inject(fault: FaultConfig, world: LockstepWorld, flight: VehicleFlight, k: int, run_events: list,
