@@ -116,7 +116,10 @@ VARIANTS_DIR = "variants"
 #   edges [[id_i, id_j], ...] (communication graph); omega {"z"|"x"|"y": {"track_m", "pair_m"},
 #   "attitude_rad": float} (barrier limits); paper_reference (compare with the paper's Table 1);
 #   status "completed"|"breach"|"aborted"; events [see make_event]. Optional: join_s (the
-#   companions' join [s] after mission time zero; 0 or absent without one).
+#   companions' join [s] after mission time zero; 0 or absent without one); SITL runs, while the
+#   launcher runs (refreshed every second, status "running"): progress {"mission_time_s",
+#   "vehicles": {id: phase}, "updated_unix_s"} and processes {child name: pid}; rebuilt (True:
+#   the report rebuilt this description from config.yaml, the folder had no run.json).
 RUN_INFO_KEYS: tuple[str, ...] = (
     "mode", "variant", "fleet", "duration_s", "gravity_mps2", "vehicles", "edges",
     "omega", "paper_reference", "status", "events",
@@ -171,6 +174,12 @@ class EventKind(enum.StrEnum):
     FAULT = "fault"                    # a fault injected into an offline run
 
 
+NOTICED_WITHIN_S = 2.0
+"""a vehicle that left no summary is dated by the first loss the fleet reports (a fault injected
+into it, a neighbour or link lost by the others) within this much mission time after its log's last row (the rows it buffered died with it: up to one flush
+interval), else by that row [s]"""
+
+
 def fleet_outcome(vehicles: Mapping[int, tuple[int | None, Mapping[str, Any]]], run_events: Sequence[dict] = (),
                   log_name: str = "companion_{vehicle}.log",
                   last_t_s: Mapping[int, float | None] | None = None) -> tuple[FlightStatus, list[dict]]:
@@ -178,13 +187,16 @@ def fleet_outcome(vehicles: Mapping[int, tuple[int | None, Mapping[str, Any]]], 
 
     ``vehicles``: id -> (exit status of its flight or process, None if unknown; its
     companion_<id>.json summary, {} if none); ``run_events``: the run's own (the launcher's, the
-    simulator's), which come first; then the vehicles', vehicle by vehicle, each in its own order.
+    simulator's), which come first; then the vehicles', vehicle by vehicle, each in its own order;
+    last, an ``aborted`` event per vehicle that left no summary, dated as NOTICED_WITHIN_S says
+    from ``last_t_s`` (per vehicle, the mission time of its log's last row [s], see
+    last_logged_time; 0 if unknown).
     The run completed only if every vehicle exited 0 with a completed flight; a breach event
     anywhere makes it a breach. ``log_name``: where a vehicle without a summary left its story
-    ({vehicle}: its id); ``last_t_s``: per vehicle, the mission time of its last logged row [s]
-    (see last_logged_time), which dates the end of a vehicle that left no summary (0 if unknown).
+    ({vehicle}: its id).
     """
     status, events = FlightStatus.COMPLETED, list(run_events)
+    silent = []
     for vehicle_id, (exit_code, summary) in vehicles.items():
         for event in summary.get("events", []):
             events.append(make_event(event.get("t_s") or 0.0, event.get("kind", "event"), vehicle_id,
@@ -192,11 +204,21 @@ def fleet_outcome(vehicles: Mapping[int, tuple[int | None, Mapping[str, Any]]], 
         if exit_code != 0 or summary.get("status") != FlightStatus.COMPLETED:
             status = FlightStatus.ABORTED
             if not summary:
-                events.append(make_event((last_t_s or {}).get(vehicle_id) or 0.0, EventKind.ABORTED, vehicle_id, f"exited {exit_code} without a "
-                                         f"summary (see {log_name.format(vehicle=vehicle_id)})"))
+                silent.append((vehicle_id, exit_code))
+    for vehicle_id, exit_code in silent:
+        last = (last_t_s or {}).get(vehicle_id)
+        noticed = None if last is None else min(
+            (e["t_s"] for e in events if e["kind"] in _LOSS_KINDS and (e["vehicle"] != vehicle_id or e["kind"] == EventKind.FAULT)
+             and last <= e["t_s"] <= last + NOTICED_WITHIN_S), default=None)
+        ends = "" if last is None else f"; its log ends at t={last:.3f} s"
+        events.append(make_event(noticed if noticed is not None else last or 0.0, EventKind.ABORTED, vehicle_id,
+                                 f"exited {exit_code} without a summary{ends} (see {log_name.format(vehicle=vehicle_id)})"))
     if any(e["kind"] == EventKind.BREACH for e in events):
         status = FlightStatus.BREACH
     return status, events
+
+
+_LOSS_KINDS = (EventKind.NEIGHBOUR_LOST, EventKind.FAULT, EventKind.LINK_LOST)
 
 
 PLANT_SUMMARY_FILE = "plant_summary.json"

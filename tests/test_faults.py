@@ -64,7 +64,12 @@ def test_a_vehicle_that_left_no_summary_is_dated_by_its_last_logged_row(tmp_path
                                    last_t_s={2: last_logged_time(path)})
     assert status is FlightStatus.ABORTED
     (aborted,) = [e for e in events if e["kind"] == EventKind.ABORTED]
-    assert aborted["vehicle"] == 2 and aborted["t_s"] == 8.0
+    assert aborted["vehicle"] == 2 and aborted["t_s"] == 8.0            # nobody noticed: its log's end
+    # Its last rows died in its buffer: the neighbour that lost it at 8.6 s dates it, not one at 11 s.
+    noticed = {"status": "failsafe", "events": [make_event(8.6, EventKind.NEIGHBOUR_LOST, None, "vehicle 2"),
+                                                  make_event(11.0, EventKind.NEIGHBOUR_LOST, None, "vehicle 3")]}
+    _, events = fleet_outcome({1: (1, noticed), 2: (-9, {})}, last_t_s={2: 8.0})
+    assert [e["t_s"] for e in events if e["kind"] == EventKind.ABORTED] == [8.6]
 
 
 def test_companion_killed_at_8_s_offline_shows_at_8_s_with_the_post_fault_separation(tmp_path):
@@ -74,7 +79,7 @@ def test_companion_killed_at_8_s_offline_shows_at_8_s_with_the_post_fault_separa
     assert result.status is FlightStatus.ABORTED
     m = report.compute_metrics(tmp_path)
     assert m["first_fault_t_s"] == pytest.approx(8.0, abs=0.05)
-    assert "t=0.000" not in m["status_detail"] and m["status_detail"].startswith("aborted at t=7.9")
+    assert m["status_detail"].startswith("aborted at t=8.002 s (vehicle 2: exited -9")   # the fault itself
     # Independently: the plant logs share one time grid offline; separation from t = 8 s on.
     plant = {v: load_log(plant_log_path(tmp_path, v)) for v in mission.vehicle_ids}
     n = min(len(p) for p in plant.values())

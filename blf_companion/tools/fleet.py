@@ -426,14 +426,15 @@ def run_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: flo
         write_run_info(run_dir, {**assembly.run_info(mission, mode="sitl", variant=mission.controller.variant,
                                                      status=status, events=events),
                                  "network": plan.network, "signed": key_path is not None,
+                                 "processes": {c.name: c.process.pid for c in children if c.process is not None},
                                  **({"progress": progress} if progress else {})}, fail_soft=True)
 
+    children = [c for c in (plan.router, plan.plant) if c is not None] + plan.companion_processes
     note_run(FlightStatus.RUNNING.value)
     seal = RecordSeal(load_fleet_key(key_path)) if key_path is not None else None
     board = StatusBoard(mission, seal)
     interrupted = False
     tty = sys.stdout.isatty() and not quiet
-    children = [c for c in (plan.router, plan.plant) if c is not None] + plan.companion_processes
     session = None
     try:
         for child in children:

@@ -1,0 +1,276 @@
+"""The fault matrix: each fault this machine can produce, struck once, and what the fleet did.
+
+Prints one Markdown table: the fault; what the fleet did (run status, the fail-safes and who
+confirmed them); how fast (first confirmed Hold/Land after the fault [s of mission time]); the
+minimum separation from the fault on [m] (whole flight without one) against the mission's
+smallest nominal distance; the smallest barrier margin; seconds of log lost; the exit code
+(expected in brackets); and whether any output of any process held a Python traceback.
+
+Offline rows fly ``blf-fleet simulate`` (the companions' own flight code over the lockstep plant);
+SITL rows fly ``blf-fleet run`` (real processes: sim-plant, one blf-companion per vehicle, Zenoh)
+on the paper mission shortened to ``--sitl-duration`` and strike at mission time ``--at``.
+Usage:
+  .venv/bin/python bench/fault_matrix.py                 # every row (about 4 min on 2 cores)
+  .venv/bin/python bench/fault_matrix.py --offline-only  # the cheap rows (about 1 min)
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import yaml
+
+ROOT = Path(__file__).resolve().parent.parent
+PAPER = ROOT / "configs" / "paper_3quads.yaml"
+FLEET = [sys.executable, "-m", "blf_companion.tools.cli"]
+PORT_BASE = 26540          # away from the tests' and the default 14540
+NOMINAL_SEPARATION_M = 0.5  # the paper formation's closest pair (z offsets 0.5 m) ...
+SEPARATION_FLOOR_M = 0.4    # ... less Omega_z,pair = 0.1 m: the pair barriers keep it above this
+STRIKE_TIMEOUT_S = 120.0   # wall time a SITL fleet gets to reach the strike time
+RUN_TIMEOUT_S = 240.0      # wall time any one row may take
+
+
+@dataclass
+class Row:
+    fault: str
+    did: str
+    response_s: float | None
+    min_separation_m: float | None
+    min_margin: float | None
+    log_lost_s: float | None
+    exit_code: int
+    expected_exit: int
+    traceback: bool
+
+    def cells(self) -> list[str]:
+        def f(x, fmt):
+            return "-" if x is None else format(x, fmt)
+        code = f"{self.exit_code} ({self.expected_exit})" + ("" if self.exit_code == self.expected_exit else " **!**")
+        separation = f(self.min_separation_m, ".3f") + (
+            " **!**" if self.min_separation_m is not None and self.min_separation_m < SEPARATION_FLOOR_M else "")
+        lost = f(self.log_lost_s, ".2f") + (" **!**" if self.log_lost_s is not None and self.log_lost_s > 1.0 else "")
+        return [self.fault, self.did, f(self.response_s, ".3f"), separation,
+                f(self.min_margin, ".3f"), lost, code, "yes **!**" if self.traceback else "no"]
+
+
+HEADER = ["fault", "what the fleet did", "Hold/Land after [s]", "min separation [m]", "min margin",
+          "log lost [s]", "exit (expected)", "traceback"]
+
+
+def tracebacks_in(run_dir: Path, *texts: str) -> bool:
+    """Any 'Traceback' in the processes' outputs (the run folder's .log/.out files, ``texts``)."""
+    files = [p for p in run_dir.rglob("*") if p.suffix in (".log", ".out") and p.is_file()] if run_dir.is_dir() else []
+    return any("Traceback" in t for t in texts) or any("Traceback" in p.read_text(errors="replace") for p in files)
+
+
+def outcome(run_dir: Path) -> tuple[str, float | None, float | None, float | None, float | None]:
+    """(what the fleet did, response [s], min separation after the fault [m], min margin, log lost [s])
+    of a reported run folder."""
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    events = json.loads((run_dir / "run.json").read_text())["events"]
+    t_fault = metrics["first_fault_t_s"]
+    by_vehicle: dict = {}                    # vehicle -> (its first fault event, its last Hold/Land answer)
+    for e in events:
+        if e["vehicle"] is None:
+            continue
+        first, ack = by_vehicle.get(e["vehicle"], (None, None))
+        if e["kind"] in FAULT_KINDS and first is None:
+            first = e["kind"] + ("" if e["kind"] != "aborted" else " (no summary: killed)")
+        if e["kind"] == "failsafe_ack":
+            ack = (e["t_s"], e["detail"])
+        by_vehicle[e["vehicle"]] = (first, ack)
+    statuses = {s["vehicle"]: s["status"] for s in map(_read_json, sorted(run_dir.glob("companion_*.json"))) if s}
+    parts = [metrics["status"]]
+    for v in sorted(set(by_vehicle) | set(statuses)):
+        first, ack = by_vehicle.get(v, (None, None))
+        words = [w for w in (statuses.get(v), first, ack and ack[1]) if w]
+        parts.append(f"{v}: {', '.join(words)}")
+    acks = {v: ack for v, (_, ack) in by_vehicle.items() if ack and "accepted" in ack[1]}   # confirmed ones
+    dead = [e["vehicle"] for e in events if e["kind"] == "aborted" and e["vehicle"] is not None]
+    response = min(t for t, _ in acks.values()) - t_fault if acks and t_fault is not None else None
+    separation = metrics["min_separation_after_fault_m"] if t_fault is not None else metrics["min_separation_m"]
+    lost = metrics["log_lost"]["seconds"]
+    for vehicle in dead:                     # a killed writer: its buffered rows before the fault
+        last = _last_row(run_dir / f"controller_{vehicle}.csv")
+        detected = min((e["t_s"] for e in events if e["kind"] in ("neighbour_lost", "failsafe")
+                        and e["vehicle"] != vehicle), default=None)
+        if last is not None and detected is not None:
+            lost = max(lost, detected - last)
+    return "; ".join(parts), response, separation, metrics["min_barrier_margin"], lost
+
+
+FAULT_KINDS = ("fault", "failsafe", "link_lost", "neighbour_lost", "aborted", "stop")
+
+
+def _read_json(path: Path):
+    from blf_companion.runlog import read_json_or_none
+    return read_json_or_none(path)
+
+
+def _last_row(path: Path) -> float | None:
+    from blf_companion.runlog import last_logged_time
+    return last_logged_time(path)
+
+
+def run(argv: list[str], timeout_s: float = RUN_TIMEOUT_S) -> tuple[int, str]:
+    done = subprocess.run(argv, capture_output=True, text=True, timeout=timeout_s, cwd=ROOT)
+    return done.returncode, done.stdout + done.stderr
+
+
+# ---- offline rows --------------------------------------------------------------------------------
+
+def offline(name: str, work: Path, *flags: str, expected: int, prepare=None, duration: float = 15.0) -> Row:
+    out = work / name.replace(" ", "_")
+    if prepare is not None:
+        prepare(out)
+    code, text = run([*FLEET, "simulate", str(PAPER), "--out", str(out), "--duration", f"{duration:g}",
+                      "--quiet", "--no-compare", *flags])
+    did, response, separation, margin, lost = outcome(out)
+    return Row(f"offline: {name}", did, response, separation, margin, lost, code, expected, tracebacks_in(out, text))
+
+
+def full_disk_for_vehicle_2(out: Path) -> None:
+    out.mkdir(parents=True)
+    (out / "controller_2.csv").symlink_to("/dev/full")      # every write: ENOSPC
+
+
+def output_is_a_file(work: Path) -> Row:
+    target = work / "a_file"
+    target.write_text("not a folder\n")
+    code, text = run([*FLEET, "simulate", str(PAPER), "--out", str(target), "--quiet"])
+    lines = [line.replace(str(target), "FILE") for line in text.splitlines() if line.startswith("blf-fleet:")]
+    return Row("output folder is a file (simulate, run, campaign, companion, plant: each tested)",
+               f"refused before start: {lines[-1] if lines else '?'}", None, None, None, 0.0, code, 2,
+               "Traceback" in text)
+
+
+# ---- SITL rows -----------------------------------------------------------------------------------
+
+def sitl_mission(work: Path, duration_s: float) -> Path:
+    raw = yaml.safe_load(PAPER.read_text())
+    raw["duration_s"] = duration_s
+    path = work / "paper_short.yaml"
+    path.write_text(yaml.safe_dump(raw, sort_keys=False))
+    return path
+
+
+def _progress(out: Path) -> dict:
+    try:
+        return json.loads((out / "run.json").read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def sitl(name: str, work: Path, mission: Path, port_base: int, strike, at_s: float, expected: int,
+         report_after: bool = False) -> Row:
+    """Fly ``mission`` with blf-fleet run; at mission time ``at_s`` call ``strike(launcher, run.json)``."""
+    out = work / name.replace(" ", "_")
+    launcher = subprocess.Popen([*FLEET, "run", str(mission), "--out", str(out), "--port-base", str(port_base),
+                                 "--quiet", "--no-compare"], cwd=ROOT, stdout=subprocess.PIPE,
+                                stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.monotonic() + STRIKE_TIMEOUT_S
+        while (_progress(out).get("progress", {}).get("mission_time_s", 0.0) < at_s
+               and launcher.poll() is None and time.monotonic() < deadline):
+            time.sleep(0.05)                  # polling interval of a bounded wait on run.json
+        info = _progress(out)
+        if launcher.poll() is None and info:
+            strike(launcher, info)
+        text = launcher.communicate(timeout=RUN_TIMEOUT_S)[0]
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+            launcher.wait()
+    code = launcher.returncode
+    if report_after:                          # the launcher could not: render what it left
+        _wait_gone(info.get("processes", {}).values())
+        rcode, rtext = run([*FLEET, "report", str(out)])
+        text += rtext
+        name += f" (then blf-fleet report: exit {rcode})"
+    did, response, separation, margin, lost = outcome(out)
+    return Row(f"SITL: {name}", did, response, separation, margin, lost, code, expected, tracebacks_in(out, text))
+
+
+def _wait_gone(pids, timeout_s: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while any(Path(f"/proc/{pid}").exists() for pid in pids) and time.monotonic() < deadline:
+        time.sleep(0.05)
+
+
+def kill_child(name: str, sig: int):
+    def strike(_launcher, info):
+        os.kill(info["processes"][name], sig)
+    return strike
+
+
+def stall_child(name: str, for_s: float):
+    def strike(_launcher, info):
+        pid = info["processes"][name]
+        os.kill(pid, signal.SIGSTOP)
+        time.sleep(for_s)                     # the length of the stall itself
+        os.kill(pid, signal.SIGCONT)
+    return strike
+
+
+def signal_launcher(sig: int):
+    def strike(launcher, _info):
+        launcher.send_signal(sig)
+    return strike
+
+
+def ports_taken(work: Path, mission: Path, port_base: int) -> Row:
+    out = work / "ports_taken"
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as squatter:
+        squatter.bind(("127.0.0.1", port_base))
+        code, text = run([*FLEET, "run", str(mission), "--out", str(out), "--port-base", str(port_base), "--quiet"])
+    lines = [line for line in text.splitlines() if line.startswith("blf-fleet:")]
+    return Row("SITL: a companion port taken", f"refused before start: {lines[-1] if lines else '?'}",
+               None, None, None, 0.0, code, 2, "Traceback" in text)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--offline-only", action="store_true", help="only the offline rows")
+    ap.add_argument("--at", type=float, default=8.0, help="mission time of the strike [s] (default 8)")
+    ap.add_argument("--sitl-duration", type=float, default=15.0, help="SITL mission length [s] (default 15)")
+    args = ap.parse_args()
+    at = args.at
+    rows: list[Row] = []
+    with tempfile.TemporaryDirectory(prefix="fault-matrix-") as tmp:
+        work = Path(tmp)
+        rows.append(offline("companion 2 killed", work, "--fault", f"companion_dies:2@{at:g}", expected=1))
+        rows.append(offline("autopilot link 2 silent 3 s", work, "--fault", f"autopilot_silent:2@{at:g}+3", expected=1))
+        rows.append(offline("neighbour records 20 % lost", work, "--neighbour-drop", "0.2", expected=0))
+        rows.append(offline("neighbour records 50 ms late", work, "--neighbour-delay", "0.05", expected=0))
+        rows.append(offline("disk full under vehicle 2's log", work, expected=0, prepare=full_disk_for_vehicle_2))
+        rows.append(output_is_a_file(work))
+        if not args.offline_only:
+            mission = sitl_mission(work, args.sitl_duration)
+            cases = [("companion 2 killed (SIGKILL)", kill_child("companion 2", signal.SIGKILL), 1, False),
+                     ("companion 2 stalled 2 s (SIGSTOP, SIGCONT)", stall_child("companion 2", 2.0), 1, False),
+                     ("plant killed (SIGKILL)", kill_child("plant", signal.SIGKILL), 1, False),
+                     ("Ctrl-C to the launcher", signal_launcher(signal.SIGINT), 130, False),
+                     ("launcher killed (SIGKILL)", signal_launcher(signal.SIGKILL), -9, True)]
+            for k, (name, strike, expected, report_after) in enumerate(cases):
+                rows.append(sitl(name, work, mission, PORT_BASE + 100 * k, strike, at, expected, report_after))
+            rows.append(ports_taken(work, mission, PORT_BASE + 100 * len(cases)))
+    print(f"Fault matrix: paper mission, strike at t = {at:g} s; closest pair nominally {NOMINAL_SEPARATION_M} m, "
+          f"floor {SEPARATION_FLOOR_M} m (nominal less Omega_z,pair); '!' marks a figure off its bound")
+    print()
+    print("| " + " | ".join(HEADER) + " |")
+    print("|" + "---|" * len(HEADER))
+    for row in rows:
+        print("| " + " | ".join(row.cells()) + " |")
+
+
+if __name__ == "__main__":
+    main()
