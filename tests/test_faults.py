@@ -1,6 +1,7 @@
 """Faults told truthfully: metrics over every vehicle's whole flight (after a fault included),
-fault times from the logs, the live status per phase."""
+fault times from the logs, the live status per phase; the fault matrix's cheap rows."""
 
+import json
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -108,3 +109,31 @@ def test_status_board_shows_no_breach_or_margin_off_the_formation_and_stops_its_
     assert "engaging" in lines[1] and "hold" in lines[2] and "tracking" in lines[3]
     assert lines[1].split()[2:4] == ["-", "-"] and lines[2].split()[2:4] == ["-", "-"]
     assert "60.0 / 60 s" in lines[-1] and "#" * 30 in lines[-1]
+
+
+SEPARATION_FLOOR_M = 0.4     # paper formation: closest pair 0.5 m, less Omega_z,pair 0.1 m
+
+
+def test_autopilot_link_silent_the_neighbours_hold_confirmed_and_keep_their_distance(tmp_path):
+    mission = load_mission(ROOT / "configs" / "paper_3quads.yaml")
+    result = simulate(mission, tmp_path, duration_s=6.0,
+                      faults=[FaultConfig(FaultKind.AUTOPILOT_SILENT, 2, 3.0, 1.5)])
+    assert result.status is FlightStatus.ABORTED
+    acks = {e["vehicle"]: e["detail"] for e in result.events if e["kind"] == EventKind.FAILSAFE_ACK}
+    assert acks[1] == "hold accepted" and acks[3] == "hold accepted"
+    m = report.compute_metrics(tmp_path)
+    assert m["first_fault_t_s"] == pytest.approx(3.0, abs=0.05)
+    assert m["min_separation_after_fault_m"] > SEPARATION_FLOOR_M
+
+
+def test_a_fifth_of_the_neighbour_records_lost_the_paper_mission_completes_above_the_floor(tmp_path):
+    import dataclasses
+    mission = load_mission(ROOT / "configs" / "paper_3quads.yaml")
+    lossy = dataclasses.replace(mission, simulation=dataclasses.replace(
+        mission.simulation, neighbour_link=dataclasses.replace(mission.simulation.neighbour_link,
+                                                               drop_probability=0.2)))
+    assert simulate(lossy, tmp_path, duration_s=6.0).status is FlightStatus.COMPLETED
+    bus = json.loads((tmp_path / "companion_1.json").read_text())["bus"]
+    assert 0.1 < bus["missed"] / (bus["missed"] + bus["accepted"]) < 0.3      # the loss did happen
+    m = report.compute_metrics(tmp_path)
+    assert m["min_separation_m"] > SEPARATION_FLOOR_M and m["min_barrier_margin"] > 0
