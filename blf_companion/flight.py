@@ -70,7 +70,7 @@ from .interfaces import AutopilotLink, NeighbourLink, Telemetry
 from .mission import HandBack, LinkLoss, LossPolicy, Mission, StartMode, check_barrier_precondition
 from .neighbours import StatusFlags
 from .offboard import Offboard, OffboardState
-from .protocol import PX4_AUTO, PX4_AUTO_LOITER
+from .protocol import PX4_AUTO, PX4_AUTO_LAND, PX4_AUTO_LOITER
 from .runlog import CONTROLLER_COLUMNS, CsvLog, EventKind, FlightStatus, controller_log_path, controller_row, make_event
 from .trajectory import septic_smoothstep
 
@@ -448,6 +448,7 @@ class VehicleFlight:
         self.offboard.update()
         if link.connects > max(self._connects_seen, 1):
             self.event(EventKind.LINK_RESTORED, f"autopilot heartbeat back in phase {self.phase.value}")
+            self._confirm_hold_when_heard()
         self._connects_seen = link.connects
         if self.stop.is_set() and self.phase not in (Phase.STOPPING, Phase.DONE):
             self._on_stop()
@@ -701,6 +702,17 @@ class VehicleFlight:
             self.finish(FlightStatus.STOPPED, EXIT_OK)
         else:
             self.enter(Phase.DONE)
+
+    def _confirm_hold_when_heard(self) -> None:
+        """The autopilot is heard again after a fail-safe it could not confirm (the link was silent,
+        the Hold timed out or was never sent): command the Hold again so that it is confirmed, unless
+        the vehicle is disarmed (a restarted autopilot) or its own fail-safe is landing it."""
+        status = self.link.status
+        if (self.phase is Phase.HANDED_BACK and self.status is FlightStatus.FAILSAFE and not self.offboard.handed_back
+                and status.armed and (status.main_mode, status.sub_mode) != (PX4_AUTO, PX4_AUTO_LAND)):
+            self.event(EventKind.FAILSAFE, "autopilot heard again: Hold commanded to confirm it", logging.WARNING)
+            self._policy_command = self._hand_back(HandBack.HOLD)
+            self.enter(Phase.FAILSAFE)
 
     def _on_link_lost(self) -> None:
         self.offboard.streaming = False
