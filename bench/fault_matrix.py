@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import signal
 import socket
@@ -43,6 +44,7 @@ RUN_TIMEOUT_S = 240.0      # wall time any one row may take
 class Row:
     fault: str
     did: str
+    fault_t_s: float | None
     response_s: float | None
     min_separation_m: float | None
     min_margin: float | None
@@ -58,11 +60,11 @@ class Row:
         separation = f(self.min_separation_m, ".3f") + (
             " **!**" if self.min_separation_m is not None and self.min_separation_m < SEPARATION_FLOOR_M else "")
         lost = f(self.log_lost_s, ".2f") + (" **!**" if self.log_lost_s is not None and self.log_lost_s > 1.0 else "")
-        return [self.fault, self.did, f(self.response_s, ".3f"), separation,
+        return [self.fault, self.did, f(self.fault_t_s, ".3f"), f(self.response_s, ".3f"), separation,
                 f(self.min_margin, ".3f"), lost, code, "yes **!**" if self.traceback else "no"]
 
 
-HEADER = ["fault", "what the fleet did", "Hold/Land after [s]", "min separation [m]", "min margin",
+HEADER = ["fault", "what the fleet did", "first fault event at [s]", "Hold/Land after [s]", "min separation [m]", "min margin",
           "log lost [s]", "exit (expected)", "traceback"]
 
 
@@ -72,9 +74,9 @@ def tracebacks_in(run_dir: Path, *texts: str) -> bool:
     return any("Traceback" in t for t in texts) or any("Traceback" in p.read_text(errors="replace") for p in files)
 
 
-def outcome(run_dir: Path) -> tuple[str, float | None, float | None, float | None, float | None]:
-    """(what the fleet did, response [s], min separation after the fault [m], min margin, log lost [s])
-    of a reported run folder."""
+def outcome(run_dir: Path) -> tuple:
+    """(what the fleet did, first fault [s; mission time], response [s], min separation after the
+    fault [m], min margin, log lost [s]) of a reported run folder."""
     metrics = json.loads((run_dir / "metrics.json").read_text())
     events = json.loads((run_dir / "run.json").read_text())["events"]
     t_fault = metrics["first_fault_t_s"]
@@ -105,7 +107,7 @@ def outcome(run_dir: Path) -> tuple[str, float | None, float | None, float | Non
                         and e["vehicle"] != vehicle), default=None)
         if last is not None and detected is not None:
             lost = max(lost, detected - last)
-    return "; ".join(parts), response, separation, metrics["min_barrier_margin"], lost
+    return "; ".join(parts), t_fault, response, separation, metrics["min_barrier_margin"], lost
 
 
 FAULT_KINDS = ("fault", "failsafe", "link_lost", "neighbour_lost", "aborted", "stop")
@@ -134,8 +136,7 @@ def offline(name: str, work: Path, *flags: str, expected: int, prepare=None, dur
         prepare(out)
     code, text = run([*FLEET, "simulate", str(PAPER), "--out", str(out), "--duration", f"{duration:g}",
                       "--quiet", "--no-compare", *flags])
-    did, response, separation, margin, lost = outcome(out)
-    return Row(f"offline: {name}", did, response, separation, margin, lost, code, expected, tracebacks_in(out, text))
+    return Row(f"offline: {name}", *outcome(out), code, expected, tracebacks_in(out, text))
 
 
 def full_disk_for_vehicle_2(out: Path) -> None:
@@ -149,7 +150,7 @@ def output_is_a_file(work: Path) -> Row:
     code, text = run([*FLEET, "simulate", str(PAPER), "--out", str(target), "--quiet"])
     lines = [line.replace(str(target), "FILE") for line in text.splitlines() if line.startswith("blf-fleet:")]
     return Row("output folder is a file (simulate, run, campaign, companion, plant: each tested)",
-               f"refused before start: {lines[-1] if lines else '?'}", None, None, None, 0.0, code, 2,
+               f"refused before start: {lines[-1] if lines else '?'}", None, None, None, None, 0.0, code, 2,
                "Traceback" in text)
 
 
@@ -178,10 +179,14 @@ def sitl(name: str, work: Path, mission: Path, port_base: int, strike, at_s: flo
                                  "--quiet", "--no-compare"], cwd=ROOT, stdout=subprocess.PIPE,
                                 stderr=subprocess.STDOUT, text=True)
     try:
-        deadline = time.monotonic() + STRIKE_TIMEOUT_S
-        while (_progress(out).get("progress", {}).get("mission_time_s", 0.0) < at_s
-               and launcher.poll() is None and time.monotonic() < deadline):
-            time.sleep(0.05)                  # polling interval of a bounded wait on run.json
+        # Mission time zero in wall time: each run.json update says (its wall time, the latest mission
+        # time heard), heard late by up to a refresh; the least late of them dates zero best (speed 1).
+        deadline, zero_unix_s = time.monotonic() + STRIKE_TIMEOUT_S, math.inf
+        while launcher.poll() is None and time.monotonic() < deadline and time.time() < zero_unix_s + at_s:
+            progress = _progress(out).get("progress", {})
+            if progress.get("mission_time_s", 0.0) > 0.0:
+                zero_unix_s = min(zero_unix_s, progress["updated_unix_s"] - progress["mission_time_s"])
+            time.sleep(0.02)                  # polling interval of a bounded wait on run.json
         info = _progress(out)
         if launcher.poll() is None and info:
             strike(launcher, info)
@@ -196,8 +201,7 @@ def sitl(name: str, work: Path, mission: Path, port_base: int, strike, at_s: flo
         rcode, rtext = run([*FLEET, "report", str(out)])
         text += rtext
         name += f" (then blf-fleet report: exit {rcode})"
-    did, response, separation, margin, lost = outcome(out)
-    return Row(f"SITL: {name}", did, response, separation, margin, lost, code, expected, tracebacks_in(out, text))
+    return Row(f"SITL: {name}", *outcome(out), code, expected, tracebacks_in(out, text))
 
 
 def _wait_gone(pids, timeout_s: float = 60.0) -> None:
@@ -234,7 +238,7 @@ def ports_taken(work: Path, mission: Path, port_base: int) -> Row:
         code, text = run([*FLEET, "run", str(mission), "--out", str(out), "--port-base", str(port_base), "--quiet"])
     lines = [line for line in text.splitlines() if line.startswith("blf-fleet:")]
     return Row("SITL: a companion port taken", f"refused before start: {lines[-1] if lines else '?'}",
-               None, None, None, 0.0, code, 2, "Traceback" in text)
+               None, None, None, None, 0.0, code, 2, "Traceback" in text)
 
 
 def main() -> None:

@@ -174,7 +174,13 @@ def test_report_of_a_running_folder_says_it_is_unfinished(tmp_path):
     simulate(load_mission(PAPER), run, duration_s=1.0)
     info = json.loads((run / RUN_INFO_FILE).read_text())
     (run / RUN_INFO_FILE).write_text(json.dumps({**info, "status": "running", "events": []}))
-    assert report.write_report(run)["status_detail"].startswith("unfinished: run.json still says running")
+    (run / "companion_3.json").unlink()                  # its companion died with the launcher
+    m = report.write_report(run)
+    assert m["status_detail"].startswith("unfinished: run.json still says running")
+    events = json.loads((run / RUN_INFO_FILE).read_text())      # the file itself is left as it was
+    assert events["events"] == []
+    text = (run / "report.md").read_text()                # the vehicles' own events, from their summaries
+    assert "start (vehicle 1)" in text and "aborted (vehicle 3): exited None without a summary" in text
 
 
 def test_report_refuses_a_folder_that_is_no_run(tmp_path, capsys):

@@ -109,6 +109,9 @@ def test_status_board_shows_no_breach_or_margin_off_the_formation_and_stops_its_
     assert "engaging" in lines[1] and "hold" in lines[2] and "tracking" in lines[3]
     assert lines[1].split()[2:4] == ["-", "-"] and lines[2].split()[2:4] == ["-", "-"]
     assert "60.0 / 60 s" in lines[-1] and "#" * 30 in lines[-1]
+    progress = board.progress()                       # what run.json carries while the launcher runs
+    assert progress["mission_time_s"] == 60.0
+    assert progress["vehicles"] == {"1": "engaging", "2": "hold", "3": "tracking"}
 
 
 SEPARATION_FLOOR_M = 0.4     # paper formation: closest pair 0.5 m, less Omega_z,pair 0.1 m

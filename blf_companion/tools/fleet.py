@@ -12,8 +12,10 @@ While they fly it shows a live status built from the vehicles' own Zenoh state r
 position error, smallest barrier margin, state age, neighbours heard), and stops everything
 cleanly at the end or on Ctrl-C: companions first (they hold or land, flush their logs and exit),
 then the plant, then the router; a child that does not stop in time is killed, and children are
-tied to this process (PR_SET_PDEATHSIG) so none outlives it.  Then it writes run.json and the
-report (plus, by default, the offline simulation of the same file in ``variants/offline`` for
+tied to this process (PR_SET_PDEATHSIG) so none outlives it.  run.json is written before the
+first child starts and refreshed every second (status "running", progress, the children's
+pids), so a killed launcher leaves a folder ``blf-fleet report`` reads.  Then it writes the final
+run.json and the report (plus, by default, the offline simulation of the same file in ``variants/offline`` for
 comparison).  Exit status: 0 when every companion completed the mission, 1 otherwise, 2 for bad
 input, 130 when interrupted.
 """

@@ -25,7 +25,7 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from ..runlog import (CONFIG_FILE, PLANT_SUMMARY_FILE, RUN_INFO_FILE, SETPOINT_COLUMNS, EventKind, FlightStatus, RunLogs,
-                      empty_log, load_log, load_run, read_json_or_none, read_run_info, setpoint_log_path, variant_dirs)
+                      controller_log_path, fleet_outcome, last_logged_time, empty_log, load_log, load_run, read_json_or_none, read_run_info, setpoint_log_path, variant_dirs)
 
 SETTLING_BAND_M = 0.01          # settling band on |p - p_d| [m] (the paper's Fig. 9 / Table 1)
 STEADY_STATE_WINDOW_S = 10.0    # steady-state error: max |p - p_d| over the last 10 s [s]
@@ -608,7 +608,7 @@ def load_any_run(run_dir: str | os.PathLike) -> RunLogs:
 
     run_dir = Path(run_dir)
     try:
-        return load_run(run_dir, read_run_info(run_dir))
+        return load_run(run_dir, _with_vehicle_events(run_dir, read_run_info(run_dir)))
     except (OSError, ValueError) as error:
         problem = f"{RUN_INFO_FILE}: {error.strerror if isinstance(error, OSError) else error}"
     try:
@@ -618,7 +618,20 @@ def load_any_run(run_dir: str | os.PathLike) -> RunLogs:
     mode = "sitl" if (run_dir / "plant.log").is_file() else "simulate"
     info = {**assembly.run_info(mission, mode=mode, variant=mission.controller.variant, status=UNKNOWN_STATUS,
                                 events=[]), "rebuilt": True}
-    return load_run(run_dir, info)
+    return load_run(run_dir, _with_vehicle_events(run_dir, info))
+
+
+def _with_vehicle_events(run_dir: Path, info: dict) -> dict:
+    """``info`` of an unfinished run ("running": its launcher died; "unknown": rebuilt) with the
+    vehicles' events from their companion_<id>.json summaries, which the launcher did not live to
+    merge (runlog.fleet_outcome; a vehicle without one gets an event saying so). Others: as is."""
+    if info["status"] not in (FlightStatus.RUNNING, UNKNOWN_STATUS):
+        return info
+    ids = [int(v["id"]) for v in info["vehicles"]]
+    summaries = {v: read_json_or_none(run_dir / f"companion_{v}.json") or {} for v in ids}
+    _, events = fleet_outcome({v: (s.get("exit_code"), s) for v, s in summaries.items()}, info["events"],
+                              last_t_s={v: last_logged_time(controller_log_path(run_dir, v)) for v in ids})
+    return {**info, "events": events}
 
 
 def compute_metrics(run_dir: str | os.PathLike) -> dict:
