@@ -71,7 +71,7 @@ from .interfaces import AutopilotLink, NeighbourLink, Telemetry
 from .mission import HandBack, LinkLoss, LossPolicy, Mission, StartMode, check_barrier_precondition
 from .neighbours import StatusFlags
 from .offboard import Offboard, OffboardState
-from .protocol import PX4_AUTO, PX4_AUTO_LOITER
+from .protocol import PX4_AUTO, PX4_AUTO_LAND, PX4_AUTO_LOITER
 from .runlog import CONTROLLER_COLUMNS, CsvLog, EventKind, FlightStatus, controller_log_path, controller_row, make_event
 from .trajectory import septic_smoothstep
 
@@ -317,6 +317,13 @@ class VehicleFlight:
         if self.offboard.streaming or self.offboard.state is OffboardState.ENGAGED:
             self.link.set_mode(PX4_AUTO, PX4_AUTO_LOITER, "hold (companion crashed)")
 
+    def log_lost(self) -> dict:
+        """What this vehicle could not log (a full disk): controller rows, tlog frames, and why."""
+        tlog = getattr(self.link, "tlog", None)
+        errors = sorted({e for e in (self.csv.error, tlog and tlog.error) if e})
+        return {"controller_rows": self.csv.rows_lost, "tlog_frames": tlog.frames_lost if tlog else 0,
+                "errors": errors}
+
     def close(self) -> dict:
         """Close the CSV, write companion_<id>.json, close the bus and the link; returns the summary."""
         self.csv.close()
@@ -327,13 +334,18 @@ class VehicleFlight:
             "events": self.events,
             "link": self.link.counters.as_dict(), "bus": self.bus.counts(),
             "neighbours_used_at_end": sorted(self.neighbours),
+            "log_lost": self.log_lost(),
         }
         if self.hover_thrust is not None:
             summary["hover_thrust"] = self.hover_thrust.summary()
         if self.exchanges_plans:   # solver outcomes, fallbacks, plans received (dmpc variant)
             summary["dmpc"] = dict(self.controller.counters, plans=self.bus.plan_counts())
         path = self.log_dir / f"companion_{self.vehicle_id}.json"
-        path.write_text(json.dumps(summary, indent=2, default=float) + "\n")
+        try:
+            path.write_text(json.dumps(summary, indent=2, default=float) + "\n")
+        except OSError as error:           # a full disk: the flight is over, the vehicle handed back
+            log.error("cannot write %s (%s); summary: %s", path, error.strerror or error,
+                      json.dumps(summary, default=float))
         log.info("latency telemetry -> setpoint: %s; link %s; bus %s", summary["latency"],
                  summary["link"], summary["bus"])
         self.bus.close()
@@ -447,6 +459,7 @@ class VehicleFlight:
         self.offboard.update()
         if link.connects > max(self._connects_seen, 1):
             self.event(EventKind.LINK_RESTORED, f"autopilot heartbeat back in phase {self.phase.value}")
+            self._confirm_hold_when_heard()
         self._connects_seen = link.connects
         if self.stop.is_set() and self.phase not in (Phase.STOPPING, Phase.DONE):
             self._on_stop()
@@ -700,6 +713,17 @@ class VehicleFlight:
             self.finish(FlightStatus.STOPPED, EXIT_OK)
         else:
             self.enter(Phase.DONE)
+
+    def _confirm_hold_when_heard(self) -> None:
+        """The autopilot is heard again after a fail-safe it could not confirm (the link was silent,
+        the Hold timed out or was never sent): command the Hold again so that it is confirmed, unless
+        the vehicle is disarmed (a restarted autopilot) or its own fail-safe is landing it."""
+        status = self.link.status
+        if (self.phase is Phase.HANDED_BACK and self.status is FlightStatus.FAILSAFE and not self.offboard.handed_back
+                and status.armed and (status.main_mode, status.sub_mode) != (PX4_AUTO, PX4_AUTO_LAND)):
+            self.event(EventKind.FAILSAFE, "autopilot heard again: Hold commanded to confirm it", logging.WARNING)
+            self._policy_command = self._hand_back(HandBack.HOLD)
+            self.enter(Phase.FAILSAFE)
 
     def _on_link_lost(self) -> None:
         self.offboard.streaming = False

@@ -12,15 +12,16 @@ While they fly it shows a live status built from the vehicles' own Zenoh state r
 position error, smallest barrier margin, state age, neighbours heard), and stops everything
 cleanly at the end or on Ctrl-C: companions first (they hold or land, flush their logs and exit),
 then the plant, then the router; a child that does not stop in time is killed, and children are
-tied to this process (PR_SET_PDEATHSIG) so none outlives it.  Then it writes run.json and the
-report (plus, by default, the offline simulation of the same file in ``variants/offline`` for
+tied to this process (PR_SET_PDEATHSIG) so none outlives it.  run.json is written before the
+first child starts and refreshed every second (status "running", progress, the children's
+pids), so a killed launcher leaves a folder ``blf-fleet report`` reads.  Then it writes the final
+run.json and the report (plus, by default, the offline simulation of the same file in ``variants/offline`` for
 comparison).  Exit status: 0 when every companion completed the mission, 1 otherwise, 2 for bad
 input, 130 when interrupted.
 """
 from __future__ import annotations
 
 import ctypes
-import json
 import math
 import signal
 import socket
@@ -41,7 +42,8 @@ from ..mission import Mission
 from ..neighbours import DecodeError
 from ..protocol import COMPANION_PORT_BASE, GCS_PORT
 from ..record_seal import RecordSeal, load_fleet_key, new_key_file
-from ..runlog import CONFIG_FILE, EventKind, FlightStatus, figure, fleet_outcome, make_event, write_run_info
+from ..runlog import (CONFIG_FILE, EventKind, FlightStatus, controller_log_path, figure, fleet_outcome,
+                      last_logged_time, make_event, read_json_or_none, write_run_info)
 
 MESH_MAX_VEHICLES = 5          # above this, a router instead of a full mesh of peers
 STOP_GRACE_S = 20.0            # wall time a companion gets to hold/land and exit after SIGINT
@@ -292,11 +294,22 @@ class StatusBoard:
             times = [v.state.sample_time for v in self.views.values() if v.state is not None]
         return max(times, default=0.0)
 
+    def progress(self) -> dict:
+        """run.json ``progress``: the latest mission time [s], each vehicle's phase (as the live
+        status shows it; "starting" before its first record) and the wall time of this update [s; UNIX]."""
+        with self.lock:
+            phases = {str(vid): "starting" if v.state is None else _phase(v.state) for vid, v in self.views.items()}
+        return {"mission_time_s": min(self.mission_time(), self.mission.duration_s), "vehicles": phases,
+                "updated_unix_s": time.time()}
+
     def margins(self) -> dict[int, float]:
-        """Smallest (Ω − d)/Ω per vehicle over its tracking and pair barriers (position axes)."""
+        """Smallest (Ω − d)/Ω per tracking vehicle over its tracking barriers and its pair
+        barriers with tracking neighbours (position axes). A vehicle taking off, holding or
+        landing flies no barrier (its error is against a reference it does not follow): none."""
         axes = [self.mission.controller.axes[a] for a in ("x", "y", "z")]
         with self.lock:
-            errors = {vid: v.state.error for vid, v in self.views.items() if v.state is not None}
+            errors = {vid: v.state.error for vid, v in self.views.items()
+                      if v.state is not None and _tracking(v.state)}
         margins = {vid: min((ax.omega_track_m - abs(e[k])) / ax.omega_track_m for k, ax in enumerate(axes))
                    for vid, e in errors.items()}
         for i, j in self.mission.edges:
@@ -326,20 +339,31 @@ class StatusBoard:
                 age = now - view.received_wall_s
                 heard = sum(1 for j in self.mission.neighbours(vid)
                             if self.views[j].state is not None and now - self.views[j].received_wall_s < stale_after_s)
-                err = math.sqrt(sum(e * e for e in s.error))
-                rows.append(f"{vid:>7} {_phase(s.flags):<10} {err:9.4f} {margins.get(vid, math.nan):7.3f} "
+                err, margin = ((f"{math.sqrt(sum(e * e for e in s.error)):9.4f}", f"{margins[vid]:7.3f}")
+                               if vid in margins else (f"{'-':>9}", f"{'-':>7}"))
+                rows.append(f"{vid:>7} {_phase(s):<10} {err} {margin} "
                             f"{age * 1e3:8.0f}ms {heard:>4}/{len(self.mission.neighbours(vid)):<5}  {process}")
-        progress = 0.0 if t_max == -math.inf else min(max(t_max / duration, 0.0), 1.0)
-        rows.append(f"mission time {max(t_max, 0.0):6.1f} / {duration:g} s  [{'#' * int(progress * 30):<30}]")
+        clock = min(max(t_max, 0.0), duration)          # past the end, vehicles land: the mission is over
+        rows.append(f"mission time {clock:6.1f} / {duration:g} s  [{'#' * int(clock / duration * 30):<30}]")
         return rows
 
 
-def _phase(flags: StatusFlags) -> str:
-    for flag, name in ((StatusFlags.LANDING, "landing"), (StatusFlags.HOLD, "hold"),
-                       (StatusFlags.BREACH, "BREACH"), (StatusFlags.TRACKING, "tracking")):
-        if flags & flag:
-            return name
-    return "waiting"
+def _tracking(state: NeighbourState) -> bool:
+    """The vehicle flies the formation law (started, neither holding nor landing)."""
+    return bool(state.flags & StatusFlags.TRACKING) and not state.flags & (StatusFlags.HOLD | StatusFlags.LANDING)
+
+
+def _phase(state: NeighbourState) -> str:
+    """What a vehicle is doing, from its record: BREACH only while it tracks (a vehicle taking
+    off, holding or landing computes errors against a reference it does not fly)."""
+    flags = state.flags
+    if flags & StatusFlags.LANDING:
+        return "landing"
+    if flags & StatusFlags.HOLD:
+        return "hold" if state.sample_time > 0.0 else "ready"
+    if flags & StatusFlags.TRACKING:
+        return "BREACH" if flags & StatusFlags.BREACH else "tracking"
+    return "engaging"
 
 
 def _show(lines: list[str], previous: int, tty: bool) -> int:
@@ -396,15 +420,22 @@ def run_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: flo
         raise PortsTaken(f"UDP port{'s' if len(taken) > 1 else ''} {', '.join(map(str, taken))} on 127.0.0.1 "
                          f"already in use (another fleet on --port-base {port_base}?); nothing was started")
     (run_dir / CONFIG_FILE).write_text(yaml.safe_dump(mission.raw, sort_keys=False))
-    write_run_info(run_dir, {**assembly.run_info(mission, mode="sitl", variant=mission.controller.variant,
-                                                 status=FlightStatus.RUNNING.value, events=[]),
-                             "network": plan.network, "signed": key_path is not None})
+    events: list = []
+
+    def note_run(status: str, progress: dict | None = None) -> None:
+        """run.json as it stands (fail-soft: a full disk leaves the last one written)."""
+        write_run_info(run_dir, {**assembly.run_info(mission, mode="sitl", variant=mission.controller.variant,
+                                                     status=status, events=events),
+                                 "network": plan.network, "signed": key_path is not None,
+                                 "processes": {c.name: c.process.pid for c in children if c.process is not None},
+                                 **({"progress": progress} if progress else {})}, fail_soft=True)
+
+    children = [c for c in (plan.router, plan.plant) if c is not None] + plan.companion_processes
+    note_run(FlightStatus.RUNNING.value)
     seal = RecordSeal(load_fleet_key(key_path)) if key_path is not None else None
     board = StatusBoard(mission, seal)
-    events: list = []
     interrupted = False
     tty = sys.stdout.isatty() and not quiet
-    children = [c for c in (plan.router, plan.plant) if c is not None] + plan.companion_processes
     session = None
     try:
         for child in children:
@@ -433,7 +464,8 @@ def run_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: flo
                 events.append(make_event(board.mission_time(), EventKind.ABORTED, None,
                                          "the run exceeded its wall-time budget"))
                 break
-            now = time.monotonic()
+            note_run(FlightStatus.RUNNING.value, board.progress())   # once per refresh: a killed launcher
+            now = time.monotonic()                                  # leaves a readable folder
             if not quiet and (tty or now >= next_line):
                 shown = _show(board.lines(plan, mission.companion.neighbour_timeout_s * 5), shown, tty)
                 next_line = now + 10.0
@@ -461,12 +493,17 @@ def run_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: flo
         if session is not None:
             session.close()
     status = _fleet_status(plan, run_dir, events)
-    write_run_info(run_dir, {**assembly.run_info(mission, mode="sitl", variant=mission.controller.variant,
-                                                 status=status, events=events),
-                             "network": plan.network, "signed": key_path is not None})
+    note_run(status, board.progress())
     if compare_offline:
         simulate(mission, run_dir / "variants" / "offline")
     metrics = write_report(run_dir)
+    for name, why in metrics["unwritten"].items():
+        print(f"blf-fleet: {run_dir / name}: not written: {why}", file=sys.stderr)
+    lost = metrics["log_lost"]
+    if lost["controller_rows"] or lost["tlog_frames"] or lost["plant_rows"]:
+        print(f"blf-fleet: logs lost (the disk refused them): {lost['controller_rows']} controller rows "
+              f"(about {lost['seconds']:.2f} s), {lost['tlog_frames']} tlog frames, {lost['plant_rows']} plant rows",
+              file=sys.stderr)
     rtf = metrics.get("real_time_factor")
     if rtf is not None and rtf < REAL_TIME_TOLERANCE * speed:
         remedy = (f"--vehicles-per-process {min(25, len(mission.vehicles))}, "
@@ -482,7 +519,7 @@ def run_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: flo
         print(f"report: {run_dir / 'report.md'}")
     if interrupted:
         return EXIT_INTERRUPTED
-    return EXIT_OK if status is FlightStatus.COMPLETED else EXIT_FAILED
+    return EXIT_OK if status is FlightStatus.COMPLETED and not metrics["unwritten"] else EXIT_FAILED
 
 
 def _fleet_status(plan: FleetPlan, run_dir: Path, events: list) -> str:
@@ -490,7 +527,7 @@ def _fleet_status(plan: FleetPlan, run_dir: Path, events: list) -> str:
     companions' events to ``events``."""
     vehicles = {}
     for vid, child in plan.companions.items():
-        path = run_dir / f"companion_{vid}.json"
-        vehicles[vid] = (child.returncode, json.loads(path.read_text()) if path.is_file() else {})
-    status, events[:] = fleet_outcome(vehicles, events)
+        vehicles[vid] = (child.returncode, read_json_or_none(run_dir / f"companion_{vid}.json") or {})
+    status, events[:] = fleet_outcome(vehicles, events, last_t_s={vid: last_logged_time(controller_log_path(run_dir, vid))
+                                                                   for vid in plan.companions})
     return status
