@@ -82,6 +82,19 @@ _STATE = struct.Struct("<HHIQ13d")
 _VERSION = struct.Struct("<H")
 
 
+def _unpack_layout(payload: bytes, version: int, layout: struct.Struct) -> tuple:
+    """The fields of a record whose first u16 is its layout version: the version is checked
+    before the size (a record of another version is WRONG_VERSION whatever its length)."""
+    if len(payload) < _VERSION.size:
+        raise DecodeError(DropReason.WRONG_SIZE, f"{len(payload)} bytes")
+    (found,) = _VERSION.unpack_from(payload)
+    if found != version:
+        raise DecodeError(DropReason.WRONG_VERSION, f"version {found}")
+    if len(payload) != layout.size:
+        raise DecodeError(DropReason.WRONG_SIZE, f"{len(payload)} bytes, want {layout.size}")
+    return layout.unpack(payload)
+
+
 @dataclass(frozen=True, slots=True)
 class NeighbourState:
     """One vehicle's state as its neighbours see it.
@@ -124,14 +137,7 @@ class NeighbourState:
     @classmethod
     def decode(cls, payload: bytes) -> NeighbourState:
         """Parse a wire record; raise DecodeError if it is not a valid one."""
-        if len(payload) < _VERSION.size:
-            raise DecodeError(DropReason.WRONG_SIZE, f"{len(payload)} bytes")
-        (version,) = _VERSION.unpack_from(payload)
-        if version != STATE_VERSION:
-            raise DecodeError(DropReason.WRONG_VERSION, f"version {version}")
-        if len(payload) != _STATE.size:
-            raise DecodeError(DropReason.WRONG_SIZE, f"{len(payload)} bytes, want {_STATE.size}")
-        _, vehicle_id, flags, sequence, *floats = _STATE.unpack(payload)
+        _, vehicle_id, flags, sequence, *floats = _unpack_layout(payload, STATE_VERSION, _STATE)
         if flags & ~_KNOWN_FLAGS:
             raise DecodeError(DropReason.UNKNOWN_FLAGS, f"flags {flags:#x}")
         if not all(map(math.isfinite, floats)):
@@ -179,14 +185,7 @@ class MissionStart:
     @classmethod
     def decode(cls, payload: bytes) -> MissionStart:
         """Parse a wire record; raise DecodeError if it is not a valid one."""
-        if len(payload) < _VERSION.size:
-            raise DecodeError(DropReason.WRONG_SIZE, f"{len(payload)} bytes")
-        (version,) = _VERSION.unpack_from(payload)
-        if version != START_VERSION:
-            raise DecodeError(DropReason.WRONG_VERSION, f"version {version}")
-        if len(payload) != _START.size:
-            raise DecodeError(DropReason.WRONG_SIZE, f"{len(payload)} bytes, want {_START.size}")
-        _, sender_id, autopilot_t0_s, wall_t0_s = _START.unpack(payload)
+        _, sender_id, autopilot_t0_s, wall_t0_s = _unpack_layout(payload, START_VERSION, _START)
         if not (math.isfinite(autopilot_t0_s) and math.isfinite(wall_t0_s)):
             raise DecodeError(DropReason.NON_FINITE, "NaN or inf time")
         return cls(sender_id, autopilot_t0_s, wall_t0_s)
