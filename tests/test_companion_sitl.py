@@ -362,9 +362,11 @@ def test_unsigned_setpoints_are_ignored_when_signing_is_on(sitl_factory, tmp_pat
 
 
 def test_a_stalled_and_resumed_companion_never_steps_on_stale_neighbour_data(sitl_factory):
-    """SIGSTOP one companion for 0.6 s in TRACK, then SIGCONT: its first act is the fail-safe
-    evaluation, so every setpoint it ever sent used neighbour data younger than the timeout;
-    its neighbours, which lost it, hold too."""
+    """SIGSTOP one companion for 0.6 s in TRACK, then SIGCONT, with real processes: every
+    setpoint it ever sent used neighbour data younger than the timeout, and both vehicles end in
+    a fail-safe. (Here zenoh's thread refills the rings before the control thread reads them, so
+    this flight passes with the old after-the-step check too; the rule itself - the loss
+    evaluation before the step - is pinned by test_companion.py's stale-sample tests.)"""
     sitl = sitl_factory(paper(vehicle_ids=(1, 2), duration=30.0), speed=1.0, companion={"end_action": "hold"})
     timeout_ms = 1e3 * sitl.mission["companion"].get("neighbour_timeout_s", 0.2)
     sitl.start_all()
