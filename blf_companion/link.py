@@ -43,6 +43,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
 from . import frames
+from .fast_mavlink import AttitudeTargetEncoder, FastDecoder, FastMessage
 from .link_urls import DEFAULT_SERIAL_BAUD, parse_link_url
 from .protocol import REL_MS_NAME, px4_mode, px4_mode_name
 from .runlog import FailSoftFile
@@ -226,6 +227,19 @@ class Link:
         self._tx = M.MAVLink(None, srcSystem=source_system, srcComponent=source_component)
         self._rx = M.MAVLink(None)           # decoder only: signatures are checked below
         self._rx.robust_parsing = True
+        # The step's telemetry is decoded by precompiled structs (fast_mavlink); the rest by _rx.
+        self._decoder = FastDecoder(self._rx, [
+            FastMessage(M.MAVLink_attitude_message, ("time_boot_ms", "roll", "pitch", "yaw"), self._on_attitude),
+            FastMessage(M.MAVLink_attitude_quaternion_message, ("time_boot_ms", "q1", "q2", "q3", "q4"),
+                        self._on_attitude),
+            FastMessage(M.MAVLink_local_position_ned_message, ("time_boot_ms", "x", "y", "z", "vx", "vy", "vz"),
+                        self._on_local_position),
+            FastMessage(M.MAVLink_global_position_int_message, ("alt",), self._on_global_position),
+            FastMessage(M.MAVLink_extended_sys_state_message, ("landed_state",), self._on_extended_sys_state),
+            FastMessage(M.MAVLink_gps_raw_int_message, (), None),       # streamed, not read
+            FastMessage(M.MAVLink_sys_status_message, (), None),
+        ])
+        self._encoder = AttitudeTargetEncoder(self._tx)
         self.signing = MessageSigning(signing_key) if signing_key is not None else None
         if self.signing is not None:
             self.signing.configure_sender(self._tx)
@@ -252,8 +266,6 @@ class Link:
         self._commands: dict[int, collections.deque[Command]] = collections.defaultdict(collections.deque)
         self._next_heartbeat_s = -math.inf
         self._boot_s = clock()
-        self._setpoint = M.MAVLink_set_attitude_target_message(
-            0, target_system, AUTOPILOT_COMPONENT, 0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, 0.0)
         log.info("MAVLink link %s to system %d (we are %d/%d), signing %s%s", url or "(injected)",
                  target_system, source_system, source_component,
                  "on" if self.signing else "off", f", tlog {tlog_path}" if tlog_path else "")
@@ -279,14 +291,41 @@ class Link:
             if not data:
                 break
             received_s = time.perf_counter()
-            for message in self._rx.parse_buffer(data) or ():
-                completed = self._handle(message, received_s)
+            for item in self._decoder.parse(data):
+                completed = (self._handle_fast(*item, received_s) if type(item) is tuple
+                             else self._handle(item, received_s))
                 if completed is not None:
                     sample = completed
         self._run_timers()
         return sample
 
+    def _admit(self, frame: bytes, src_system: int, src_component: int) -> bool:
+        """Signature (with signing on) and source checks of one MAVLink 2 frame, counted; an
+        admitted frame refreshes the link's liveness and goes into the tlog."""
+        counters = self.counters
+        if self.signing is not None:
+            failure = self.signing.verify(frame, src_system, src_component, signing_clock_now())
+            if failure is not None:
+                setattr(counters, failure, getattr(counters, failure) + 1)
+                return False
+        if src_system != self.target_system or src_component != AUTOPILOT_COMPONENT:
+            counters.other_source += 1
+            return False
+        counters.accepted += 1
+        self.last_heard_s = self._clock()
+        if self.tlog is not None:
+            self.tlog.write(frame, time.time())
+        return True
+
+    def _handle_fast(self, fast: FastMessage, frame: bytes, src_system: int, src_component: int,
+                     values: tuple | None, received_s: float) -> Telemetry | None:
+        """A frame FastDecoder decoded: the same checks and handlers as :meth:`_handle`."""
+        if not self._admit(frame, src_system, src_component) or fast.handler is None:
+            return None
+        return fast.handler(values, received_s)
+
     def _handle(self, message, received_s: float) -> Telemetry | None:
+        """A message pymavlink decoded (or could not: BAD_DATA)."""
         counters = self.counters
         if message.get_type() == "BAD_DATA":
             counters.bad_data += 1
@@ -296,30 +335,12 @@ class Link:
             counters.mavlink1 += 1
             return None
         header = message._header
-        if self.signing is not None:
-            failure = self.signing.verify(frame, header.srcSystem, header.srcComponent,
-                                          signing_clock_now())
-            if failure is not None:
-                setattr(counters, failure, getattr(counters, failure) + 1)
-                return None
-        if header.srcSystem != self.target_system or header.srcComponent != AUTOPILOT_COMPONENT:
-            counters.other_source += 1
+        if not self._admit(frame, header.srcSystem, header.srcComponent):
             return None
-        counters.accepted += 1
-        self.last_heard_s = self._clock()
-        if self.tlog is not None:
-            self.tlog.write(frame, time.time())
-        msg_id = message.id
-        if msg_id == M.MAVLINK_MSG_ID_ATTITUDE:
-            self._attitude = (message.time_boot_ms, (message.roll, message.pitch, message.yaw))
-            return self._complete(received_s)
-        if msg_id == M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION:
-            self._attitude = (message.time_boot_ms, (message.q1, message.q2, message.q3, message.q4))
-            return self._complete(received_s)
-        if msg_id == M.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
-            self._position = (message.time_boot_ms, (message.x, message.y, message.z),
-                              (message.vx, message.vy, message.vz))
-            return self._complete(received_s)
+        msg_id = message.get_msgId()      # not .id: STATUSTEXT has a field of that name
+        fast = self._decoder.messages.get(msg_id)
+        if fast is not None:
+            return fast.handler(fast.values_of(message), received_s) if fast.handler is not None else None
         if msg_id == M.MAVLINK_MSG_ID_HEARTBEAT:
             self._on_heartbeat(message)
         elif msg_id == M.MAVLINK_MSG_ID_COMMAND_ACK:
@@ -328,10 +349,6 @@ class Link:
             if message.name == REL_MS_NAME and self.release_ms != message.value:
                 self.release_ms = int(message.value)
                 log.info("autopilot release (mission time zero) at time_boot_ms %d", self.release_ms)
-        elif msg_id == M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
-            self.status.landed_state = message.landed_state
-        elif msg_id == M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
-            self.status.altitude_amsl_m = message.alt / 1000.0
         elif msg_id == M.MAVLINK_MSG_ID_STATUSTEXT:
             log.info("autopilot says: %s", message.text)
         elif self.fleet_origin is not None:
@@ -342,6 +359,25 @@ class Link:
                 home = frames.Geodetic(message.latitude * 1e-7, message.longitude * 1e-7, message.altitude * 1e-3)
                 self._origin_from_home = frames.ekf_origin_from_home(home, (message.x, message.y, message.z))
         return None
+
+    # Handlers of the FastDecoder's messages: ``values`` in the order their FastMessage names.
+    def _on_attitude(self, values: tuple, received_s: float) -> Telemetry | None:
+        """ATTITUDE (time_boot_ms, roll, pitch, yaw) or ATTITUDE_QUATERNION (time_boot_ms, q1..q4)."""
+        self._attitude = (values[0], values[1:])
+        return self._complete(received_s)
+
+    def _on_local_position(self, values: tuple, received_s: float) -> Telemetry | None:
+        """LOCAL_POSITION_NED (time_boot_ms, x, y, z, vx, vy, vz) [ms; m, m/s NED]."""
+        self._position = (values[0], values[1:4], values[4:7])
+        return self._complete(received_s)
+
+    def _on_global_position(self, values: tuple, received_s: float) -> None:
+        """GLOBAL_POSITION_INT (alt,) [mm AMSL]."""
+        self.status.altitude_amsl_m = values[0] / 1000.0
+
+    def _on_extended_sys_state(self, values: tuple, received_s: float) -> None:
+        """EXTENDED_SYS_STATE (landed_state,)."""
+        self.status.landed_state = values[0]
 
     @property
     def awaiting_origin(self) -> bool:
@@ -496,11 +532,18 @@ class Link:
     # ---- sending ------------------------------------------------------------------------------
     def send(self, message) -> None:
         """Pack (sign, with signing on) and send one message to the autopilot; record it."""
-        tx = self._tx
+        self._advance_signing_clock()
+        self._write(message.pack(self._tx))
+
+    def _advance_signing_clock(self) -> None:
+        """Keep the signing timestamp at or above the wall clock (see sim_plant.endpoint)."""
         if self.signing is not None:
-            # Keep the signing timestamp at or above the wall clock (see sim_plant.endpoint).
-            tx.signing.timestamp = max(tx.signing.timestamp, signing_clock_now())
-        frame = message.pack(tx)
+            signing = self._tx.signing
+            signing.timestamp = max(signing.timestamp, signing_clock_now())
+
+    def _write(self, frame: bytes) -> None:
+        """Send one packed frame (the sequence number advances) and record it."""
+        tx = self._tx
         tx.seq = (tx.seq + 1) & 0xFF
         try:
             self._transport.write(frame)
@@ -518,16 +561,14 @@ class Link:
         it goes into time_boot_ms so the autopilot side can measure the loop latency (sim_plant
         does; PX4 ignores the field).  None: this link's own clock.
         """
-        message = self._setpoint
         stamp_s = self._clock() - self._boot_s if sample_time_s is None else sample_time_s
-        message.time_boot_ms = int(round(stamp_s * 1000)) & 0xFFFFFFFF
         if self._to_fleet is not None:     # the setpoint's yaw back into the autopilot's frame
             euler_rad = (euler_rad[0], euler_rad[1], euler_rad[2] - self._to_fleet.yaw_offset_rad)
-        message.q = list(frames.euler_enu_flu_to_quat_ned_frd_tuple(euler_rad))
-        message.body_roll_rate, message.body_pitch_rate, message.body_yaw_rate = (
-            frames.flu_to_frd_tuple(body_rate_flu_rad_s))
-        message.thrust = thrust_norm
-        self.send(message)
+        self._advance_signing_clock()
+        self._write(self._encoder.pack(
+            int(round(stamp_s * 1000)) & 0xFFFFFFFF, self.target_system, AUTOPILOT_COMPONENT, 0,
+            frames.euler_enu_flu_to_quat_ned_frd_tuple(euler_rad), frames.flu_to_frd_tuple(body_rate_flu_rad_s),
+            thrust_norm))
         self.counters.setpoints_sent += 1
 
     def close(self) -> None:

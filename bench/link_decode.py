@@ -1,0 +1,210 @@
+"""The companion's MAVLink hot path, per message and per poll: pymavlink against fast_mavlink.
+
+Per message (one frame, CPU only): pymavlink's ``parse_buffer`` against FastDecoder.parse for
+ATTITUDE and LOCAL_POSITION_NED; the signature check both paths share (MessageSigning.verify);
+SET_ATTITUDE_TARGET packed by pymavlink's ``pack`` against AttitudeTargetEncoder, unsigned and
+signed. Per poll: ``Link.poll`` fed, through an in-memory transport, one datagram a call of the
+mix sim-plant sends a companion at 100 Hz (ATTITUDE + LOCAL_POSITION_NED every 10 ms,
+GLOBAL_POSITION_INT at 10 Hz, GPS_RAW_INT and EXTENDED_SYS_STATE at 5 Hz, HEARTBEAT and
+SYS_STATUS at 1 Hz, concatenated per tick like sim_plant.endpoint), with the fast decoder and
+with it switched off (every frame through pymavlink, as before issue 15); then
+``send_attitude_target``. Last, the socket calls of a poll on loopback UDP: a datagram read and
+the read that finds the socket empty.
+
+Each figure is the best of ``--repeat`` rounds [µs per call]; the ratio columns compare figures
+of the same run (timings on a shared machine vary 2x between runs).
+
+    .venv/bin/python bench/link_decode.py [--count 2000] [--repeat 5]
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import socket
+import sys
+import time
+
+from pymavlink.dialects.v20 import common as M
+
+from blf_companion.fast_mavlink import AttitudeTargetEncoder, FastDecoder, FastMessage
+from blf_companion.link import Link
+from blf_companion.signing import MessageSigning, signing_clock_now
+
+KEY = bytes(range(32))
+
+
+def best_us(function, count: int, repeat: int) -> float:
+    """The best of ``repeat`` rounds of ``count`` calls [µs per call]."""
+    best = float("inf")
+    for _ in range(repeat):
+        start = time.perf_counter()
+        for _ in range(count):
+            function()
+        best = min(best, (time.perf_counter() - start) / count)
+    return best * 1e6
+
+
+def autopilot(signed: bool) -> M.MAVLink:
+    """A pymavlink sender as sim-plant's vehicle 1 (system 1, component 1)."""
+    mav = M.MAVLink(None, srcSystem=1, srcComponent=1)
+    if signed:
+        MessageSigning(KEY).configure_sender(mav)
+    return mav
+
+
+def pack(mav: M.MAVLink, message) -> bytes:
+    frame = message.pack(mav)
+    mav.seq = (mav.seq + 1) & 0xFF
+    return frame
+
+
+def tick_messages(k: int, t_ms: int) -> list:
+    """What sim-plant sends vehicle 1 on its k-th 10 ms tick (see sim_plant/telemetry.py)."""
+    out = [M.MAVLink_attitude_message(t_ms, 0.01, -0.02, 1.3, 0.001, 0.002, 0.003),
+           M.MAVLink_local_position_ned_message(t_ms, 1.5, -2.25, -3.0, 0.1, 0.2, -0.05)]
+    if k % 10 == 0:
+        out.append(M.MAVLink_global_position_int_message(t_ms, 473977420, 85455940, 491000, 3000, 10, 20, -5, 9000))
+    if k % 20 == 0:
+        out.append(M.MAVLink_gps_raw_int_message(t_ms * 1000, 3, 473977420, 85455940, 491000, 100, 100, 20, 9000, 10))
+        out.append(M.MAVLink_extended_sys_state_message(0, M.MAV_LANDED_STATE_IN_AIR))
+    if k % 100 == 0:
+        out.append(M.MAVLink_heartbeat_message(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, 0x81, 6 << 16, 4, 3))
+        out.append(M.MAVLink_sys_status_message(0, 0, 0, 100, 12000, -1, -1, 0, 0, 0, 0, 0, 0))
+    return out
+
+
+def datagrams(count: int, signed: bool) -> list[bytes]:
+    mav = autopilot(signed)
+    return [b"".join(pack(mav, m) for m in tick_messages(k, 1000 + 10 * k)) for k in range(count)]
+
+
+class MemoryTransport:
+    """Hands the link one datagram per poll, then nothing; drops what the link sends."""
+
+    fd = -1
+
+    def __init__(self, data: list[bytes]):
+        self.data, self.next, self.pending = data, 0, False
+
+    def recv(self, size: int) -> bytes:
+        if self.pending:
+            self.pending = False
+            datagram = self.data[self.next % len(self.data)]
+            self.next += 1
+            return datagram
+        self.pending = True
+        return b""
+
+    def write(self, frame: bytes) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def make_link(data: list[bytes], signed: bool, fast: bool) -> Link:
+    transport = MemoryTransport(data)
+    link = Link(None, 1, source_system=1, signing_key=KEY if signed else None, transport=transport)
+    if not fast:
+        # Every frame through pymavlink's parser and Link._handle: the path before issue 15.
+        link._decoder.parse = lambda data: link._rx.parse_buffer(data) or ()
+    transport.pending = True
+    return link
+
+
+def per_message(count: int, repeat: int) -> None:
+    print("per message [us]                  pymavlink    fast   ratio")
+    for signed in (False, True):
+        mav = autopilot(signed)
+        for message in (M.MAVLink_attitude_message(1000, 0.01, -0.02, 1.3, 0.001, 0.002, 0.003),
+                        M.MAVLink_local_position_ned_message(1000, 1.5, -2.25, -3.0, 0.1, 0.2, -0.05)):
+            frame = pack(mav, message)
+            parser = M.MAVLink(None)
+            parser.robust_parsing = True
+            decoder = FastDecoder(M.MAVLink(None), [
+                FastMessage(type(message), type(message).fieldnames[:4], None)])
+            slow = best_us(lambda: parser.parse_buffer(frame), count, repeat)
+            fast = best_us(lambda: decoder.parse(frame), count, repeat)
+            label = f"decode {message.msgname}{' signed' if signed else ''}"
+            print(f"  {label:<31} {slow:8.2f} {fast:8.2f} {slow / fast:6.1f}x")
+    signing = MessageSigning(KEY)
+    frames = [pack(autopilot(True), M.MAVLink_attitude_message(1000, 0, 0, 0, 0, 0, 0))]
+    verify = best_us(lambda: signing.verify(frames[0], 1, 1, signing_clock_now()), count, repeat)
+    print(f"  {'signature check (both paths)':<31} {verify:8.2f}   (replay rule trips after the first: same work)")
+    for signed in (False, True):
+        mav = autopilot(signed)
+        message = M.MAVLink_set_attitude_target_message(1234, 1, 1, 0, [0.9, 0.1, -0.2, 0.3], 0.1, 0.2, 0.3, 0.55)
+        encoder = AttitudeTargetEncoder(mav)
+        slow = best_us(lambda: message.pack(mav), count, repeat)
+        fast = best_us(lambda: encoder.pack(1234, 1, 1, 0, (0.9, 0.1, -0.2, 0.3), (0.1, 0.2, 0.3), 0.55),
+                       count, repeat)
+        label = f"encode SET_ATTITUDE_TARGET{' signed' if signed else ''}"
+        print(f"  {label:<31} {slow:8.2f} {fast:8.2f} {slow / fast:6.1f}x")
+
+
+def per_poll(count: int, repeat: int) -> None:
+    print("per Link.poll, 100 Hz datagram mix [us]   pymavlink    fast   ratio")
+    for signed in (False, True):
+        # Fresh frames for every call (signed: the replay rule would drop repeats).
+        data = datagrams(count * repeat + 1, signed)
+        slow_link, fast_link = make_link(data, signed, False), make_link(data, signed, True)
+        slow = best_us(slow_link.poll, count, repeat)
+        fast = best_us(fast_link.poll, count, repeat)
+        for link in (slow_link, fast_link):
+            if link.counters.accepted < count or link.latest is None:
+                sys.exit(f"link_decode: the link accepted {link.counters.accepted} frames "
+                         f"(counters {link.counters}): the benchmark is broken")
+        label = f"poll{' signed' if signed else ''} (one datagram)"
+        print(f"  {label:<39} {slow:8.2f} {fast:8.2f} {slow / fast:6.1f}x")
+        link = make_link(data, signed, True)
+        link.poll()
+        send = best_us(lambda: link.send_attitude_target((0.01, -0.02, 1.3), (0.1, 0.2, 0.3), 0.55, 1.0),
+                       count, repeat)
+        print(f"  {'send_attitude_target' + (' signed' if signed else ''):<39} {'':8} {send:8.2f}")
+
+
+def socket_calls(count: int, repeat: int) -> None:
+    """A datagram sent and read on loopback, and the read that finds nothing (EAGAIN)."""
+    receiver = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        receiver.bind(("127.0.0.1", 0))
+        receiver.setblocking(False)
+        address = receiver.getsockname()
+        datagram = datagrams(1, True)[0]
+
+        def empty_read():
+            try:
+                receiver.recvfrom(65535)
+            except BlockingIOError:
+                pass
+
+        def send_and_read():
+            sender.sendto(datagram, address)
+            receiver.recvfrom(65535)
+
+        print("socket calls per poll [us]")
+        print(f"  {'sendto + recvfrom (one datagram)':<39} {best_us(send_and_read, count, repeat):8.2f}")
+        print(f"  {'recvfrom finding nothing (EAGAIN)':<39} {best_us(empty_read, count, repeat):8.2f}")
+    finally:
+        receiver.close()
+        sender.close()
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--count", type=int, default=2000, help="calls per round (default 2000)")
+    parser.add_argument("--repeat", type=int, default=5, help="rounds; the best is reported (default 5)")
+    args = parser.parse_args(argv)
+    if args.count < 1 or args.repeat < 1:
+        parser.exit(2, "link_decode: --count and --repeat must be at least 1\n")
+    print(f"load average {os.getloadavg()[0]:.2f} (1 min), {args.repeat} rounds of {args.count} calls")
+    per_message(args.count, args.repeat)
+    per_poll(args.count, args.repeat)
+    socket_calls(args.count, args.repeat)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

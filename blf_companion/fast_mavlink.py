@@ -1,0 +1,180 @@
+"""Precompiled MAVLink 2 decode and encode for the companion's hot path (issue 15).
+
+pymavlink's generic parser builds a message object per frame through several layers (about
+8 µs a message); its ``pack`` costs about 4 µs. Per control step the companion needs only the
+fields of a few telemetry messages and one SET_ATTITUDE_TARGET, so for those:
+
+- :class:`FastDecoder` splits a datagram into frames itself, checks each frame's CRC-16/MCRF4XX
+  (with the message's crc_extra; fastcrc, which pymavlink itself requires and uses) and unpacks
+  the payload with a :class:`struct.Struct` precompiled from pymavlink's own message definition
+  (a MAVLink 2 payload cut short by zero truncation is padded with zeros first, as the spec and
+  pymavlink do). Everything else - other message ids, bad CRCs, junk, MAVLink 1, frames split
+  across datagrams - goes through pymavlink exactly as before, which stays the reference: a
+  datagram is only taken frame by frame while pymavlink's parser holds no partial data, and a
+  frame handed to pymavlink is cut at the boundary pymavlink itself would find, so the messages
+  and BAD_DATA that come out are the ones pymavlink alone would yield, in the same order
+  (tests/test_fast_mavlink.py).
+- :class:`AttitudeTargetEncoder` packs SET_ATTITUDE_TARGET byte for byte as pymavlink's ``pack``
+  does (trailing zeros stripped, header, CRC with crc_extra, and with signing the 13-byte block:
+  link id, 48-bit timestamp [10 µs since 2015-01-01], the first 6 bytes of SHA-256(key + frame
+  so far), as the MAVLink 2 signing spec and pymavlink compute it), sharing the sequence
+  number and signing timestamp of the link's pymavlink sender so both can be interleaved.
+
+Signatures of incoming frames are not checked here: the link checks every frame, fast or not,
+with :class:`blf_companion.signing.MessageSigning`.
+"""
+from __future__ import annotations
+
+import hashlib
+import operator
+import struct
+from typing import Callable
+
+from fastcrc import crc16
+from pymavlink.dialects.v20 import common as mavlink
+
+M = mavlink
+_mcrf4xx = crc16.mcrf4xx          # CRC-16/MCRF4XX (MAVLink's X.25 checksum), in Rust
+HEADER_LEN = 10                   # MAVLink 2: magic, len, incompat, compat, seq, sys, comp, id (3)
+HEADER_LEN_V1 = 6
+CRC_LEN = 2
+SIGNATURE_LEN = M.MAVLINK_SIGNATURE_BLOCK_LEN   # 13: link id, 6-byte timestamp, 6-byte signature
+_HEADER = struct.Struct("<BBBBBBBHB")
+_SIGNATURE_STAMP = struct.Struct("<BQ")          # link id + timestamp, of which 7 bytes are sent
+
+
+def _find(data: bytes, byte: int, start: int) -> int:
+    """Index of the first ``byte`` at or after ``start``, else len(data)."""
+    found = data.find(byte, start)
+    return len(data) if found < 0 else found
+
+
+def _scalar_index(msgtype, name: str) -> int:
+    """Where field ``name`` of ``msgtype`` lands in its wire-order unpacked tuple (pymavlink's
+    decode rule: fields sorted by size on the wire, arrays flattened)."""
+    order = msgtype.orders[msgtype.fieldnames.index(name)]
+    if msgtype.lengths[order] != 1:
+        raise ValueError(f"{msgtype.msgname}.{name} is an array")
+    return sum(msgtype.lengths[:order])
+
+
+class FastMessage:
+    """One message id decoded on the fast path: ``fields`` come out as a tuple, in that order.
+
+    ``handler`` (the caller's: the link keeps its handler method there) receives that tuple;
+    None means the message is only admitted (counted, timed, recorded), never unpacked.
+    """
+
+    __slots__ = ("msgtype", "fields", "handler", "extra", "size", "struct", "zeros", "pick")
+
+    def __init__(self, msgtype: type, fields: tuple[str, ...], handler: Callable | None):
+        self.msgtype, self.fields, self.handler = msgtype, tuple(fields), handler
+        self.extra = bytes([msgtype.crc_extra])
+        self.size = msgtype.unpacker.size
+        self.struct = struct.Struct(msgtype.unpacker.format)
+        self.zeros = bytes(self.size)
+        indices = [_scalar_index(msgtype, name) for name in self.fields]
+        # itemgetter of one index returns the item, not a tuple: always make it a tuple.
+        self.pick = (operator.itemgetter(*indices) if len(indices) > 1
+                     else (lambda values, i=indices[0]: (values[i],)) if indices else None)
+
+    def values_of(self, message) -> tuple:
+        """The same tuple from a message pymavlink decoded."""
+        return tuple(getattr(message, name) for name in self.fields)
+
+
+class FastDecoder:
+    """Splits datagrams into frames, decoding the ``messages`` ids itself (see the module doc).
+
+    ``parser``: the pymavlink MAVLink object that parses everything else (robust parsing on, so
+    that junk is reported rather than raised; no signing key: signatures are the caller's
+    business); a frame it holds from the previous datagram is completed first.
+    """
+
+    def __init__(self, parser: mavlink.MAVLink, messages: list[FastMessage]):
+        self.parser = parser
+        self.messages = {m.msgtype.id: m for m in messages}
+        self.fast_frames = 0
+        """frames decoded here rather than by pymavlink"""
+
+    def parse(self, data: bytes) -> list:
+        """The datagram's content in order: for a fast frame a tuple (FastMessage, frame bytes,
+        source system, source component, field values or None), else pymavlink's message
+        objects (BAD_DATA included)."""
+        out = []
+        parser = self.parser
+        pos, size = 0, len(data)
+        while parser.buf_len() and pos < size:
+            # The frame pymavlink holds from the last datagram: give it exactly what it lacks.
+            need = parser.bytes_needed()
+            out.extend(parser.parse_buffer(data[pos:pos + need]) or ())
+            pos += need
+        if not parser.buf_len():        # pymavlink holds no partial frame: we may cut frames
+            messages = self.messages
+            while size - pos >= 3:
+                marker = data[pos]
+                if marker == M.PROTOCOL_MARKER_V2:
+                    payload_len = data[pos + 1]
+                    payload_end = pos + HEADER_LEN + payload_len
+                    end = payload_end + CRC_LEN + (SIGNATURE_LEN if data[pos + 2] & M.MAVLINK_IFLAG_SIGNED else 0)
+                elif marker == M.PROTOCOL_MARKER_V1:
+                    end = pos + HEADER_LEN_V1 + data[pos + 1] + CRC_LEN
+                else:                   # junk: pymavlink reads up to the next marker as one BAD_DATA
+                    end = min(_find(data, M.PROTOCOL_MARKER_V2, pos + 1), _find(data, M.PROTOCOL_MARKER_V1, pos + 1))
+                    out.extend(parser.parse_buffer(data[pos:end]))
+                    pos = end
+                    continue
+                if end > size:
+                    break               # incomplete: pymavlink keeps it for the next datagram
+                fast = messages.get(data[pos + 7] | data[pos + 8] << 8 | data[pos + 9] << 16) \
+                    if marker == M.PROTOCOL_MARKER_V2 else None
+                if (fast is None or data[pos + 2] & ~M.MAVLINK_IFLAG_SIGNED
+                        or _mcrf4xx(fast.extra, _mcrf4xx(data[pos + 1:payload_end], 0xFFFF))
+                        != data[payload_end] | data[payload_end + 1] << 8):
+                    out.extend(parser.parse_buffer(data[pos:end]) or ())   # exactly one frame
+                else:
+                    values = None
+                    if fast.pick is not None:
+                        if payload_len >= fast.size:
+                            values = fast.pick(fast.struct.unpack_from(data, pos + HEADER_LEN))
+                        else:           # zero-truncated payload (MAVLink 2)
+                            values = fast.pick(fast.struct.unpack(
+                                data[pos + HEADER_LEN:payload_end] + fast.zeros[payload_len:]))
+                    out.append((fast, data[pos:end], data[pos + 5], data[pos + 6], values))
+                    self.fast_frames += 1
+                pos = end
+        if pos < size:
+            out.extend(parser.parse_buffer(data[pos:] if pos else data) or ())
+        return out
+
+
+class AttitudeTargetEncoder:
+    """SET_ATTITUDE_TARGET packed as pymavlink's ``pack(mav)`` would, from ``mav``'s state
+    (seq, source ids, signing); like ``pack``, it advances the signing timestamp, not ``seq``."""
+
+    _payload = struct.Struct(M.MAVLink_set_attitude_target_message.unpacker.format)
+    _extra = bytes([M.MAVLink_set_attitude_target_message.crc_extra])
+    _msg_id = M.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET
+
+    def __init__(self, mav: mavlink.MAVLink):
+        self.mav = mav
+
+    def pack(self, time_boot_ms: int, target_system: int, target_component: int, type_mask: int,
+             q, body_rates, thrust: float) -> bytes:
+        """``q`` (w, x, y, z) [NED/FRD], ``body_rates`` [rad/s; FRD], ``thrust`` [0..1]."""
+        mav = self.mav
+        payload = self._payload.pack(time_boot_ms, q[0], q[1], q[2], q[3], body_rates[0], body_rates[1],
+                                     body_rates[2], thrust, target_system, target_component, type_mask)
+        payload = payload.rstrip(b"\0") or b"\0"       # MAVLink 2 zero truncation, ≥ 1 byte kept
+        signing = mav.signing
+        signed = signing.sign_outgoing
+        frame = _HEADER.pack(M.PROTOCOL_MARKER_V2, len(payload), M.MAVLINK_IFLAG_SIGNED if signed else 0, 0,
+                             mav.seq, mav.srcSystem, mav.srcComponent, self._msg_id & 0xFFFF,
+                             self._msg_id >> 16) + payload
+        crc = _mcrf4xx(self._extra, _mcrf4xx(frame[1:], 0xFFFF))
+        frame += bytes((crc & 0xFF, crc >> 8))
+        if signed:
+            frame += _SIGNATURE_STAMP.pack(signing.link_id, signing.timestamp)[:7]
+            frame += hashlib.sha256(signing.secret_key + frame).digest()[:6]
+            signing.timestamp += 1
+        return frame
