@@ -8,13 +8,15 @@ mix sim-plant sends a companion at 100 Hz (ATTITUDE + LOCAL_POSITION_NED every 1
 GLOBAL_POSITION_INT at 10 Hz, GPS_RAW_INT and EXTENDED_SYS_STATE at 5 Hz, HEARTBEAT and
 SYS_STATUS at 1 Hz, concatenated per tick like sim_plant.endpoint), with the fast decoder and
 with it switched off (every frame through pymavlink, as before issue 15); then
-``send_attitude_target``. Last, the socket calls of a poll on loopback UDP: a datagram read and
-the read that finds the socket empty.
+``send_attitude_target``. Last, the socket reads of a poll on loopback UDP with one datagram
+waiting (what sim-plant sends a vehicle per tick): recvfrom until EAGAIN, as the link does,
+against a single recvmmsg(2) called through ctypes (the standard library has none).
 
-Each figure is the best of ``--repeat`` rounds [µs per call]; the ratio columns compare figures
-of the same run (timings on a shared machine vary 2x between runs).
+Each figure is the best of ``--repeat`` rounds of ``--count`` calls [µs per call]: many short
+rounds (about a millisecond each), so that on a shared machine some of them run without being
+preempted; the ratio columns compare figures of the same run.
 
-    .venv/bin/python bench/link_decode.py [--count 2000] [--repeat 5]
+    .venv/bin/python bench/link_decode.py [--count 100] [--repeat 100]
 """
 from __future__ import annotations
 
@@ -163,8 +165,48 @@ def per_poll(count: int, repeat: int) -> None:
         print(f"  {'send_attitude_target' + (' signed' if signed else ''):<39} {'':8} {send:8.2f}")
 
 
+class Recvmmsg:
+    """recvmmsg(2) through ctypes, for comparison only: the standard library has no recvmmsg.
+    Reads up to ``slots`` datagrams in one system call (Linux)."""
+
+    MSG_DONTWAIT = 0x40
+
+    def __init__(self, sock: socket.socket, slots: int = 8, size: int = 65536):
+        import ctypes
+        import ctypes.util
+
+        class IoVec(ctypes.Structure):
+            _fields_ = [("base", ctypes.c_void_p), ("len", ctypes.c_size_t)]
+
+        class MsgHdr(ctypes.Structure):
+            _fields_ = [("name", ctypes.c_void_p), ("namelen", ctypes.c_uint32), ("iov", ctypes.POINTER(IoVec)),
+                        ("iovlen", ctypes.c_size_t), ("control", ctypes.c_void_p), ("controllen", ctypes.c_size_t),
+                        ("flags", ctypes.c_int)]
+
+        class MMsgHdr(ctypes.Structure):
+            _fields_ = [("hdr", MsgHdr), ("len", ctypes.c_uint)]
+
+        self._ctypes, self.fd, self.slots = ctypes, sock.fileno(), slots
+        self._call = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True).recvmmsg
+        self._buffers = [ctypes.create_string_buffer(size) for _ in range(slots)]
+        self._names = [ctypes.create_string_buffer(28) for _ in range(slots)]   # sockaddr_in6
+        self._iov = (IoVec * slots)(*[IoVec(ctypes.cast(b, ctypes.c_void_p), size) for b in self._buffers])
+        self._msgs = (MMsgHdr * slots)()
+        for i, message in enumerate(self._msgs):
+            message.hdr.name = ctypes.cast(self._names[i], ctypes.c_void_p)
+            message.hdr.iov, message.hdr.iovlen = ctypes.pointer(self._iov[i]), 1
+
+    def drain(self) -> list[bytes]:
+        msgs = self._msgs
+        for message in msgs:
+            message.hdr.namelen = 28
+        count = self._call(self.fd, msgs, self.slots, self.MSG_DONTWAIT, None)
+        return [self._ctypes.string_at(self._buffers[i], msgs[i].len) for i in range(max(count, 0))]
+
+
 def socket_calls(count: int, repeat: int) -> None:
-    """A datagram sent and read on loopback, and the read that finds nothing (EAGAIN)."""
+    """The reads of a poll on loopback: one datagram waiting, drained until the socket is empty
+    (recvfrom until EAGAIN, as UdpPeerSocket does, against one recvmmsg through ctypes)."""
     receiver = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
@@ -173,19 +215,33 @@ def socket_calls(count: int, repeat: int) -> None:
         address = receiver.getsockname()
         datagram = datagrams(1, True)[0]
 
-        def empty_read():
-            try:
-                receiver.recvfrom(65535)
-            except BlockingIOError:
-                pass
+        def recvfrom_drain():
+            read = 0
+            while True:
+                try:
+                    receiver.recvfrom(65535)
+                except BlockingIOError:
+                    return read
+                read += 1
 
-        def send_and_read():
-            sender.sendto(datagram, address)
-            receiver.recvfrom(65535)
+        def timed_drain(drain) -> float:
+            best = float("inf")
+            for _ in range(repeat):
+                spent = 0.0
+                for _ in range(count):
+                    sender.sendto(datagram, address)
+                    start = time.perf_counter()
+                    got = drain()
+                    spent += time.perf_counter() - start
+                    if (got if isinstance(got, int) else len(got)) != 1:
+                        sys.exit("link_decode: a drain did not read exactly the one datagram sent")
+                best = min(best, spent / count)
+            return best * 1e6
 
-        print("socket calls per poll [us]")
-        print(f"  {'sendto + recvfrom (one datagram)':<39} {best_us(send_and_read, count, repeat):8.2f}")
-        print(f"  {'recvfrom finding nothing (EAGAIN)':<39} {best_us(empty_read, count, repeat):8.2f}")
+        print("socket reads per poll, one datagram waiting [us]")
+        print(f"  {'recvfrom until EAGAIN (two calls)':<39} {timed_drain(recvfrom_drain):8.2f}")
+        if sys.platform.startswith("linux"):
+            print(f"  {'recvmmsg via ctypes (one call)':<39} {timed_drain(Recvmmsg(receiver).drain):8.2f}")
     finally:
         receiver.close()
         sender.close()
@@ -194,8 +250,8 @@ def socket_calls(count: int, repeat: int) -> None:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--count", type=int, default=2000, help="calls per round (default 2000)")
-    parser.add_argument("--repeat", type=int, default=5, help="rounds; the best is reported (default 5)")
+    parser.add_argument("--count", type=int, default=100, help="calls per round (default 100)")
+    parser.add_argument("--repeat", type=int, default=100, help="rounds; the best is reported (default 100)")
     args = parser.parse_args(argv)
     if args.count < 1 or args.repeat < 1:
         parser.exit(2, "link_decode: --count and --repeat must be at least 1\n")
