@@ -65,7 +65,7 @@ class FastMessage:
     None means the message is only admitted (counted, timed, recorded), never unpacked.
     """
 
-    __slots__ = ("msgtype", "fields", "handler", "extra", "size", "struct", "zeros", "pick")
+    __slots__ = ("msgtype", "fields", "handler", "extra", "size", "struct", "zeros", "pick", "_attributes")
 
     def __init__(self, msgtype: type, fields: tuple[str, ...], handler: Callable | None):
         self.msgtype, self.fields, self.handler = msgtype, tuple(fields), handler
@@ -74,13 +74,16 @@ class FastMessage:
         self.struct = struct.Struct(msgtype.unpacker.format)
         self.zeros = bytes(self.size)
         indices = [_scalar_index(msgtype, name) for name in self.fields]
-        # itemgetter of one index returns the item, not a tuple: always make it a tuple.
+        # itemgetter/attrgetter of one key return the item, not a tuple: always make it a tuple.
         self.pick = (operator.itemgetter(*indices) if len(indices) > 1
                      else (lambda values, i=indices[0]: (values[i],)) if indices else None)
+        self._attributes = (operator.attrgetter(*self.fields) if len(self.fields) > 1
+                            else (lambda message, name=self.fields[0]: (getattr(message, name),))
+                            if self.fields else (lambda message: ()))
 
     def values_of(self, message) -> tuple:
         """The same tuple from a message pymavlink decoded."""
-        return tuple(getattr(message, name) for name in self.fields)
+        return self._attributes(message)
 
 
 class FastDecoder:
