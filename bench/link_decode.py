@@ -4,7 +4,7 @@ Per message (one frame, CPU only): pymavlink's ``parse_buffer`` against FastDeco
 ATTITUDE and LOCAL_POSITION_NED; the signature check both paths share (MessageSigning.verify);
 SET_ATTITUDE_TARGET packed by pymavlink's ``pack`` against AttitudeTargetEncoder, unsigned and
 signed. Per poll: ``Link.poll`` fed, through an in-memory transport, one datagram a call of the
-mix sim-plant sends a companion at 100 Hz (ATTITUDE + LOCAL_POSITION_NED every 10 ms,
+mix sim-plant sends a companion at 100 Hz, with the tlog recorded as in every companion (ATTITUDE + LOCAL_POSITION_NED every 10 ms,
 GLOBAL_POSITION_INT at 10 Hz, GPS_RAW_INT and EXTENDED_SYS_STATE at 5 Hz, HEARTBEAT and
 SYS_STATUS at 1 Hz, concatenated per tick like sim_plant.endpoint), with the fast decoder and
 with it switched off (every frame through pymavlink, as before issue 15); then
@@ -24,7 +24,9 @@ import argparse
 import os
 import socket
 import sys
+import tempfile
 import time
+from pathlib import Path
 
 from pymavlink.dialects.v20 import common as M
 
@@ -104,9 +106,11 @@ class MemoryTransport:
         pass
 
 
-def make_link(data: list[bytes], signed: bool, fast: bool) -> Link:
+def make_link(data: list[bytes], signed: bool, fast: bool, tlog: Path) -> Link:
+    """A link on ``data`` that records its tlog, as every companion does."""
     transport = MemoryTransport(data)
-    link = Link(None, 1, source_system=1, signing_key=KEY if signed else None, transport=transport)
+    link = Link(None, 1, source_system=1, signing_key=KEY if signed else None, transport=transport,
+                tlog_path=tlog)
     if not fast:
         # Every frame through pymavlink's parser and Link._handle: the path before issue 15.
         link._decoder.parse = lambda data: link._rx.parse_buffer(data) or ()
@@ -144,25 +148,28 @@ def per_message(count: int, repeat: int) -> None:
         print(f"  {label:<31} {slow:8.2f} {fast:8.2f} {slow / fast:6.1f}x")
 
 
-def per_poll(count: int, repeat: int) -> None:
-    print("per Link.poll, 100 Hz datagram mix [us]   pymavlink    fast   ratio")
+def per_poll(count: int, repeat: int, folder: Path) -> None:
+    print("per Link.poll, 100 Hz datagram mix, tlog on [us]  pymavlink    fast   ratio")
     for signed in (False, True):
         # Fresh frames for every call (signed: the replay rule would drop repeats).
         data = datagrams(count * repeat + 1, signed)
-        slow_link, fast_link = make_link(data, signed, False), make_link(data, signed, True)
+        slow_link, fast_link = (make_link(data, signed, fast, folder / f"{signed}_{fast}.tlog")
+                                for fast in (False, True))
         slow = best_us(slow_link.poll, count, repeat)
         fast = best_us(fast_link.poll, count, repeat)
         for link in (slow_link, fast_link):
             if link.counters.accepted < count or link.latest is None:
                 sys.exit(f"link_decode: the link accepted {link.counters.accepted} frames "
                          f"(counters {link.counters}): the benchmark is broken")
+            link.close()
         label = f"poll{' signed' if signed else ''} (one datagram)"
-        print(f"  {label:<39} {slow:8.2f} {fast:8.2f} {slow / fast:6.1f}x")
-        link = make_link(data, signed, True)
+        print(f"  {label:<47} {slow:8.2f} {fast:8.2f} {slow / fast:6.1f}x")
+        link = make_link(data, signed, True, folder / "send.tlog")
         link.poll()
         send = best_us(lambda: link.send_attitude_target((0.01, -0.02, 1.3), (0.1, 0.2, 0.3), 0.55, 1.0),
                        count, repeat)
-        print(f"  {'send_attitude_target' + (' signed' if signed else ''):<39} {'':8} {send:8.2f}")
+        link.close()
+        print(f"  {'send_attitude_target' + (' signed' if signed else ''):<47} {'':8} {send:8.2f}")
 
 
 class Recvmmsg:
@@ -239,9 +246,9 @@ def socket_calls(count: int, repeat: int) -> None:
             return best * 1e6
 
         print("socket reads per poll, one datagram waiting [us]")
-        print(f"  {'recvfrom until EAGAIN (two calls)':<39} {timed_drain(recvfrom_drain):8.2f}")
+        print(f"  {'recvfrom until EAGAIN (two calls)':<47} {timed_drain(recvfrom_drain):8.2f}")
         if sys.platform.startswith("linux"):
-            print(f"  {'recvmmsg via ctypes (one call)':<39} {timed_drain(Recvmmsg(receiver).drain):8.2f}")
+            print(f"  {'recvmmsg via ctypes (one call)':<47} {timed_drain(Recvmmsg(receiver).drain):8.2f}")
     finally:
         receiver.close()
         sender.close()
@@ -257,7 +264,8 @@ def main(argv=None) -> int:
         parser.exit(2, "link_decode: --count and --repeat must be at least 1\n")
     print(f"load average {os.getloadavg()[0]:.2f} (1 min), {args.repeat} rounds of {args.count} calls")
     per_message(args.count, args.repeat)
-    per_poll(args.count, args.repeat)
+    with tempfile.TemporaryDirectory(prefix="link-decode-") as folder:
+        per_poll(args.count, args.repeat, Path(folder))
     socket_calls(args.count, args.repeat)
     return 0
 
