@@ -8,12 +8,13 @@ fields of a few telemetry messages and one SET_ATTITUDE_TARGET, so for those:
   (with the message's crc_extra; fastcrc, which pymavlink itself requires and uses) and unpacks
   the payload with a :class:`struct.Struct` precompiled from pymavlink's own message definition
   (a MAVLink 2 payload cut short by zero truncation is padded with zeros first, as the spec and
-  pymavlink do). Everything else - other message ids, bad CRCs, junk, MAVLink 1, frames split
-  across datagrams - goes through pymavlink exactly as before, which stays the reference: a
-  datagram is only taken frame by frame while pymavlink's parser holds no partial data, and a
-  frame handed to pymavlink is cut at the boundary pymavlink itself would find, so the messages
-  and BAD_DATA that come out are the ones pymavlink alone would yield, in the same order
-  (tests/test_fast_mavlink.py).
+  pymavlink do). Everything else - other message ids, bad CRCs, bad incompat flags, junk,
+  MAVLink 1, a frame split across datagrams (or serial reads) - goes through pymavlink as
+  before, which stays the reference: every piece handed to it is cut where pymavlink itself
+  would cut (a whole frame by its length byte, a run of junk up to the next start marker, to a
+  frame it holds from the last read exactly the bytes it still needs), and the fast path only
+  runs while pymavlink holds nothing, so the messages and BAD_DATA that come out are the ones
+  pymavlink alone would yield, in the same order (tests/test_fast_mavlink.py).
 - :class:`AttitudeTargetEncoder` packs SET_ATTITUDE_TARGET byte for byte as pymavlink's ``pack``
   does (trailing zeros stripped, header, CRC with crc_extra, and with signing the 13-byte block:
   link id, 48-bit timestamp [10 µs since 2015-01-01], the first 6 bytes of SHA-256(key + frame

@@ -2,7 +2,8 @@
 
 The key (32 bytes) comes from a file (32 raw bytes or 64 hex digits), from the file named by
 $BLF_MAVLINK_KEY_FILE, or from $BLF_MAVLINK_KEY (64 hex digits) - never from a command line,
-where every user of the machine could read it.  Outgoing frames are signed by pymavlink;
+where every user of the machine could read it.  Outgoing frames are signed by pymavlink (the
+companion's setpoints by :mod:`blf_companion.fast_mavlink`, byte for byte the same way);
 incoming ones are verified here (:class:`MessageSigning`), because pymavlink's own check records
 a stream's timestamp before checking the signature, so a single forged frame with a far-future
 timestamp would lock the real sender out.
