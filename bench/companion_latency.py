@@ -2,7 +2,9 @@
 
 Flies configs/paper_3quads.yaml through sim_plant (real time) with three blf-companion processes
 on loopback, then reads every setpoint's latency (sample_age_ms) and the control step's wall
-time (compute_us) from the controller logs, and prints p50 / p99 per vehicle and overall.
+time (compute_us) from the controller logs, and prints p50 / p99 per vehicle and overall, with
+each companion's CPU per control step in TRACK (every thread of its process; companion_<id>.json
+track_cpu).
 
     .venv/bin/python bench/companion_latency.py [--duration 20] [--speed 1] [--out DIR]
 
@@ -11,6 +13,9 @@ Goal (issue 4): p50 <= 0.2 ms, p99 <= 1 ms on the development machine with three
 from __future__ import annotations
 
 import argparse
+import json
+import math
+import os
 import subprocess
 import sys
 import tempfile
@@ -65,20 +70,24 @@ def main() -> int:
                 process.terminate()
                 process.wait(timeout=10)
     print(f"run folder: {out}; companion exit codes {codes}")
-    all_latency, all_compute = [], []
+    all_latency, all_compute, cpu_per_step_ms = [], [], []
     for v in mission["vehicles"]:
+        track_cpu = json.loads((out / f"companion_{v['id']}.json").read_text()).get("track_cpu") or {}
+        cpu_per_step_ms.append(track_cpu.get("cpu_per_step_ms", math.nan))
         log = load_log(controller_log_path(out, v["id"]))
         latency, compute = log["sample_age_ms"], log["compute_us"]
         all_latency.append(latency)
         all_compute.append(compute)
         print(f"vehicle {v['id']}: {len(log)} setpoints, latency p50 {np.percentile(latency, 50):.3f} ms "
               f"p99 {np.percentile(latency, 99):.3f} ms max {latency.max():.3f} ms; control step "
-              f"p50 {np.percentile(compute, 50):.1f} us p99 {np.percentile(compute, 99):.1f} us")
+              f"p50 {np.percentile(compute, 50):.1f} us p99 {np.percentile(compute, 99):.1f} us; "
+              f"CPU per step {cpu_per_step_ms[-1]:.3f} ms")
     latency, compute = np.concatenate(all_latency), np.concatenate(all_compute)
     print(f"all: {latency.size} setpoints, telemetry received -> setpoint sent p50 "
           f"{np.percentile(latency, 50):.3f} ms, p99 {np.percentile(latency, 99):.3f} ms "
           f"(goal p50 <= 0.2 ms, p99 <= 1 ms); control step p50 {np.percentile(compute, 50):.1f} us, "
-          f"p99 {np.percentile(compute, 99):.1f} us")
+          f"p99 {np.percentile(compute, 99):.1f} us; companion CPU per step mean {np.mean(cpu_per_step_ms):.3f} ms "
+          f"(load average {os.getloadavg()[0]:.2f})")
     return 0 if all(code == 0 for code in codes) else 1
 
 
