@@ -21,7 +21,8 @@ Phases (one at a time, logged at INFO):
     END         end_action: land (then the disarm) or hold
     FAILSAFE    a fault (breach, lost neighbour, non-finite input): Hold or Land commanded
     HANDED_BACK the autopilot flies by itself; the companion keeps publishing and logging
-                until mission end or a signal
+                until mission end or a signal (before mission time zero: until the Hold/Land
+                is confirmed)
     DONE
 
 A driver calls :meth:`VehicleFlight.begin` once, then per iteration
@@ -676,7 +677,10 @@ class VehicleFlight:
             self.enter(Phase.HANDED_BACK)
 
     def _handed_back(self, now: float) -> None:
-        if self.t0_autopilot_s is not None and self.mission_time_s >= self.duration_s:
+        # Before mission time zero there is no mission to wait out: a confirmed Hold/Land ends the
+        # flight (the autopilot keeps the vehicle); after it, the flight ends with the mission.
+        before_start = self.t0_autopilot_s is None and self.offboard.handed_back
+        if before_start or (self.t0_autopilot_s is not None and self.mission_time_s >= self.duration_s):
             self.finish(self.status if self.status is not FlightStatus.RUNNING else FlightStatus.FAILSAFE, EXIT_FAILED)
 
     def _end(self, now: float) -> None:

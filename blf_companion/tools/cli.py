@@ -84,6 +84,7 @@ def _fleet_parser() -> argparse.ArgumentParser:
     run.add_argument("--unsigned", action="store_true",
                      help="no MAVLink signing, no record authentication (a warning says so): any "
                           "process on the machine can then command the vehicles")
+    _add_neighbour_link_flags(run)
 
     sim = sub.add_parser(
         "simulate", help="fly the mission offline: the companions' own flight logic over sim_plant, in lockstep",
@@ -300,9 +301,41 @@ def _comparison_variant(variant: str, mission_variant: str) -> str:
     return PAPER if variant == REGULARIZED else REGULARIZED
 
 
+def _add_neighbour_link_flags(run: argparse.ArgumentParser) -> None:
+    """``blf-fleet run``'s neighbour-link flags: Zenoh's transport and kernel-level loss."""
+    run.add_argument("--zenoh-transport", choices=("tcp", "udp"), default="tcp",
+                     help="Zenoh's links between the vehicles, on 127.0.0.1: tcp (default; a lost "
+                          "segment is sent again, late) or udp (unicast datagrams: a lost one is gone, "
+                          "as on a radio)")
+    run.add_argument("--neighbour-loss-kernel", type=float, default=None, metavar="P",
+                     help="fly the fleet in a private network namespace (its own loopback; the host's "
+                          "network and firewall untouched) where the kernel (nftables, numgen random) "
+                          "drops each vehicle's Zenoh packets with probability P in [0, 1), per vehicle "
+                          "and packet; the counts go to run.json. Needs root and nft; one vehicle per "
+                          "companion process; SITL autopilots only")
+
+
+def _neighbour_loss_refusal(args, mission) -> str | None:
+    """Why ``--neighbour-loss-kernel`` cannot be honoured (one line), or None."""
+    from . import netns
+    if args.neighbour_loss_kernel is None:
+        return None
+    if not 0.0 <= args.neighbour_loss_kernel < 1.0:
+        return "--neighbour-loss-kernel must be in [0, 1)"
+    why = netns.unavailable()
+    if why is not None:
+        return f"--neighbour-loss-kernel {why}"
+    if mission.autopilots != "sitl":
+        return "--neighbour-loss-kernel: external autopilots are outside the fleet's private network namespace"
+    if args.vehicles_per_process != 1:
+        return "--neighbour-loss-kernel tells vehicles apart by process: needs --vehicles-per-process 1"
+    return None
+
+
 def _run(args) -> int:
     from ..signing import SigningKeyError
     from .fleet import PortsTaken, run_fleet
+    from .netns import KernelLossError
 
     mission, _ = _load(args.config)
     if mission is None:
@@ -315,6 +348,10 @@ def _run(args) -> int:
         return EXIT_BAD_INPUT
     if args.unsigned and args.key_file is not None:
         error("--unsigned and --key-file exclude each other")
+        return EXIT_BAD_INPUT
+    refusal = _neighbour_loss_refusal(args, mission)
+    if refusal is not None:
+        error(refusal)
         return EXIT_BAD_INPUT
     out = args.out or _default_run_dir(mission, "run")
     needed = estimated_bytes(mission, SITL_PARTS) + (0 if args.no_compare else estimated_bytes(mission, SIM_PARTS))
@@ -331,9 +368,13 @@ def _run(args) -> int:
         return run_fleet(mission, config, out, speed=args.speed, port_base=args.port_base,
                          compare_offline=not args.no_compare, quiet=args.quiet,
                          vehicles_per_process=args.vehicles_per_process, key_file=args.key_file,
-                         unsigned=args.unsigned)
+                         unsigned=args.unsigned, transport=args.zenoh_transport,
+                         neighbour_loss_kernel=args.neighbour_loss_kernel)
     except (PortsTaken, SigningKeyError) as problem:
         error(str(problem))
+        return EXIT_BAD_INPUT
+    except KernelLossError as problem:
+        error(f"--neighbour-loss-kernel: {problem}")
         return EXIT_BAD_INPUT
     except OSError as problem:        # writing the run folder's first files (key, config): nothing started
         error(f"--out {out}: {problem.strerror or problem}")

@@ -44,6 +44,7 @@ from ..protocol import COMPANION_PORT_BASE, GCS_PORT
 from ..record_seal import RecordSeal, load_fleet_key, new_key_file
 from ..runlog import (CONFIG_FILE, EventKind, FlightStatus, controller_log_path, figure, fleet_outcome,
                       last_logged_time, make_event, read_json_or_none, write_run_info)
+from . import netns
 
 MESH_MAX_VEHICLES = 5          # above this, a router instead of a full mesh of peers
 STOP_GRACE_S = 20.0            # wall time a companion gets to hold/land and exit after SIGINT
@@ -85,9 +86,10 @@ def _plant_listen_base(port_base: int, vehicles: int) -> int:
     return port_base + max(40, vehicles)
 
 
-def free_tcp_ports(count: int) -> list[int]:
-    """``count`` distinct TCP ports on 127.0.0.1 that were free a moment ago."""
-    sockets = [socket.socket() for _ in range(count)]
+def free_tcp_ports(count: int, kind: int = socket.SOCK_STREAM) -> list[int]:
+    """``count`` distinct TCP (or, with ``kind`` SOCK_DGRAM, UDP) ports on 127.0.0.1 that were
+    free a moment ago."""
+    sockets = [socket.socket(socket.AF_INET, kind) for _ in range(count)]
     try:
         for s in sockets:
             s.bind(("127.0.0.1", 0))
@@ -113,12 +115,15 @@ class Child:
     argv: list[str]
     log_path: Path
     process: subprocess.Popen | None = None
+    gid: int | None = None
+    """group id to run with (None: the launcher's); kernel-level neighbour loss tells the
+    companions' packets apart by it (netns.vehicle_gid)"""
 
     def start(self) -> None:
         with open(self.log_path, "ab") as log:
             self.process = subprocess.Popen(self.argv, stdout=log, stderr=subprocess.STDOUT,
                                             stdin=subprocess.DEVNULL, start_new_session=True,
-                                            preexec_fn=_die_with_parent)
+                                            preexec_fn=_die_with_parent, group=self.gid)
 
     @property
     def returncode(self) -> int | None:
@@ -187,23 +192,25 @@ def _wait_for_router(plan: FleetPlan, timeout_s: float = ROUTER_START_TIMEOUT_S)
 
 
 def plan_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: float,
-               port_base: int, vehicles_per_process: int = 1, key_file: Path | None = None) -> FleetPlan:
+               port_base: int, vehicles_per_process: int = 1, key_file: Path | None = None,
+               transport: str = "tcp") -> FleetPlan:
     """The processes of a run: Zenoh layout, the plant (SITL missions) and the companions (one
     process per vehicle; with a router, up to ``vehicles_per_process`` vehicles per process).
     ``key_file``: the run's key, signing MAVLink (plant and companions) and authenticating the
-    neighbour records (None: unsigned)."""
+    neighbour records (None: unsigned). ``transport``: Zenoh's link protocol on 127.0.0.1,
+    "tcp" or "udp" (unicast datagrams: a lost one is not sent again)."""
     python = sys.executable
     ids = mission.vehicle_ids
-    ports = free_tcp_ports(len(ids) + 1)
+    ports = free_tcp_ports(len(ids) + 1, socket.SOCK_DGRAM if transport == "udp" else socket.SOCK_STREAM)
     router = None
     if len(ids) > MESH_MAX_VEHICLES:
-        router_endpoint = f"tcp/127.0.0.1:{ports[-1]}"
+        router_endpoint = f"{transport}/127.0.0.1:{ports[-1]}"
         router = Child("router", [python, "-m", "blf_companion.tools.router", "--listen", router_endpoint],
                        run_dir / "router.log")
         zenoh_args = {vid: ["--zenoh-connect", router_endpoint, "--zenoh-mode", "client"] for vid in ids}
         watch = BusConfig(connect=[router_endpoint], mode="client")
     else:
-        endpoints = {vid: f"tcp/127.0.0.1:{port}" for vid, port in zip(ids, ports)}
+        endpoints = {vid: f"{transport}/127.0.0.1:{port}" for vid, port in zip(ids, ports)}
         zenoh_args = {vid: ["--zenoh-listen", endpoints[vid]]
                       + [a for j in ids if j != vid for a in ("--zenoh-connect", endpoints[j])] for vid in ids}
         watch = BusConfig(connect=list(endpoints.values()), mode="peer")
@@ -401,19 +408,25 @@ def run_key(run_dir: Path, key_file: Path | None, unsigned: bool) -> Path | None
 
 def run_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: float = 1.0,
               port_base: int = COMPANION_PORT_BASE, compare_offline: bool = True, quiet: bool = False,
-              vehicles_per_process: int = 1, key_file: Path | None = None, unsigned: bool = False) -> int:
+              vehicles_per_process: int = 1, key_file: Path | None = None, unsigned: bool = False,
+              transport: str = "tcp", neighbour_loss_kernel: float | None = None) -> int:
     """Fly ``mission`` with real processes; write the run folder and the report; return the exit status.
 
     Signed by default: MAVLink and the neighbour records use ``key_file``, else a fresh per-run
     key (see run_key). Raises PortsTaken, before starting anything, if a UDP port the fleet
-    binds is in use."""
+    binds is in use. ``transport``: Zenoh's links ("tcp" or "udp"). ``neighbour_loss_kernel``
+    (a probability; needs root and nft, see netns.unavailable): the fleet flies in a private
+    network namespace where the kernel drops each vehicle's Zenoh packets with it (netns)."""
     from .report import REAL_TIME_TOLERANCE, write_report
     from .simulate import simulate
 
     run_dir.mkdir(parents=True, exist_ok=True)
     key_path = run_key(run_dir, key_file, unsigned)
+    if neighbour_loss_kernel is not None:
+        netns.enter_private_network()        # before any socket: every child is born in it
     plan = plan_fleet(mission, mission_path.resolve(), run_dir.resolve(), speed=speed, port_base=port_base,
-                      vehicles_per_process=vehicles_per_process, key_file=key_path)
+                      vehicles_per_process=vehicles_per_process, key_file=key_path, transport=transport)
+    kernel_loss = None if neighbour_loss_kernel is None else impair_neighbours(plan, neighbour_loss_kernel)
     bound = [*plan.network.get("companions", {}).values(), *plan.network.get("plant", {}).values()]
     taken = taken_udp_ports(bound)
     if taken:
@@ -428,7 +441,9 @@ def run_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: flo
                                                      status=status, events=events),
                                  "network": plan.network, "signed": key_path is not None,
                                  "processes": {c.name: c.process.pid for c in children if c.process is not None},
-                                 **({"progress": progress} if progress else {})}, fail_soft=True)
+                                 **({"progress": progress} if progress else {}),
+                                 **({"neighbour_loss_kernel": {**kernel_loss, "packets": netns.counters()}}
+                                    if kernel_loss else {})}, fail_soft=True)
 
     children = [c for c in (plan.router, plan.plant) if c is not None] + plan.companion_processes
     note_run(FlightStatus.RUNNING.value)
@@ -520,6 +535,18 @@ def run_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: flo
     if interrupted:
         return EXIT_INTERRUPTED
     return EXIT_OK if status is FlightStatus.COMPLETED and not metrics["unwritten"] else EXIT_FAILED
+
+
+def impair_neighbours(plan: FleetPlan, probability: float) -> dict:
+    """Kernel-level neighbour loss for ``plan`` (already inside its private network namespace):
+    each companion runs with its vehicle's group id, and nftables drops that vehicle's Zenoh
+    packets with ``probability`` (netns). Returns run.json's ``neighbour_loss_kernel`` (without
+    its counters)."""
+    for vid, child in plan.companions.items():
+        child.gid = netns.vehicle_gid(vid)
+    ports = [int(endpoint.rsplit(":", 1)[1]) for endpoint in plan.network["zenoh"].values()]
+    netns.install(list(plan.companions), ports, probability)
+    return {"probability": probability, "zenoh_ports": ports}
 
 
 def _fleet_status(plan: FleetPlan, run_dir: Path, events: list) -> str:
