@@ -14,6 +14,7 @@ from .companion import log, resolve_options, run, run_several
 from .flight import VehicleTag
 from .flight import EXIT_BAD_INPUT
 from .outdir import COMPANION_PARTS, OutputDirError, check_output_dir, estimated_bytes
+from .runlog import drop_ballast, reserve_ballast
 from .link_urls import parse_link_url
 from .mission import MissionError, load_mission
 from .signing import SigningKeyError
@@ -161,9 +162,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"blf-companion: --vehicle: {error.args[0]}", file=sys.stderr)
         return EXIT_BAD_INPUT
     log_dir = options[vehicle_ids[0]].log_dir
+    needed = estimated_bytes(mission, COMPANION_PARTS, duration_s=args.duration, vehicles=len(vehicle_ids),
+                             report=False)
     try:
-        check_output_dir(log_dir, estimated_bytes(mission, COMPANION_PARTS, duration_s=args.duration,
-                                                  vehicles=len(vehicle_ids), report=False), "--log-dir")
+        check_output_dir(log_dir, needed, "--log-dir")
     except OutputDirError as error:
         print(f"blf-companion: {error}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -177,6 +179,7 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGINT, request_stop)
     signal.signal(signal.SIGTERM, request_stop)
+    reserve_ballast(log_dir, needed, f"companion_{vehicle_ids[0]}")   # a disk that fills loses <= 1 s of log
     try:
         if len(vehicle_ids) == 1:
             return run(mission, vehicle_ids[0], options[vehicle_ids[0]], stop=stop)
@@ -186,6 +189,8 @@ def main(argv: list[str] | None = None) -> int:
         # One line on stderr (the log's stream handler) and in companion_<id>.log.
         log.error("cannot open the autopilot link(s) %s: %s", urls, error.strerror or error)
         return EXIT_BAD_INPUT
+    finally:
+        drop_ballast()
 
 
 def entry_point() -> None:

@@ -234,6 +234,7 @@ class VehicleFlight:
         self._prefetched: tuple = (math.nan, None)     # (mission time, reference) sampled ahead
         self._last_t = math.nan
         self._policy_command = None
+        self._stop_command = None                        # the Hold/Land a signal commanded
         self._flags = StatusFlags(0)
         self._connects_seen = 0
         self._phase_handlers = {
@@ -701,16 +702,29 @@ class VehicleFlight:
             self.event(EventKind.STOP, f"signal: {action}")
             # Its flags stay: the fleet stops together, and a neighbour seen holding first would
             # turn the others' clean stop into a fail-safe.
-            (self.offboard.land if action is HandBack.LAND else self.offboard.hold)()
+            self._stop_command = (self.offboard.land if action is HandBack.LAND else self.offboard.hold)()
             self.enter(Phase.STOPPING)
         else:
             self.event(EventKind.STOP, f"signal in phase {self.phase.value}")
             self._finish_stopped()
 
     def _stopping(self, now: float) -> None:
-        if self.offboard.handed_back or self.offboard.state in (OffboardState.FAILED, OffboardState.LANDING) \
-                or now - self.phase_since_s > STOP_TIMEOUT_S:
-            self._finish_stopped()
+        """Wait (up to STOP_TIMEOUT_S) for a HEARTBEAT to confirm the stop's Hold (AUTO.LOITER) or
+        Land (AUTO.LAND, or disarmed), then end with a STOP_ACK event saying which it was."""
+        command, state, status = self._stop_command, self.offboard.state, self.link.status
+        landing = state is OffboardState.LANDING and command.accepted and (
+            status.in_mode(PX4_AUTO, PX4_AUTO_LAND) or not status.armed)
+        if self.offboard.handed_back or landing:
+            self.event(EventKind.STOP_ACK, f"{command.label} confirmed")
+        elif state is OffboardState.FAILED:
+            self.event(EventKind.STOP_ACK, f"{command.label} failed: {self.offboard.failure}", logging.ERROR)
+        elif now - self.phase_since_s > STOP_TIMEOUT_S:
+            answer = command.result.value if command.done else "no COMMAND_ACK"
+            self.event(EventKind.STOP_ACK, f"{command.label} not confirmed within {STOP_TIMEOUT_S:g} s ({answer})",
+                       logging.ERROR)
+        else:
+            return
+        self._finish_stopped()
 
     def _finish_stopped(self) -> None:
         if self.status is FlightStatus.RUNNING:

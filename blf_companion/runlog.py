@@ -23,6 +23,7 @@ angles (roll about x, pitch about y, yaw about z), as in the paper and all contr
 from __future__ import annotations
 
 import enum
+import errno
 import json
 import logging
 import math
@@ -177,6 +178,7 @@ class EventKind(enum.StrEnum):
     LINK_RESTORED = "link_restored"
     MARGIN_WARNING = "margin_warning"  # a barrier margin fell below companion.margin_warning
     STOP = "stop"                      # a signal (or a stop request) in flight
+    STOP_ACK = "stop_ack"              # that stop's Hold/Land confirmed (or not) by a HEARTBEAT
     BREACH = "breach"                  # a barrier breach seen by the offline run
     ABORTED = "aborted"                # the run (not one vehicle) could not go on
     FAULT = "fault"                    # a fault injected into an offline run
@@ -290,15 +292,68 @@ def variant_dirs(run_dir: str | os.PathLike) -> list[Path]:
 # Writer
 # ----------------------------------------------------------------------------------------
 
+BALLAST_PREFIX = ".ballast-"
+"""a process's reserve file in its output folder: ``.ballast-<name>`` (the report ignores it)"""
+_ballast: Path | None = None       # this process's reserve file, until released
+
+
+def reserve_ballast(folder: Path, size_bytes: int, name: str) -> bool:
+    """Reserve ``size_bytes`` [B] of ``folder``'s file system for this process's logs: a file
+    ``.ballast-<name>`` allocated now and unlinked at the first ENOSPC a FailSoftFile meets
+    (:func:`release_ballast`), so the logs go on where the disk filled under them; removed at a
+    clean exit (:func:`drop_ballast`). Size it from the mission (outdir.estimated_bytes: the rest of
+    the flight must fit in it). Best effort: returns False (and reserves nothing) if the disk
+    cannot take it."""
+    global _ballast
+    path = Path(folder) / f"{BALLAST_PREFIX}{name}"
+    try:
+        with open(path, "wb") as reserve:
+            os.posix_fallocate(reserve.fileno(), 0, max(int(size_bytes), 1))
+    except OSError as error:
+        log.warning("%s: no room for a %.1f MB log reserve (%s): a disk that fills loses the logs from there on",
+                    path, size_bytes / 1e6, error.strerror or error)
+        path.unlink(missing_ok=True)
+        return False
+    _ballast = path
+    return True
+
+
+def release_ballast() -> bool:
+    """Unlink this process's reserve (the disk is full); True if there was one to release."""
+    global _ballast
+    if _ballast is None:
+        return False
+    path, _ballast = _ballast, None
+    try:
+        size = path.stat().st_size
+        path.unlink()
+    except OSError:
+        return False
+    log.error("the disk is full: released the log reserve %s (%.1f MB); the logs go on", path, size / 1e6)
+    return True
+
+
+def drop_ballast() -> None:
+    """Remove the reserve at a clean exit (quietly)."""
+    global _ballast
+    if _ballast is not None:
+        _ballast.unlink(missing_ok=True)
+        _ballast = None
+
+
 class FailSoftFile:
     """A buffered output file that never raises once open is attempted: a full disk, an I/O
     error or a vanished mount must not stop a flight or a plant.
 
-    The first OSError (on open, write, flush or close) stops the writing for good: it is logged
-    once, kept in ``error``, and from then on ``lost`` counts every item (row, frame) given to
-    :meth:`write`, plus those written since the last successful flush (they may not have reached
-    the disk: an upper bound). Flushed to the OS when a write finds the last flush at least
-    ``flush_interval_s`` of wall time old (``clock``: monotonic [s]), and on :meth:`close`.
+    The first ENOSPC while this process holds a log reserve (:func:`reserve_ballast`) releases it
+    and retries the flush: the file goes on, and what was written since the last successful
+    flush counts as lost (an upper bound: the text layer may have dropped one chunk of it), so at
+    most ``flush_interval_s`` of rows. Otherwise the first OSError (on open, write, flush or
+    close) stops the writing for good: it is logged once, kept in ``error``, and from then on
+    ``lost`` counts every item (row, frame) given to :meth:`write`, plus those written since the
+    last successful flush (they may not have reached the disk: an upper bound). Flushed to the OS
+    when a write finds the last flush at least ``flush_interval_s`` of wall time old (``clock``:
+    monotonic [s]), and on :meth:`close`.
     """
 
     def __init__(self, path: str | os.PathLike, binary: bool, flush_interval_s: float = 1.0,
@@ -326,7 +381,8 @@ class FailSoftFile:
         try:
             self._file.write(data)
         except OSError as exc:
-            self._fail(exc, items)
+            if not self._resumed(exc, items):
+                self._fail(exc, items)
             return
         self._pending += items
         if self._clock() - self._last_flush >= self._flush_interval_s:
@@ -339,10 +395,27 @@ class FailSoftFile:
         try:
             self._file.flush()
         except OSError as exc:
-            self._fail(exc)
+            if not self._resumed(exc):
+                self._fail(exc)
             return
         self._pending = 0
         self._last_flush = self._clock()
+
+    def _resumed(self, exc: OSError, items: int = 0) -> bool:
+        """A full disk and a reserve to release: release it, flush again; True if that worked
+        (the items since the last good flush, ``items`` included, are counted as lost)."""
+        if exc.errno != errno.ENOSPC or not release_ballast():
+            return False
+        try:
+            self._file.flush()
+        except OSError:
+            return False
+        self.lost += self._pending + items
+        log.error("%s: the disk was full; up to %d item(s) since the last flush lost, the log goes on",
+                  self.path, self._pending + items)
+        self._pending = 0
+        self._last_flush = self._clock()
+        return True
 
     def close(self) -> None:
         """Flush and close (idempotent)."""

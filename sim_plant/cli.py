@@ -12,6 +12,12 @@ in OFFBOARD, or a COMMAND_LONG MAV_CMD_USER_1 (31010) with param1 = 1 to any veh
 instant is mission time zero; each vehicle then sends NAMED_VALUE_INT "REL_MS" (value = the
 release time in the time_boot_ms clock) at 1 Hz. Details: sim_plant/plant.py.
 
+Started by ``blf-fleet run``, the plant gets SIGTERM when the launcher dies (PR_SET_PDEATHSIG),
+together with the companions, which hand their vehicles to Hold on it: an orphaned plant (its
+parent gone) therefore outlives the launcher until no vehicle has been in OFFBOARD for one
+HEARTBEAT period (so the companions can see their Holds confirmed), at most ORPHAN_LINGER_S,
+and says so in plant_summary.json (``launcher_lost``).
+
 Signing: the 32-byte key comes from ``--signing-key-file PATH`` (32 raw bytes or 64 hex digits),
 else from the file named by $BLF_MAVLINK_KEY_FILE, else from $BLF_MAVLINK_KEY (64 hex digits);
 never from the command line itself. Exit codes: 0 clean stop (Ctrl-C / SIGTERM / --duration),
@@ -23,9 +29,11 @@ import argparse
 import dataclasses
 import logging
 import math
+import os
 import signal
 import sys
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -33,10 +41,11 @@ import numpy as np
 from blf_companion.control.attitude import InnerAttitudeLoop
 from blf_companion.mission import DEFAULT_RATES_HZ
 from blf_companion.outdir import PLANT_PARTS, OutputDirError, check_output_dir, estimated_bytes
+from blf_companion.runlog import drop_ballast, reserve_ballast
 from blf_companion.protocol import AUTOPILOT_PORT_BASE, COMPANION_PORT_BASE, GCS_PORT
 from blf_companion.signing import KEY_FILE_ENV, KEY_HEX_ENV, load_signing_key
 from blf_companion.version import package_version
-from sim_plant.autopilot import AutopilotParams
+from sim_plant.autopilot import AutopilotParams, FlightMode
 from sim_plant.dynamics import FleetParams, FleetState, QuadcopterFleet
 from sim_plant.plant import NetworkConfig, Plant, PlantConfig, VehicleIdentity
 from sim_plant.serial_port import SerialPort
@@ -45,6 +54,8 @@ from sim_plant.telemetry import Home
 log = logging.getLogger("sim_plant")
 
 GROUND_SPACING_M = 2.0
+ORPHAN_LINGER_S = 3.0         # an orphaned plant runs on at most this long [s; wall]
+ORPHAN_SETTLED_S = 1.0        # ... and stops once no vehicle was in OFFBOARD for this long (a HEARTBEAT period)
 
 # --vehicles N: the paper's quadcopter (m = 1.47 kg, Ixx = Iyy = 0.01152, Izz = 0.0218 kg m²) with
 # the limits and inner-loop settings of configs/paper_3quads.yaml (and the mission defaults): a
@@ -246,8 +257,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"sim-plant: {exc}", file=sys.stderr)
         return 2
     stop = threading.Event()
+    parent = os.getppid()
 
     def request_stop(signum, _frame):
+        if signum == signal.SIGTERM and os.getppid() != parent:      # the launcher died
+            threading.Thread(target=outlive_launcher, args=(plant, stop), daemon=True).start()
+            return
         log.info("%s: stopping", signal.Signals(signum).name)
         stop.set()
 
@@ -259,13 +274,41 @@ def main(argv: list[str] | None = None) -> int:
         plant.close()
         print(f"sim-plant: {exc}", file=sys.stderr)
         return 2
+    if args.log_dir is not None:              # a disk that fills loses <= 1 s of the plant's logs
+        reserve_ballast(args.log_dir, _log_bytes(args), "plant")
     try:
         plant.run(stop, until_s=args.duration)
     finally:
         for port in serial_ports:
             port.close()
         plant.close()
+        drop_ballast()
     return 0
+
+
+def outlive_launcher(plant: Plant, stop: threading.Event, linger_s: float = ORPHAN_LINGER_S,
+                     settled_s: float = ORPHAN_SETTLED_S) -> None:
+    """The launcher is gone (SIGTERM from PR_SET_PDEATHSIG, the parent changed): keep flying until
+    no vehicle has been in OFFBOARD for ``settled_s`` (its companion's Hold/Land took and a
+    HEARTBEAT has shown it), at most ``linger_s`` [s; wall]; then stop the plant. What it saw goes
+    into plant_summary.json as ``launcher_lost``."""
+    log.warning("SIGTERM and the launcher is gone: running on until every vehicle is out of OFFBOARD "
+                "(at most %g s)", linger_s)
+    start = time.monotonic()
+    t_lost, settled_since = plant.t, None
+    while not stop.wait(0.02):               # a bounded watch on the plant's modes, 50 Hz
+        now = time.monotonic()
+        in_offboard = bool(np.any(plant.autopilot.mode == FlightMode.OFFBOARD))
+        settled_since = None if in_offboard else (settled_since or now)
+        if now - start >= linger_s or (settled_since is not None and now - settled_since >= settled_s):
+            break
+    modes = {str(v.vehicle_id): {"mode": plant.autopilot.flight_mode(i).name, "armed": bool(plant.autopilot.armed[i])}
+             for i, v in enumerate(plant.vehicles)}
+    plant.summary_extra["launcher_lost"] = {"t_s": t_lost, "lingered_s": round(time.monotonic() - start, 3),
+                                            "all_out_of_offboard": settled_since is not None, "vehicles": modes}
+    log.warning("stopping %.2f s after the launcher: %s", time.monotonic() - start,
+                ", ".join(f"{vid} {m['mode']}" for vid, m in modes.items()))
+    stop.set()
 
 
 def open_serial_ports(plant: Plant, specs: list[str]) -> list[SerialPort]:

@@ -189,6 +189,7 @@ class Plant(FleetSim):
         self._log_budget = [[-math.inf, 0] for _ in range(n)]    # per vehicle: window start, lines
         self._suppressed_lines = 0
         self._heard: set[tuple[int, int, int]] = set()
+        self.summary_extra: dict = {}    # more top-level keys for plant_summary.json (cli: launcher_lost)
         self._setpoint_logs: list[CsvLog] = []
         # Per vehicle: (time_boot_ms, wall time) of the last telemetry samples sent, newest last,
         # so a SET_ATTITUDE_TARGET stamped with a sample's time_boot_ms gives the loop latency.
@@ -666,6 +667,7 @@ class Plant(FleetSim):
             for i, v in enumerate(self.vehicles)}}
         summary["log_lost"] = {csv_log.path.name: csv_log.rows_lost
                                for csv_log in self._setpoint_logs + self._csv_logs if csv_log.rows_lost}
+        summary.update(self.summary_extra)
         path = self.config.log_dir / PLANT_SUMMARY_FILE
         tmp = path.with_suffix(".tmp")
         try:

@@ -402,6 +402,35 @@ def test_stop_request_in_flight_holds_and_exits_zero(tmp_path):
     assert modes(flight.link)[-1] == (PX4_AUTO, PX4_AUTO_LOITER)
     assert flight.companion.phase is F.Phase.DONE
     assert (flight.companion.status, flight.companion.exit_code) == ("stopped", 0)
+    acks = [e["detail"] for e in flight.companion.events if e["kind"] == "stop_ack"]
+    assert acks == ["hold confirmed"]                  # the HEARTBEAT showed AUTO.LOITER
+
+
+@pytest.mark.parametrize("action, answer", [("hold", M.MAV_RESULT_DENIED), ("land", None)])
+def test_a_stop_whose_hold_or_land_is_not_confirmed_says_so(tmp_path, action, answer):
+    flight = Flight(tmp_path, {"stop_action": action})
+    flight.fly_to_tracking()
+    accept = flight.link.command
+
+    def modes_unanswered(command_id, *params, label=None):
+        if command_id != M.MAV_CMD_DO_SET_MODE:
+            return accept(command_id, *params, label=label)
+        command = Command(command_id, params, label)     # denied, or no COMMAND_ACK yet
+        if answer is not None:
+            command.result, command.mav_result = CommandResult.REJECTED, answer
+        return command
+
+    flight.link.command = modes_unanswered
+    flight.companion.stop.set()
+    for _ in range(int(F.STOP_TIMEOUT_S / 0.01) + 20):       # bounded: past STOP_TIMEOUT_S
+        flight.neighbour_states()
+        flight.step()
+        if flight.companion.phase is F.Phase.DONE:
+            break
+    (ack,) = [e["detail"] for e in flight.companion.events if e["kind"] == "stop_ack"]
+    assert ack == (f"hold failed: hold rejected (MAV_RESULT {answer})" if answer is not None
+                   else f"land not confirmed within {F.STOP_TIMEOUT_S:g} s (no COMMAND_ACK)")
+    assert flight.companion.phase is F.Phase.DONE
 
 
 def test_real_state_outside_the_barrier_is_refused_before_arming(tmp_path):

@@ -15,8 +15,9 @@ from blf_companion import companion_cli
 from blf_companion.link import Tlog
 from blf_companion.mission import load_mission
 from blf_companion.outdir import OutputDirError, check_output_dir, estimated_bytes, free_bytes
+from blf_companion import runlog
 from blf_companion.runlog import (CONTROLLER_COLUMNS, CsvLog, FlightStatus, RUN_INFO_FILE, controller_log_path,
-                                  load_log, plant_log_path)
+                                  drop_ballast, load_log, plant_log_path, reserve_ballast)
 from blf_companion.tools import report
 from blf_companion.tools.cli import fleet
 from blf_companion.tools.simulate import simulate
@@ -148,6 +149,63 @@ def test_a_disk_that_fills_mid_flight_leaves_a_folder_the_report_reads(tmp_path)
         m = report.write_report(small / "run")
         assert m["unwritten"]                                          # said, not raised
         assert m["status_detail"]
+
+
+def fill(folder: Path) -> int:
+    """Another writer takes every free byte of ``folder``'s file system; returns how many."""
+    written, chunk = 0, b"\0" * (1 << 16)
+    with open(folder / "filler", "wb", buffering=0) as filler:
+        for _ in range(1 << 16):                 # bounded: 4 GB at most
+            try:
+                written += filler.write(chunk)
+            except OSError as error:
+                assert error.errno == 28
+                break
+    return written
+
+
+@pytest.fixture
+def no_reserve_left():
+    yield
+    drop_ballast()
+
+
+def test_a_disk_filled_by_another_writer_costs_a_log_at_most_one_flush_interval(tmp_path, no_reserve_left):
+    now = [0.0]                                   # the writer's clock [s]: 100 rows a second
+    with tmpfs(tmp_path / "small", "4m") as small:
+        assert reserve_ballast(small, 1_000_000, "test")
+        columns = ("t_s", *(f"c{i}" for i in range(12)))          # about 180 B a row
+        log = CsvLog(small / "controller_1.csv", columns, clock=lambda: now[0])
+        for k in range(800):
+            if k == 150:
+                assert fill(small) > 0            # the disk is full now, and the log runs into it
+            now[0] = k / 100
+            log.write([now[0], *[123456.789012] * 12])
+        log.close()
+        assert log.error is None                  # it went on
+        assert 0 < log.rows_lost <= 100 + 1        # at most one flush interval (1 s = 100 rows) counted lost
+        rows = load_log(small / "controller_1.csv")
+        assert rows["t_s"][-1] == pytest.approx(7.99)            # to the end
+        assert 800 - len(rows) <= log.rows_lost                  # the count bounds what is missing
+        assert not list(small.glob(runlog.BALLAST_PREFIX + "*"))   # released
+
+
+@needs_dev_full
+def test_with_a_reserve_a_log_on_dev_full_is_still_refused_and_counted(tmp_path, no_reserve_left):
+    assert reserve_ballast(tmp_path, 10_000, "test")
+    log = CsvLog(DEV_FULL, CONTROLLER_COLUMNS)     # releasing the reserve cannot help /dev/full
+    for _ in range(5):
+        log.write([0.0] * len(CONTROLLER_COLUMNS))
+    log.close()
+    assert log.error == os.strerror(28) and log.rows_lost == 5
+    assert not (tmp_path / f"{runlog.BALLAST_PREFIX}test").exists()
+
+
+def test_a_reserve_the_disk_cannot_take_is_skipped(tmp_path, no_reserve_left):
+    with tmpfs(tmp_path / "tiny", "64k") as tiny:
+        assert not reserve_ballast(tiny, 10_000_000, "test")
+        assert not list(tiny.iterdir())
+        assert not runlog.release_ballast()
 
 
 # ---- partial folders ----------------------------------------------------------------------------
