@@ -19,6 +19,7 @@ import argparse
 import json
 import math
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -52,6 +53,8 @@ class Row:
     exit_code: int
     expected_exit: int
     traceback: bool
+    confirmed: str = "-"
+    """which vehicles' Hold/Land a HEARTBEAT confirmed, of those the fault touched"""
 
     def cells(self) -> list[str]:
         def f(x, fmt):
@@ -60,12 +63,12 @@ class Row:
         separation = f(self.min_separation_m, ".3f") + (
             " **!**" if self.min_separation_m is not None and self.min_separation_m < SEPARATION_FLOOR_M else "")
         lost = f(self.log_lost_s, ".2f") + (" **!**" if self.log_lost_s is not None and self.log_lost_s > 1.0 else "")
-        return [self.fault, self.did, f(self.fault_t_s, ".3f"), f(self.response_s, ".3f"), separation,
-                f(self.min_margin, ".3f"), lost, code, "yes **!**" if self.traceback else "no"]
+        return [self.fault, self.did, f(self.fault_t_s, ".3f"), f(self.response_s, ".3f"), self.confirmed,
+                separation, f(self.min_margin, ".3f"), lost, code, "yes **!**" if self.traceback else "no"]
 
 
-HEADER = ["fault", "what the fleet did", "first fault event at [s]", "Hold/Land after [s]", "min separation [m]", "min margin",
-          "log lost [s]", "exit (expected)", "traceback"]
+HEADER = ["fault", "what the fleet did", "first fault event at [s]", "Hold/Land after [s]", "Hold/Land confirmed",
+          "min separation [m]", "min margin", "log lost [s]", "exit (expected)", "traceback"]
 
 
 def tracebacks_in(run_dir: Path, *texts: str) -> bool:
@@ -76,9 +79,11 @@ def tracebacks_in(run_dir: Path, *texts: str) -> bool:
 
 def outcome(run_dir: Path) -> tuple:
     """(what the fleet did, first fault [s; mission time], response [s], min separation after the
-    fault [m], min margin, log lost [s]) of a reported run folder."""
+    fault [m], min margin, log lost [s]) of a reported run folder. A fail-safe's answer
+    (failsafe_ack "... accepted") and a stop's (stop_ack "... confirmed") both count as the
+    vehicle's confirmation."""
     metrics = json.loads((run_dir / "metrics.json").read_text())
-    events = json.loads((run_dir / "run.json").read_text())["events"]
+    events = run_events(run_dir)
     t_fault = metrics["first_fault_t_s"]
     by_vehicle: dict = {}                    # vehicle -> (its first fault event, its last Hold/Land answer)
     for e in events:
@@ -87,7 +92,7 @@ def outcome(run_dir: Path) -> tuple:
         first, ack = by_vehicle.get(e["vehicle"], (None, None))
         if e["kind"] in FAULT_KINDS and first is None:
             first = e["kind"] + ("" if e["kind"] != "aborted" else " (no summary: killed)")
-        if e["kind"] == "failsafe_ack":
+        if e["kind"] in ACK_KINDS:
             ack = (e["t_s"], e["detail"])
         by_vehicle[e["vehicle"]] = (first, ack)
     statuses = {s["vehicle"]: s["status"] for s in map(_read_json, sorted(run_dir.glob("companion_*.json"))) if s}
@@ -96,7 +101,7 @@ def outcome(run_dir: Path) -> tuple:
         first, ack = by_vehicle.get(v, (None, None))
         words = [w for w in (statuses.get(v), first, ack and ack[1]) if w]
         parts.append(f"{v}: {', '.join(words)}")
-    acks = {v: ack for v, (_, ack) in by_vehicle.items() if ack and "accepted" in ack[1]}   # confirmed ones
+    acks = {v: ack for v, (_, ack) in by_vehicle.items() if ack and _confirmed(ack[1])}
     dead = [e["vehicle"] for e in events if e["kind"] == "aborted" and e["vehicle"] is not None]
     response = min(t for t, _ in acks.values()) - t_fault if acks and t_fault is not None else None
     separation = metrics["min_separation_after_fault_m"] if t_fault is not None else metrics["min_separation_m"]
@@ -111,6 +116,35 @@ def outcome(run_dir: Path) -> tuple:
 
 
 FAULT_KINDS = ("fault", "failsafe", "link_lost", "neighbour_lost", "aborted", "stop")
+ACK_KINDS = ("failsafe_ack", "stop_ack")
+
+
+def run_events(run_dir: Path) -> list[dict]:
+    """run.json's events, plus those of each vehicle it has none of from the vehicle's own summary
+    (a killed launcher did not live to merge them)."""
+    events = json.loads((run_dir / "run.json").read_text())["events"]
+    merged = {e["vehicle"] for e in events}
+    for summary in map(_read_json, sorted(run_dir.glob("companion_*.json"))):
+        if summary and summary.get("vehicle") not in merged:
+            events += summary.get("events", [])
+    return events
+
+
+def _confirmed(detail: str) -> bool:
+    return detail.endswith(("accepted", "confirmed"))
+
+
+def confirmations(run_dir: Path, why_none: str = "") -> str:
+    """"1, 3 of 1, 2, 3": the vehicles a fault touched (a fault event of theirs) whose Hold/Land
+    was confirmed; ``why_none`` follows when none could be."""
+    events = run_events(run_dir)
+    touched = sorted({e["vehicle"] for e in events if e["vehicle"] is not None and e["kind"] in FAULT_KINDS})
+    confirmed = sorted({e["vehicle"] for e in events if e["vehicle"] is not None and e["kind"] in ACK_KINDS
+                        and _confirmed(e["detail"])})
+    if not touched:
+        return "-"
+    text = f"{', '.join(map(str, confirmed)) or 'none'} of {', '.join(map(str, touched))}"
+    return text + (f" ({why_none})" if why_none and not confirmed else "")
 
 
 def _read_json(path: Path):
@@ -172,11 +206,13 @@ def _progress(out: Path) -> dict:
 
 
 def sitl(name: str, work: Path, mission: Path, port_base: int, strike, at_s: float, expected: int,
-         report_after: bool = False) -> Row:
-    """Fly ``mission`` with blf-fleet run; at mission time ``at_s`` call ``strike(launcher, run.json)``."""
-    out = work / name.replace(" ", "_")
+         report_after: bool = False, out: Path | None = None, flags: tuple = (), why_none: str = "") -> Row:
+    """Fly ``mission`` with blf-fleet run (``flags`` added; into ``out``, default a folder of
+    ``work``); at mission time ``at_s`` call ``strike(launcher, run.json)`` (None: no strike).
+    ``why_none``: why no Hold/Land can be confirmed after this fault, for the table."""
+    out = out or work / name.replace(" ", "_")
     launcher = subprocess.Popen([*FLEET, "run", str(mission), "--out", str(out), "--port-base", str(port_base),
-                                 "--quiet", "--no-compare"], cwd=ROOT, stdout=subprocess.PIPE,
+                                 "--quiet", "--no-compare", *flags], cwd=ROOT, stdout=subprocess.PIPE,
                                 stderr=subprocess.STDOUT, text=True)
     try:
         # Mission time zero in wall time: each run.json update says (its wall time, the latest mission
@@ -188,7 +224,7 @@ def sitl(name: str, work: Path, mission: Path, port_base: int, strike, at_s: flo
                 zero_unix_s = min(zero_unix_s, progress["updated_unix_s"] - progress["mission_time_s"])
             time.sleep(0.02)                  # polling interval of a bounded wait on run.json
         info = _progress(out)
-        if launcher.poll() is None and info:
+        if launcher.poll() is None and info and strike is not None:
             strike(launcher, info)
         text = launcher.communicate(timeout=RUN_TIMEOUT_S)[0]
     finally:
@@ -201,7 +237,8 @@ def sitl(name: str, work: Path, mission: Path, port_base: int, strike, at_s: flo
         rcode, rtext = run([*FLEET, "report", str(out)])
         text += rtext
         name += f" (then blf-fleet report: exit {rcode})"
-    return Row(f"SITL: {name}", *outcome(out), code, expected, tracebacks_in(out, text))
+    return Row(f"SITL: {name}", *outcome(out), code, expected, tracebacks_in(out, text),
+               confirmations(out, why_none))
 
 
 def _wait_gone(pids, timeout_s: float = 60.0) -> None:
@@ -241,6 +278,59 @@ def ports_taken(work: Path, mission: Path, port_base: int) -> Row:
                None, None, None, None, 0.0, code, 2, "Traceback" in text)
 
 
+# ---- rows that need root: kernel-level neighbour loss, a disk that fills mid-flight ---------------
+
+def skipped(fault: str, why: str) -> Row:
+    return Row(fault, f"skipped: {why}", None, None, None, None, None, 0, 0, False)
+
+
+def kernel_neighbour_loss(work: Path, mission: Path, port_base: int, at_s: float, loss: float = 0.2) -> Row:
+    """The fleet in a private network namespace, each vehicle's Zenoh packets dropped by the
+    kernel with ``loss`` (blf-fleet run --neighbour-loss-kernel); no other strike."""
+    from blf_companion.tools import netns
+    name = f"neighbour records {loss:.0%} lost (kernel, Zenoh over TCP)".replace("%", " %")
+    why = netns.unavailable()
+    if why is not None:
+        return skipped(f"SITL: {name}", why)
+    row = sitl(name, work, mission, port_base, None, at_s, 1, flags=("--neighbour-loss-kernel", str(loss)))
+    packets = json.loads((work / name.replace(" ", "_") / "run.json").read_text())["neighbour_loss_kernel"]["packets"]
+    sent, dropped = (sum(p.get(k, 0) for p in packets.values()) for k in ("sent", "dropped"))
+    row.did += f" (kernel dropped {dropped} of {sent} Zenoh packets, {dropped / max(sent, 1):.1%})"
+    return row
+
+
+DISK_MB = 80          # the tmpfs the disk row flies on: room for the run (estimated) and the reserves
+
+
+def disk_filled_mid_flight(work: Path, mission: Path, port_base: int, at_s: float) -> Row:
+    """The run folder on a small tmpfs that another writer fills at ``at_s`` (root only)."""
+    name = "disk filled mid-flight by another writer (tmpfs)"
+    disk = work / "small_disk"
+    disk.mkdir()
+    if os.geteuid() != 0 or shutil.which("mount") is None:
+        return skipped(f"SITL: {name}", "mounting a tmpfs needs root and mount(8)")
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={DISK_MB}m", "tmpfs", str(disk)], capture_output=True)
+    if done.returncode != 0:
+        return skipped(f"SITL: {name}", f"cannot mount a tmpfs: {done.stderr.decode().strip()}")
+    try:
+        row = sitl(name, work, mission, port_base, fill_disk(disk), at_s, 0, out=disk / "run")
+        shutil.copytree(disk / "run", work / "small_disk_run", ignore=shutil.ignore_patterns("*.tlog"))
+        return row
+    finally:
+        subprocess.run(["umount", "-l", str(disk)], check=False)
+
+
+def fill_disk(disk: Path):
+    def strike(_launcher, _info):
+        with open(disk / "filler", "wb", buffering=0) as filler:
+            for _ in range(DISK_MB * 16):            # 64 kB at a time, bounded by the disk's size
+                try:
+                    filler.write(bytes(1 << 16))
+                except OSError:
+                    return                           # full: the other writer stops, as dd would
+    return strike
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--offline-only", action="store_true", help="only the offline rows")
@@ -259,14 +349,18 @@ def main() -> None:
         rows.append(output_is_a_file(work))
         if not args.offline_only:
             mission = sitl_mission(work, args.sitl_duration)
-            cases = [("companion 2 killed (SIGKILL)", kill_child("companion 2", signal.SIGKILL), 1, False),
-                     ("companion 2 stalled 2 s (SIGSTOP, SIGCONT)", stall_child("companion 2", 2.0), 1, False),
-                     ("plant killed (SIGKILL)", kill_child("plant", signal.SIGKILL), 1, False),
-                     ("Ctrl-C to the launcher", signal_launcher(signal.SIGINT), 130, False),
-                     ("launcher killed (SIGKILL)", signal_launcher(signal.SIGKILL), -9, True)]
-            for k, (name, strike, expected, report_after) in enumerate(cases):
-                rows.append(sitl(name, work, mission, PORT_BASE + 100 * k, strike, at, expected, report_after))
+            dead = "the autopilots died with the plant: nothing can confirm"
+            cases = [("companion 2 killed (SIGKILL)", kill_child("companion 2", signal.SIGKILL), 1, False, ""),
+                     ("companion 2 stalled 2 s (SIGSTOP, SIGCONT)", stall_child("companion 2", 2.0), 1, False, ""),
+                     ("plant killed (SIGKILL)", kill_child("plant", signal.SIGKILL), 1, False, dead),
+                     ("Ctrl-C to the launcher", signal_launcher(signal.SIGINT), 130, False, ""),
+                     ("launcher killed (SIGKILL)", signal_launcher(signal.SIGKILL), -9, True, "")]
+            for k, (name, strike, expected, report_after, why_none) in enumerate(cases):
+                rows.append(sitl(name, work, mission, PORT_BASE + 100 * k, strike, at, expected, report_after,
+                                 why_none=why_none))
             rows.append(ports_taken(work, mission, PORT_BASE + 100 * len(cases)))
+            rows.append(kernel_neighbour_loss(work, mission, PORT_BASE + 100 * (len(cases) + 1), at))
+            rows.append(disk_filled_mid_flight(work, mission, PORT_BASE + 100 * (len(cases) + 2), at))
     print(f"Fault matrix: paper mission, strike at t = {at:g} s; closest pair nominally {NOMINAL_SEPARATION_M} m, "
           f"floor {SEPARATION_FLOOR_M} m (nominal less Omega_z,pair); '!' marks a figure off its bound")
     print()
