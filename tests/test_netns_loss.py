@@ -1,0 +1,97 @@
+"""Kernel-level neighbour loss (blf-fleet run --neighbour-loss-kernel): the fleet in a private
+network namespace where nftables drops each vehicle's Zenoh packets. Skips cleanly where this
+machine cannot (not root, no nft)."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from blf_companion.tools import netns
+from blf_companion.tools.cli import fleet
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER = ROOT / "configs" / "paper_3quads.yaml"
+SEPARATION_FLOOR_M = 0.4     # paper formation: closest pair 0.5 m, less Omega_z,pair 0.1 m
+needs_kernel_loss = pytest.mark.skipif(netns.unavailable() is not None,
+                                       reason=f"kernel-level loss: {netns.unavailable()}")
+
+# Run in a child process (pytest itself must stay in the host's namespace): a receiver on a
+# "Zenoh port", 1000 datagrams to it from vehicle 7's group id and 100 from the launcher's.
+PROBE = r"""
+import json, socket, subprocess, sys
+from blf_companion.tools import netns
+netns.enter_private_network()
+r = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+r.setsockopt(socket.SOL_SOCKET, 33, 1 << 23)                  # SO_RCVBUFFORCE: hold them all
+r.bind(("127.0.0.1", 0))
+port = r.getsockname()[1]
+netns.install([7], [port], 0.5)
+send = ("import socket; s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)\n"
+        "for _ in range({n}): s.sendto(b'{tag}', ('127.0.0.1', %d))" % port)
+subprocess.run([sys.executable, "-c", send.format(n=1000, tag="v")], group=netns.vehicle_gid(7), check=True)
+subprocess.run([sys.executable, "-c", send.format(n=100, tag="l")], check=True)
+r.setblocking(False)
+got = {"v": 0, "l": 0}
+try:
+    for _ in range(2000):
+        got[r.recv(8).decode()] += 1
+except BlockingIOError:
+    pass
+print(json.dumps({"received": got, "counters": netns.counters()["7"]}))
+"""
+
+
+@needs_kernel_loss
+def test_the_kernel_drops_a_vehicles_packets_with_the_probability_and_counts_them():
+    host_rules = subprocess.run(["nft", "list", "ruleset"], capture_output=True, text=True).stdout
+    done = subprocess.run([sys.executable, "-c", PROBE], capture_output=True, text=True, timeout=60,
+                          cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert done.returncode == 0, done.stderr
+    result = json.loads(done.stdout)
+    counters, received = result["counters"], result["received"]
+    assert counters["sent"] == 1000                               # every packet of vehicle 7 marked
+    assert counters["dropped"] + received["v"] == 1000            # the dropped ones, and only they, are gone
+    assert 400 < counters["dropped"] < 600                        # P = 0.5 (binomial: ±5 sigma is ±80)
+    assert received["l"] == 100                                   # the launcher's packets untouched
+    # The table lived and died with the private namespace: the host's rules are as they were.
+    assert subprocess.run(["nft", "list", "ruleset"], capture_output=True, text=True).stdout == host_rules
+
+
+@needs_kernel_loss
+def test_paper_mission_with_a_fifth_of_the_zenoh_packets_dropped_completes_or_holds_confirmed(tmp_path):
+    raw = yaml.safe_load(PAPER.read_text())
+    raw["duration_s"] = 6.0
+    mission = tmp_path / "paper_6s.yaml"
+    mission.write_text(yaml.safe_dump(raw, sort_keys=False))
+    out = tmp_path / "run"
+    code = subprocess.run([sys.executable, "-m", "blf_companion.tools.cli", "run", str(mission), "--out", str(out),
+                           "--quiet", "--no-compare", "--port-base", "29540", "--neighbour-loss-kernel", "0.2"],
+                          capture_output=True, text=True, timeout=240, cwd=ROOT).returncode
+    info = json.loads((out / "run.json").read_text())
+    packets = info["neighbour_loss_kernel"]["packets"]
+    for vid in ("1", "2", "3"):                                   # the loss did happen, per vehicle
+        assert packets[vid]["sent"] > 100 and 0.1 < packets[vid]["dropped"] / packets[vid]["sent"] < 0.3
+    metrics = json.loads((out / "metrics.json").read_text())
+    if code == 0:                                                 # completed: no breach
+        assert metrics["status"] == "completed" and metrics["min_barrier_margin"] > 0
+    else:                                                         # or every vehicle held, confirmed
+        assert code == 1
+        acks = {e["vehicle"]: e["detail"] for e in info["events"] if e["kind"] == "failsafe_ack"}
+        lost = {e["vehicle"] for e in info["events"] if e["kind"] == "neighbour_lost"}
+        assert lost and all(acks.get(v) == "hold accepted" for v in lost)
+    if metrics["min_separation_m"] is not None:                   # it flew
+        assert metrics["min_separation_m"] > SEPARATION_FLOOR_M
+
+
+def test_kernel_loss_is_refused_in_one_line_where_it_cannot_be_had(tmp_path, capsys, monkeypatch):
+    assert fleet(["run", str(PAPER), "--out", str(tmp_path / "a"), "--neighbour-loss-kernel", "1.5"]) == 2
+    assert capsys.readouterr().err.strip() == "blf-fleet: --neighbour-loss-kernel must be in [0, 1)"
+    monkeypatch.setattr(os, "geteuid", lambda: 1000)
+    assert fleet(["run", str(PAPER), "--out", str(tmp_path / "b"), "--neighbour-loss-kernel", "0.2"]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert lines == ["blf-fleet: --neighbour-loss-kernel needs root (a private network namespace and nftables rules)"]
