@@ -2,11 +2,16 @@
 fault times from the logs, the live status per phase; the fault matrix's cheap rows."""
 
 import json
+import os
+import subprocess
+import sys
+import threading
 from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
+import yaml
 
 from blf_companion.bus import NeighbourState, StatusFlags
 from blf_companion.mission import FaultConfig, FaultKind, load_mission
@@ -15,7 +20,10 @@ from blf_companion.runlog import (CONTROLLER_COLUMNS, PLANT_COLUMNS, FlightStatu
 from blf_companion.tools import report
 from blf_companion.tools.fleet import Child, FleetPlan, StatusBoard
 from blf_companion.tools.simulate import simulate
+from sim_plant.autopilot import FlightMode
+from sim_plant.cli import outlive_launcher
 from test_report import make_run, times, write_log
+from waiting import wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -143,3 +151,59 @@ def test_a_fifth_of_the_neighbour_records_lost_the_paper_mission_completes_above
     assert 0.1 < bus["missed"] / (bus["missed"] + bus["accepted"]) < 0.3      # the loss did happen
     m = report.compute_metrics(tmp_path)
     assert m["min_separation_m"] > SEPARATION_FLOOR_M and m["min_barrier_margin"] > 0
+
+
+# ---- a confirmed Hold for every vehicle a shutdown touches --------------------------------------
+
+class OrphanedPlant:
+    """What outlive_launcher reads of a plant: the modes of two vehicles in OFFBOARD."""
+
+    def __init__(self):
+        self.t, self.summary_extra = 10.0, {}
+        self.vehicles = [SimpleNamespace(vehicle_id=1), SimpleNamespace(vehicle_id=2)]
+        self.autopilot = SimpleNamespace(mode=np.array([FlightMode.OFFBOARD] * 2), armed=np.array([True, True]),
+                                         flight_mode=lambda i: FlightMode(int(self.autopilot.mode[i])))
+
+
+@pytest.mark.parametrize("holds", [(1, 2), (1,)])
+def test_an_orphaned_plant_runs_on_until_every_vehicle_left_offboard_then_stops(holds):
+    plant, stop = OrphanedPlant(), threading.Event()
+    for vid in holds:                                 # their companions' Holds have taken
+        plant.autopilot.mode[vid - 1] = FlightMode.AUTO_LOITER
+    watcher = threading.Thread(target=outlive_launcher, args=(plant, stop), kwargs=dict(linger_s=1.0, settled_s=0.2))
+    watcher.start()
+    watcher.join(5.0)
+    assert stop.is_set() and not watcher.is_alive()
+    lost = plant.summary_extra["launcher_lost"]
+    assert lost["all_out_of_offboard"] is (len(holds) == 2)
+    assert lost["lingered_s"] < 0.5 if len(holds) == 2 else lost["lingered_s"] >= 1.0   # settled, or the cap
+    assert lost["vehicles"]["1"] == {"mode": "AUTO_LOITER", "armed": True}
+
+
+def test_a_killed_launcher_leaves_every_vehicle_in_a_confirmed_hold(tmp_path):
+    raw = yaml.safe_load((ROOT / "configs" / "paper_3quads.yaml").read_text())
+    raw["duration_s"] = 20.0
+    mission = tmp_path / "paper_20s.yaml"
+    mission.write_text(yaml.safe_dump(raw, sort_keys=False))
+    out = tmp_path / "run"
+    launcher = subprocess.Popen([sys.executable, "-m", "blf_companion.tools.cli", "run", str(mission), "--out", str(out),
+                                 "--quiet", "--no-compare", "--port-base", "25540"], cwd=ROOT,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        def flying():
+            info = json.loads((out / "run.json").read_text()) if (out / "run.json").exists() else {}
+            return info if info.get("progress", {}).get("mission_time_s", 0.0) > 2.0 else None
+        pids = wait_for(flying, 120.0, "the fleet flying")["processes"].values()
+        launcher.kill()                               # SIGKILL: its children get SIGTERM together
+        launcher.wait(10.0)
+        wait_for(lambda: not any(os.path.exists(f"/proc/{pid}") for pid in pids), 30.0, "the children gone")
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+            launcher.wait()
+    for vid in (1, 2, 3):
+        events = json.loads((out / f"companion_{vid}.json").read_text())["events"]
+        assert [e["detail"] for e in events if e["kind"] == EventKind.STOP_ACK] == ["hold confirmed"]
+    lost = json.loads((out / "plant_summary.json").read_text())["launcher_lost"]
+    assert lost["all_out_of_offboard"] and lost["lingered_s"] < 3.0
+    assert {v["mode"] for v in lost["vehicles"].values()} == {"AUTO_LOITER"}
