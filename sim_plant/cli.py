@@ -12,11 +12,11 @@ in OFFBOARD, or a COMMAND_LONG MAV_CMD_USER_1 (31010) with param1 = 1 to any veh
 instant is mission time zero; each vehicle then sends NAMED_VALUE_INT "REL_MS" (value = the
 release time in the time_boot_ms clock) at 1 Hz. Details: sim_plant/plant.py.
 
-Started by ``blf-fleet run``, the plant gets SIGTERM when the launcher dies (PR_SET_PDEATHSIG),
-together with the companions, which hand their vehicles to Hold on it: an orphaned plant (its
-parent gone) therefore outlives the launcher until no vehicle has been in OFFBOARD for one
-HEARTBEAT period (so the companions can see their Holds confirmed), at most ORPHAN_LINGER_S,
-and says so in plant_summary.json (``launcher_lost``).
+SIGUSR1 means "the launcher died": ``blf-fleet run`` makes it the plant's parent-death signal
+(PR_SET_PDEATHSIG; the companions get SIGTERM at the same instant and hand their vehicles to
+Hold), so the plant outlives the launcher until no vehicle has been in OFFBOARD for one
+HEARTBEAT period (the companions can see their Holds confirmed), at most ORPHAN_LINGER_S, and
+says so in plant_summary.json (``launcher_lost``).
 
 Signing: the 32-byte key comes from ``--signing-key-file PATH`` (32 raw bytes or 64 hex digits),
 else from the file named by $BLF_MAVLINK_KEY_FILE, else from $BLF_MAVLINK_KEY (64 hex digits);
@@ -29,7 +29,6 @@ import argparse
 import dataclasses
 import logging
 import math
-import os
 import signal
 import sys
 import threading
@@ -257,17 +256,17 @@ def main(argv: list[str] | None = None) -> int:
         print(f"sim-plant: {exc}", file=sys.stderr)
         return 2
     stop = threading.Event()
-    parent = os.getppid()
 
     def request_stop(signum, _frame):
-        if signum == signal.SIGTERM and os.getppid() != parent:      # the launcher died
-            threading.Thread(target=outlive_launcher, args=(plant, stop), daemon=True).start()
-            return
         log.info("%s: stopping", signal.Signals(signum).name)
         stop.set()
 
+    def launcher_died(_signum, _frame):
+        threading.Thread(target=outlive_launcher, args=(plant, stop), daemon=True).start()
+
     signal.signal(signal.SIGINT, request_stop)
     signal.signal(signal.SIGTERM, request_stop)
+    signal.signal(signal.SIGUSR1, launcher_died)
     try:
         serial_ports = open_serial_ports(plant, args.serial_pty)
     except UsageError as exc:
@@ -288,11 +287,11 @@ def main(argv: list[str] | None = None) -> int:
 
 def outlive_launcher(plant: Plant, stop: threading.Event, linger_s: float = ORPHAN_LINGER_S,
                      settled_s: float = ORPHAN_SETTLED_S) -> None:
-    """The launcher is gone (SIGTERM from PR_SET_PDEATHSIG, the parent changed): keep flying until
+    """The launcher is gone (SIGUSR1, its parent-death signal): keep flying until
     no vehicle has been in OFFBOARD for ``settled_s`` (its companion's Hold/Land took and a
     HEARTBEAT has shown it), at most ``linger_s`` [s; wall]; then stop the plant. What it saw goes
     into plant_summary.json as ``launcher_lost``."""
-    log.warning("SIGTERM and the launcher is gone: running on until every vehicle is out of OFFBOARD "
+    log.warning("SIGUSR1: the launcher is gone: running on until every vehicle is out of OFFBOARD "
                 "(at most %g s)", linger_s)
     start = time.monotonic()
     t_lost, settled_since = plant.t, None

@@ -12,7 +12,8 @@ While they fly it shows a live status built from the vehicles' own Zenoh state r
 position error, smallest barrier margin, state age, neighbours heard), and stops everything
 cleanly at the end or on Ctrl-C: companions first (they hold or land, flush their logs and exit),
 then the plant, then the router; a child that does not stop in time is killed, and children are
-tied to this process (PR_SET_PDEATHSIG) so none outlives it.  run.json is written before the
+tied to this process (PR_SET_PDEATHSIG) so none outlives it (the plant by at most 3 s: it runs
+until the companions' Holds are confirmed, see sim_plant.cli).  run.json is written before the
 first child starts and refreshed every second (status "running", progress, the children's
 pids), so a killed launcher leaves a folder ``blf-fleet report`` reads.  Then it writes the final
 run.json and the report (plus, by default, the offline simulation of the same file in ``variants/offline`` for
@@ -22,6 +23,7 @@ input, 130 when interrupted.
 from __future__ import annotations
 
 import ctypes
+import functools
 import math
 import signal
 import socket
@@ -99,10 +101,10 @@ def free_tcp_ports(count: int, kind: int = socket.SOCK_STREAM) -> list[int]:
             s.close()
 
 
-def _die_with_parent() -> None:
-    """In the child, before exec: get SIGTERM if the launcher dies (Linux), so nothing is orphaned."""
+def _die_with_parent(sig: int = signal.SIGTERM) -> None:
+    """In the child, before exec: get ``sig`` if the launcher dies (Linux), so nothing is orphaned."""
     try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)   # PR_SET_PDEATHSIG
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, sig)   # PR_SET_PDEATHSIG
     except OSError:
         pass
 
@@ -118,12 +120,16 @@ class Child:
     gid: int | None = None
     """group id to run with (None: the launcher's); kernel-level neighbour loss tells the
     companions' packets apart by it (netns.vehicle_gid)"""
+    death_signal: int = signal.SIGTERM
+    """what the child gets when the launcher dies (the plant: SIGUSR1, it outlives the launcher
+    until the companions' Holds are confirmed)"""
 
     def start(self) -> None:
         with open(self.log_path, "ab") as log:
             self.process = subprocess.Popen(self.argv, stdout=log, stderr=subprocess.STDOUT,
                                             stdin=subprocess.DEVNULL, start_new_session=True,
-                                            preexec_fn=_die_with_parent, group=self.gid)
+                                            preexec_fn=functools.partial(_die_with_parent, self.death_signal),
+                                            group=self.gid)
 
     @property
     def returncode(self) -> int | None:
@@ -225,7 +231,7 @@ def plan_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: fl
                                 "--listen-port-base", str(listen_base),
                                 "--gcs-port", str(gcs_port(port_base, len(ids))), "--log-dir", str(run_dir),
                                 *key_args],
-                      run_dir / "plant.log")
+                      run_dir / "plant.log", death_signal=signal.SIGUSR1)
         urls = {vid: f"udpin:127.0.0.1:{port_base + i}" for i, vid in enumerate(ids)}
         network.update(companions={vid: port_base + i for i, vid in enumerate(ids)},
                          plant={vid: listen_base + i for i, vid in enumerate(ids)},
