@@ -13,6 +13,10 @@ $(STAMP): pyproject.toml
 	# MAVProxy for its smoke test, without the map/camera modules' opencv and vtk (~850 MB).
 	$(PY) -m pip install --quiet --no-deps 'MAVProxy>=1.8'
 	$(PY) -m pip install --quiet pynmeagps defusedxml
+	# nftables for the kernel-level neighbour-loss tests (root only; best effort: they skip without it).
+	-if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null && ! command -v nft >/dev/null; then \
+		{ apt-get install -y -qq nftables || { apt-get update -qq && apt-get install -y -qq nftables; }; } \
+		>/dev/null 2>&1 || echo "note: could not install nftables; the kernel-level loss tests will skip"; fi
 	touch $(STAMP)
 
 demo: $(STAMP)
