@@ -314,7 +314,10 @@ def disk_filled_mid_flight(work: Path, mission: Path, port_base: int, at_s: floa
         return skipped(f"SITL: {name}", f"cannot mount a tmpfs: {done.stderr.decode().strip()}")
     try:
         row = sitl(name, work, mission, port_base, fill_disk(disk), at_s, 0, out=disk / "run")
-        shutil.copytree(disk / "run", work / "small_disk_run", ignore=shutil.ignore_patterns("*.tlog"))
+        lost = json.loads((disk / "run" / "metrics.json").read_text())["log_lost"]
+        filler = (disk / "filler").stat().st_size / 1e6 if (disk / "filler").exists() else 0.0
+        row.did += (f" (another writer filled the last {filler:.1f} MB of {DISK_MB} MB; lost: {lost['controller_rows']} "
+                    f"controller rows, {lost['tlog_frames']} tlog frames, {lost['plant_rows']} plant rows)")
         return row
     finally:
         subprocess.run(["umount", "-l", str(disk)], check=False)
