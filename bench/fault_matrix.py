@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 import os
 import shutil
 import signal
@@ -144,7 +145,15 @@ def confirmations(run_dir: Path, why_none: str = "") -> str:
     if not touched:
         return "-"
     text = f"{', '.join(map(str, confirmed)) or 'none'} of {', '.join(map(str, touched))}"
-    return text + (f" ({why_none})" if why_none and not confirmed else "")
+    if why_none and not confirmed:
+        return f"{text} ({why_none})"
+    plant_log = run_dir / "plant.log"
+    plant_holds = re.findall(r"vehicle (\d+): offboard setpoints lost .* -> HOLD \(fail-safe, t=([\d.]+) s\)",
+                             plant_log.read_text(errors="replace")) if plant_log.exists() else []
+    release_s = (_read_json(run_dir / "plant_summary.json") or {}).get("release_time_s") or 0.0
+    by_autopilot = [f"{v}: its autopilot's own fail-safe Hold at t = {float(t) - release_s:.2f} s" for v, t in plant_holds
+                    if int(v) in touched and int(v) not in confirmed]   # plant time less the release: mission time
+    return text + (f" ({'; '.join(by_autopilot)})" if by_autopilot else "")
 
 
 def _read_json(path: Path):
@@ -170,7 +179,7 @@ def offline(name: str, work: Path, *flags: str, expected: int, prepare=None, dur
         prepare(out)
     code, text = run([*FLEET, "simulate", str(PAPER), "--out", str(out), "--duration", f"{duration:g}",
                       "--quiet", "--no-compare", *flags])
-    return Row(f"offline: {name}", *outcome(out), code, expected, tracebacks_in(out, text))
+    return Row(f"offline: {name}", *outcome(out), code, expected, tracebacks_in(out, text), confirmations(out))
 
 
 def full_disk_for_vehicle_2(out: Path) -> None:
