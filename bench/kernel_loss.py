@@ -48,7 +48,8 @@ def one_run(mission: Path, out: Path, transport: str, loss: float, port_base: in
     metrics = json.loads((out / "metrics.json").read_text())
     packets = info["neighbour_loss_kernel"]["packets"]
     sent, dropped = (sum(p.get(k, 0) for p in packets.values()) for k in ("sent", "dropped"))
-    first = next((e for e in info["events"] if e["kind"] in ("neighbour_lost", "failsafe", "aborted")), None)
+    first = min((e for e in info["events"] if e["kind"] in ("neighbour_lost", "failsafe", "aborted")),
+                key=lambda e: e["t_s"], default=None)
     ages = []
     for vid in (v["id"] for v in yaml.safe_load(mission.read_text())["vehicles"]):
         path = controller_log_path(out, vid)
