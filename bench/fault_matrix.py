@@ -1,16 +1,19 @@
 """The fault matrix: each fault this machine can produce, struck once, and what the fleet did.
 
 Prints one Markdown table: the fault; what the fleet did (run status, the fail-safes and who
-confirmed them); how fast (first confirmed Hold/Land after the fault [s of mission time]); the
-minimum separation from the fault on [m] (whole flight without one) against the mission's
-smallest nominal distance; the smallest barrier margin; seconds of log lost; the exit code
+confirmed them); how fast (first confirmed Hold/Land after the fault [s of mission time]); which
+of the vehicles the fault touched had their Hold/Land confirmed (and by whom, if not by their
+companion); the minimum separation from the fault on [m] (whole flight without one) against the
+mission's smallest nominal distance; the smallest barrier margin; seconds of log lost; the exit code
 (expected in brackets); and whether any output of any process held a Python traceback.
 
 Offline rows fly ``blf-fleet simulate`` (the companions' own flight code over the lockstep plant);
 SITL rows fly ``blf-fleet run`` (real processes: sim-plant, one blf-companion per vehicle, Zenoh)
 on the paper mission shortened to ``--sitl-duration`` and strike at mission time ``--at``.
+The kernel-level neighbour loss and disk-filled rows need root (and nft, mount): without, they
+say "skipped" and why.
 Usage:
-  .venv/bin/python bench/fault_matrix.py                 # every row (about 4 min on 2 cores)
+  .venv/bin/python bench/fault_matrix.py                 # every row (about 7 min on 2 cores)
   .venv/bin/python bench/fault_matrix.py --offline-only  # the cheap rows (about 1 min)
 """
 from __future__ import annotations

@@ -194,6 +194,7 @@ def test_a_killed_launcher_leaves_every_vehicle_in_a_confirmed_hold(tmp_path):
             info = json.loads((out / "run.json").read_text()) if (out / "run.json").exists() else {}
             return info if info.get("progress", {}).get("mission_time_s", 0.0) > 2.0 else None
         pids = wait_for(flying, 120.0, "the fleet flying")["processes"].values()
+        reserves = sorted(p.name for p in out.glob(".ballast-*"))        # each process's log reserve
         launcher.kill()                               # SIGKILL: its children get SIGTERM together
         launcher.wait(10.0)
         wait_for(lambda: not any(os.path.exists(f"/proc/{pid}") for pid in pids), 30.0, "the children gone")
@@ -204,6 +205,8 @@ def test_a_killed_launcher_leaves_every_vehicle_in_a_confirmed_hold(tmp_path):
     for vid in (1, 2, 3):
         events = json.loads((out / f"companion_{vid}.json").read_text())["events"]
         assert [e["detail"] for e in events if e["kind"] == EventKind.STOP_ACK] == ["hold confirmed"]
+    assert reserves == [".ballast-companion_1", ".ballast-companion_2", ".ballast-companion_3", ".ballast-plant"]
+    assert not list(out.glob(".ballast-*"))                         # removed at their clean exits
     lost = json.loads((out / "plant_summary.json").read_text())["launcher_lost"]
     assert lost["all_out_of_offboard"] and lost["lingered_s"] < 3.0
     assert {v["mode"] for v in lost["vehicles"].values()} == {"AUTO_LOITER"}

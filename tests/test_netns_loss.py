@@ -74,8 +74,9 @@ def test_paper_mission_with_a_fifth_of_the_zenoh_packets_dropped_completes_or_ho
                           capture_output=True, text=True, timeout=240, cwd=ROOT).returncode
     info = json.loads((out / "run.json").read_text())
     packets = info["neighbour_loss_kernel"]["packets"]
-    for vid in ("1", "2", "3"):                                   # the loss did happen, per vehicle
-        assert packets[vid]["sent"] > 100 and 0.1 < packets[vid]["dropped"] / packets[vid]["sent"] < 0.3
+    assert all(packets[vid]["dropped"] > 0 for vid in ("1", "2", "3"))      # the loss did happen, per vehicle
+    sent, dropped = (sum(p[k] for p in packets.values()) for k in ("sent", "dropped"))
+    assert sent > 300 and 0.13 < dropped / sent < 0.27            # at P = 0.2 (±4 sigma at 300 packets)
     metrics = json.loads((out / "metrics.json").read_text())
     if code == 0:                                                 # completed: no breach
         assert metrics["status"] == "completed" and metrics["min_barrier_margin"] > 0
