@@ -364,12 +364,56 @@ class FaultConfig:
 
 @dataclass(frozen=True)
 class NeighbourLinkConfig:
-    """The offline simulator's neighbour network (the SITL's is the real Zenoh one)."""
+    """The offline simulator's neighbour network (the SITL's is the real Zenoh one), impaired by
+    sim_plant.impairment's model (its module doc: the order of the draws)."""
 
     delay_s: float
     """added to every state record's delivery, on top of the one control period it takes [s]"""
     drop_probability: float
     """each record to each receiver is lost with this probability [-]"""
+    jitter_s: float = 0.0
+    """extra delay drawn uniform in [0, jitter_s] per record and receiver [s] (reorders records)"""
+    duplicate_probability: float = 0.0
+    """a record is delivered twice with this probability [-]"""
+    reorder_probability: float = 0.0
+    """a record is held back ``reorder_hold_s`` more with this probability [-]"""
+    reorder_hold_s: float = 0.02
+    """[s]"""
+
+
+class LinkDirection(enum.StrEnum):
+    """``simulation.mavlink_link.direction``: which way the impairment acts."""
+
+    BOTH = "both"
+    UPLINK = "uplink"        # companion -> autopilot (setpoints, commands): held on receive
+    DOWNLINK = "downlink"    # autopilot -> companion (telemetry, acknowledgements)
+
+
+@dataclass(frozen=True)
+class MavlinkLinkConfig:
+    """``simulation.mavlink_link``: sim-plant impairs each chosen vehicle's MAVLink link with
+    sim_plant.impairment's model, per datagram, each direction drawn on its own seeded stream
+    (in wall time: latency [s of wall time]); the offline simulator its telemetry and setpoints
+    (in plant time). Outages: ``simulation.faults`` of kind ``autopilot_silent``, which the
+    plant honours too."""
+
+    delay_s: float
+    """one-way latency [s]"""
+    drop_probability: float
+    """each datagram is lost with this probability [-]"""
+    jitter_s: float
+    """extra latency uniform in [0, jitter_s] per datagram [s]"""
+    duplicate_probability: float
+    """a datagram is delivered twice with this probability [-]"""
+    reorder_probability: float
+    """a datagram is held back ``reorder_hold_s`` more with this probability [-]"""
+    reorder_hold_s: float
+    """[s]"""
+    queue_limit: int
+    """datagrams held at once per vehicle and direction, at most (more are lost, counted)"""
+    direction: LinkDirection
+    vehicles: tuple[int, ...] | None
+    """vehicle ids whose link is impaired; None: every vehicle"""
 
 
 @dataclass(frozen=True, eq=False)
@@ -383,8 +427,11 @@ class SimulationConfig:
     wind: WindConfig
     sensor_noise: SensorNoiseConfig
     neighbour_link: NeighbourLinkConfig
+    mavlink_link: MavlinkLinkConfig
+    """the MAVLink links' impairment: sim-plant's (every datagram), the offline simulator's
+    (telemetry and setpoints; its commands pass unimpaired)"""
     faults: tuple[FaultConfig, ...]
-    """injected by the offline simulator only"""
+    """injected by the offline simulator; sim-plant injects the ``autopilot_silent`` ones too"""
     rotors: RotorConfig
     """what the plant's rotors give for a command (defaults: ideal, today's numbers)"""
 
@@ -485,7 +532,7 @@ def _describe(value: Any) -> str:
 
 
 def number(*, gt: float | None = None, ge: float | None = None,
-           lt: float | None = None) -> Callable[[Any], float]:
+           lt: float | None = None, le: float | None = None) -> Callable[[Any], float]:
     """A finite real number within the given bounds."""
     def check(value: Any) -> float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
@@ -498,8 +545,10 @@ def number(*, gt: float | None = None, ge: float | None = None,
             raise _Invalid(f"must be >= {ge:g} (got {value})")
         if lt is not None and not value < lt:
             raise _Invalid(f"must be < {lt:g} (got {value})")
+        if le is not None and not value <= le:
+            raise _Invalid(f"must be <= {le:g} (got {value})")
         return float(value)
-    bounds = {"exclusiveMinimum": gt, "minimum": ge, "exclusiveMaximum": lt}
+    bounds = {"exclusiveMinimum": gt, "minimum": ge, "exclusiveMaximum": lt, "maximum": le}
     return _described(check, {"type": "number", **{k: v for k, v in bounds.items() if v is not None}})
 
 
@@ -656,6 +705,12 @@ DEFAULT_RATES_HZ = {"control_hz": 100.0, "attitude_hz": 500.0, "physics_hz": 100
 _GAINS = Section({"k_pos": Key(positive), "k_vel": Key(positive)})
 _OMEGA = Section({"track_m": Key(positive), "pair_m": Key(positive)})
 _ZERO3 = [0.0, 0.0, 0.0]
+_LINK_IMPAIRMENT = {  # sim_plant.impairment's keys beyond delay and loss, shared by both links
+    "jitter_s": Key(non_negative, 0.0),
+    "duplicate_probability": Key(number(ge=0, lt=1), 0.0),
+    "reorder_probability": Key(number(ge=0, lt=1), 0.0),
+    "reorder_hold_s": Key(positive, 0.02),
+}
 _VEHICLE_BODY = {  # the keys ``vehicle_defaults`` may give for every vehicle
     "offset_m": Key(vector3, _ZERO3),
     "initial": Section({
@@ -745,7 +800,14 @@ SCHEMA = Section({
                                  "attitude_std_rad": Key(non_negative, 0.0),
                                  "rate_std_rad_s": Key(non_negative, 0.0)}),
         "neighbour_link": Section({"delay_s": Key(non_negative, 0.0),
-                                   "drop_probability": Key(number(ge=0, lt=1), 0.0)}),
+                                   "drop_probability": Key(number(ge=0, lt=1), 0.0),
+                                   **_LINK_IMPAIRMENT}),
+        "mavlink_link": Section({"delay_s": Key(non_negative, 0.0),
+                                 "drop_probability": Key(number(ge=0, le=1), 0.0),
+                                 **_LINK_IMPAIRMENT,
+                                 "queue_limit": Key(integer(ge=1), 4096),
+                                 "direction": Key(choice(*LinkDirection), LinkDirection.BOTH.value),
+                                 "vehicles": Key(nullable(list_of(integer(ge=1))), None)}),
         "faults": Key(list_of(fault_entry), []),
         "rotors": Section({"thrust_model_factor": Key(number(ge=0, lt=1), 0.0),
                            "max_thrust_scale": Key(positive, 1.0),
@@ -1057,6 +1119,9 @@ def _check_faults(raw: dict, source: str) -> None:
     ids = {vehicle["id"] for vehicle in raw["vehicles"]}
     problems = [MissionError(source, f"simulation.faults[{index}].vehicle", f"no vehicle {fault['vehicle']}")
                 for index, fault in enumerate(raw["simulation"]["faults"]) if fault["vehicle"] not in ids]
+    problems += [MissionError(source, f"simulation.mavlink_link.vehicles[{index}]", f"no vehicle {vehicle}")
+                 for index, vehicle in enumerate(raw["simulation"]["mavlink_link"]["vehicles"] or ())
+                 if vehicle not in ids]
     if problems:
         raise MissionError.of(problems)
 
@@ -1245,6 +1310,9 @@ def _build_mission(raw: dict, edges: tuple[tuple[int, int], ...], source: str) -
                         drag_n_s_per_m=sim["wind"]["drag_n_s_per_m"]),
         sensor_noise=SensorNoiseConfig(**sim["sensor_noise"]),
         neighbour_link=NeighbourLinkConfig(**sim["neighbour_link"]),
+        mavlink_link=MavlinkLinkConfig(**{**sim["mavlink_link"], "direction": LinkDirection(
+            sim["mavlink_link"]["direction"]), "vehicles": None if sim["mavlink_link"]["vehicles"] is None
+            else tuple(sim["mavlink_link"]["vehicles"])}),
         faults=tuple(FaultConfig(FaultKind(f["kind"]), f["vehicle"], f["at_s"], f.get("for_s", math.inf))
                      for f in sim["faults"]),
         rotors=RotorConfig(**sim["rotors"]),

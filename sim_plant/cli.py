@@ -10,7 +10,7 @@ the GCS port 14550, PX4-style (HEARTBEAT, ATTITUDE[_QUATERNION], LOCAL_POSITION_
 Vehicles placed in the air are frozen until the release: the instant every vehicle is armed and
 in OFFBOARD, or a COMMAND_LONG MAV_CMD_USER_1 (31010) with param1 = 1 to any vehicle. That
 instant is mission time zero; each vehicle then sends NAMED_VALUE_INT "REL_MS" (value = the
-release time in the time_boot_ms clock) at 1 Hz. Details: sim_plant/plant.py.
+release time in the time_boot_ms clock) at 10 Hz. Details: sim_plant/plant.py.
 
 Signing: the 32-byte key comes from ``--signing-key-file PATH`` (32 raw bytes or 64 hex digits),
 else from the file named by $BLF_MAVLINK_KEY_FILE, else from $BLF_MAVLINK_KEY (64 hex digits);
@@ -31,14 +31,15 @@ from pathlib import Path
 import numpy as np
 
 from blf_companion.control.attitude import InnerAttitudeLoop
-from blf_companion.mission import DEFAULT_RATES_HZ
+from blf_companion.mission import DEFAULT_RATES_HZ, FaultKind, LinkDirection
 from blf_companion.outdir import PLANT_PARTS, OutputDirError, check_output_dir, estimated_bytes
 from blf_companion.protocol import AUTOPILOT_PORT_BASE, COMPANION_PORT_BASE, GCS_PORT
 from blf_companion.signing import KEY_FILE_ENV, KEY_HEX_ENV, load_signing_key
 from blf_companion.version import package_version
 from sim_plant.autopilot import AutopilotParams
 from sim_plant.dynamics import FleetParams, FleetState, QuadcopterFleet
-from sim_plant.plant import NetworkConfig, Plant, PlantConfig, VehicleIdentity
+from sim_plant.impairment import Impairment
+from sim_plant.plant import LinkImpairmentConfig, NetworkConfig, Plant, PlantConfig, VehicleIdentity
 from sim_plant.serial_port import SerialPort
 from sim_plant.telemetry import Home
 
@@ -124,6 +125,31 @@ def build_parser() -> argparse.ArgumentParser:
                           "linked at PATH (like a flight controller on USB), BAUD default 921600; "
                           "the companion opens serial://PATH:BAUD. That vehicle's companion UDP port "
                           "is taken by the bridge. Repeat for more vehicles")
+    imp = p.add_argument_group(
+        "MAVLink link impairment (sim_plant/impairment.py; default: the mission's simulation.mavlink_link, "
+        "else none). Per datagram, on the wall clock; each vehicle and direction draws on its own seeded stream")
+    imp.add_argument("--link-drop", type=float, default=None, metavar="P",
+                     help="probability that a datagram is lost, 0 <= P <= 1")
+    imp.add_argument("--link-delay", type=float, default=None, metavar="S", help="one-way latency [s]")
+    imp.add_argument("--link-jitter", type=float, default=None, metavar="S",
+                     help="extra latency drawn uniform in [0, S] per datagram [s] (datagrams less than S apart "
+                          "may overtake each other)")
+    imp.add_argument("--link-duplicate", type=float, default=None, metavar="P",
+                     help="probability that a datagram is delivered twice, 0 <= P < 1")
+    imp.add_argument("--link-reorder", type=float, default=None, metavar="P",
+                     help="probability that a datagram is held back --link-reorder-hold more, 0 <= P < 1")
+    imp.add_argument("--link-reorder-hold", type=float, default=None, metavar="S",
+                     help="how long a reordered datagram is held back [s] (default 0.02)")
+    imp.add_argument("--link-queue", type=int, default=None, metavar="N",
+                     help="datagrams held at once per vehicle and direction; more are lost, counted (default 4096)")
+    imp.add_argument("--link-direction", choices=[d.value for d in LinkDirection], default=None,
+                     help="which way: uplink (companion -> autopilot, held on receive), downlink "
+                          "(autopilot -> companion) or both (default)")
+    imp.add_argument("--link-vehicles", default=None, metavar="ID[,ID...]",
+                     help="impair only these vehicles' links (default: every vehicle)")
+    imp.add_argument("--link-silent", action="append", default=[], metavar="ID@T+S",
+                     help="vehicle ID's link carries nothing, either way, from mission time T for S seconds "
+                          "(as the mission's autopilot_silent faults, which the plant honours too); repeat for more")
     p.add_argument("--signing-key-file", type=Path, default=None, metavar="PATH",
                    help=f"MAVLink 2 signing key (32 raw bytes or 64 hex digits); else ${KEY_FILE_ENV} "
                         f"(a path) or ${KEY_HEX_ENV} (hex). With a key, only correctly signed "
@@ -170,7 +196,7 @@ def mission_fleet(path: Path, seed: int | None, gains: dict):
     identities = [VehicleIdentity(vehicle_id=v.id, system_id=v.mavlink_system_id,
                                   ekf_origin_offset_m=tuple(v.ekf_origin_offset_m)) for v in mission.vehicles]
     return (build.quadcopter_fleet(mission), build.inner_attitude_loop(mission), identities,
-            mission.rates, mission.frame_origin)
+            mission.rates, mission.frame_origin, mission.simulation)
 
 
 def _home(text: str | None, mission_origin=None) -> Home:
@@ -198,10 +224,12 @@ def build_plant(args: argparse.Namespace) -> Plant:
     frame_origin = None
     try:
         if args.config is not None:
-            fleet, loop, identities, rates, frame_origin = mission_fleet(args.config, args.seed, gains)
+            fleet, loop, identities, rates, frame_origin, simulation = mission_fleet(args.config, args.seed, gains)
             physics_hz, attitude_hz = rates.physics_hz, rates.attitude_hz
         else:
             fleet, loop, identities = ground_fleet(args.vehicles, args.seed or 0, {**DEFAULT_ATTITUDE, **gains})
+            simulation = None
+        impairment = link_impairment(args, simulation, [v.vehicle_id for v in identities])
         network = NetworkConfig(bind_host=args.bind_host, listen_port_base=args.listen_port_base,
                                 companion_host=args.companion_host, companion_port_base=args.companion_port_base,
                                 gcs_host=args.gcs_host, gcs_port=args.gcs_port or None)
@@ -211,12 +239,63 @@ def build_plant(args: argparse.Namespace) -> Plant:
         config = PlantConfig(physics_hz=args.physics_hz or physics_hz, attitude_hz=args.attitude_hz or attitude_hz,
                              telemetry_hz=args.telemetry_hz, speed=args.speed, home=_home(args.home, frame_origin),
                              autopilot=autopilot, network=network,
-                             signing_key=load_signing_key(args.signing_key_file), log_dir=args.log_dir)
+                             signing_key=load_signing_key(args.signing_key_file), log_dir=args.log_dir,
+                             link_impairment=impairment)
         return Plant(fleet, loop, identities, config)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     except OSError as exc:   # a port in use
         raise UsageError(f"cannot open the MAVLink sockets: {exc}") from None
+
+
+_LINK_FLAGS = {"drop_probability": "--link-drop", "delay_s": "--link-delay", "jitter_s": "--link-jitter",
+               "duplicate_probability": "--link-duplicate", "reorder_probability": "--link-reorder",
+               "reorder_hold_s": "--link-reorder-hold", "queue_limit": "--link-queue"}
+
+
+def link_impairment(args, simulation, vehicle_ids: list[int]) -> LinkImpairmentConfig:
+    """The --link-* flags laid over the mission's ``simulation.mavlink_link`` and its
+    ``autopilot_silent`` faults (``simulation`` None: the flags alone); raises UsageError."""
+    section = simulation.mavlink_link if simulation is not None else None
+    values = {} if section is None else {name: getattr(section, name) for name in _LINK_FLAGS}
+    values.update({name: getattr(args, flag[2:].replace("-", "_")) for name, flag in _LINK_FLAGS.items()
+                   if getattr(args, flag[2:].replace("-", "_")) is not None})
+    try:
+        impairment = Impairment(**values)
+    except ValueError as exc:
+        name = str(exc).split()[0]
+        raise UsageError(f"{_LINK_FLAGS.get(name, 'simulation.mavlink_link')}: {exc}") from None
+    direction = args.link_direction or (section.direction.value if section is not None else "both")
+    vehicles = section.vehicles if section is not None else None
+    if args.link_vehicles is not None:
+        try:
+            vehicles = tuple(int(v) for v in args.link_vehicles.split(","))
+        except ValueError:
+            raise UsageError(f"--link-vehicles: need ID[,ID...], got {args.link_vehicles!r}") from None
+    unknown = sorted(set(vehicles or ()) - set(vehicle_ids))
+    if unknown:
+        raise UsageError(f"--link-vehicles: no vehicle {unknown[0]} (vehicles: {vehicle_ids})")
+    outages = [(f.vehicle, f.at_s, f.at_s + f.for_s) for f in (simulation.faults if simulation is not None else ())
+               if f.kind == FaultKind.AUTOPILOT_SILENT]
+    for spec in args.link_silent:
+        outages.append(_outage(spec, vehicle_ids))
+    seed = args.seed if args.seed is not None else (simulation.seed if simulation is not None else 0)
+    return LinkImpairmentConfig(impairment, direction, vehicles, tuple(outages), seed)
+
+
+def _outage(spec: str, vehicle_ids: list[int]) -> tuple[int, float, float]:
+    """``--link-silent ID@T+S`` -> (vehicle id, from, to [s; mission time])."""
+    head, _, tail = spec.partition("@")
+    at, _, length = tail.partition("+")
+    try:
+        vehicle, at_s, for_s = int(head), float(at), float(length)
+    except ValueError:
+        raise UsageError(f"--link-silent {spec!r}: need ID@T+S (e.g. 2@8+3)") from None
+    if vehicle not in vehicle_ids:
+        raise UsageError(f"--link-silent {spec!r}: no vehicle {vehicle} (vehicles: {vehicle_ids})")
+    if not (math.isfinite(at_s) and at_s >= 0 and math.isfinite(for_s) and for_s > 0):
+        raise UsageError(f"--link-silent {spec!r}: need T >= 0 and S > 0 [s]")
+    return vehicle, at_s, at_s + for_s
 
 
 def _log_bytes(args) -> int:

@@ -16,6 +16,10 @@ keeps the sequence number and the signing state; message objects may be shared b
 vehicles) and :meth:`Endpoint.flush` sends everything queued as few datagrams as possible
 (≤ ``MAX_DATAGRAM_BYTES`` each, well below MAVSDK's 2048-byte receive buffer) to every peer.
 
+Impairment (sim_plant.impairment): with ``downlink`` / ``uplink`` set, what is sent / received
+is held, lost, delayed, duplicated per datagram, and the owner's loop sends and handles it when
+due (:meth:`Endpoint.send_due`, :meth:`Endpoint.held_due`, :attr:`Endpoint.next_due_s`).
+
 Signing (https://mavlink.io/en/guide/message_signing.html): outgoing frames are signed by
 pymavlink with the link's 32-byte key and a timestamp kept at or above the wall clock (10 µs
 units since 2015-01-01). Incoming frames are verified by :class:`MessageSigning` rather than by
@@ -27,6 +31,7 @@ from __future__ import annotations
 
 import errno
 import logging
+import math
 import socket
 import struct
 import sys
@@ -36,6 +41,7 @@ from dataclasses import dataclass, fields
 from pymavlink.dialects.v20 import common as mavlink
 
 from blf_companion.signing import IFLAG_SIGNED, MessageSigning, signing_clock_now
+from sim_plant.impairment import ImpairedLink
 
 log = logging.getLogger("sim_plant.endpoint")
 
@@ -104,6 +110,10 @@ class Endpoint:
         if signing is not None:
             signing.configure_sender(self._tx)
         self._queued: list[bytes] = []
+        self.downlink: ImpairedLink | None = None
+        """impairs what we send (None: sent as it is flushed): datagrams held until due"""
+        self.uplink: ImpairedLink | None = None
+        """impairs what we receive (None: decoded as read): (datagram, sender, arrival) held until due"""
 
     # ---- sending --------------------------------------------------------------------------
     def queue(self, message: mavlink.MAVLink_message) -> None:
@@ -112,25 +122,51 @@ class Endpoint:
         self._queued.append(message.pack(tx))
         tx.seq = (tx.seq + 1) & 0xFF
 
-    def flush(self) -> None:
-        """Send everything queued to every peer, packed into as few datagrams as fit."""
+    def flush(self) -> float | None:
+        """Send everything queued to every peer, packed into as few datagrams as fit. With a
+        ``downlink`` the datagrams are handed to it instead (:meth:`send_due` sends them when
+        due). Returns the delay of the first datagram [s] (0 without a downlink; None: it was lost
+        or nothing was queued)."""
         queued = self._queued
         if not queued:
-            return
+            return None
         self._queued = []
         if self.signing is not None:
             # Keep the signing timestamp at or above the wall clock (it also advances by one per
             # frame), so a receiver that joins late does not take our stream for an old replay.
             tx_signing = self._tx.signing
             tx_signing.timestamp = max(tx_signing.timestamp, signing_clock_now())
-        for datagram in _datagrams(queued):
-            for peer in self.fixed_peers + self.learned_peers:
-                try:
-                    self.sock.sendto(datagram, peer)
-                except OSError as exc:   # e.g. ENOBUFS, or ECONNREFUSED reported by a late ICMP
-                    self.counters.send_errors += 1
-                    if exc.errno not in (errno.ECONNREFUSED, errno.ENOBUFS, errno.EAGAIN):
-                        log.warning("vehicle sysid %d: send to %s failed: %s", self.system_id, peer, exc)
+        downlink = self.downlink
+        if downlink is None:
+            for datagram in _datagrams(queued):
+                self._send(datagram)
+            return 0.0
+        now, first = time.time(), None
+        for k, datagram in enumerate(_datagrams(queued)):
+            times = downlink.send(now, datagram)
+            if k == 0 and times:
+                first = min(times) - now
+        return first
+
+    def send_due(self, now_s: float) -> None:
+        """Send the downlink's datagrams due by ``now_s`` [s; UNIX wall clock]."""
+        for _, datagram in self.downlink.due(now_s):
+            self._send(datagram)
+
+    @property
+    def next_due_s(self) -> float:
+        """When the next held datagram, either way, is due [s; UNIX] (inf: none)."""
+        return min(self.downlink.next_due if self.downlink is not None else math.inf,
+                   self.uplink.next_due if self.uplink is not None else math.inf)
+
+    def _send(self, datagram: bytes) -> None:
+        for peer in self.fixed_peers + self.learned_peers:
+            try:
+                self.sock.sendto(datagram, peer)
+            except OSError as exc:   # e.g. ENOBUFS, or ECONNREFUSED reported by a late ICMP
+                self.counters.send_errors += 1
+                if exc.errno not in (errno.ECONNREFUSED, errno.ENOBUFS, errno.EAGAIN):
+                    log.warning("vehicle sysid %d: send to %s failed: %s", self.system_id, peer, exc)
 
     # ---- receiving ------------------------------------------------------------------------
     def receive(self, max_datagrams: int = 64) -> list[tuple[mavlink.MAVLink_message, bytes]]:
@@ -141,8 +177,11 @@ class Endpoint:
     def receive_timed(self, max_datagrams: int = 64) -> list[tuple[mavlink.MAVLink_message, bytes, float]]:
         """As :meth:`receive`, each message with its datagram's arrival time [s; UNIX wall
         clock]: the kernel's receive timestamp where the OS gives one (``kernel_timestamps``),
-        so a busy reader does not stretch the times it measures."""
-        accepted = []
+        so a busy reader does not stretch the times it measures. With an ``uplink`` the datagrams
+        read are held by it and those due are returned (:meth:`held_due`), each with its arrival
+        at the socket (so a loop latency measured from it leaves the injected delay out)."""
+        accepted: list = []
+        uplink = self.uplink
         for _ in range(max_datagrams):
             try:
                 data, ancillary, _flags, address = self.sock.recvmsg(65535, _ANCILLARY_BYTES)
@@ -152,11 +191,26 @@ class Endpoint:
                 continue
             arrival_s = _arrival_time(ancillary)
             self.counters.datagrams += 1
-            messages = self._decode_datagram(data)
-            if messages:
-                self._learn_peer(address)
-                accepted.extend((message, frame, arrival_s) for message, frame in messages)
+            if uplink is None:
+                self._accept(data, address, arrival_s, accepted)
+            else:
+                uplink.send(arrival_s, (data, address, arrival_s))
+        if uplink is not None:
+            accepted.extend(self.held_due(time.time()))
         return accepted
+
+    def held_due(self, now_s: float) -> list[tuple[mavlink.MAVLink_message, bytes, float]]:
+        """The uplink's datagrams due by ``now_s`` [s; UNIX], decoded as :meth:`receive_timed`'s."""
+        accepted: list = []
+        for _, (data, address, arrival_s) in self.uplink.due(now_s):
+            self._accept(data, address, arrival_s, accepted)
+        return accepted
+
+    def _accept(self, data: bytes, address, arrival_s: float, accepted: list) -> None:
+        messages = self._decode_datagram(data)
+        if messages:
+            self._learn_peer(address)
+            accepted.extend((message, frame, arrival_s) for message, frame in messages)
 
     def _decode_datagram(self, data: bytes) -> list[tuple[mavlink.MAVLink_message, bytes]]:
         counters = self.counters

@@ -10,8 +10,12 @@
   sim-plant runs (answered at once), setpoints to the same ``FleetAutopilot.attitude_target``
   (in the MAVLink frames: quaternion NED→FRD, body rates FRD, normalised thrust), applied at the
   instant of the sample they answer, as sim-plant applies an answer that arrives while it waits.
+  With ``simulation.mavlink_link`` the telemetry (downlink) and the setpoints (uplink) go through
+  sim_plant.impairment's model as in sim-plant, on plant time (arriving at the next attitude
+  period after they are due); commands still pass at once.
 - :class:`MemoryBus` implements :class:`blf_companion.interfaces.NeighbourLink`: encoded state
-  records travel to each neighbour with a configurable delay and drop probability and pass the
+  records travel to each neighbour through sim_plant.impairment's model (loss, delay, jitter,
+  reordering, duplication: ``simulation.neighbour_link``) and pass the
   same :class:`~blf_companion.neighbours.NeighbourFilter` as on Zenoh; liveliness is whether
   the sender's flight is running.
 
@@ -21,16 +25,14 @@ Times are plant time [s]; frames ENU world / FLU body.
 """
 from __future__ import annotations
 
-import heapq
+import dataclasses
 import math
-import random
-from collections.abc import Iterator
 
 from pymavlink.dialects.v20 import common as mavlink
 
 from blf_companion import assembly, frames
 from blf_companion.interfaces import AutopilotStatus, Command, CommandResult, LinkCounters, Telemetry
-from blf_companion.mission import Mission
+from blf_companion.mission import LinkDirection, Mission
 from blf_companion.neighbours import (DEFAULT_STALE_AFTER_S, LossReason, MissionStart, NeighbourFilter,
                                       NeighbourState, Plausibility, StatusFlags, lost_neighbours)
 from blf_companion.plans import Plan, PlanFilter, plan_sample_time
@@ -38,6 +40,7 @@ from sim_plant import build
 from sim_plant.autopilot import ACCEPTED
 from sim_plant.dynamics import FleetState
 from sim_plant.fleet_sim import FleetSim
+from sim_plant.impairment import ImpairedLink, Impairment
 
 M = mavlink
 
@@ -61,12 +64,35 @@ class LockstepWorld(FleetSim):
         self._next_telemetry_s = [(i % periods) * self.dt_attitude for i in range(self.n)]
         self.links = [LockstepLink(self, i, mission.vehicle(vid).mavlink_system_id,
                                    mission.companion.link_timeout_s) for i, vid in enumerate(mission.vehicle_ids)]
-        link_config = mission.simulation.neighbour_link
-        self.network = MemoryNetwork(self.time, link_config.delay_s, link_config.drop_probability,
+        self._impair_links(mission)
+        self.network = MemoryNetwork(self.time, Impairment.from_config(mission.simulation.neighbour_link),
                                      seed=mission.simulation.seed)
         self.buses = [self.network.bus(vid, mission.neighbours(vid), mission.companion.neighbour_timeout_s,
                                        assembly.neighbour_plausibility(mission))
                       for vid in mission.vehicle_ids]
+
+    def _impair_links(self, mission: Mission) -> None:
+        """``simulation.mavlink_link`` on the chosen links, as sim-plant draws it (vehicle i's
+        downlink on seed stream (seed, i, 0), its uplink on (seed, i, 1)), in plant time."""
+        config = mission.simulation.mavlink_link
+        impairment = Impairment.from_config(config)
+        if not impairment.active:
+            return
+        seed = mission.simulation.seed << 16
+        for i, (vid, link) in enumerate(zip(mission.vehicle_ids, self.links)):
+            if config.vehicles is None or vid in config.vehicles:
+                if config.direction != LinkDirection.UPLINK:
+                    link.downlink = ImpairedLink(impairment, seed + (i << 1))
+                if config.direction != LinkDirection.DOWNLINK:
+                    link.uplink = ImpairedLink(impairment, seed + (i << 1) + 1)
+
+    def step(self) -> FleetState:
+        """The setpoints the uplinks held that are due by now reach their autopilots, then one
+        attitude period (FleetSim.step)."""
+        for link in self.links:
+            if link.uplink is not None:
+                link.apply_due_setpoints()
+        return super().step()
 
     def announce_release(self) -> None:
         """Every link hears the release at once (sim-plant sends REL_MS the instant it releases)."""
@@ -76,12 +102,14 @@ class LockstepWorld(FleetSim):
 
     def deliver_telemetry(self) -> list[int]:
         """Each link whose telemetry is due gets its sample of the state at ``t`` (sensor noise
-        included); returns their indices (mission order)."""
+        included; through an impaired downlink it arrives when due, if at all); returns the
+        indices of the links a sample arrived on (mission order)."""
         due = [i for i, next_s in enumerate(self._next_telemetry_s) if self.t >= next_s - 1e-9]
         for i in due:
             self._next_telemetry_s[i] += self.telemetry_period_s
             self.links[i].deliver(self.t, self.measured)
-        return due
+        return [i for i, link in enumerate(self.links)
+                if (link.take_due_telemetry() if link.downlink is not None else i in due)]
 
 
 class LockstepLink:
@@ -99,6 +127,10 @@ class LockstepLink:
         self._pending: Telemetry | None = None
         self._last_heard_s = -math.inf
         self._silent_until_s = -math.inf
+        self.downlink: ImpairedLink | None = None
+        """impairs the telemetry (simulation.mavlink_link; None: delivered at once); commands pass"""
+        self.uplink: ImpairedLink | None = None
+        """impairs the setpoints (None: applied at once); commands pass"""
 
     def silence(self, until_s: float) -> None:
         """Nothing passes either way until plant time ``until_s`` (a cable or radio outage)."""
@@ -115,12 +147,34 @@ class LockstepLink:
             return
         i = self.index
         time_s = round(t * 1000) / 1000                     # time_boot_ms
-        self._pending = Telemetry(time_s, tuple(measured.position[i].tolist()), tuple(measured.velocity[i].tolist()),
-                                  tuple(measured.euler[i].tolist()), received_s=t)
+        sample = Telemetry(time_s, tuple(measured.position[i].tolist()), tuple(measured.velocity[i].tolist()),
+                           tuple(measured.euler[i].tolist()), received_s=t)
+        if self.downlink is not None:
+            self.downlink.send(t, sample)
+            return
+        self._pending = sample
+        self._heard(t)
+
+    def take_due_telemetry(self) -> bool:
+        """The downlink's samples due by now arrive (the newest is polled next); True if any."""
+        due = self.downlink.due(self.world.t)
+        if not due:
+            return False
+        self._pending = dataclasses.replace(due[-1][1], received_s=self.world.t)
+        self._heard(self.world.t)
+        return True
+
+    def apply_due_setpoints(self) -> None:
+        """The setpoints the uplink held that are due by now reach the autopilot, in order."""
+        for _, (euler_rad, body_rate_flu_rad_s, thrust_norm) in self.uplink.due(self.world.t):
+            self._apply_setpoint(euler_rad, body_rate_flu_rad_s, thrust_norm)
+
+    def _heard(self, t: float) -> None:
+        """A sample arrived at plant time ``t``: with it, the HEARTBEAT's status."""
         self._refresh_status()
         self.status.heartbeats += 1
-        self.status.landed_state = int(self.world.autopilot.landed_state()[i])
-        self.status.altitude_amsl_m = self.world.home_alt_m + float(measured.position[i, 2])   # ENU z -> AMSL
+        self.status.landed_state = int(self.world.autopilot.landed_state()[self.index])
+        self.status.altitude_amsl_m = self.world.home_alt_m + self._pending.position_m[2]   # ENU z -> AMSL
         self.counters.accepted += 1
         self._last_heard_s = t
 
@@ -162,6 +216,12 @@ class LockstepLink:
         if self.silent:
             return
         self.counters.setpoints_sent += 1
+        if self.uplink is not None:
+            self.uplink.send(self.world.t, (tuple(euler_rad), tuple(body_rate_flu_rad_s), thrust_norm))
+        else:
+            self._apply_setpoint(euler_rad, body_rate_flu_rad_s, thrust_norm)
+
+    def _apply_setpoint(self, euler_rad, body_rate_flu_rad_s, thrust_norm: float) -> None:
         self.world.autopilot.attitude_target(
             self.index, self.world.t, 0, list(frames.euler_enu_flu_to_quat_ned_frd_tuple(euler_rad)),
             frames.flu_to_frd_tuple(body_rate_flu_rad_s), thrust_norm, (0.0, 0.0, 0.0))
@@ -189,15 +249,14 @@ class LockstepLink:
 class MemoryNetwork:
     """The neighbour network of one lockstep run: delivery queue, liveliness, the mission start.
 
-    A record published at plant time t reaches each neighbour at t + ``delay_s`` (readable from
-    the next read on), unless dropped with ``drop_probability`` (seeded).
+    A record published at plant time t reaches each neighbour as ``impairment`` says
+    (sim_plant.impairment: lost, delayed by ``delay_s`` plus jitter, held back, duplicated; one
+    seeded stream for the whole network), readable from the next read on.
     """
 
-    def __init__(self, clock, delay_s: float = 0.0, drop_probability: float = 0.0, *, seed: int = 0):
-        self.clock, self.delay_s, self.drop_probability = clock, delay_s, drop_probability
-        self._random = random.Random(seed)
-        self._queue: list = []          # heap of (arrival [s], order, receiver id, sender id, record)
-        self._order = 0
+    def __init__(self, clock, impairment: Impairment = Impairment(), *, seed: int = 0):
+        self.clock = clock
+        self.link = ImpairedLink(impairment, seed)     # items: (receiver id, sender id, record, is a plan)
         self.alive: set[int] = set()
         self.buses: dict[int, MemoryBus] = {}
         self.start: MissionStart | None = None
@@ -211,23 +270,13 @@ class MemoryNetwork:
 
     def send(self, sender_id: int, record: bytes, receivers, plan: bool = False) -> None:
         """Queue ``record`` (a state record, or with ``plan`` a plans.Plan record) to ``receivers``."""
-        arrival = self.clock() + self.delay_s
+        now = self.clock()
         for receiver in receivers:
-            if self.drop_probability and self._random.random() < self.drop_probability:
-                continue
-            heapq.heappush(self._queue, (arrival, self._order, receiver, sender_id, record, plan))
-            self._order += 1
-
-    def arrived(self, now: float) -> Iterator:
-        """Pop every record due by ``now``: (receiver, sender, record, is a plan)."""
-        queue = self._queue
-        while queue and queue[0][0] <= now:
-            _, _, receiver, sender, record, plan = heapq.heappop(queue)
-            yield receiver, sender, record, plan
+            self.link.send(now, (receiver, sender_id, record, plan))
 
     def deliver_due(self) -> None:
         now = self.clock()
-        for receiver, sender, record, plan in self.arrived(now):
+        for _, (receiver, sender, record, plan) in self.link.due(now):
             bus = self.buses.get(receiver)
             if bus is not None and receiver in self.alive:
                 if plan:

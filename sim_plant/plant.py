@@ -22,7 +22,7 @@ instant, once every vehicle is armed and in OFFBOARD, or on a release command:
     COMMAND_LONG MAV_CMD_USER_1 (31010) with param1 = 1, to any vehicle: release the whole fleet now.
 
 That instant is mission time zero. Companions learn it from NAMED_VALUE_INT name "REL_MS" whose
-``value`` is the release instant in the time_boot_ms clock; every vehicle sends it at 1 Hz from
+``value`` is the release instant in the time_boot_ms clock; every vehicle sends it at 10 Hz from
 the release on, and on MAV_CMD_REQUEST_MESSAGE with param1 = 252 (NAMED_VALUE_INT), which is
 TEMPORARILY_REJECTED before the release. time_boot_ms itself counts from plant start and never
 jumps. Mission time = (time_boot_ms − REL_MS) / 1000 s.
@@ -48,6 +48,13 @@ get a NAK (file not found), so the client falls back to the parameter protocol a
 
 Counters: SYS_STATUS.errors_comm = frames dropped by the link (malformed, unknown, signing),
 errors_count1 = setpoints rejected, errors_count2 = signing failures.
+
+Link impairment (``PlantConfig.link_impairment``, sim_plant.impairment): a vehicle's datagrams
+out (downlink) and in (uplink) can be lost, delayed, jittered, reordered, duplicated, or all lost
+during an outage. Held datagrams are sent / handled by this loop when due (the wait ends at the
+next one); without impairment nothing is held and the loop is unchanged. The loop latency stays
+the companion's own: from the sample's departure after its downlink delay to the setpoint's
+arrival at the socket before its uplink hold (the injected delays are in plant_summary.json).
 
 With ``log_dir`` set, ``log_dir/plant_<vehicle id>.csv`` (blf_companion.runlog.PLANT_COLUMNS,
 true state, ENU/FLU) gets one row per telemetry period from the release (t_s = 0) on.
@@ -79,6 +86,7 @@ from sim_plant.autopilot import ACCEPTED, DENIED, AutopilotParams
 from sim_plant.dynamics import FleetState, QuadcopterFleet
 from sim_plant.fleet_sim import FleetSim
 from sim_plant.endpoint import HEADER_LEN, Endpoint, MessageSigning
+from sim_plant.impairment import ImpairedLink, Impairment
 from sim_plant.params import ParameterStore
 from sim_plant.telemetry import (FTP_ERROR_FILE_NOT_FOUND, RELEASE_INTERVAL_S, Home, LocalFrames, MessageBuilder,
                                  Snapshot, StreamSchedule, local_ned)
@@ -123,6 +131,37 @@ class NetworkConfig:
 
 
 @dataclass(frozen=True)
+class LinkImpairmentConfig:
+    """How sim-plant impairs the vehicles' MAVLink links (sim_plant.impairment's model, per
+    datagram, on the UNIX wall clock: latency [s of wall time]). Downlink: what the vehicle sends
+    is held and sent when due; uplink: what it receives is held and handled when due."""
+
+    impairment: Impairment = Impairment()
+    direction: str = "both"
+    """'both', 'uplink' (companion -> autopilot) or 'downlink' (autopilot -> companion)"""
+    vehicles: tuple[int, ...] | None = None
+    """vehicle ids impaired (None: all)"""
+    outages: tuple[tuple[int, float, float], ...] = ()
+    """(vehicle id, from, to [s; mission time]): that vehicle's link carries nothing either way
+    (as ``autopilot_silent``), converted to wall time at the release (plant time / speed)"""
+    seed: int = 0
+    """vehicle i's downlink draws on seed stream (seed, i, 0), its uplink on (seed, i, 1)"""
+
+    def links(self, index: int, vehicle_id: int) -> tuple[ImpairedLink | None, ImpairedLink | None]:
+        """(downlink, uplink) of vehicle ``index`` (None: that direction untouched)."""
+        outage = any(v == vehicle_id for v, _, _ in self.outages)
+        chosen = self.impairment.active and (self.vehicles is None or vehicle_id in self.vehicles)
+        if not (chosen or outage):
+            return None, None
+        impairment = self.impairment if chosen else Impairment()
+        down = ImpairedLink(impairment if self.direction != "uplink" else Impairment(),
+                            seed=(self.seed << 16) + (index << 1))
+        up = ImpairedLink(impairment if self.direction != "downlink" else Impairment(),
+                          seed=(self.seed << 16) + (index << 1) + 1)
+        return (down if down.impairment.active or outage else None), (up if up.impairment.active or outage else None)
+
+
+@dataclass(frozen=True)
 class PlantConfig:
     """How the plant runs (the vehicles themselves come as a QuadcopterFleet + attitude loop)."""
 
@@ -136,6 +175,7 @@ class PlantConfig:
     network: NetworkConfig = NetworkConfig()
     signing_key: bytes | None = field(default=None, repr=False)
     log_dir: Path | None = None
+    link_impairment: LinkImpairmentConfig = LinkImpairmentConfig()
     status_interval_s: float = 5.0
     """wall time between status log lines (real-time factor, drop counters)"""
 
@@ -178,6 +218,14 @@ class Plant(FleetSim):
         self.selector = selectors.DefaultSelector()
         for i, endpoint in enumerate(self.endpoints):
             self.selector.register(endpoint.sock, selectors.EVENT_READ, i)
+        self._impaired: list[tuple[int, Endpoint]] = []   # the endpoints holding datagrams (none: no cost)
+        for i, (vehicle, endpoint) in enumerate(zip(vehicles, self.endpoints)):
+            endpoint.downlink, endpoint.uplink = config.link_impairment.links(i, vehicle.vehicle_id)
+            if endpoint.downlink is not None or endpoint.uplink is not None:
+                self._impaired.append((i, endpoint))
+                log.info("vehicle %d: MAVLink link impaired (downlink %s, uplink %s)", vehicle.vehicle_id,
+                         endpoint.downlink.impairment if endpoint.downlink is not None else "untouched",
+                         endpoint.uplink.impairment if endpoint.uplink is not None else "untouched")
         self._release_clocks: tuple[float, float] | None = None   # (wall [s; monotonic], process CPU [s])
         self._last_step_wall_s = math.nan                       # wall time of the last step [s; monotonic]
         self.real_time_factor = math.nan                    # over the last status interval
@@ -192,7 +240,7 @@ class Plant(FleetSim):
         self._setpoint_logs: list[CsvLog] = []
         # Per vehicle: (time_boot_ms, wall time) of the last telemetry samples sent, newest last,
         # so a SET_ATTITUDE_TARGET stamped with a sample's time_boot_ms gives the loop latency.
-        self._samples_sent = [deque(maxlen=8) for _ in range(n)]
+        self._samples_sent = [deque(maxlen=64) for _ in range(n)]   # 64: answers held up to ~1 s still match
         self._arrival_s = math.nan      # [s; UNIX] arrival of the datagram being handled
         self.setpoints_received = np.zeros(n, dtype=int)
         self.setpoints_late = np.zeros(n, dtype=int)
@@ -269,26 +317,47 @@ class Plant(FleetSim):
             idle += self._serve(remaining)
 
     def _serve(self, timeout: float) -> float:
-        """Wait up to ``timeout`` s for datagrams and handle them; returns the time spent waiting."""
+        """Wait up to ``timeout`` s for datagrams and handle them; returns the time spent waiting.
+        Held (impaired) datagrams due are sent and handled first, and the wait ends when the next
+        is due."""
+        if self._impaired:
+            timeout = min(timeout, max(self._serve_held(), 0.0))
         start = time.monotonic()
         ready = self.selector.select(timeout)
         waited = time.monotonic() - start
         for key, _ in ready:
             i = key.data
-            endpoint = self.endpoints[i]
-            for message, frame, arrival_s in endpoint.receive_timed():
-                handler = self._handlers.get(message.id)
-                if handler is None:
-                    continue
-                self._arrival_s = arrival_s
-                try:
-                    handler(i, message, frame)
-                except Exception:      # noqa: BLE001 - one bad message must not stop the fleet
-                    endpoint.counters.handler_errors += 1
-                    log.exception("vehicle %d: error handling %s (dropped)", self.vehicles[i].vehicle_id,
-                                  message.get_type())
-            endpoint.flush()
+            self._handle(i, self.endpoints[i].receive_timed())
         return waited
+
+    def _serve_held(self) -> float:
+        """Send the held downlink datagrams due and handle the uplink ones; returns the time until
+        the next one is due [s] (inf: none held)."""
+        now = time.time()
+        next_due = math.inf
+        for i, endpoint in self._impaired:
+            if endpoint.downlink is not None:
+                endpoint.send_due(now)
+            if endpoint.uplink is not None and endpoint.uplink.next_due <= now:
+                self._handle(i, endpoint.held_due(now))
+            next_due = min(next_due, endpoint.next_due_s)
+        return next_due - time.time()
+
+    def _handle(self, i: int, messages) -> None:
+        """Hand vehicle i's received (message, frame, arrival) to their handlers; send the replies."""
+        endpoint = self.endpoints[i]
+        for message, frame, arrival_s in messages:
+            handler = self._handlers.get(message.id)
+            if handler is None:
+                continue
+            self._arrival_s = arrival_s
+            try:
+                handler(i, message, frame)
+            except Exception:      # noqa: BLE001 - one bad message must not stop the fleet
+                endpoint.counters.handler_errors += 1
+                log.exception("vehicle %d: error handling %s (dropped)", self.vehicles[i].vehicle_id,
+                              message.get_type())
+        endpoint.flush()
 
     # ---- release -----------------------------------------------------------------------------
     def release(self, t: float, why: str) -> bool:
@@ -301,7 +370,21 @@ class Plant(FleetSim):
         if self.config.log_dir is not None:
             self._setpoint_logs = [CsvLog(setpoint_log_path(self.config.log_dir, v.vehicle_id), SETPOINT_COLUMNS)
                                    for v in self.vehicles]
+        self._schedule_outages()
         return True
+
+    def _schedule_outages(self) -> None:
+        """The configured outages [s; mission time] onto the held links' wall clock, from now."""
+        cfg = self.config
+        now = time.time()
+        index = {v.vehicle_id: i for i, v in enumerate(self.vehicles)}
+        for vehicle_id, start_s, end_s in cfg.link_impairment.outages:
+            endpoint = self.endpoints[index[vehicle_id]]
+            window = (now + start_s / cfg.speed, now + end_s / cfg.speed)
+            for link in (endpoint.downlink, endpoint.uplink):
+                link.outages.append(window)
+            log.info("vehicle %d: MAVLink link silent from mission time %.3f s to %.3f s", vehicle_id,
+                     start_s, end_s)
 
     # ---- telemetry -----------------------------------------------------------------------------
     def _send_telemetry(self, t: float, measured: FleetState) -> None:
@@ -348,7 +431,13 @@ class Plant(FleetSim):
                 queue(builder.fill_home_position(i, time_us))
             if d[r_rel] and self.release_time_s is not None:
                 queue(builder.fill_release(time_ms, self.release_ms))
-            endpoint.flush()
+            delay_s = endpoint.flush()
+            if d[r_att] and delay_s != 0.0:   # held by the downlink: the sample leaves later, or never
+                sent = self._samples_sent[i]
+                if delay_s is None:
+                    sent.pop()
+                else:
+                    sent[-1] = (time_ms, sent[-1][1] + delay_s)
 
     def _heartbeat(self, i: int):
         mode = self.autopilot.flight_mode(i)
@@ -664,6 +753,10 @@ class Plant(FleetSim):
                                 "setpoints_late": int(self.setpoints_late[i]),
                                 "setpoints_rejected": int(self.autopilot.rejected_setpoints[i])}
             for i, v in enumerate(self.vehicles)}}
+        for i, endpoint in self._impaired:
+            summary["vehicles"][str(self.vehicles[i].vehicle_id)]["link_impairment"] = {
+                name: link.counters.as_dict() for name, link in (("downlink", endpoint.downlink),
+                                                                ("uplink", endpoint.uplink)) if link is not None}
         summary["log_lost"] = {csv_log.path.name: csv_log.rows_lost
                                for csv_log in self._setpoint_logs + self._csv_logs if csv_log.rows_lost}
         path = self.config.log_dir / PLANT_SUMMARY_FILE

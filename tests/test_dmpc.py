@@ -22,6 +22,7 @@ from blf_companion.record_seal import RecordSeal
 from blf_companion.tools.cli import fleet
 from blf_companion.tools.fleet import free_tcp_ports
 from blf_companion.tools.simulate import simulate, with_variant
+from sim_plant.impairment import Impairment
 from sim_plant.lockstep import MemoryNetwork
 
 from waiting import wait_for
@@ -234,7 +235,7 @@ def test_mission_selects_dmpc_and_its_settings():
 
 def test_memory_bus_carries_plans_with_the_network_delay():
     clock = [0.0]
-    network = MemoryNetwork(lambda: clock[0], delay_s=0.02)
+    network = MemoryNetwork(lambda: clock[0], Impairment(delay_s=0.02))
     a, b = network.bus(1, [2], 0.2), network.bus(2, [1], 0.2)
     a.publish_plan(make_plan(vehicle_id=1, sample_time=0.0).encode())
     assert b.latest_plans() == {1: None}

@@ -120,6 +120,15 @@ def _fleet_parser() -> argparse.ArgumentParser:
     sim.add_argument("--neighbour-drop", type=float, default=None, metavar="P",
                      help="probability that a neighbour record is lost, 0 <= P < 1 (default: "
                           "simulation.neighbour_link.drop_probability)")
+    sim.add_argument("--neighbour-jitter", type=float, default=None, metavar="S",
+                     help="extra delay drawn uniform in [0, S] per record and receiver [s]; reorders records "
+                          "less than S apart (default: simulation.neighbour_link.jitter_s)")
+    sim.add_argument("--neighbour-duplicate", type=float, default=None, metavar="P",
+                     help="probability that a neighbour record arrives twice, 0 <= P < 1 (default: "
+                          "simulation.neighbour_link.duplicate_probability)")
+    sim.add_argument("--neighbour-reorder", type=float, default=None, metavar="P",
+                     help="probability that a record is held back reorder_hold_s (default 20 ms) more, so later "
+                          "ones overtake it, 0 <= P < 1 (default: simulation.neighbour_link.reorder_probability)")
     sim.add_argument("--quiet", action="store_true", help="no progress bar")
 
     camp = sub.add_parser(
@@ -258,8 +267,10 @@ def _simulate(args) -> int:
     try:
         faults = [parse_fault(text, mission) for text in args.fault]
         mission = _with_flags(mission, ("simulation", "neighbour_link"),
-                              {"delay_s": args.neighbour_delay, "drop_probability": args.neighbour_drop},
-                              "--neighbour-delay/--neighbour-drop")
+                              {"delay_s": args.neighbour_delay, "drop_probability": args.neighbour_drop,
+                               "jitter_s": args.neighbour_jitter, "duplicate_probability": args.neighbour_duplicate,
+                               "reorder_probability": args.neighbour_reorder},
+                              "--neighbour-delay/-drop/-jitter/-duplicate/-reorder")
     except (ValueError, MissionError) as exc:
         error(str(exc))
         return EXIT_BAD_INPUT
