@@ -67,7 +67,7 @@ from . import assembly, frames
 from .control.dmpc import DMPC
 from .control.feasibility import check_feasibility
 from .control.formation import ControlOutput, predict_neighbour_error
-from .interfaces import AutopilotLink, NeighbourLink, Telemetry
+from .interfaces import AutopilotLink, CommandResult, NeighbourLink, Telemetry
 from .mission import HandBack, LinkLoss, LossPolicy, Mission, StartMode, check_barrier_precondition
 from .neighbours import StatusFlags
 from .offboard import Offboard, OffboardState
@@ -491,6 +491,10 @@ class VehicleFlight:
                                                    "ask whether the autopilot announces a release")
             if not self._probe.done:
                 return
+            if (self._probe.result is CommandResult.TIMEOUT and link.release_ms is None
+                    and now - self.started_s <= self.settings.connect_timeout_s):
+                self._probe = None       # no answer is no "no" (a lossy link): ask again
+                return
             # sim_plant answers TEMPORARILY_REJECTED before its release, and the REL_MS itself
             # after it; any other autopilot needs the fleet's start on the bus.
             announces = (self._probe.mav_result == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
@@ -667,16 +671,23 @@ class VehicleFlight:
 
     def _failsafe(self, now: float) -> None:
         command = self._policy_command
-        if command is not None and command.done:
-            self.event(EventKind.FAILSAFE_ACK, f"{command.label} {command.result.value}",
-                       logging.INFO if command.accepted else logging.ERROR)
-            self._policy_command = None
+        if command is not None and command.done and not self.offboard.awaiting_heartbeat(command):
+            if self.offboard.confirmed_without_ack(command):     # a lossy link lost its COMMAND_ACKs
+                self.event(EventKind.FAILSAFE_ACK, f"{command.label} accepted (no COMMAND_ACK: shown by HEARTBEAT)")
+            else:
+                self.event(EventKind.FAILSAFE_ACK, f"{command.label} {command.result.value}",
+                           logging.INFO if command.accepted else logging.ERROR)
+            self._policy_command = command = None
         if self.offboard.handed_back or (self.offboard.state in (OffboardState.FAILED, OffboardState.LANDING)
-                                         and (command is None or command.done)):
+                                         and command is None):
             self.enter(Phase.HANDED_BACK)
 
     def _handed_back(self, now: float) -> None:
-        if self.t0_autopilot_s is not None and self.mission_time_s >= self.duration_s:
+        # Handed back before the start (a fail-safe while waiting for it): the mission clock never
+        # runs, so the flight ends a mission's duration after the hand-back instead of never.
+        ended = (self.mission_time_s >= self.duration_s if self.t0_autopilot_s is not None
+                 else now - self.phase_since_s >= self.duration_s)
+        if ended:
             self.finish(self.status if self.status is not FlightStatus.RUNNING else FlightStatus.FAILSAFE, EXIT_FAILED)
 
     def _end(self, now: float) -> None:

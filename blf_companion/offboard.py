@@ -54,7 +54,9 @@ class Offboard:
     :meth:`engage`: (no takeoff) stream → arm → OFFBOARD, or (takeoff) arm → NAV_TAKEOFF to
     ``takeoff_height_m`` above the current position → stream → OFFBOARD. ``streaming`` tells the
     companion when to send setpoints. Arm and mode changes count only once a HEARTBEAT shows
-    them. Once ENGAGED, leaving OFFBOARD or disarming (autopilot fail-safe, pilot) is FAILED.
+    them; one whose COMMAND_ACKs never came (a lossy link) counts too if a HEARTBEAT shows it within
+    CONFIRM_TIMEOUT_S of the timeout (an unanswered OFFBOARD request is asked again, as a denied
+    one is). Once ENGAGED, leaving OFFBOARD or disarming (autopilot fail-safe, pilot) is FAILED.
     :meth:`hold` / :meth:`land` take the vehicle back (Hold confirmed from HEARTBEAT; Land
     ends LANDED on the disarm).
     """
@@ -75,6 +77,8 @@ class Offboard:
     _setpoints_at_stream_start: int = 0
     _takeoff_height_m: float | None = None
     _confirm_requested: bool = False
+    _unanswered: tuple[Command, float] | None = None   # (a command that timed out, when it was seen to)
+    _shown_unanswered: Command | None = None           # ... and a HEARTBEAT showed it took effect
 
     def engage(self, takeoff_height_m: float | None = None) -> None:
         """Start the hand-over (from IDLE)."""
@@ -115,14 +119,15 @@ class Offboard:
             self._confirm_requested = True
             self.link.request_message(M.MAVLINK_MSG_ID_HEARTBEAT, "request heartbeat")
         if state is OffboardState.ARMING:
-            if command.done and not command.accepted:
+            accepted = self._accepted(command, status.armed, now)
+            if command.done and not accepted and not self.awaiting_heartbeat(command, now):
                 self._fail(f"arm {command.result.value} (MAV_RESULT {command.mav_result})")
-            elif command.accepted and status.armed:
+            elif accepted and status.armed:
                 if self._takeoff_height_m is None:
                     self._request_offboard()
                 else:
                     self._take_off()
-            elif command.accepted and age > CONFIRM_TIMEOUT_S:
+            elif accepted and age > CONFIRM_TIMEOUT_S:
                 self._fail("arm accepted but no HEARTBEAT shows the vehicle armed")
         elif state is OffboardState.TAKING_OFF:
             sample = self.link.latest
@@ -143,37 +148,76 @@ class Offboard:
                 else:
                     self._arm()
         elif state is OffboardState.ENGAGING:
-            if command.done and not command.accepted:
-                if self._offboard_requests < OFFBOARD_REQUESTS and command.result is CommandResult.REJECTED:
-                    log.info("OFFBOARD denied (%d/%d): streaming on and asking again",
+            engaged = status.in_mode(PX4_OFFBOARD) and status.armed
+            accepted = self._accepted(command, engaged, now)
+            if command.done and not accepted and not self.awaiting_heartbeat(command, now):
+                if self._offboard_requests < OFFBOARD_REQUESTS and command.result in (CommandResult.REJECTED,
+                                                                                     CommandResult.TIMEOUT):
+                    log.info("OFFBOARD %s (%d/%d): streaming on and asking again", command.result.value,
                              self._offboard_requests, OFFBOARD_REQUESTS)
                     self._start_streaming()
                 else:
                     self._fail(f"OFFBOARD {command.result.value} (MAV_RESULT {command.mav_result})")
-            elif command.accepted and status.in_mode(PX4_OFFBOARD) and status.armed:
+            elif accepted and engaged:
                 log.info("OFFBOARD confirmed by heartbeat: the companion flies the vehicle")
                 self._enter(OffboardState.ENGAGED)
-            elif command.accepted and age > CONFIRM_TIMEOUT_S:
+            elif accepted and age > CONFIRM_TIMEOUT_S:
                 self._fail("OFFBOARD accepted but no HEARTBEAT shows it")
         elif state is OffboardState.ENGAGED:
             if not status.armed or not status.in_mode(PX4_OFFBOARD):
                 self._fail(f"the autopilot left OFFBOARD ({'armed' if status.armed else 'disarmed'}, "
                            f"mode {status.mode_name})")
         elif state is OffboardState.HOLDING:
-            if command.done and not command.accepted:
+            held = status.in_mode(PX4_AUTO, PX4_AUTO_LOITER)
+            accepted = self._accepted(command, held, now)
+            if command.done and not accepted and not self.awaiting_heartbeat(command, now):
                 self._fail(f"hold {command.result.value} (MAV_RESULT {command.mav_result})")
-            elif command.accepted and status.in_mode(PX4_AUTO, PX4_AUTO_LOITER):
+            elif accepted and held:
                 log.info("Hold confirmed by heartbeat")
                 self._enter(OffboardState.HELD)
-            elif command.accepted and age > CONFIRM_TIMEOUT_S:
+            elif accepted and age > CONFIRM_TIMEOUT_S:
                 self._fail("hold accepted but no HEARTBEAT shows it")
         elif state is OffboardState.LANDING:
-            if command.done and not command.accepted:
+            accepted = self._accepted(command, status.in_mode(PX4_AUTO, PX4_AUTO_LAND) or not status.armed, now)
+            if command.done and not accepted and not self.awaiting_heartbeat(command, now):
                 self._fail(f"land {command.result.value} (MAV_RESULT {command.mav_result})")
-            elif command.accepted and not status.armed:
+            elif accepted and not status.armed:
                 log.info("landed and disarmed")
                 self._enter(OffboardState.LANDED)
         return self.state
+
+    def confirmed_without_ack(self, command: Command) -> bool:
+        """``command`` got no COMMAND_ACK but a HEARTBEAT showed it took effect (:meth:`_accepted`)."""
+        return self._shown_unanswered is command
+
+    def awaiting_heartbeat(self, command: Command, now: float | None = None) -> bool:
+        """``command`` timed out and is still within its wait for a HEARTBEAT to show it
+        (:meth:`_accepted`); ``now`` [s; this clock] defaults to the clock's."""
+        if command.result is not CommandResult.TIMEOUT or self._shown_unanswered is command:
+            return False
+        if self._unanswered is None or self._unanswered[0] is not command:
+            return True                  # not looked at by update() yet
+        return (self.clock() if now is None else now) - self._unanswered[1] <= CONFIRM_TIMEOUT_S
+
+    def _accepted(self, command: Command, shown: bool, now: float) -> bool:
+        """Whether ``command`` counts as accepted: its COMMAND_ACK said so, or none came (TIMEOUT:
+        a lossy link lost the command or every answer to it) and within CONFIRM_TIMEOUT_S of
+        the timeout a HEARTBEAT ``shown`` what it asked for (the change happened all the same; a
+        HEARTBEAT is requested at the timeout). Once shown, it stays accepted."""
+        if command.accepted or self._shown_unanswered is command:
+            return True
+        if command.result is not CommandResult.TIMEOUT:
+            return False
+        if self._unanswered is None or self._unanswered[0] is not command:
+            self._unanswered = (command, now)
+            log.info("%s: no COMMAND_ACK; waiting up to %g s for a HEARTBEAT to show whether it took effect",
+                     command.label, CONFIRM_TIMEOUT_S)
+            self.link.request_message(M.MAVLINK_MSG_ID_HEARTBEAT, "request heartbeat")
+        if shown and now - self._unanswered[1] <= CONFIRM_TIMEOUT_S:
+            log.info("%s: confirmed by heartbeat (its COMMAND_ACKs were lost)", command.label)
+            self._shown_unanswered = command
+            return True
+        return False
 
     # ---- transitions ------------------------------------------------------------------------
     def _enter(self, state: OffboardState) -> None:

@@ -126,7 +126,7 @@ def test_autopilot_link_silent_the_neighbours_hold_confirmed_and_keep_their_dist
     assert acks[1] == "hold accepted" and acks[3] == "hold accepted"
     # Vehicle 2's own Hold could not cross the silent link; once it is heard again, it is confirmed.
     restored = [e["t_s"] for e in result.events if e["kind"] == EventKind.LINK_RESTORED and e["vehicle"] == 2]
-    assert restored and acks[2] == "hold accepted"
+    assert restored and acks[2].startswith("hold accepted")    # by its ACK, or its HEARTBEAT if the ACKs were lost
     m = report.compute_metrics(tmp_path)
     assert m["first_fault_t_s"] == pytest.approx(3.0, abs=0.05)
     assert m["min_separation_after_fault_m"] > SEPARATION_FLOOR_M
