@@ -241,6 +241,36 @@ def ports_taken(work: Path, mission: Path, port_base: int) -> Row:
                None, None, None, None, 0.0, code, 2, "Traceback" in text)
 
 
+# ---- SITL rows on an impaired MAVLink link (sim-plant's simulation.mavlink_link / faults) ----------
+
+def impaired_mission(work: Path, mission: Path, name: str, **simulation) -> Path:
+    """``mission`` with ``simulation`` keys laid over its simulation section."""
+    raw = yaml.safe_load(mission.read_text())
+    raw["simulation"].update(simulation)
+    path = work / f"{name}.yaml"
+    path.write_text(yaml.safe_dump(raw, sort_keys=False))
+    return path
+
+
+def sitl_impaired(name: str, work: Path, mission: Path, port_base: int, expected: int) -> Row:
+    """Fly ``mission`` (its impairment in the plant, no strike from here) with blf-fleet run."""
+    out = work / name.replace(" ", "_").replace("%", "pc")
+    code, text = run([*FLEET, "run", str(mission), "--out", str(out), "--port-base", str(port_base),
+                      "--quiet", "--no-compare"])
+    return Row(f"SITL: {name}", *outcome(out), code, expected, tracebacks_in(out, text))
+
+
+def impaired_rows(work: Path, mission: Path, port_base: int, at: float) -> list[Row]:
+    lossy = impaired_mission(work, mission, "lossy", mavlink_link={"drop_probability": 0.2, "delay_s": 0.05})
+    silent = impaired_mission(work, mission, "silent", faults=[
+        {"kind": "autopilot_silent", "vehicle": 2, "at_s": at, "for_s": 3.0}])
+    # Expected exit 1 for both: the latency breaches a pair barrier in the first second (README
+    # Faults: the law has no delay compensation) and the fleet holds; a silent link makes the
+    # neighbours hold.
+    return [sitl_impaired("MAVLink 20 % loss + 50 ms latency (every link)", work, lossy, port_base, 1),
+            sitl_impaired("autopilot link 2 silent 3 s then back", work, silent, port_base + 100, 1)]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--offline-only", action="store_true", help="only the offline rows")
@@ -267,6 +297,7 @@ def main() -> None:
             for k, (name, strike, expected, report_after) in enumerate(cases):
                 rows.append(sitl(name, work, mission, PORT_BASE + 100 * k, strike, at, expected, report_after))
             rows.append(ports_taken(work, mission, PORT_BASE + 100 * len(cases)))
+            rows.extend(impaired_rows(work, mission, PORT_BASE + 100 * (len(cases) + 1), at))
     print(f"Fault matrix: paper mission, strike at t = {at:g} s; closest pair nominally {NOMINAL_SEPARATION_M} m, "
           f"floor {SEPARATION_FLOOR_M} m (nominal less Omega_z,pair); '!' marks a figure off its bound")
     print()
