@@ -6,7 +6,7 @@ Rows:
   directions: telemetry and setpoints; commands pass) over loss x latency (one way);
 - offline neighbour records: ``simulation.neighbour_link`` loss, then delay;
 - SITL MAVLink: ``blf-fleet run`` (sim-plant impairs every datagram, commands included) at the
-  points given by ``--sitl`` (default 0 %/0 ms and 20 %/50 ms).
+  points given by ``--sitl`` (default 0 %/0 ms, 20 %/0 ms and 20 %/50 ms).
 
 Columns: status; first breach [s of mission time]; minimum separation [m] (floor 0.4 m: the
 closest pair's 0.5 m less Omega_z,pair); smallest barrier margin; RMSE [m]; vehicles that went to a
@@ -112,12 +112,12 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=15.0, help="mission time per run [s] (default 15)")
     ap.add_argument("--offline-only", action="store_true", help="no SITL rows")
     ap.add_argument("--sitl", action="append", default=None, metavar="LOSS,LATENCY_S",
-                    help="a SITL point (default: 0,0 and 0.2,0.05); repeat for more")
+                    help="a SITL point (default: 0,0, 0.2,0 and 0.2,0.05); repeat for more")
     args = ap.parse_args()
     if not args.duration > 0:
         ap.error("--duration must be > 0")
     try:
-        sitl_points = [tuple(float(x) for x in p.split(",")) for p in (args.sitl or ["0,0", "0.2,0.05"])]
+        sitl_points = [tuple(float(x) for x in p.split(",")) for p in (args.sitl or ["0,0", "0.2,0", "0.2,0.05"])]
         assert all(len(p) == 2 for p in sitl_points)
     except (ValueError, AssertionError):
         ap.error("--sitl: need LOSS,LATENCY_S (e.g. 0.2,0.05)")

@@ -41,6 +41,7 @@ class OffboardState(enum.Enum):
 STREAM_WARMUP_S = 0.5          # setpoints streamed this long before the OFFBOARD request (> 2 Hz)
 STREAM_WARMUP_SETPOINTS = 5
 CONFIRM_TIMEOUT_S = 3.0        # a HEARTBEAT must confirm an accepted arm / mode change by then
+CONFIRM_REQUEST_S = 0.1        # a HEARTBEAT asked for again this often until one confirms it
 OFFBOARD_REQUESTS = 3          # OFFBOARD denials tolerated (the stream may not be seen yet)
 TAKEOFF_TOLERANCE_M = 0.1      # takeoff done within this height of the target ...
 TAKEOFF_SETTLED_MPS = 0.05     # ... and this slow vertically (the join starts at rest)
@@ -76,7 +77,8 @@ class Offboard:
     _stream_started_s: float = 0.0
     _setpoints_at_stream_start: int = 0
     _takeoff_height_m: float | None = None
-    _confirm_requested: bool = False
+    _confirm_request: Command | None = None   # the last HEARTBEAT request made in this state
+    _confirm_request_s: float = -math.inf
     _unanswered: tuple[Command, float] | None = None   # (a command that timed out, when it was seen to)
     _shown_unanswered: Command | None = None           # ... and a HEARTBEAT showed it took effect
 
@@ -113,11 +115,13 @@ class Offboard:
         age = now - self._since_s
         state = self.state
         command = self._command
-        if (state in (OffboardState.ARMING, OffboardState.ENGAGING, OffboardState.HOLDING)
-                and command.accepted and not self._confirm_requested):
-            # Ask for a HEARTBEAT now rather than waiting up to 1 s for the periodic one.
-            self._confirm_requested = True
-            self.link.request_message(M.MAVLINK_MSG_ID_HEARTBEAT, "request heartbeat")
+        if (state in (OffboardState.ARMING, OffboardState.ENGAGING, OffboardState.HOLDING) and command.accepted
+                and (self._confirm_request is None or (self._confirm_request.done
+                                                      and now - self._confirm_request_s >= CONFIRM_REQUEST_S))):
+            # Ask for a HEARTBEAT now rather than waiting up to 1 s for the periodic one, and again
+            # every CONFIRM_REQUEST_S while none shows the change (a lossy link loses answers).
+            self._confirm_request_s = now
+            self._confirm_request = self.link.request_message(M.MAVLINK_MSG_ID_HEARTBEAT, "request heartbeat")
         if state is OffboardState.ARMING:
             accepted = self._accepted(command, status.armed, now)
             if command.done and not accepted and not self.awaiting_heartbeat(command, now):
@@ -224,7 +228,7 @@ class Offboard:
         if state is not self.state:
             log.info("offboard: %s -> %s", self.state.value, state.value)
         self.state, self._since_s = state, self.clock()
-        self._confirm_requested = False
+        self._confirm_request = None
 
     def _fail(self, why: str) -> None:
         self.failure = why

@@ -106,6 +106,8 @@ class ImpairedLink:
     seed: int = 0
     outages: list = field(default_factory=list)
     """(from, to) intervals in the caller's clock during which everything sent is lost"""
+    silent: bool = False
+    """set by the owner: while True everything sent is lost (an outage on the owner's own clock)"""
     counters: ImpairmentCounters = field(default_factory=ImpairmentCounters)
 
     def __post_init__(self):
@@ -118,7 +120,7 @@ class ImpairedLink:
         lost; two: duplicated)."""
         p, rng, counters = self.impairment, self._random, self.counters
         counters.sent += 1
-        if any(start <= t < end for start, end in self.outages):
+        if self.silent or any(start <= t < end for start, end in self.outages):
             counters.silenced += 1
             return []
         if p.drop_probability and rng.random() < p.drop_probability:

@@ -143,7 +143,7 @@ class LinkImpairmentConfig:
     """vehicle ids impaired (None: all)"""
     outages: tuple[tuple[int, float, float], ...] = ()
     """(vehicle id, from, to [s; mission time]): that vehicle's link carries nothing either way
-    (as ``autopilot_silent``), converted to wall time at the release (plant time / speed)"""
+    (as ``autopilot_silent``), switched on and off by the loop on the plant's mission clock"""
     seed: int = 0
     """vehicle i's downlink draws on seed stream (seed, i, 0), its uplink on (seed, i, 1)"""
 
@@ -219,6 +219,7 @@ class Plant(FleetSim):
         for i, endpoint in enumerate(self.endpoints):
             self.selector.register(endpoint.sock, selectors.EVENT_READ, i)
         self._impaired: list[tuple[int, Endpoint]] = []   # the endpoints holding datagrams (none: no cost)
+        index = {v.vehicle_id: i for i, v in enumerate(vehicles)}
         for i, (vehicle, endpoint) in enumerate(zip(vehicles, self.endpoints)):
             endpoint.downlink, endpoint.uplink = config.link_impairment.links(i, vehicle.vehicle_id)
             if endpoint.downlink is not None or endpoint.uplink is not None:
@@ -226,6 +227,8 @@ class Plant(FleetSim):
                 log.info("vehicle %d: MAVLink link impaired (downlink %s, uplink %s)", vehicle.vehicle_id,
                          endpoint.downlink.impairment if endpoint.downlink is not None else "untouched",
                          endpoint.uplink.impairment if endpoint.uplink is not None else "untouched")
+        self._outages = [(self.endpoints[index[vehicle_id]], start_s, end_s)     # both links exist for these
+                         for vehicle_id, start_s, end_s in config.link_impairment.outages]
         self._release_clocks: tuple[float, float] | None = None   # (wall [s; monotonic], process CPU [s])
         self._last_step_wall_s = math.nan                       # wall time of the last step [s; monotonic]
         self.real_time_factor = math.nan                    # over the last status interval
@@ -298,6 +301,8 @@ class Plant(FleetSim):
                 if now - target > MAX_LAG_S:               # CPU-bound: run as fast as we can
                     wall0, sim0 = now, self.t
             measured = self.step()
+            if self._outages and self.release_time_s is not None:
+                self._silence_links()
             self._send_notices()
             self._send_telemetry(self.t, measured)
             now = self._last_step_wall_s = time.monotonic()
@@ -370,21 +375,17 @@ class Plant(FleetSim):
         if self.config.log_dir is not None:
             self._setpoint_logs = [CsvLog(setpoint_log_path(self.config.log_dir, v.vehicle_id), SETPOINT_COLUMNS)
                                    for v in self.vehicles]
-        self._schedule_outages()
         return True
 
-    def _schedule_outages(self) -> None:
-        """The configured outages [s; mission time] onto the held links' wall clock, from now."""
-        cfg = self.config
-        now = time.time()
-        index = {v.vehicle_id: i for i, v in enumerate(self.vehicles)}
-        for vehicle_id, start_s, end_s in cfg.link_impairment.outages:
-            endpoint = self.endpoints[index[vehicle_id]]
-            window = (now + start_s / cfg.speed, now + end_s / cfg.speed)
-            for link in (endpoint.downlink, endpoint.uplink):
-                link.outages.append(window)
-            log.info("vehicle %d: MAVLink link silent from mission time %.3f s to %.3f s", vehicle_id,
-                     start_s, end_s)
+    def _silence_links(self) -> None:
+        """Each configured outage [s; mission time] silences its vehicle's links while it lasts."""
+        mission_t = self.t - self.release_time_s
+        for endpoint, start_s, end_s in self._outages:
+            silent = start_s <= mission_t < end_s
+            if silent != endpoint.downlink.silent:
+                endpoint.downlink.silent = endpoint.uplink.silent = silent
+                log.info("vehicle sysid %d: MAVLink link %s at mission time %.3f s", endpoint.system_id,
+                         "silent" if silent else "back", mission_t)
 
     # ---- telemetry -----------------------------------------------------------------------------
     def _send_telemetry(self, t: float, measured: FleetState) -> None:

@@ -164,6 +164,23 @@ def test_plant_uplink_holds_and_loses_what_it_receives(tmp_path):
     assert up["sent"] == 100 and up["delivered"] == len(rtts) == 100 - up["dropped"]   # loopback loses none
 
 
+def test_plant_link_silent_on_the_mission_clock_then_back(tmp_path):
+    args = ["--vehicles", "1", "--telemetry-hz", "50", "--link-silent", "1@0.4+0.6", "--log-dir", str(tmp_path)]
+    with running_plant(args, 1, tmp_path / "plant.log") as (proc, [client]):
+        client.command(mavlink.MAV_CMD_USER_1, 1)                       # release: mission time zero
+        release_ms = wait_until([client], lambda: client.latest.get("NAMED_VALUE_INT"), 5, "REL_MS").value
+        client.record.add("ATTITUDE")
+        wait_until([client], lambda: any(m.time_boot_ms > release_ms + 1500 for m in client.history["ATTITUDE"]),
+                   10, "telemetry after the outage")
+        proc.terminate()
+        assert proc.wait(10) == 0
+    heard = sorted((m.time_boot_ms - release_ms) / 1000 for m in client.history["ATTITUDE"])
+    gaps = [(a, b) for a, b in zip(heard, heard[1:]) if b - a > 0.1]
+    assert len(gaps) == 1 and gaps[0][0] == pytest.approx(0.4, abs=0.03) and gaps[0][1] == pytest.approx(1.0, abs=0.03)
+    down = plant_summary(tmp_path)["link_impairment"]["downlink"]
+    assert down["silenced"] >= 0.6 * 50 and down["dropped"] == 0
+
+
 # ---- validation ----------------------------------------------------------------------------
 
 @pytest.mark.parametrize("args, message", [
