@@ -144,12 +144,13 @@ def test_plant_downlink_loses_delays_and_duplicates_telemetry(tmp_path):
         assert proc.wait(10) == 0
     unique = set(stamps)
     span = (max(unique) - min(unique)) // 20 + 1                 # samples sent in that span (50 Hz)
-    assert 0.6 < len(unique) / span < 0.8                        # 30 % lost
-    assert 0.1 < (len(stamps) - len(unique)) / len(unique) < 0.3  # 20 % of the delivered ones twice
+    assert 0.56 < len(unique) / span < 0.84                      # 30 % lost (4 sigma at ~170 samples)
+    assert 0.05 < (len(stamps) - len(unique)) / len(unique) < 0.35  # 20 % of the delivered twice (4 sigma)
     assert rtts and min(rtts) >= 0.1 and statistics.median(rtts) < 0.1 + 0.05   # the downlink's 100 ms
     down = plant_summary(tmp_path)["link_impairment"]["downlink"]
     assert down["mean_delay_ms"] == pytest.approx(100.0)
-    assert 0.25 < down["dropped"] / down["sent"] < 0.35 and "uplink" not in plant_summary(tmp_path)["link_impairment"]
+    assert abs(down["dropped"] / down["sent"] - 0.3) < 4 * math.sqrt(0.3 * 0.7 / down["sent"])
+    assert "uplink" not in plant_summary(tmp_path)["link_impairment"]
 
 
 def test_plant_uplink_holds_and_loses_what_it_receives(tmp_path):
@@ -298,7 +299,9 @@ def test_sitl_paper_mission_under_20_percent_loss_and_50_ms_latency_breaches_and
     for vehicle in summary.values():
         for direction in ("downlink", "uplink"):
             counts = vehicle["link_impairment"][direction]
-            assert 0.15 < counts["dropped"] / counts["sent"] < 0.25 and counts["mean_delay_ms"] == pytest.approx(50)
+            sigma = math.sqrt(0.2 * 0.8 / counts["sent"])
+            assert abs(counts["dropped"] / counts["sent"] - 0.2) < 4 * sigma        # 20 % lost, within 4 sigma
+            assert counts["mean_delay_ms"] == pytest.approx(50)
     if m["min_separation_m"] <= SEPARATION_FLOOR_M:
         # Known shortfall (README Faults): the floor is the pair barrier's edge, so a pair breach
         # is at the floor already, closing; the Hold brakes from there (0.17-0.49 m measured).
