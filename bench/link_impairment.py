@@ -18,6 +18,7 @@ had left the link). Every run is bounded (``RUN_TIMEOUT_S`` of wall time).
 Usage:
   .venv/bin/python bench/link_impairment.py                     # about 4 min on 2 shared cores
   .venv/bin/python bench/link_impairment.py --offline-only --duration 10
+  .venv/bin/python bench/link_impairment.py --sitl-only --sitl 0.2,0.05 --sitl 0.4,0.1
 """
 from __future__ import annotations
 
@@ -110,7 +111,9 @@ HEADER = ["link", "loss [%]", "latency [ms]", "status (exit)", "first breach [s]
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--duration", type=float, default=15.0, help="mission time per run [s] (default 15)")
-    ap.add_argument("--offline-only", action="store_true", help="no SITL rows")
+    only = ap.add_mutually_exclusive_group()
+    only.add_argument("--offline-only", action="store_true", help="no SITL rows")
+    only.add_argument("--sitl-only", action="store_true", help="only the SITL rows")
     ap.add_argument("--sitl", action="append", default=None, metavar="LOSS,LATENCY_S",
                     help="a SITL point (default: 0,0, 0.2,0 and 0.2,0.05); repeat for more")
     args = ap.parse_args()
@@ -124,14 +127,15 @@ def main() -> None:
     rows = []
     with tempfile.TemporaryDirectory(prefix="link-impairment-") as tmp:
         work = Path(tmp)
-        for loss in LOSSES:
+        for loss in LOSSES if not args.sitl_only else ():
             for latency in LATENCIES_S:
                 name = f"mav_{loss:g}_{latency:g}"
                 mission = mission_file(work, name, args.duration,
                                        mavlink_link={"drop_probability": loss, "delay_s": latency})
                 code, m, _ = fly("simulate", mission, work / name)
                 rows.append(row("offline MAVLink", loss, latency, work / name, code, m, None))
-        for loss, latency in [(p, 0.0) for p in LOSSES[1:]] + [(0.0, d) for d in LATENCIES_S[1:]]:
+        neighbour_points = [(p, 0.0) for p in LOSSES[1:]] + [(0.0, d) for d in LATENCIES_S[1:]]
+        for loss, latency in neighbour_points if not args.sitl_only else ():
             name = f"nb_{loss:g}_{latency:g}"
             mission = mission_file(work, name, args.duration,
                                    neighbour_link={"drop_probability": loss, "delay_s": latency})
