@@ -8,7 +8,10 @@ smallest nominal distance; the smallest barrier margin; seconds of log lost; the
 
 Offline rows fly ``blf-fleet simulate`` (the companions' own flight code over the lockstep plant);
 SITL rows fly ``blf-fleet run`` (real processes: sim-plant, one blf-companion per vehicle, Zenoh)
-on the paper mission shortened to ``--sitl-duration`` and strike at mission time ``--at``.
+on the paper mission shortened to ``--sitl-duration`` and strike at mission time ``--at``; the two
+impaired-link SITL rows write the fault into the mission instead (``simulation.mavlink_link`` 20 %
+loss + 50 ms latency on every link; an ``autopilot_silent`` fault on vehicle 2, which sim-plant
+honours on its mission clock).
 Usage:
   .venv/bin/python bench/fault_matrix.py                 # every row (about 4 min on 2 cores)
   .venv/bin/python bench/fault_matrix.py --offline-only  # the cheap rows (about 1 min)
