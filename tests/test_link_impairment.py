@@ -18,7 +18,7 @@ from blf_companion.flight import FlightStatus
 from blf_companion.interfaces import AutopilotStatus, Command, CommandResult, LinkCounters
 from blf_companion.offboard import CONFIRM_TIMEOUT_S, Offboard, OffboardState
 from blf_companion.protocol import PX4_OFFBOARD
-from blf_companion.mission import load_mission, mission_from_document
+from blf_companion.mission import mission_from_document
 from blf_companion.tools import report
 from blf_companion.tools.cli import fleet
 from blf_companion.tools.simulate import simulate
