@@ -9,9 +9,11 @@ mission's smallest nominal distance; the smallest barrier margin; seconds of log
 
 Offline rows fly ``blf-fleet simulate`` (the companions' own flight code over the lockstep plant);
 SITL rows fly ``blf-fleet run`` (real processes: sim-plant, one blf-companion per vehicle, Zenoh)
-on the paper mission shortened to ``--sitl-duration`` and strike at mission time ``--at``.
-The kernel-level neighbour loss and disk-filled rows need root (and nft, mount): without, they
-say "skipped" and why.
+on the paper mission shortened to ``--sitl-duration`` and strike at mission time ``--at``; the two
+impaired-link SITL rows write the fault into the mission instead (``simulation.mavlink_link`` 20 %
+loss + 50 ms latency on every link; an ``autopilot_silent`` fault on vehicle 2, which sim-plant
+honours on its mission clock). The kernel-level neighbour loss and disk-filled rows need root
+(and nft, mount): without, they say "skipped" and why.
 Usage:
   .venv/bin/python bench/fault_matrix.py                 # every row (about 7 min on 2 cores)
   .venv/bin/python bench/fault_matrix.py --offline-only  # the cheap rows (about 1 min)
@@ -345,6 +347,27 @@ def fill_disk(disk: Path):
                     return                           # full: the other writer stops, as dd would
     return strike
 
+# ---- SITL rows on an impaired MAVLink link (sim-plant's simulation.mavlink_link / faults) ----------
+
+def impaired_mission(work: Path, mission: Path, name: str, **simulation) -> Path:
+    """``mission`` with ``simulation`` keys laid over its simulation section."""
+    raw = yaml.safe_load(mission.read_text())
+    raw["simulation"].update(simulation)
+    path = work / f"{name}.yaml"
+    path.write_text(yaml.safe_dump(raw, sort_keys=False))
+    return path
+
+
+def impaired_rows(work: Path, mission: Path, port_base: int, at: float) -> list[Row]:
+    lossy = impaired_mission(work, mission, "lossy", mavlink_link={"drop_probability": 0.2, "delay_s": 0.05})
+    silent = impaired_mission(work, mission, "silent", faults=[
+        {"kind": "autopilot_silent", "vehicle": 2, "at_s": at, "for_s": 3.0}])
+    # Expected exit 1 for both: the latency breaches a pair barrier in the first second (README
+    # Faults: the law has no delay compensation) and the fleet holds; a silent link makes the
+    # neighbours hold.
+    return [sitl("MAVLink 20 % loss + 50 ms latency (every link)", work, lossy, port_base, None, at, 1),
+            sitl("autopilot link 2 silent 3 s then back", work, silent, port_base + 100, None, at, 1)]
+
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -376,6 +399,7 @@ def main() -> None:
             rows.append(ports_taken(work, mission, PORT_BASE + 100 * len(cases)))
             rows.append(kernel_neighbour_loss(work, mission, PORT_BASE + 100 * (len(cases) + 1), at))
             rows.append(disk_filled_mid_flight(work, mission, PORT_BASE + 100 * (len(cases) + 2), at))
+            rows.extend(impaired_rows(work, mission, PORT_BASE + 100 * (len(cases) + 3), at))
     print(f"Fault matrix: paper mission, strike at t = {at:g} s; closest pair nominally {NOMINAL_SEPARATION_M} m, "
           f"floor {SEPARATION_FLOOR_M} m (nominal less Omega_z,pair); '!' marks a figure off its bound")
     print()
