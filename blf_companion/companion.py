@@ -211,31 +211,41 @@ def _serve_vehicles(mission, options, link_factory, bus_factory, stop) -> int:
             flight.link.close()
         raise
     selector = selectors.DefaultSelector()
-    last_run_s = {}
+    last_run_s: dict[VehicleFlight, float] = {}      # [s; monotonic] each vehicle's last iteration
     for flight in flights:
         selector.register(flight.link.fileno(), selectors.EVENT_READ, flight)
-        last_run_s[flight.vehicle_id] = -math.inf
+        last_run_s[flight] = -math.inf
         with serving(flight.vehicle_id):
             _begin(flight)
     active = list(flights)
+    sweep_s = -math.inf          # [s; monotonic] when the next vehicle may have gone LOOP_PERIOD_S unserved
     try:
         while active:
-            ready = {key.data.vehicle_id for key, _ in selector.select(LOOP_PERIOD_S)}
+            # One select per wake; every vehicle whose telemetry is in is served. The vehicles
+            # without telemetry are looked for only when one of them can be due (not on every
+            # wake: with 50 vehicles a process wakes about 1000 times a second).
+            events = selector.select(max(0.0, min(LOOP_PERIOD_S, sweep_s - time.monotonic())))
             now = time.monotonic()
-            due = [f for f in active if f.vehicle_id in ready or now - last_run_s[f.vehicle_id] >= LOOP_PERIOD_S]
+            due = [key.data for key, _ in events]
+            if now >= sweep_s:
+                ready = set(due)
+                due += [f for f in active if f not in ready and now - last_run_s[f] >= LOOP_PERIOD_S]
             # Every due vehicle's setpoint first, then everyone's bookkeeping: a vehicle whose
             # telemetry came in the same wake-up does not wait for the others' logs.
-            answers = {}
+            answers = []
             for flight in due:
-                last_run_s[flight.vehicle_id] = now
-                answers[flight.vehicle_id] = _guarded(flight, flight.answer_telemetry, 0.0)
-            for flight in due:
-                _guarded(flight, flight.finish_iteration, answers[flight.vehicle_id])
+                last_run_s[flight] = now
+                answers.append(_guarded(flight, flight.answer_telemetry, 0.0))
+            for flight, answer in zip(due, answers):
+                _guarded(flight, flight.finish_iteration, answer)
                 if flight.phase is Phase.DONE:
                     selector.unregister(flight.link.fileno())
                     with serving(flight.vehicle_id):
                         flight.close()
                     active.remove(flight)
+                    del last_run_s[flight]
+            if now >= sweep_s and last_run_s:
+                sweep_s = min(last_run_s.values()) + LOOP_PERIOD_S
     finally:
         for flight in active:                   # only on an exception escaping the loop
             with serving(flight.vehicle_id):

@@ -48,7 +48,6 @@ companion_<id>.json (status, events, counters, latency).
 """
 from __future__ import annotations
 
-import contextlib
 import contextvars
 import enum
 import json
@@ -235,6 +234,7 @@ class VehicleFlight:
         self._policy_command = None
         self._flags = StatusFlags(0)
         self._connects_seen = 0
+        self._neighbours_checked = False   # this iteration's step checked the neighbours (respond)
         self._phase_handlers = {
             Phase.PREFLIGHT: self._preflight, Phase.WAIT_FLEET: self._wait_fleet,
             Phase.ENGAGE: self._engage, Phase.WAIT_START: self._wait_start, Phase.TRACK: self._track,
@@ -307,9 +307,12 @@ class VehicleFlight:
 
     def finish_iteration(self, answer: Answer | None) -> None:
         """The second half: record the answered step (if any), then the phase logic."""
-        if answer is not None:
-            self.record(answer)
-        self.advance()
+        try:
+            if answer is not None:
+                self.record(answer)
+            self.advance()
+        finally:
+            self._neighbours_checked = False
 
     def crashed(self, error: BaseException) -> None:
         """The loop raised: record why and hand the vehicle to Hold (one try); close() follows."""
@@ -364,8 +367,10 @@ class VehicleFlight:
             p_d, v_d, a_d, j_d = join_reference(p_d, v_d, a_d, j_d, self.hover_point, t,
                                                 self.settings.join_s)
         states = self.bus.latest_states()
-        if self.phase in (Phase.WAIT_START, Phase.TRACK) and self._check_engaged_and_neighbours(states):
-            return None                           # the fail-safe has the vehicle: nothing is sent
+        if self.phase in (Phase.WAIT_START, Phase.TRACK):
+            if self._check_engaged_and_neighbours(states):
+                return None                       # the fail-safe has the vehicle: nothing is sent
+            self._neighbours_checked = True
         neighbours, age_max_s = [], -math.inf
         received_ages = self.bus.ages()
         timeout_s = self.settings.neighbour_timeout_s
@@ -624,7 +629,9 @@ class VehicleFlight:
     def _check_engaged_and_neighbours(self, states: dict | None = None) -> bool:
         """In WAIT_START / TRACK: the autopilot still in OFFBOARD, every used neighbour alive,
         fresh and plausible (``states``: the bus' latest, if just read). Applies the loss policy;
-        True when the phase changed."""
+        True when the phase changed. The neighbours are read and judged once per iteration: after
+        the step's own check (respond), the phase logic of the same iteration only re-checks the
+        autopilot (a loss since then is found before the next step, which checks again)."""
         if self.offboard.state is OffboardState.FAILED:
             self.event(EventKind.FAILSAFE, f"autopilot took the vehicle back: {self.offboard.failure}", logging.ERROR)
             self.status, self.exit_code = FlightStatus.FAILSAFE, EXIT_FAILED
@@ -633,6 +640,8 @@ class VehicleFlight:
             return True
         if self.mission_time_s >= self.duration_s - END_GRACE_S:
             return False    # neighbours ending first (they hold, then exit) are not losses
+        if self._neighbours_checked:
+            return False    # judged on this iteration's reading already, before its step
         states = self.bus.latest_states() if states is None else states
         lost = {j: reason.value for j, reason in self.bus.lost().items() if j in self.neighbours}
         lost.update({j: reason for j, reason in stopped_neighbours(
@@ -743,14 +752,21 @@ class VehicleFlight:
 _SERVING: contextvars.ContextVar[int | None] = contextvars.ContextVar("serving", default=None)
 
 
-@contextlib.contextmanager
-def serving(vehicle_id: int):
-    """Tag this thread's log records with ``vehicle_id`` while the block runs (a process or a simulator flying several)."""
-    token = _SERVING.set(vehicle_id)
-    try:
-        yield
-    finally:
-        _SERVING.reset(token)
+class serving:  # noqa: N801 - used as a function: ``with serving(vehicle_id):``
+    """Tag this thread's log records with ``vehicle_id`` while the block runs (a process or a
+    simulator flying several). A plain context manager, not a generator: it wraps every step of
+    every vehicle a process flies (a third of the generator's cost)."""
+
+    __slots__ = ("vehicle_id", "_token")
+
+    def __init__(self, vehicle_id: int):
+        self.vehicle_id = vehicle_id
+
+    def __enter__(self) -> None:
+        self._token = _SERVING.set(self.vehicle_id)
+
+    def __exit__(self, *_exc) -> None:
+        _SERVING.reset(self._token)
 
 
 class VehicleTag(logging.Filter):
