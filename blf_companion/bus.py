@@ -227,16 +227,19 @@ class NeighbourBus:
         while declared:
             declared.pop().undeclare()
 
-    def _received(self, ring, key_expr: str, record_size: int | None, reject: Callable[[str], None]):
+    def _received(self, ring, key_expr: str, record_size: int | None,
+                  reject: Callable[[str], None]) -> list[bytes]:
         """The payloads waiting in ``ring`` (a subscriber on ``key_expr``), opened with the fleet
-        key when there is one; those that do not open are passed to ``reject`` (their reason)."""
+        key when there is one; those that do not open are passed to ``reject`` (their reason).
+        A list, not a generator: most reads find the ring empty, and run every control step."""
+        payloads = []
         while True:
             try:
                 sample = ring.try_recv()
             except zenoh.ZError:         # the subscriber is closed (the bus is closing)
-                return
+                return payloads
             if sample is None:
-                return
+                return payloads
             payload = sample.payload.to_bytes()
             if self._seal is not None:
                 try:
@@ -244,7 +247,7 @@ class NeighbourBus:
                 except DecodeError as error:
                     reject(error.reason.value)
                     continue
-            yield payload
+            payloads.append(payload)
 
     def _read_states(self) -> None:
         """Move every neighbour sample that has arrived into the filter (call under the lock)."""

@@ -41,6 +41,7 @@ class StatusFlags(enum.IntFlag):
 
 
 _KNOWN_FLAGS = int(StatusFlags.TRACKING | StatusFlags.HOLD | StatusFlags.BREACH | StatusFlags.LANDING)
+_FLAG_VALUES = tuple(StatusFlags(bits) for bits in range(_KNOWN_FLAGS + 1))   # decode's: no enum call per record
 
 
 class DropReason(enum.StrEnum):
@@ -137,17 +138,15 @@ class NeighbourState:
     @classmethod
     def decode(cls, payload: bytes) -> NeighbourState:
         """Parse a wire record; raise DecodeError if it is not a valid one."""
-        _, vehicle_id, flags, sequence, *floats = _unpack_layout(payload, STATE_VERSION, _STATE)
+        f = _unpack_layout(payload, STATE_VERSION, _STATE)   # version, id, flags, sequence, 13 floats
+        flags = f[2]
         if flags & ~_KNOWN_FLAGS:
             raise DecodeError(DropReason.UNKNOWN_FLAGS, f"flags {flags:#x}")
-        if not all(map(math.isfinite, floats)):
+        # A finite sum has finite terms (NaN and inf propagate): the per-field check only runs
+        # when the sum is not finite, to tell a NaN or inf field from finite values that overflow.
+        if not math.isfinite(sum(f[4:])) and not all(map(math.isfinite, f[4:])):
             raise DecodeError(DropReason.NON_FINITE, "NaN or inf field")
-        return cls(
-            vehicle_id=vehicle_id, sequence=sequence, sample_time=floats[0],
-            position=tuple(floats[1:4]), velocity=tuple(floats[4:7]),
-            error=tuple(floats[7:10]), error_rate=tuple(floats[10:13]),
-            flags=StatusFlags(flags),
-        )
+        return cls(f[1], f[3], f[4], f[5:8], f[8:11], f[11:14], f[14:17], _FLAG_VALUES[flags])
 
 
 # version u16 | sender_id u16 | autopilot_t0 f64 | wall_t0 f64
