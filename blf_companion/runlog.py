@@ -12,9 +12,10 @@ Every run (offline simulator now, SITL fleet later) leaves one folder::
 
 The CSV files are plain comma-separated text with one header line, loadable with
 ``numpy.genfromtxt(path, delimiter=",", names=True)``, ``pandas.read_csv(path)`` or
-:func:`load_log`. Floats are written with ``repr`` (shortest string that round-trips
-exactly), so 1e-4 m tracking errors lose nothing. Flags are 0.0/1.0. NaN means "not
-available for this row".
+:func:`load_log`. Floats are written with ``%.17g`` (17 significant digits, trailing zeros
+dropped: every double reads back exactly, so 1e-4 m tracking errors lose nothing; a third
+cheaper than the shortest ``repr``, which mattered at 100 rows a second per vehicle). Flags
+are 0/1. NaN means "not available for this row".
 
 Frames: ENU world (x east, y north, z up), FLU body (x forward, y left, z up), ZYX Euler
 angles (roll about x, pitch about y, yaw about z), as in the paper and all control code.
@@ -387,6 +388,7 @@ class CsvLog:
         self.path = Path(path)
         self.columns = tuple(columns)
         self._index = {name: i for i, name in enumerate(self.columns)}
+        self._format = ",".join(["%.17g"] * len(self.columns)) + "\n"   # see the module doc
         self._file = FailSoftFile(self.path, binary=False, flush_interval_s=flush_interval_s, clock=clock)
         self._file.write(",".join(self.columns) + "\n", items=0)
         self.flush()
@@ -408,12 +410,12 @@ class CsvLog:
                 missing = sorted(self._index.keys() - row.keys())
                 unknown = sorted(row.keys() - self._index.keys())
                 raise ValueError(f"row keys differ from columns: missing {missing}, unknown {unknown}")
-            values = [row[name] for name in self.columns]
+            values = tuple([row[name] for name in self.columns])
         else:
-            values = list(row)
+            values = tuple(row)
             if len(values) != len(self.columns):
                 raise ValueError(f"row has {len(values)} values, log has {len(self.columns)} columns")
-        self._file.write(",".join([repr(float(v)) for v in values]) + "\n")
+        self._file.write(self._format % values)
 
     def flush(self) -> None:
         """Hand buffered rows to the OS now."""
