@@ -215,7 +215,7 @@ class NeighbourBus:
             state_key(self.fleet, self.vehicle_id),
             congestion_control=zenoh.CongestionControl.DROP,  # never block the control loop
             priority=zenoh.Priority.REAL_TIME,
-            express=True,  # no batching: latency over throughput
+            express=False,  # batched by zenoh per session (one shared by a process's vehicles)
         )
         self._token = session.liveliness().declare_token(alive_key(self.fleet, self.vehicle_id))
         # Undeclared in reverse on close() of a shared session: the token first.

@@ -55,9 +55,8 @@ import logging
 import math
 import threading
 import time
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
@@ -158,9 +157,9 @@ def latency_summary(latencies_ms) -> dict:
             "p99_ms": float(np.percentile(values, 99)), "max_ms": float(values.max())}
 
 
-@dataclass(frozen=True, slots=True)
-class Answer:
-    """A control step whose setpoint has left (VehicleFlight.respond), for VehicleFlight.record."""
+class Answer(NamedTuple):
+    """A control step whose setpoint has left (VehicleFlight.respond), for VehicleFlight.record.
+    A NamedTuple: one is built per step, at a quarter of a frozen dataclass' cost."""
 
     t: float                      # mission time of the sample [s]
     started: bool                 # the mission clock has started

@@ -88,7 +88,8 @@ class ClosedForm(Trajectory):
         return out
 
     def sample_one(self, t: float) -> tuple[tuple, tuple, tuple, tuple]:
-        return tuple(tuple(float(v) for v in row) for row in self._terms(math, float(t)))
+        p, v, a, j = self._terms(math, float(t))     # map, not generators: once per control step
+        return tuple(map(float, p)), tuple(map(float, v)), tuple(map(float, a)), tuple(map(float, j))
 
 
 _ZERO = (0.0, 0.0, 0.0)

@@ -145,7 +145,8 @@ def predict_neighbour_error(error, error_rate, age_s: float) -> tuple:
     differences of nearly equal errors, so comparing a fresh e_i with a stale e_j injects an error
     of ė·age that the barrier weights amplify during transients.
     """
-    return (tuple(error[i] + error_rate[i] * age_s for i in range(3)), tuple(error_rate))
+    return ((error[0] + error_rate[0] * age_s, error[1] + error_rate[1] * age_s, error[2] + error_rate[2] * age_s),
+            tuple(error_rate))
 
 
 @dataclass(frozen=True)
