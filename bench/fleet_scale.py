@@ -1,22 +1,32 @@
-"""Benchmark: whole fleets through `blf-fleet run` at speed 1 (sim-plant + one companion per vehicle).
+"""Benchmark: whole fleets through `blf-fleet run` at speed 1 (sim-plant + the companions).
 
 For each fleet size N it writes a mission (N vehicles spawned in flight on a 2 m grid, hovering
 in formation, ring graph: two neighbours each), flies it for --duration seconds and prints the
 mission status, loop_latency_ms_p99/p50, deadline_miss_ratio, real_time_factor (plant seconds per
 wall second in flight: "real time" means 1.00; below it the machine could not keep up and the
-latencies are those of a slowed-down fleet), the companions' mean CPU per control step, the
-plant's CPU in flight, and the CPU the whole run used (all processes, start-up included,
-cores = CPU seconds / wall seconds).  Goal: 50 vehicles in real time on the 2-core machine with
-p99 <= 5 ms and < 1 % missed deadlines.
+latencies are those of a slowed-down fleet), the companions' mean CPU per vehicle-step (every
+thread of a companion process in TRACK, shared among its vehicles) and its ratio to the CPython
+floor of the control step (bench/control_step.py, floor_step: the law's arithmetic in
+straight-line plain floats, measured in the same run, before and after the flights), the plant's
+CPU in flight, and the CPU the whole run used (all processes, start-up included, cores = CPU
+seconds / wall seconds). The machine (CPUs, model) and its load average before and after are
+printed with the table. Goal (issue 15): 50 vehicles (K = 25) and 100 vehicles (K = 50) in real
+time on the 2-core machine with p99 <= 5 ms, < 1 % missed deadlines, and companion CPU per
+vehicle-step <= 15x the floor.
 
-Each size flies once per --vehicles-per-process value K (default: 1, a process per vehicle as on
-real vehicles, and 25); K > 1 only applies to fleets behind the router (more than 5 vehicles).
-Usage:  .venv/bin/python bench/fleet_scale.py [--sizes 3 10 25 50] [--vehicles-per-process 1 25]
-                                              [--duration 10]
+Each size flies once per --vehicles-per-process value K (default 1, a process per vehicle as on
+real vehicles, 25 and 50); K > 1 only applies to fleets behind the router (more than 5 vehicles)
+and to K < N, and a run needing more than --max-processes companion processes is left out.
+``--readme README.md`` also rewrites the table between the README's ``fleet_scale`` markers.
+Usage:  .venv/bin/python bench/fleet_scale.py [--sizes 10 25 50 100] [--vehicles-per-process 1 25 50]
+            [--duration 10] [--max-processes 25] [--port-base 34540] [--readme README.md]
 """
 import argparse
 import json
 import math
+import os
+import platform
+import re
 import resource
 import subprocess
 import sys
@@ -28,7 +38,12 @@ import yaml
 
 from blf_companion.tools.fleet import MESH_MAX_VEHICLES
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from control_step import floor_us  # noqa: E402  (a sibling bench script)
+
 ROOT = Path(__file__).resolve().parent.parent
+README_BEGIN = "<!-- fleet_scale: begin (bench/fleet_scale.py --readme README.md writes this table) -->"
+README_END = "<!-- fleet_scale: end -->"
 
 
 def mission(n: int, duration_s: float) -> dict:
@@ -49,42 +64,110 @@ def mission(n: int, duration_s: float) -> dict:
     }
 
 
+def machine() -> str:
+    """CPUs and their model (/proc/cpuinfo where there is one)."""
+    model = platform.processor() or platform.machine()
+    try:
+        found = re.search(r"^model name\s*:\s*(.+)$", Path("/proc/cpuinfo").read_text(), re.MULTILINE)
+        model = found.group(1).strip() if found else model
+    except OSError:
+        pass
+    return f"{os.cpu_count()} CPUs, {model}"
+
+
+def load() -> str:
+    return "load average " + " / ".join(f"{x:.2f}" for x in os.getloadavg()) + " (1 / 5 / 15 min)"
+
+
+def fly(n: int, k: int, duration_s: float, port_base: int, tmp: Path) -> dict:
+    """One run through `blf-fleet run`: its metrics.json (with the run's CPU and wall time)."""
+    path = tmp / f"scale{n}.yaml"
+    path.write_text(yaml.safe_dump(mission(n, duration_s)))
+    out = tmp / f"run{n}-{k}"
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    start = time.monotonic()
+    subprocess.run([sys.executable, "-m", "blf_companion.tools.cli", "run", str(path), "--out", str(out),
+                    "--quiet", "--no-compare", "--port-base", str(port_base),
+                    "--vehicles-per-process", str(k)], check=False,
+                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    wall = time.monotonic() - start
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    m = json.loads((out / "metrics.json").read_text()) if (out / "metrics.json").is_file() else {}
+    per_step = [c for c in m.get("companion_cpu_per_step_ms") or [] if c is not None]
+    m["companion_cpu_us"] = 1e3 * sum(per_step) / len(per_step) if per_step else None
+    m["run_cores"] = ((after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)) / wall
+    m["wall_s"] = wall
+    return m
+
+
+COLUMNS = (  # header, metrics key, format
+    ("N", "n", "d"), ("K", "k", "d"), ("status", "status", "s"), ("real time", "real_time_factor", ".2f"),
+    ("loop latency p50 [ms]", "loop_latency_ms_p50", ".2f"), ("p99 [ms]", "loop_latency_ms_p99", ".2f"),
+    ("missed deadlines", "deadline_miss_ratio", ".2%"), ("companion CPU per vehicle-step [µs]", "companion_cpu_us", ".0f"),
+    ("× floor", "floor_ratio", ".0f"), ("plant CPU [cores]", "plant_cpu_cores", ".2f"),
+    ("run CPU [cores]", "run_cores", ".2f"), ("wall [s]", "wall_s", ".0f"))
+
+
+def cells(m: dict) -> list[str]:
+    return [format(m[key], spec) if isinstance(m.get(key), (int, float, str)) else "-" for _, key, spec in COLUMNS]
+
+
+def write_readme(path: Path, header: list[str], rows: list[list[str]]) -> None:
+    """Replace the table between README_BEGIN and README_END of ``path``."""
+    text = path.read_text()
+    if README_BEGIN not in text or README_END not in text:
+        sys.exit(f"fleet_scale: {path} has no '{README_BEGIN}' ... '{README_END}' markers")
+    table = "\n".join([*header, "| " + " | ".join(h for h, _, _ in COLUMNS) + " |",
+                       "|" + "---|" * len(COLUMNS), *("| " + " | ".join(r) + " |" for r in rows)])
+    head, rest = text.split(README_BEGIN, 1)
+    path.write_text(head + README_BEGIN + "\n" + table + "\n" + README_END + rest.split(README_END, 1)[1])
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--sizes", type=int, nargs="+", default=[3, 10, 25, 50])
+    parser.add_argument("--sizes", type=int, nargs="+", default=[10, 25, 50, 100], metavar="N",
+                        help="fleet sizes to fly (default 10 25 50 100)")
     parser.add_argument("--duration", type=float, default=10.0, help="mission length [s] (default 10)")
-    parser.add_argument("--vehicles-per-process", type=int, nargs="+", default=[1, 25], metavar="K",
-                        help="blf-fleet run --vehicles-per-process values to fly (default 1 25)")
+    parser.add_argument("--vehicles-per-process", type=int, nargs="+", default=[1, 25, 50], metavar="K",
+                        help="blf-fleet run --vehicles-per-process values to fly (default 1 25 50)")
+    parser.add_argument("--max-processes", type=int, default=25, metavar="P",
+                        help="leave out runs needing more than P companion processes (default 25)")
+    parser.add_argument("--port-base", type=int, default=34540, metavar="PORT",
+                        help="blf-fleet run --port-base (default 34540; another fleet on the machine needs another)")
+    parser.add_argument("--readme", type=Path, metavar="README.md",
+                        help="also write the table into this file, between its fleet_scale markers")
     args = parser.parse_args()
-    print(f"{'N':>4} {'K':>3} {'status':>10} {'p99 [ms]':>9} {'p50 [ms]':>9} {'missed':>8} {'real time':>9} "
-          f"{'comp. CPU/step [ms]':>19} {'plant CPU':>9} {'run CPU [cores]':>15} {'wall [s]':>9}")
-    runs = [(n, k) for n in args.sizes for k in args.vehicles_per_process if k == 1 or n > MESH_MAX_VEHICLES]
+    if min(args.sizes) < 1 or min(args.vehicles_per_process) < 1 or args.duration <= 0 or args.max_processes < 1:
+        sys.exit("fleet_scale: sizes, K and --max-processes must be >= 1 and --duration > 0")
+    if args.readme is not None and not args.readme.is_file():
+        sys.exit(f"fleet_scale: {args.readme}: no such file")
+    runs = [(n, k) for n in args.sizes for k in args.vehicles_per_process
+            if (k == 1 or MESH_MAX_VEHICLES < n and k < n) and math.ceil(n / k) <= args.max_processes]
+    header = [f"Machine: {machine()}; Python {platform.python_version()}; {load()} before the runs."]
+    floor_before = floor_us()
+    print(header[0], f"\nCPython floor of the control step (floor_step): p50 {floor_before:.2f} µs", flush=True)
+    print(" ".join(f"{h:>10}" for h, _, _ in COLUMNS), flush=True)
+    results = []
     with tempfile.TemporaryDirectory() as tmp:
         for n, k in runs:
-            path = Path(tmp) / f"scale{n}.yaml"
-            path.write_text(yaml.safe_dump(mission(n, args.duration)))
-            out = Path(tmp) / f"run{n}-{k}"
-            before = resource.getrusage(resource.RUSAGE_CHILDREN)
-            start = time.monotonic()
-            subprocess.run([sys.executable, "-m", "blf_companion.tools.cli", "run", str(path), "--out", str(out),
-                            "--quiet", "--no-compare", "--port-base", "34540",
-                            "--vehicles-per-process", str(k)], check=False,
-                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-            wall = time.monotonic() - start
-            after = resource.getrusage(resource.RUSAGE_CHILDREN)
-            cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
-            m = json.loads((out / "metrics.json").read_text()) if (out / "metrics.json").is_file() else {}
-
-            def fmt(key, spec):
-                value = m.get(key)
-                return format(value, spec) if isinstance(value, (int, float)) else "-"
-
-            per_step = [c for c in m.get("companion_cpu_per_step_ms") or [] if c is not None]
-            m["companion_cpu_mean"] = sum(per_step) / len(per_step) if per_step else None
-            print(f"{n:>4} {k:>3} {m.get('status', 'no run'):>10} {fmt('loop_latency_ms_p99', '9.2f')} "
-                  f"{fmt('loop_latency_ms_p50', '9.2f')} {fmt('deadline_miss_ratio', '8.4f')} "
-                  f"{fmt('real_time_factor', '9.2f')} {fmt('companion_cpu_mean', '19.3f')} "
-                  f"{fmt('plant_cpu_cores', '9.2f')} {cpu / wall:15.2f} {wall:9.1f}", flush=True)
+            m = fly(n, k, args.duration, args.port_base, Path(tmp)) | {"n": n, "k": k}
+            m.setdefault("status", "no run")
+            results.append(m)
+            print(" ".join(f"{c:>10}" for c in cells(m | {"floor_ratio": None})), flush=True)
+    floor_after = floor_us()
+    floor = min(floor_before, floor_after)
+    for m in results:
+        if m["companion_cpu_us"] is not None:
+            m["floor_ratio"] = m["companion_cpu_us"] / floor
+    rows = [cells(m) for m in results]
+    header.append(f"CPython floor of the control step (bench/control_step.py floor_step, p50): {floor_before:.2f} µs "
+                  f"before, {floor_after:.2f} µs after the runs; × floor uses {floor:.2f} µs. {load()} after the runs.")
+    print(header[1])
+    print(" ".join(f"{h:>10}" for h, _, _ in COLUMNS))
+    for row in rows:
+        print(" ".join(f"{c:>10}" for c in row))
+    if args.readme is not None:
+        write_readme(args.readme, [line + "\n" for line in header], rows)
 
 
 if __name__ == "__main__":
