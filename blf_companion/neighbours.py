@@ -25,6 +25,7 @@ import math
 import struct
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
+from typing import NamedTuple
 
 STATE_VERSION = 1
 START_VERSION = 1
@@ -227,8 +228,7 @@ class Plausibility:
         return None
 
 
-@dataclass(frozen=True, slots=True)
-class _Received:
+class _Received(NamedTuple):     # one per accepted sample: a NamedTuple costs a third of a frozen dataclass
     state: NeighbourState
     receive_time: float  # [s; receiver's clock, monotonic]
 
