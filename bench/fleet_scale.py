@@ -46,6 +46,12 @@ README_BEGIN = "<!-- fleet_scale: begin (bench/fleet_scale.py --readme README.md
 README_END = "<!-- fleet_scale: end -->"
 
 
+def fail(message: str) -> None:
+    """Bad input: one line on stderr, exit 2."""
+    print(f"fleet_scale: {message}", file=sys.stderr)
+    sys.exit(2)
+
+
 def mission(n: int, duration_s: float) -> dict:
     side = math.ceil(math.sqrt(n))
     offsets = [[2.0 * (k % side), 2.0 * (k // side), 0.0] for k in range(n)]
@@ -115,8 +121,6 @@ def cells(m: dict) -> list[str]:
 def write_readme(path: Path, header: list[str], rows: list[list[str]]) -> None:
     """Replace the table between README_BEGIN and README_END of ``path``."""
     text = path.read_text()
-    if README_BEGIN not in text or README_END not in text:
-        sys.exit(f"fleet_scale: {path} has no '{README_BEGIN}' ... '{README_END}' markers")
     table = "\n".join([*header, "| " + " | ".join(h for h, _, _ in COLUMNS) + " |",
                        "|" + "---|" * len(COLUMNS), *("| " + " | ".join(r) + " |" for r in rows)])
     head, rest = text.split(README_BEGIN, 1)
@@ -138,9 +142,10 @@ def main() -> None:
                         help="also write the table into this file, between its fleet_scale markers")
     args = parser.parse_args()
     if min(args.sizes) < 1 or min(args.vehicles_per_process) < 1 or args.duration <= 0 or args.max_processes < 1:
-        sys.exit("fleet_scale: sizes, K and --max-processes must be >= 1 and --duration > 0")
-    if args.readme is not None and not args.readme.is_file():
-        sys.exit(f"fleet_scale: {args.readme}: no such file")
+        fail("sizes, K and --max-processes must be >= 1 and --duration > 0")
+    if args.readme is not None and not (args.readme.is_file() and README_BEGIN in args.readme.read_text()
+                                        and README_END in args.readme.read_text()):
+        fail(f"{args.readme}: no such file, or no '{README_BEGIN}' ... '{README_END}' markers in it")
     runs = [(n, k) for n in args.sizes for k in args.vehicles_per_process
             if (k == 1 or MESH_MAX_VEHICLES < n and k < n) and math.ceil(n / k) <= args.max_processes]
     header = [f"Machine: {machine()}; Python {platform.python_version()}; {load()} before the runs."]
