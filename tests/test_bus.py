@@ -95,6 +95,15 @@ def test_state_decode_rejects(payload, reason):
     assert caught.value.reason == reason
 
 
+def test_finite_fields_whose_sum_overflows_decode_and_flags_keep_their_type():
+    """decode tells NaN or inf from finite values by the fields, not by their overflowing sum."""
+    big = NeighbourState(2, 7, 1.0, (1e308, 1e308, -1e308), (1e308, 0.0, 0.0), (0.0,) * 3, (0.0,) * 3,
+                         StatusFlags.HOLD | StatusFlags.BREACH)
+    decoded = NeighbourState.decode(big.encode())
+    assert decoded == big and isinstance(decoded.position, tuple)
+    assert type(decoded.flags) is StatusFlags and decoded.flags == StatusFlags.HOLD | StatusFlags.BREACH
+
+
 def test_mission_start_round_trip_and_rejects():
     start = MissionStart(sender_id=3, autopilot_t0_s=12.5, wall_t0_s=1.7e9 + 0.25)
     payload = start.encode()

@@ -4,6 +4,7 @@ and fail-safes driven through a fake link and a fake bus, and the command line.
 The fake link is an ideal PX4: every command is accepted at once and takes effect (arm, modes);
 the fake bus holds whatever neighbour states a test puts in it.
 """
+import collections
 import copy
 import json
 import logging
@@ -605,3 +606,36 @@ def test_a_vehicle_whose_loop_raises_is_aborted_and_the_others_fly_on(tmp_path):
     assert any("RuntimeError: decoder bug" in e["detail"] for e in summaries[2]["events"])
     assert summaries[1]["status"] == "stopped" and summaries[1]["exit_code"] == 0   # the stop, not the crash
     assert status == F.EXIT_NOT_STARTED       # the worse of the two (0 and 3)
+
+
+class CountingBus(FakeBus):
+    """A FakeBus that counts the reads the flight makes of it."""
+
+    def __init__(self, neighbours):
+        super().__init__(neighbours)
+        self.reads = collections.Counter()
+
+    def latest_states(self):
+        self.reads["latest_states"] += 1
+        return super().latest_states()
+
+    def lost(self):
+        self.reads["lost"] += 1
+        return super().lost()
+
+
+def test_the_neighbours_are_judged_once_per_tracking_step_and_between_samples(tmp_path):
+    flight = Flight(tmp_path)
+    flight.bus = flight.companion.bus = CountingBus(flight.mission.neighbours(1))
+    flight.fly_to_tracking()
+    flight.neighbour_states()
+    flight.bus.reads.clear()
+    flight.step(n=10)
+    # one reading and one loss decision per step: the phase logic after it does not redo them
+    assert flight.bus.reads == {"latest_states": 10, "lost": 10}
+    flight.companion.run_once(0.0)             # an iteration without a sample still judges them
+    assert flight.bus.reads == {"latest_states": 11, "lost": 11}
+    flight.bus.alive_ids.discard(3)            # a loss between samples: the phase logic finds it
+    flight.companion.run_once(0.0)
+    assert flight.companion.phase is F.Phase.FAILSAFE
+    assert [e["kind"] for e in flight.companion.events][-2:] == ["neighbour_lost", "failsafe"]

@@ -2,6 +2,7 @@
 the launcher's key and port checks. (The attacks against a flying fleet: test_hostile.py.)"""
 from __future__ import annotations
 
+import hmac
 import os
 import select
 import socket
@@ -59,6 +60,18 @@ def test_tampered_records_are_refused_with_their_reason(tamper, reason):
     with pytest.raises(DecodeError) as refused:
         RecordSeal(KEY, clock=clock).open(KEY_EXPR, tamper(sealed), NeighbourState.SIZE)
     assert refused.value.reason is reason
+
+
+def test_the_tag_is_hmac_sha256_of_the_key_expression_and_the_body_per_key():
+    """The seal's tag, as record_seal documents it, for records on several keys in turn (the
+    per-key HMAC state is copied, never advanced)."""
+    clock = Clock()
+    seal = RecordSeal(KEY, clock=clock)
+    derived = hmac.digest(KEY, b"blf-records-v1", "sha256")
+    for key_expr in (KEY_EXPR, "blf/test/3/state", KEY_EXPR):
+        sealed = seal.seal(key_expr, state(1).encode())
+        body = sealed[:-16]
+        assert sealed[-16:] == hmac.digest(derived, key_expr.encode() + b"\0" + body, "sha256")[:16]
 
 
 def test_a_record_cannot_move_to_another_key_or_be_sealed_with_another_key():
