@@ -64,7 +64,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from . import assembly, frames
 from .control.dmpc import DMPC
-from .control.feasibility import check_feasibility
+from .control.feasibility import FeasibilityCheck
 from .control.formation import ControlOutput, predict_neighbour_error
 from .interfaces import AutopilotLink, CommandResult, NeighbourLink, Telemetry
 from .mission import HandBack, LinkLoss, LossPolicy, Mission, StartMode, check_barrier_precondition
@@ -208,6 +208,8 @@ class VehicleFlight:
         self.exchanges_plans = mission.controller.variant == DMPC
         """the dmpc variant: the step reads the neighbours' plans and this vehicle publishes its own"""
         self.reference = mission.vehicle_reference(vehicle_id)
+        self.feasibility = FeasibilityCheck(mission, vehicles=[vehicle_id])
+        """this vehicle's feasibility checks, the mission-only part (the reference scan) done here"""
         self.neighbours = set(mission.neighbours(vehicle_id))
         """neighbours whose barrier terms are used (``continue`` drops lost ones)"""
         self.csv = CsvLog(controller_log_path(self.log_dir, vehicle_id), CONTROLLER_COLUMNS)
@@ -536,7 +538,7 @@ class VehicleFlight:
         refuses the flight. True when refused."""
         states = {self.vehicle_id: (self.link.latest.position_m, self.link.latest.velocity_mps)}
         states.update({j: (s.position, s.velocity) for j in self.neighbours if (s := self.bus.latest(j))})
-        report = check_feasibility(self.mission, initial=states)
+        report = self.feasibility.report(states)
         for line in report.lines():
             log.warning("feasibility: %s", line)
         if report.level == "refuse":

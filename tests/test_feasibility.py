@@ -6,7 +6,7 @@ import yaml
 
 from blf_companion.tools.cli import fleet
 from blf_companion.control.compensated import COMPENSATED
-from blf_companion.control.feasibility import check_feasibility
+from blf_companion.control.feasibility import FeasibilityCheck, check_feasibility
 from blf_companion.control.formation import REGULARIZED
 from blf_companion.mission import load_mission
 
@@ -121,3 +121,22 @@ def test_a_ground_start_with_a_join_is_checked_from_zero_errors_even_with_measur
     report = check_feasibility(mission, initial=measured)
     assert report.level != "refuse", report.lines()
     assert not [f for f in report.findings if f.check in ("margin", "braking") and f.level != "ok"]
+
+
+def test_per_vehicle_checks_together_make_the_fleet_check():
+    """A companion checks only its own vehicle (FeasibilityCheck(vehicles=[id])): over the fleet,
+    those reports hold exactly the findings of the whole-fleet check, pairs included, from a
+    measured start where every pair error differs (vehicle 1 pushed near its z barrier, 2 moving)."""
+    mission = load_mission(ROOT / "configs" / "rings_10quads.yaml")
+    initial = {}
+    for k, vid in enumerate(mission.vehicle_ids):
+        v = mission.vehicle(vid)
+        p = [float(c) for c in v.initial.position_m]
+        p[2] += 0.013 * k * (-1) ** k
+        initial[vid] = (p, [0.0, 0.02 * k, 0.0])
+    whole = check_feasibility(mission, initial=initial)
+    parts = [f for vid in mission.vehicle_ids
+             for f in FeasibilityCheck(mission, vehicles=[vid]).report(initial).findings]
+    assert len({f.message for f in whole.findings}) > len(mission.vehicle_ids)
+    assert sorted(f.message for f in whole.findings) == sorted(set(f.message for f in parts))
+    assert any("pair" in f.message for f in parts)

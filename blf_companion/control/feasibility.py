@@ -88,151 +88,176 @@ def _fastest_pole(kp: float, kd: float) -> float:
 
 
 def check_feasibility(mission, variant: str | None = None, initial: dict | None = None) -> FeasibilityReport:
-    """Findings for ``mission`` (a loaded :class:`~blf_companion.mission.Mission`) under ``variant``.
+    """Findings for ``mission`` (a loaded :class:`~blf_companion.mission.Mission`) under ``variant``
+    for every vehicle; ``initial`` as in :meth:`FeasibilityCheck.report`."""
+    return FeasibilityCheck(mission, variant).report(initial)
 
-    ``initial``: optional {vehicle id: (position (3,), velocity (3,))} overriding the mission's
-    initial states (a companion's preflight passes what it measures).  With a join
-    (``companion.join_s`` > 0) the errors start at 0 by construction and only the reference and
-    bandwidth checks apply.
+
+class FeasibilityCheck:
+    """The checks of one mission under ``variant``, for ``vehicles`` (default: all).
+
+    Built once: the mission-only checks (the reference's demand over the whole mission, sampled
+    ``REFERENCE_SAMPLES`` times per vehicle, and the formation's modes) are computed here;
+    :meth:`report` adds the checks of an initial state. A companion builds one for its own vehicle
+    before it flies, so the check it makes when the fleet is ready costs no reference scan: with 25
+    vehicles in a process, a scan of every vehicle per vehicle had stalled the process for
+    seconds. A pair is checked by its lower-id vehicle (given both states).
     """
-    ctrl = mission.controller
-    variant = variant or ctrl.variant
-    g = mission.gravity_mps2
-    tilt_max = ctrl.tilt_max_rad
-    findings: list[Finding] = []
-    ids = mission.vehicle_ids
-    # -- the reference alone -------------------------------------------------------------------
-    ref_tilt = {vid: 0.0 for vid in ids}
-    ref_acc = {vid: [0.0, 0.0, 0.0] for vid in ids}
-    n = REFERENCE_SAMPLES
-    for vid in ids:
-        veh = mission.vehicle(vid)
-        ref = mission.vehicle_reference(vid)
-        worst_t, worst_thrust = 0.0, 0.0
-        dt = mission.duration_s / n
-        drift_v, drift_x, worst_drift = [0.0, 0.0], [0.0, 0.0], 0.0
-        for k in range(n + 1):
-            s = ref.sample(mission.duration_s * k / n)
-            a = s.acceleration_mps2
-            for i in range(3):
-                ref_acc[vid][i] = max(ref_acc[vid][i], abs(float(a[i])))
-            ah, az = math.hypot(float(a[0]), float(a[1])), float(a[2]) + g
-            tilt = math.atan2(ah, az) if az > 0 else math.pi / 2
-            worst_t = max(worst_t, tilt)
-            worst_thrust = max(worst_thrust, veh.mass_kg * math.hypot(ah, az))
-            # The horizontal acceleration the tilt limit cannot give, and the error it drives
-            # (ë = −deficit, from rest at the start of each stretch of shortfall).
-            short = ah - max(az, 0.0) * math.tan(tilt_max)
-            if short > 0.0:
-                for i in range(2):
-                    drift_v[i] += short * float(a[i]) / ah * dt
-                    drift_x[i] += drift_v[i] * dt
-                worst_drift = max(worst_drift, math.hypot(*drift_x))
+
+    def __init__(self, mission, variant: str | None = None, vehicles=None):
+        self.mission = mission
+        self.variant = variant or mission.controller.variant
+        self.ids = [v for v in mission.vehicle_ids if vehicles is None or v in set(vehicles)]
+        self.ref_acc, self.findings = self._reference()
+        self.findings.extend(_formation_modes(mission, self.variant))
+
+    def _reference(self) -> tuple[dict, list]:
+        """(peak |a_d| per vehicle and axis [m/s²], the reference findings) over the mission."""
+        mission, ctrl = self.mission, self.mission.controller
+        g, tilt_max = mission.gravity_mps2, ctrl.tilt_max_rad
+        findings: list[Finding] = []
+        ids = self.ids
+        # -- the reference alone -------------------------------------------------------------------
+        ref_acc = {vid: [0.0, 0.0, 0.0] for vid in ids}
+        n = REFERENCE_SAMPLES
+        for vid in ids:
+            veh = mission.vehicle(vid)
+            ref = mission.vehicle_reference(vid)
+            worst_t, worst_thrust = 0.0, 0.0
+            dt = mission.duration_s / n
+            drift_v, drift_x, worst_drift = [0.0, 0.0], [0.0, 0.0], 0.0
+            for k in range(n + 1):
+                s = ref.sample(mission.duration_s * k / n)
+                a = s.acceleration_mps2
+                for i in range(3):
+                    ref_acc[vid][i] = max(ref_acc[vid][i], abs(float(a[i])))
+                ah, az = math.hypot(float(a[0]), float(a[1])), float(a[2]) + g
+                tilt = math.atan2(ah, az) if az > 0 else math.pi / 2
+                worst_t = max(worst_t, tilt)
+                worst_thrust = max(worst_thrust, veh.mass_kg * math.hypot(ah, az))
+                # The horizontal acceleration the tilt limit cannot give, and the error it drives
+                # (ë = −deficit, from rest at the start of each stretch of shortfall).
+                short = ah - max(az, 0.0) * math.tan(tilt_max)
+                if short > 0.0:
+                    for i in range(2):
+                        drift_v[i] += short * float(a[i]) / ah * dt
+                        drift_x[i] += drift_v[i] * dt
+                    worst_drift = max(worst_drift, math.hypot(*drift_x))
+                else:
+                    drift_v, drift_x = [0.0, 0.0], [0.0, 0.0]
+            # Beyond the tilt limit the error grows by at least the shortfall's double integral; past
+            # twice the horizontal barrier no start inside the barrier can absorb it: breach certain.
+            omega_h = min(ctrl.axes["x"].omega_track_m, ctrl.axes["y"].omega_track_m)
+            level = ("refuse" if worst_drift >= 2.0 * omega_h else "warn") if worst_t >= tilt_max else "ok"
+            findings.append(Finding(level, "reference",
+                                    f"vehicle {vid}: the reference needs {math.degrees(worst_t):.2f}° of tilt "
+                                    f"(limit {math.degrees(tilt_max):.1f}°; the shortfall alone drives a "
+                                    f"{worst_drift:.3g} m error, barrier {omega_h:g} m)", worst_t, tilt_max))
+            level = "refuse" if worst_thrust >= veh.max_thrust_n else "ok"
+            findings.append(Finding(level, "reference",
+                                    f"vehicle {vid}: the reference needs {worst_thrust:.2f} N of thrust "
+                                    f"(max {veh.max_thrust_n:.2f} N)", worst_thrust, veh.max_thrust_n))
+        return ref_acc, findings
+
+    def report(self, initial: dict | None = None) -> FeasibilityReport:
+        """The findings, with the initial-state checks at ``initial``: optional {vehicle id:
+        (position (3,), velocity (3,)) [m, m/s; ENU]} overriding the mission's initial states (a
+        companion passes what it measures). With a join (``companion.join_s`` > 0) the errors
+        start at 0 by construction and only the reference and bandwidth checks apply."""
+        mission, ctrl, variant, ids, ref_acc = self.mission, self.mission.controller, self.variant, self.ids, self.ref_acc
+        g, tilt_max = mission.gravity_mps2, ctrl.tilt_max_rad
+        findings: list[Finding] = list(self.findings)
+        # -- initial errors --------------------------------------------------------------------------
+        nbrs = {vid: mission.neighbours(vid) for vid in ids}
+        states = {}
+        for v in mission.vehicles:
+            if v.id not in nbrs and not any(v.id in nbrs[vid] for vid in ids):
+                continue                            # neither checked nor a checked vehicle's neighbour
+            p, vel = (initial or {}).get(v.id, (v.initial.position_m, v.initial.velocity_mps))
+            s = mission.vehicle_reference(v.id).sample(0.0)
+            if mission.companion.join_s > 0:        # the join starts every error at zero, measured or not
+                e, de = [0.0] * 3, [0.0] * 3
             else:
-                drift_v, drift_x = [0.0, 0.0], [0.0, 0.0]
-        ref_tilt[vid] = worst_t
-        # Beyond the tilt limit the error grows by at least the shortfall's double integral; past
-        # twice the horizontal barrier no start inside the barrier can absorb it: breach certain.
-        omega_h = min(ctrl.axes["x"].omega_track_m, ctrl.axes["y"].omega_track_m)
-        level = ("refuse" if worst_drift >= 2.0 * omega_h else "warn") if worst_t >= tilt_max else "ok"
-        findings.append(Finding(level, "reference",
-                                f"vehicle {vid}: the reference needs {math.degrees(worst_t):.2f}° of tilt "
-                                f"(limit {math.degrees(tilt_max):.1f}°; the shortfall alone drives a "
-                                f"{worst_drift:.3g} m error, barrier {omega_h:g} m)", worst_t, tilt_max))
-        level = "refuse" if worst_thrust >= veh.max_thrust_n else "ok"
-        findings.append(Finding(level, "reference",
-                                f"vehicle {vid}: the reference needs {worst_thrust:.2f} N of thrust "
-                                f"(max {veh.max_thrust_n:.2f} N)", worst_thrust, veh.max_thrust_n))
-    # -- initial errors --------------------------------------------------------------------------
-    states = {}
-    for v in mission.vehicles:
-        p, vel = (initial or {}).get(v.id, (v.initial.position_m, v.initial.velocity_mps))
-        s = mission.vehicle_reference(v.id).sample(0.0)
-        if mission.companion.join_s > 0:        # the join starts every error at zero, measured or not
-            e, de = [0.0] * 3, [0.0] * 3
-        else:
-            e = [float(p[i]) - float(s.position_m[i]) for i in range(3)]
-            de = [float(vel[i]) - float(s.velocity_mps[i]) for i in range(3)]
-        states[v.id] = (e, de, s)
-    nbrs = {vid: mission.neighbours(vid) for vid in ids}
-    for vid in ids:
-        e, de, s = states[vid]
-        veh = mission.vehicle(vid)
-        for i, name in enumerate(AXES):
-            ax = ctrl.axes[name]
-            gaps = [(ax.omega_track_m, abs(e[i]), math.copysign(1.0, e[i]) * de[i] if e[i] else abs(de[i]),
-                     f"vehicle {vid} {name} track")]
-            for j in nbrs[vid]:
-                if j < vid:
-                    continue
-                ej, dej, _ = states[j]
-                d = e[i] - ej[i]
-                dd = de[i] - dej[i]
-                gaps.append((ax.omega_pair_m, abs(d), math.copysign(1.0, d) * dd if d else abs(dd),
-                             f"vehicles {vid}-{j} {name} pair"))
-            if i < 2:
-                avail = g * math.tan(tilt_max) - ref_acc[vid][i]
+                e = [float(p[i]) - float(s.position_m[i]) for i in range(3)]
+                de = [float(vel[i]) - float(s.velocity_mps[i]) for i in range(3)]
+            states[v.id] = (e, de, s)
+        for vid in ids:
+            e, de, s = states[vid]
+            veh = mission.vehicle(vid)
+            for i, name in enumerate(AXES):
+                ax = ctrl.axes[name]
+                gaps = [(ax.omega_track_m, abs(e[i]), math.copysign(1.0, e[i]) * de[i] if e[i] else abs(de[i]),
+                         f"vehicle {vid} {name} track")]
+                for j in nbrs[vid]:
+                    if j < vid:
+                        continue
+                    ej, dej, _ = states[j]
+                    d = e[i] - ej[i]
+                    dd = de[i] - dej[i]
+                    gaps.append((ax.omega_pair_m, abs(d), math.copysign(1.0, d) * dd if d else abs(dd),
+                                 f"vehicles {vid}-{j} {name} pair"))
+                if i < 2:
+                    avail = g * math.tan(tilt_max) - ref_acc[vid][i]
+                else:
+                    avail = min(veh.max_thrust_n / veh.mass_kg - g, g) - ref_acc[vid][i]
+                for omega, d, outward, label in gaps:
+                    frac = d / omega
+                    level = "refuse" if frac >= 1.0 else "warn" if frac > MARGIN_WARN else "ok"
+                    findings.append(Finding(level, "margin", f"{label}: |e(0)| = {d:.4g} m is {100 * frac:.0f} % "
+                                            f"of Ω = {omega:g} m (margin {100 * (1 - frac):.0f} %)", frac, MARGIN_WARN))
+                    if outward > 0:
+                        gap = max(omega - d, 1e-9)
+                        need = outward * outward / (2.0 * gap)
+                        level = "refuse" if need >= avail else "ok"
+                        findings.append(Finding(level, "braking", f"{label}: ė(0) = {outward:.3g} m/s towards the barrier "
+                                                f"{gap:.3g} m away needs {need:.2f} m/s² to stop; {avail:.2f} m/s² "
+                                                f"available", need, avail))
+            # -- the law's demand at the start and its bandwidth -------------------------------------
+            w, kp, kd = [0.0] * 3, [0.0] * 3, [0.0] * 3
+            for i, name in enumerate(AXES):
+                ax = ctrl.axes[name]
+                nb_e = [states[j][0][i] for j in nbrs[vid]]
+                nb_de = [states[j][1][i] for j in nbrs[vid]]
+                v_d, a_d = float(s.velocity_mps[i]), float(s.acceleration_mps2[i])
+                w[i] = _axis_demand(variant, e[i], de[i], v_d, a_d, nb_e, nb_de, ax, ctrl)
+                h = 1e-3 * ax.omega_track_m
+                ep = max(min(e[i] + h, ax.omega_track_m * 0.999), -ax.omega_track_m * 0.999)
+                em = max(min(e[i] - h, ax.omega_track_m * 0.999), -ax.omega_track_m * 0.999)
+                if ep > em:   # (not when e(0) is outside the set: refused above)
+                    kp[i] = -(_axis_demand(variant, ep, de[i], v_d, a_d, nb_e, nb_de, ax, ctrl)
+                              - _axis_demand(variant, em, de[i], v_d, a_d, nb_e, nb_de, ax, ctrl)) / (ep - em)
+                hv = 1e-3
+                kd[i] = -(_axis_demand(variant, e[i], de[i] + hv, v_d, a_d, nb_e, nb_de, ax, ctrl)
+                          - _axis_demand(variant, e[i], de[i] - hv, v_d, a_d, nb_e, nb_de, ax, ctrl)) / (2 * hv)
+            m = veh.mass_kg
+            az = g + w[2]
+            thrust = m * math.hypot(math.hypot(w[0], w[1]), az)
+            tilt = math.atan2(math.hypot(w[0], w[1]), az) if az > 0 else math.pi / 2
+            if variant == COMPENSATED and az > 0:
+                lam = tilt_scale(w[0] / az, w[1] / az, ctrl.yaw_rad, math.sin(tilt_max))
+                clipped = lam < 1.0
             else:
-                avail = min(veh.max_thrust_n / veh.mass_kg - g, g) - ref_acc[vid][i]
-            for omega, d, outward, label in gaps:
-                frac = d / omega
-                level = "refuse" if frac >= 1.0 else "warn" if frac > MARGIN_WARN else "ok"
-                findings.append(Finding(level, "margin", f"{label}: |e(0)| = {d:.4g} m is {100 * frac:.0f} % "
-                                        f"of Ω = {omega:g} m (margin {100 * (1 - frac):.0f} %)", frac, MARGIN_WARN))
-                if outward > 0:
-                    gap = max(omega - d, 1e-9)
-                    need = outward * outward / (2.0 * gap)
-                    level = "refuse" if need >= avail else "ok"
-                    findings.append(Finding(level, "braking", f"{label}: ė(0) = {outward:.3g} m/s towards the barrier "
-                                            f"{gap:.3g} m away needs {need:.2f} m/s² to stop; {avail:.2f} m/s² "
-                                            f"available", need, avail))
-        # -- the law's demand at the start and its bandwidth -------------------------------------
-        w, kp, kd = [0.0] * 3, [0.0] * 3, [0.0] * 3
-        for i, name in enumerate(AXES):
-            ax = ctrl.axes[name]
-            nb_e = [states[j][0][i] for j in nbrs[vid]]
-            nb_de = [states[j][1][i] for j in nbrs[vid]]
-            v_d, a_d = float(s.velocity_mps[i]), float(s.acceleration_mps2[i])
-            w[i] = _axis_demand(variant, e[i], de[i], v_d, a_d, nb_e, nb_de, ax, ctrl)
-            h = 1e-3 * ax.omega_track_m
-            ep = max(min(e[i] + h, ax.omega_track_m * 0.999), -ax.omega_track_m * 0.999)
-            em = max(min(e[i] - h, ax.omega_track_m * 0.999), -ax.omega_track_m * 0.999)
-            if ep > em:   # (not when e(0) is outside the set: refused above)
-                kp[i] = -(_axis_demand(variant, ep, de[i], v_d, a_d, nb_e, nb_de, ax, ctrl)
-                          - _axis_demand(variant, em, de[i], v_d, a_d, nb_e, nb_de, ax, ctrl)) / (ep - em)
-            hv = 1e-3
-            kd[i] = -(_axis_demand(variant, e[i], de[i] + hv, v_d, a_d, nb_e, nb_de, ax, ctrl)
-                      - _axis_demand(variant, e[i], de[i] - hv, v_d, a_d, nb_e, nb_de, ax, ctrl)) / (2 * hv)
-        m = veh.mass_kg
-        az = g + w[2]
-        thrust = m * math.hypot(math.hypot(w[0], w[1]), az)
-        tilt = math.atan2(math.hypot(w[0], w[1]), az) if az > 0 else math.pi / 2
-        if variant == COMPENSATED and az > 0:
-            lam = tilt_scale(w[0] / az, w[1] / az, ctrl.yaw_rad, math.sin(tilt_max))
-            clipped = lam < 1.0
-        else:
-            clipped = tilt > tilt_max
-        level = "warn" if clipped else "ok"
-        findings.append(Finding(level, "demand", f"vehicle {vid}: the law asks for {math.degrees(tilt):.1f}° of tilt "
-                                f"at t = 0 (w = {w[0]:.2f}, {w[1]:.2f}, {w[2]:.2f} m/s²; limit "
-                                f"{math.degrees(tilt_max):.1f}°)", tilt, tilt_max))
-        level = "warn" if thrust > veh.max_thrust_n or az <= 0 else "ok"
-        findings.append(Finding(level, "demand", f"vehicle {vid}: the law asks for {thrust:.2f} N at t = 0 "
-                                f"(max {veh.max_thrust_n:.2f} N)", thrust, veh.max_thrust_n))
-        att = ctrl.attitude
-        k7, k8 = att.k_att, att.k_rate
-        att_pole = min(_slowest_pole(1.0 + k7 * k8, k7 + k8), att.filter_natural_freq_rad_s)
-        rate_limit = 2.0 * math.pi * mission.rates.control_hz / 10.0
-        limit = min(att_pole / BANDWIDTH_SEPARATION, rate_limit)
-        for i, name in enumerate(AXES):
-            pole = _fastest_pole(kp[i], kd[i])
-            level = "warn" if pole > limit else "ok"
-            findings.append(Finding(level, "bandwidth", f"vehicle {vid} {name}: position loop at t = 0 has "
-                                    f"K_p = {kp[i]:.1f} 1/s², K_d = {kd[i]:.1f} 1/s, fastest pole {pole:.1f} rad/s "
-                                    f"(limit {limit:.1f} = min(attitude {att_pole:.1f}/{BANDWIDTH_SEPARATION:g}, "
-                                    f"2π·{mission.rates.control_hz:g} Hz/10))", pole, limit))
-    findings.extend(_formation_modes(mission, variant))
-    return FeasibilityReport(variant, tuple(findings))
+                clipped = tilt > tilt_max
+            level = "warn" if clipped else "ok"
+            findings.append(Finding(level, "demand", f"vehicle {vid}: the law asks for {math.degrees(tilt):.1f}° of tilt "
+                                    f"at t = 0 (w = {w[0]:.2f}, {w[1]:.2f}, {w[2]:.2f} m/s²; limit "
+                                    f"{math.degrees(tilt_max):.1f}°)", tilt, tilt_max))
+            level = "warn" if thrust > veh.max_thrust_n or az <= 0 else "ok"
+            findings.append(Finding(level, "demand", f"vehicle {vid}: the law asks for {thrust:.2f} N at t = 0 "
+                                    f"(max {veh.max_thrust_n:.2f} N)", thrust, veh.max_thrust_n))
+            att = ctrl.attitude
+            k7, k8 = att.k_att, att.k_rate
+            att_pole = min(_slowest_pole(1.0 + k7 * k8, k7 + k8), att.filter_natural_freq_rad_s)
+            rate_limit = 2.0 * math.pi * mission.rates.control_hz / 10.0
+            limit = min(att_pole / BANDWIDTH_SEPARATION, rate_limit)
+            for i, name in enumerate(AXES):
+                pole = _fastest_pole(kp[i], kd[i])
+                level = "warn" if pole > limit else "ok"
+                findings.append(Finding(level, "bandwidth", f"vehicle {vid} {name}: position loop at t = 0 has "
+                                        f"K_p = {kp[i]:.1f} 1/s², K_d = {kd[i]:.1f} 1/s, fastest pole {pole:.1f} rad/s "
+                                        f"(limit {limit:.1f} = min(attitude {att_pole:.1f}/{BANDWIDTH_SEPARATION:g}, "
+                                        f"2π·{mission.rates.control_hz:g} Hz/10))", pole, limit))
+        return FeasibilityReport(variant, tuple(findings))
 
 
 def _laplacian_max_eigenvalue(ids, edges) -> float:
