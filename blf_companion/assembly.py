@@ -6,6 +6,7 @@ mission, are :mod:`sim_plant.build`).
 """
 from __future__ import annotations
 
+from .control.delay import DelayCompensator, VehicleModel
 from .control.dmpc import DMPC, DmpcController, DmpcParams
 from .control.formation import VARIANTS as BLF_VARIANTS
 from .control.formation import AxisParams, FormationController, VehicleLawParams
@@ -73,6 +74,18 @@ def hover_thrust_map(mission: Mission, vehicle_id: int) -> HoverThrustMap | None
     vehicle = mission.vehicle(vehicle_id)
     return HoverThrustMap(vehicle.mass_kg, mission.gravity_mps2, vehicle.max_thrust_n,
                           settings.initial, settings.process_noise)
+
+
+def delay_compensator(mission: Mission, vehicle_id: int) -> DelayCompensator | None:
+    """The vehicle's delay compensation (companion.delay_compensation; None: off). Its model's
+    attitude time constant is the command filter's 2ζ/ω_n, its rate limit the filter's."""
+    setting = mission.companion.delay_compensation
+    if setting == "off":
+        return None
+    att = mission.controller.attitude
+    model = VehicleModel(mission.vehicle(vehicle_id).mass_kg, mission.gravity_mps2,
+                         2.0 * att.filter_damping / att.filter_natural_freq_rad_s, att.filter_max_rate_rad_s)
+    return DelayCompensator(model, None if setting == "auto" else setting)
 
 
 def run_info(mission: Mission, *, mode: str, variant: str, status: str, events: list) -> dict:

@@ -205,6 +205,9 @@ class VehicleFlight:
         self.step_stopwatch = step_stopwatch or stopwatch
         self.offboard = Offboard(link, clock)
         self.controller = assembly.formation_controller(mission, vehicle_id)
+        self.delay = assembly.delay_compensator(mission, vehicle_id)
+        """predicts the state over the MAVLink round trip (control/delay.py; None: off)"""
+        self._delay_logged_s = -math.inf
         self.hover_thrust = assembly.hover_thrust_map(mission, vehicle_id)
         """the newtons-to-command map learnt in flight (None: the law's u1 / max_thrust_n)"""
         self.exchanges_plans = mission.controller.variant == DMPC
@@ -361,6 +364,9 @@ class VehicleFlight:
         started = self.t0_autopilot_s is not None
         t = max(sample.time_s - self.t0_autopilot_s, 0.0) if started else 0.0
         self.mission_time_s = t
+        measured = sample
+        if self.delay is not None:
+            sample, t = self._predict_over_delay(sample, t, started)
         p_d, v_d, a_d, j_d = self._reference_at(t)
         if self.hover_point is not None:
             p_d, v_d, a_d, j_d = join_reference(p_d, v_d, a_d, j_d, self.hover_point, t,
@@ -396,13 +402,35 @@ class VehicleFlight:
         sent = self.offboard.streaming and self.fault is None
         latency_ms = math.nan
         if sent:
-            self.link.send_attitude_target(out.euler_d, rate_ff, out.thrust_norm, sample.time_s)
+            self.link.send_attitude_target(out.euler_d, rate_ff, out.thrust_norm, measured.time_s)
+            if self.delay is not None:
+                self.delay.sent(measured.time_s + self.delay.downlink_s, out.euler_d, out.thrust_n)
             if stopwatch:
-                latency_ms = (stopwatch() - sample.received_s) * 1e3
+                latency_ms = (stopwatch() - measured.received_s) * 1e3
                 self.latencies_ms.append(latency_ms)
         self.steps += 1
         return Answer(t, started, self.phase is Phase.TRACK and sent, sample, p_d, v_d, out, rate_ff,
                       compute_us, latency_ms, age_max_s * 1e3 if neighbours else math.nan)
+
+    def _predict_over_delay(self, sample: Telemetry, t: float, started: bool) -> tuple[Telemetry, float]:
+        """The sample carried forward to when this step's setpoint will act (control/delay.py), and
+        its mission time (held at 0 before the start). The sample's age is measured where the link
+        knows the autopilot's clock (``autopilot_time_s``: the lockstep link's shared clock);
+        the estimate is logged every 10 s."""
+        delay = self.delay
+        autopilot_time = getattr(self.link, "autopilot_time_s", None)
+        now_ap = autopilot_time(sample.received_s) if autopilot_time is not None else None
+        if now_ap is not None:
+            delay.observe_age(now_ap - sample.time_s)
+        if sample.received_s - self._delay_logged_s >= 10.0:
+            self._delay_logged_s = sample.received_s
+            source = ("fixed (companion.delay_compensation)" if delay.fixed_delay_s is not None
+                      else "measured: 2 x the telemetry's age" if now_ap is not None
+                      else "not measurable on this link (no autopilot clock): 0")
+            log.info("delay compensation: round trip %.1f ms (%s)", 1e3 * delay.round_trip_s, source)
+        t_pred, p, v, eta = delay.predict(sample.time_s, sample.position_m, sample.velocity_mps, sample.euler_rad)
+        ahead = t_pred - sample.time_s
+        return (Telemetry(t_pred, p, v, eta, sample.received_s), t + ahead if started else t)
 
     def record(self, answer: Answer) -> None:
         """The rest of a step, off the latency path: our state on the bus, the log row, the

@@ -257,6 +257,9 @@ class CompanionConfig:
     """end_action land: stop waiting for the disarm after this time [s]"""
     margin_warning: float
     """warn when the smallest barrier margin (Omega - d)/Omega falls below this [-]"""
+    delay_compensation: str | float
+    """the MAVLink round trip the law predicts the state over (control/delay.py): 'auto' (measured:
+    twice the telemetry's age on the autopilot clock), 'off', or a fixed value [s]"""
     fleet_key_file: str | None
     """file of the fleet key that authenticates neighbour records (record_seal); None: the
     environment's ($BLF_FLEET_KEY_FILE / $BLF_FLEET_KEY), else records are unauthenticated"""
@@ -616,6 +619,19 @@ def choice(*options: str) -> Callable[[Any], str]:
     return _described(check, {"enum": list(options)})
 
 
+def delay_setting(value: Any) -> str | float:
+    """``companion.delay_compensation``: 'auto' (measured), 'off', or a fixed round trip [s] in
+    [0, control.delay.MAX_DELAY_S]."""
+    if value in ("auto", "off"):
+        return value
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value <= 0.2:
+        raise _Invalid(f"must be auto, off or a round trip in seconds within [0, 0.2] (got {_describe(value)})")
+    return float(value)
+
+
+delay_setting.json_schema = {"anyOf": [{"enum": ["auto", "off"]}, {"type": "number", "minimum": 0, "maximum": 0.2}]}
+
+
 def boolean(value: Any) -> bool:
     """true or false."""
     if not isinstance(value, bool):
@@ -842,6 +858,7 @@ SCHEMA = Section({
         "fleet_timeout_s": Key(positive, 60.0),
         "land_timeout_s": Key(positive, 60.0),
         "margin_warning": Key(number(gt=0, lt=1), 0.05),
+        "delay_compensation": Key(delay_setting, "auto"),
         "fleet_key_file": Key(nullable(text(r".+")), None),
         "plausibility": Section({"max_speed_mps": Key(positive, 15.0),
                                  "accel_margin": Key(number(ge=1), 2.0),

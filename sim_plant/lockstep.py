@@ -226,6 +226,11 @@ class LockstepLink:
             self.index, self.world.t, 0, list(frames.euler_enu_flu_to_quat_ned_frd_tuple(euler_rad)),
             frames.flu_to_frd_tuple(body_rate_flu_rad_s), thrust_norm, (0.0, 0.0, 0.0))
 
+    def autopilot_time_s(self, received_s: float) -> float:
+        """The autopilot's clock when a sample was received at ``received_s``: the plant's clock is
+        the companion's here (what TIMESYNC estimates on a real link)."""
+        return received_s
+
     def close(self) -> None:
         """Nothing to release (the world owns the vehicles)."""
 

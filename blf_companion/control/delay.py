@@ -1,0 +1,142 @@
+"""Delay compensation: the vehicle's state predicted forward over the MAVLink round trip.
+
+A sample of age τ_down reaches the companion, and the setpoint it computes acts τ_up later: the
+law of Theorems 1-2 then closes its loop on a state τ = τ_down + τ_up old, which with the paper
+mission's gains (velocity loop ~8 rad/s, a rate-limited attitude chain) costs the phase margin
+at τ ≈ 50-100 ms (README "Faults", "Imperfect links"). A Smith-style predictor restores it: the
+measured state is carried to the instant the new setpoint takes effect with the vehicle's own
+model, driven by the setpoints already sent (which act during that window):
+
+    η̇ = sat_R((η_sp − η) / τ_att)        attitude toward the setpoint through the inner loop
+                                           (first order; time constant τ_att = 2ζ/ω_n of the
+                                           command filter, rate limit R = its max rate)
+    v̇ = a(u1, η) + d̂                     Eq. 4 (compensated.realised_acceleration) with the
+    ṗ = v                                 thrust last commanded, plus the observer's estimate
+
+Per substep h the attitude is advanced exactly (η_sp + (η − η_sp) e^(−h/τ_att), the step capped
+at R h), the velocity and position by the trapezoid on a (exact for constant a).
+
+Frames and units: positions [m], velocities [m/s] ENU world; attitude ZYX (roll, pitch, yaw)
+[rad] ENU world / FLU body; thrust [N]; times [s; the autopilot's clock].
+"""
+from __future__ import annotations
+
+import collections
+import math
+from dataclasses import dataclass
+from typing import Sequence
+
+from ..frames import wrap_angle
+from .compensated import realised_acceleration
+
+MAX_DELAY_S = 0.2
+"""the largest round trip compensated [s]: beyond it the model's error outgrows the delay's"""
+SUBSTEP_S = 0.005
+"""integration substep of the prediction [s]"""
+
+
+@dataclass(frozen=True)
+class VehicleModel:
+    """What the predictor knows of the vehicle: mass [kg], g [m/s²], the inner loop's time constant
+    τ_att [s] and rate limit [rad/s]."""
+
+    mass_kg: float
+    gravity_mps2: float
+    attitude_time_constant_s: float
+    max_rate_rad_s: float
+
+
+def predict_state(position, velocity, euler, t0_s: float, t1_s: float,
+                  setpoints: Sequence[tuple], model: VehicleModel, disturbance=(0.0, 0.0, 0.0),
+                  substep_s: float = SUBSTEP_S) -> tuple[tuple, tuple, tuple]:
+    """The state (p, v, η) at ``t1_s`` from the one measured at ``t0_s`` (the model above).
+
+    ``setpoints``: ``(t_apply, euler_sp, thrust_n)`` sorted by t_apply; the one in force at t is
+    the last with t_apply <= t (before the first: the first). ``disturbance``: d̂ [m/s²; ENU].
+    t1 <= t0 or no setpoints: the measured state unchanged.
+    """
+    p, v, eta = list(position), list(velocity), list(euler)
+    if not setpoints or not t1_s > t0_s:
+        return tuple(p), tuple(v), tuple(eta)
+    m, g, tau, rate = model.mass_kg, model.gravity_mps2, model.attitude_time_constant_s, model.max_rate_rad_s
+    k = 0
+    while k + 1 < len(setpoints) and setpoints[k + 1][0] <= t0_s:
+        k += 1
+    t = t0_s
+    a = _acceleration(setpoints[k][2], eta, m, g, disturbance)
+    while t < t1_s - 1e-12:
+        while k + 1 < len(setpoints) and setpoints[k + 1][0] <= t + 1e-12:
+            k += 1
+        h = min(substep_s, t1_s - t)
+        if k + 1 < len(setpoints):
+            h = min(h, setpoints[k + 1][0] - t)     # a new setpoint starts a substep
+        _, target, thrust = setpoints[k]
+        decay = math.exp(-h / tau) if tau > 0.0 else 0.0
+        cap = rate * h
+        for i in range(3):
+            error = target[i] - eta[i]
+            if i == 2:
+                error = wrap_angle(error)
+            step = (1.0 - decay) * error
+            eta[i] += max(-cap, min(cap, step))
+        a_next = _acceleration(thrust, eta, m, g, disturbance)
+        for i in range(3):
+            dv = 0.5 * h * (a[i] + a_next[i])
+            p[i] += h * v[i] + h * h * (a[i] / 3.0 + a_next[i] / 6.0)
+            v[i] += dv
+        a, t = a_next, t + h
+    return tuple(p), tuple(v), tuple(eta)
+
+
+def _acceleration(thrust_n, euler, m, g, disturbance):
+    a = realised_acceleration(thrust_n, euler, m, g)
+    return (a[0] + disturbance[0], a[1] + disturbance[1], a[2] + disturbance[2])
+
+
+class DelayCompensator:
+    """The setpoints sent over the last round trip and the delay estimate, for :func:`predict_state`.
+
+    ``fixed_delay_s``: a configured round trip [s] (None: measured, ``auto``). The measured one is
+    2 x the sample's age (the downlink age, measured on the autopilot's clock; the uplink taken as
+    long as the downlink, as TIMESYNC's symmetric assumption), smoothed over the last
+    ``window`` samples by their median (robust to the jitter of loss), bounded to ``max_delay_s``.
+    """
+
+    def __init__(self, model: VehicleModel, fixed_delay_s: float | None = None,
+                 max_delay_s: float = MAX_DELAY_S, window: int = 25):
+        self.model, self.fixed_delay_s, self.max_delay_s = model, fixed_delay_s, max_delay_s
+        self._ages = collections.deque(maxlen=window)
+        self._sent: collections.deque = collections.deque(maxlen=64)
+
+    def observe_age(self, age_s: float) -> None:
+        """A sample's measured age [s] (its arrival on the autopilot clock less its time stamp)."""
+        if math.isfinite(age_s) and age_s >= 0.0:
+            self._ages.append(age_s)
+
+    @property
+    def downlink_s(self) -> float:
+        """The telemetry's estimated age [s] (half the round trip with a fixed delay)."""
+        if self.fixed_delay_s is not None:
+            return 0.5 * self.fixed_delay_s
+        if not self._ages:
+            return 0.0
+        ages = sorted(self._ages)
+        return min(ages[len(ages) // 2], 0.5 * self.max_delay_s)
+
+    @property
+    def round_trip_s(self) -> float:
+        """The delay compensated: sample taken -> its setpoint acts [s]."""
+        return min(2.0 * self.downlink_s, self.max_delay_s)
+
+    def sent(self, now_s: float, euler_sp, thrust_n: float) -> None:
+        """A setpoint left at autopilot time ``now_s``: it acts half a round trip later."""
+        self._sent.append((now_s + self.round_trip_s - self.downlink_s, tuple(euler_sp), float(thrust_n)))
+        horizon = now_s - 2.0 * self.max_delay_s
+        while len(self._sent) > 1 and self._sent[1][0] < horizon:
+            self._sent.popleft()
+
+    def predict(self, sample_time_s: float, position, velocity, euler, disturbance=(0.0, 0.0, 0.0)):
+        """(t_pred, p, v, η): the state at the instant a setpoint computed now acts."""
+        t1 = sample_time_s + self.round_trip_s
+        return (t1, *predict_state(position, velocity, euler, sample_time_s, t1, list(self._sent),
+                                   self.model, disturbance))
