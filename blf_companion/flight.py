@@ -424,9 +424,11 @@ class VehicleFlight:
             delay.observe_age(now_ap - sample.time_s)
         if sample.received_s - self._delay_logged_s >= 10.0:
             self._delay_logged_s = sample.received_s
+            sync = getattr(self.link, "clock_sync", None)
+            timesync = f", TIMESYNC round trip {1e3 * sync.rtt_s:.1f} ms" if sync and sync.rtt_s is not None else ""
             source = ("fixed (companion.delay_compensation)" if delay.fixed_delay_s is not None
-                      else "measured: 2 x the telemetry's age" if now_ap is not None
-                      else "not measurable on this link (no autopilot clock): 0")
+                      else f"measured: 2 x the telemetry's age{timesync}" if now_ap is not None
+                      else "not measurable yet (no autopilot clock): 0")
             log.info("delay compensation: round trip %.1f ms (%s)", 1e3 * delay.round_trip_s, source)
         t_pred, p, v, eta = delay.predict(sample.time_s, sample.position_m, sample.velocity_mps, sample.euler_rad)
         ahead = t_pred - sample.time_s

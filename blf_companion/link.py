@@ -57,6 +57,7 @@ M = mavlink
 COMMAND_TIMEOUT_S = 0.5      # MAVSDK's default command timeout
 COMMAND_TRIES = 3            # sends per command, the first included
 HEARTBEAT_INTERVAL_S = 1.0   # the companion's own HEARTBEAT
+TIMESYNC_INTERVAL_S = 0.5   # a TIMESYNC request this often (the autopilot clock, delay compensation) [s]
 ORIGIN_WAIT_S = 1.0          # GPS_GLOBAL_ORIGIN expected this soon after its request's ACK [s]
 AUTOPILOT_COMPONENT = M.MAV_COMP_ID_AUTOPILOT1
 COMPANION_COMPONENT = M.MAV_COMP_ID_ONBOARD_COMPUTER
@@ -165,6 +166,42 @@ class UdpPeerSocket:
         self.sock.close()
 
 
+class ClockSync:
+    """The autopilot's clock against ours (``time.perf_counter``) from MAVLink TIMESYNC round trips.
+
+    A request carries ts1 = our time [ns]; the answer tc1 = the autopilot's (time_boot, as its
+    time_boot_ms) [ns]. Per answer, rtt = now − ts1 and offset = tc1 + rtt/2 − now (the symmetric
+    assumption); the estimate is the offset of the shortest of the last ``window`` round trips (the
+    least queued). Answers to requests we did not send (or older than ``max_rtt_s``) are ignored.
+    """
+
+    def __init__(self, window: int = 8, max_rtt_s: float = 1.0):
+        self.max_rtt_s = max_rtt_s
+        self._samples: collections.deque = collections.deque(maxlen=window)   # (rtt, offset) [s]
+        self._pending: collections.deque = collections.deque(maxlen=16)       # ts1 sent [ns]
+        self.offset_s: float | None = None
+        """autopilot time − our time [s]; None until an answer came"""
+        self.rtt_s: float | None = None
+        """the round trip of the sample the offset comes from [s]"""
+
+    def request(self, now_s: float) -> int:
+        """The ts1 [ns] of a request sent at ``now_s`` [s; perf_counter]."""
+        ts1 = int(now_s * 1e9)
+        self._pending.append(ts1)
+        return ts1
+
+    def answer(self, tc1_ns: int, ts1_ns: int, now_s: float) -> None:
+        """An answer (tc1 != 0) received at ``now_s``."""
+        if ts1_ns not in self._pending:
+            return
+        self._pending.remove(ts1_ns)
+        rtt = now_s - ts1_ns * 1e-9
+        if not 0.0 <= rtt <= self.max_rtt_s:
+            return
+        self._samples.append((rtt, tc1_ns * 1e-9 + 0.5 * rtt - now_s))
+        self.rtt_s, self.offset_s = min(self._samples)
+
+
 def open_transport(url: str, counters: LinkCounters, *, source_system: int, source_component: int):
     """Open the autopilot connection named by ``url`` (MAVSDK's or pymavlink's forms,
     :mod:`blf_companion.link_urls`): ``udpin`` as a :class:`UdpPeerSocket` (its drops counted in
@@ -266,6 +303,9 @@ class Link:
         self._position: tuple | None = None   # (time_boot_ms, pos_ned, vel_ned)
         self._commands: dict[int, collections.deque[Command]] = collections.defaultdict(collections.deque)
         self._next_heartbeat_s = -math.inf
+        self._next_timesync_s = -math.inf
+        self.clock_sync = ClockSync()
+        """the autopilot's clock from TIMESYNC (autopilot_time_s)"""
         self._boot_s = clock()
         log.info("MAVLink link %s to system %d (we are %d/%d), signing %s%s", url or "(injected)",
                  target_system, source_system, source_component,
@@ -352,6 +392,9 @@ class Link:
                 log.info("autopilot release (mission time zero) at time_boot_ms %d", self.release_ms)
         elif msg_id == M.MAVLINK_MSG_ID_STATUSTEXT:
             log.info("autopilot says: %s", message.text)
+        elif msg_id == M.MAVLINK_MSG_ID_TIMESYNC:
+            if message.tc1 != 0:            # an answer (the autopilot's own requests are not answered)
+                self.clock_sync.answer(message.tc1, message.ts1, received_s)
         elif self.fleet_origin is not None:
             if msg_id == M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN:
                 self._set_ekf_origin(frames.Geodetic(message.latitude * 1e-7, message.longitude * 1e-7,
@@ -478,6 +521,9 @@ class Link:
             self._next_heartbeat_s = now + HEARTBEAT_INTERVAL_S
             self.send(M.MAVLink_heartbeat_message(M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID,
                                                   0, 0, M.MAV_STATE_ACTIVE, 3))
+        if self.connected and now >= self._next_timesync_s:
+            self._next_timesync_s = now + TIMESYNC_INTERVAL_S
+            self.send(M.MAVLink_timesync_message(0, self.clock_sync.request(time.perf_counter())))
         for queue in self._commands.values():
             if not queue:
                 continue
@@ -531,6 +577,12 @@ class Link:
         return self.command(M.MAV_CMD_REQUEST_MESSAGE, msg_id, label=label or f"request message {msg_id}")
 
     # ---- sending ------------------------------------------------------------------------------
+    def autopilot_time_s(self, received_s: float) -> float | None:
+        """The autopilot's clock [s; time_boot] at our ``received_s`` [s; perf_counter] (None:
+        no TIMESYNC answer yet)."""
+        offset = self.clock_sync.offset_s
+        return None if offset is None else received_s + offset
+
     def send(self, message) -> None:
         """Pack (sign, with signing on) and send one message to the autopilot; record it."""
         self._advance_signing_clock()

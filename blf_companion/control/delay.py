@@ -65,8 +65,10 @@ def predict_state(position, velocity, euler, t0_s: float, t1_s: float,
     t = t0_s
     a = _acceleration(setpoints[k][2], eta, m, g, disturbance)
     while t < t1_s - 1e-12:
-        while k + 1 < len(setpoints) and setpoints[k + 1][0] <= t + 1e-12:
-            k += 1
+        if k + 1 < len(setpoints) and setpoints[k + 1][0] <= t + 1e-12:
+            while k + 1 < len(setpoints) and setpoints[k + 1][0] <= t + 1e-12:
+                k += 1
+            a = _acceleration(setpoints[k][2], eta, m, g, disturbance)     # the thrust steps here
         h = min(substep_s, t1_s - t)
         if k + 1 < len(setpoints):
             h = min(h, setpoints[k + 1][0] - t)     # a new setpoint starts a substep

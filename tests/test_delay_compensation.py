@@ -1,0 +1,148 @@
+"""Delay compensation (issue 12): the predictor against the model's closed form, the delay
+estimate, the mission setting, TIMESYNC's clock estimate, and an offline flight at 20 % MAVLink
+loss + 50 ms latency each way that completes with compensation and breaches without it."""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from blf_companion.control.delay import DelayCompensator, VehicleModel, predict_state
+from blf_companion.flight import FlightStatus
+from blf_companion.link import ClockSync
+from blf_companion.mission import MissionError, mission_from_document
+from blf_companion.tools import report
+from tests.perturbation import Perturbation, fly, perturbed_raw
+
+PAPER = Path(__file__).resolve().parent.parent / "configs" / "paper_3quads.yaml"
+SEPARATION_FLOOR_M = 0.4
+M, G, TAU = 1.5, 9.8, 0.025
+MODEL = VehicleModel(M, G, TAU, max_rate_rad_s=100.0)
+
+
+# ---- the predictor ------------------------------------------------------------------------------
+
+def test_level_constant_thrust_is_the_parabola():
+    thrust = 18.0
+    p, v, eta = predict_state((1.0, 2.0, 3.0), (0.5, -0.2, 0.1), (0.0, 0.0, 0.3), 10.0, 10.1,
+                              [(9.0, (0.0, 0.0, 0.3), thrust)], MODEL)
+    a_z, t = thrust / M - G, 0.1
+    assert p == pytest.approx((1.0 + 0.5 * t, 2.0 - 0.2 * t, 3.0 + 0.1 * t + 0.5 * a_z * t * t), abs=1e-12)
+    assert v == pytest.approx((0.5, -0.2, 0.1 + a_z * t), abs=1e-12)
+    assert eta == pytest.approx((0.0, 0.0, 0.3), abs=1e-15)
+
+
+def test_attitude_follows_the_first_order_lag_and_its_rate_limit():
+    _, _, eta = predict_state((0, 0, 0), (0, 0, 0), (0.0, 0.0, 0.0), 0.0, 0.07,
+                              [(0.0, (0.2, -0.1, 0.0), M * G)], MODEL)
+    lag = 1.0 - math.exp(-0.07 / TAU)
+    assert eta == pytest.approx((0.2 * lag, -0.1 * lag, 0.0), abs=1e-12)
+    slow = VehicleModel(M, G, TAU, max_rate_rad_s=1.0)           # 1 rad/s: the step is rate-limited
+    _, _, eta = predict_state((0, 0, 0), (0, 0, 0), (0.0, 0.0, 0.0), 0.0, 0.05,
+                              [(0.0, (0.5, 0.0, 0.0), M * G)], slow)
+    assert eta[0] == pytest.approx(0.05, abs=1e-12)
+
+
+def test_a_setpoint_acts_from_its_arrival_and_a_tilt_accelerates_along_eq4():
+    """Level hover until 0.03 s, then a pitch setpoint: the closed-form attitude from 0.03 s on, and
+    the position against a fine integration of the same model (v̇ = u1/m R(η) e_z − g e_z)."""
+    thrust, pitch = M * G / math.cos(0.3), 0.3
+    setpoints = [(0.0, (0.0, 0.0, 0.0), M * G), (0.03, (0.0, pitch, 0.0), thrust)]
+    p, v, eta = predict_state((0, 0, 0), (1.0, 0, 0), (0.0, 0.0, 0.0), 0.0, 0.1, setpoints, MODEL)
+    assert eta[1] == pytest.approx(pitch * (1.0 - math.exp(-0.07 / TAU)), abs=1e-12)
+    h, t, pf, vf = 1e-5, 0.0, np.zeros(3), np.array([1.0, 0.0, 0.0])
+    while t < 0.1 - 1e-12:
+        th = 0.0 if t < 0.03 else pitch * (1.0 - math.exp(-(t - 0.03) / TAU))
+        u1 = M * G if t < 0.03 else thrust
+        a = np.array([u1 / M * math.sin(th), 0.0, u1 / M * math.cos(th) - G])
+        pf, vf, t = pf + h * vf, vf + h * a, t + h
+    assert p == pytest.approx(tuple(pf), abs=2e-5) and v == pytest.approx(tuple(vf), abs=5e-4)
+    fine_p, fine_v, _ = predict_state((0, 0, 0), (1.0, 0, 0), (0.0, 0.0, 0.0), 0.0, 0.1, setpoints, MODEL,
+                                      substep_s=0.0005)                  # converges to the solution
+    assert fine_p == pytest.approx(tuple(pf), abs=2e-6) and fine_v == pytest.approx(tuple(vf), abs=2e-5)
+    assert v[0] > 1.0 + 0.5 * G * math.tan(pitch) * 0.04    # it did accelerate along x
+
+
+def test_no_window_or_no_setpoint_is_the_measured_state():
+    state = ((1.0, 2.0, 3.0), (0.1, 0.2, 0.3), (0.01, 0.02, 0.03))
+    assert predict_state(*state, 1.0, 1.0, [(0.0, (0, 0, 0), 20.0)], MODEL) == state
+    assert predict_state(*state, 1.0, 1.1, [], MODEL) == state
+
+
+def test_the_delay_estimate_is_twice_the_median_age_and_bounded():
+    comp = DelayCompensator(MODEL)
+    assert comp.round_trip_s == 0.0                         # nothing measured: nothing predicted
+    for age in (0.05, 0.052, 0.3, 0.051, 0.049):           # one outlier (a burst of loss)
+        comp.observe_age(age)
+    assert comp.round_trip_s == pytest.approx(0.102)
+    for _ in range(30):
+        comp.observe_age(0.5)
+    assert comp.round_trip_s == pytest.approx(0.2)          # MAX_DELAY_S
+    fixed = DelayCompensator(MODEL, fixed_delay_s=0.08)
+    fixed.observe_age(0.01)
+    assert fixed.round_trip_s == pytest.approx(0.08)
+    fixed.sent(5.0, (0.0, 0.0, 0.0), 20.0)                  # acts 40 ms later: level, 20 N
+    t1, p, v, _ = fixed.predict(5.0, (0, 0, 0), (0, 0, 0), (0.0, 0.0, 0.0))
+    assert t1 == pytest.approx(5.08)
+    # hover thrust before 5.04 s (the first setpoint stands for what acted before it), 20 N after
+    assert v[2] == pytest.approx((20.0 / M - G) * 0.08, abs=1e-12)
+
+
+# ---- the setting ---------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("value, expected", [("auto", "auto"), ("off", "off"), (0.1, 0.1), (0, 0.0)])
+def test_the_setting_accepts_auto_off_and_seconds(value, expected):
+    raw = yaml.safe_load(PAPER.read_text())
+    raw["companion"]["delay_compensation"] = value
+    assert mission_from_document(raw, "test").companion.delay_compensation == expected
+
+
+@pytest.mark.parametrize("value", [0.5, -0.01, "sometimes", True, None])
+def test_the_setting_refuses_anything_else_by_name(value):
+    raw = yaml.safe_load(PAPER.read_text())
+    raw["companion"]["delay_compensation"] = value
+    with pytest.raises(MissionError, match="companion.delay_compensation"):
+        mission_from_document(raw, "test")
+
+
+# ---- TIMESYNC ------------------------------------------------------------------------------------
+
+def test_timesync_offset_from_the_shortest_round_trip():
+    sync = ClockSync()
+    assert sync.offset_s is None
+    autopilot_ahead_s = 100.0
+    for sent_s, rtt_s in ((1.0, 0.12), (2.0, 0.10), (3.0, 0.30)):
+        ts1 = sync.request(sent_s)
+        tc1 = round((sent_s + rtt_s / 2 + autopilot_ahead_s) * 1e9)    # answered half-way
+        sync.answer(tc1, ts1, sent_s + rtt_s)
+    assert sync.rtt_s == pytest.approx(0.10) and sync.offset_s == pytest.approx(autopilot_ahead_s, abs=1e-6)
+    sync.answer(round(5e9), 123, 4.0)                                   # not our request: ignored
+    assert sync.offset_s == pytest.approx(autopilot_ahead_s, abs=1e-6)
+
+
+# ---- the fleet at 20 % loss + 50 ms each way, offline ---------------------------------------------
+
+@pytest.fixture(scope="module")
+def lossy_slow_start():
+    raw = yaml.safe_load(PAPER.read_text())
+    raw["simulation"]["mavlink_link"] = {"delay_s": 0.05, "drop_probability": 0.2}
+    raw = perturbed_raw(raw, np.random.default_rng(12), Perturbation(track_frac=0.3, pair_frac=0.3,
+                                                                     vel_err_mps=0.05))
+    raw["simulation"]["mavlink_link"] = {"delay_s": 0.05, "drop_probability": 0.2}
+    return raw
+
+
+@pytest.mark.parametrize("setting", ["auto", "off"])
+def test_fifty_ms_each_way_completes_compensated_and_breaches_without(lossy_slow_start, tmp_path, setting):
+    raw = dict(lossy_slow_start, companion=dict(lossy_slow_start["companion"], delay_compensation=setting))
+    result = fly(raw, tmp_path, duration_s=4.0)
+    m = report.compute_metrics(tmp_path)
+    if setting == "off":
+        assert result.status is FlightStatus.BREACH and m["first_breach_t_s"] is not None
+        return
+    assert result.status is FlightStatus.COMPLETED, result.events[:3]
+    assert m["first_breach_t_s"] is None and m["min_barrier_margin"] > 0.1
+    assert m["min_separation_m"] > SEPARATION_FLOOR_M
