@@ -81,6 +81,7 @@ class Offboard:
     _confirm_request_s: float = -math.inf
     _unanswered: tuple[Command, float] | None = None   # (a command that timed out, when it was seen to)
     _shown_unanswered: Command | None = None           # ... and a HEARTBEAT showed it took effect
+    _heartbeats_before_release: int = -1               # HEARTBEATs seen when REL_MS showed OFFBOARD
 
     def engage(self, takeoff_height_m: float | None = None) -> None:
         """Start the hand-over (from IDLE)."""
@@ -154,7 +155,15 @@ class Offboard:
         elif state is OffboardState.ENGAGING:
             engaged = status.in_mode(PX4_OFFBOARD) and status.armed
             accepted = self._accepted(command, engaged, now)
-            if command.done and not accepted and not self.awaiting_heartbeat(command, now):
+            if self.link.release_ms is not None and not engaged:
+                # sim_plant releases the fleet (REL_MS) only once every vehicle is armed and in
+                # OFFBOARD: that shows it before a HEARTBEAT can (a lossy, slow link delays those
+                # by up to a second, and the mission runs meanwhile). HEARTBEATs from before it
+                # are stale: ENGAGED checks the mode from the next one on.
+                log.info("OFFBOARD shown by the autopilot's release (REL_MS): the companion flies the vehicle")
+                self._heartbeats_before_release = status.heartbeats
+                self._enter(OffboardState.ENGAGED)
+            elif command.done and not accepted and not self.awaiting_heartbeat(command, now):
                 if self._offboard_requests < OFFBOARD_REQUESTS and command.result in (CommandResult.REJECTED,
                                                                                      CommandResult.TIMEOUT):
                     log.info("OFFBOARD %s (%d/%d): streaming on and asking again", command.result.value,
@@ -168,7 +177,8 @@ class Offboard:
             elif accepted and age > CONFIRM_TIMEOUT_S:
                 self._fail("OFFBOARD accepted but no HEARTBEAT shows it")
         elif state is OffboardState.ENGAGED:
-            if not status.armed or not status.in_mode(PX4_OFFBOARD):
+            if status.heartbeats > self._heartbeats_before_release and (
+                    not status.armed or not status.in_mode(PX4_OFFBOARD)):
                 self._fail(f"the autopilot left OFFBOARD ({'armed' if status.armed else 'disarmed'}, "
                            f"mode {status.mode_name})")
         elif state is OffboardState.HOLDING:
