@@ -343,6 +343,8 @@ class VehicleFlight:
         }
         if self.hover_thrust is not None:
             summary["hover_thrust"] = self.hover_thrust.summary()
+        summary["delay_compensation"] = {"setting": self.settings.delay_compensation, "round_trip_ms":
+                                         1e3 * self.delay.round_trip_s if self.delay is not None else 0.0}
         if self.exchanges_plans:   # solver outcomes, fallbacks, plans received (dmpc variant)
             summary["dmpc"] = dict(self.controller.counters, plans=self.bus.plan_counts())
         path = self.log_dir / f"companion_{self.vehicle_id}.json"
@@ -414,21 +416,17 @@ class VehicleFlight:
 
     def _predict_over_delay(self, sample: Telemetry, t: float, started: bool) -> tuple[Telemetry, float]:
         """The sample carried forward to when this step's setpoint will act (control/delay.py), and
-        its mission time (held at 0 before the start). The sample's age is measured where the link
-        knows the autopilot's clock (``autopilot_time_s``: the lockstep link's shared clock);
-        the estimate is logged every 10 s."""
+        its mission time (held at 0 before the start). The round trip is the link's measurement
+        (``round_trip_s``: TIMESYNC on MAVLink, the transit of the last sample and setpoint in
+        lockstep; None: not measured yet); the estimate is logged every 10 s."""
         delay = self.delay
-        autopilot_time = getattr(self.link, "autopilot_time_s", None)
-        now_ap = autopilot_time(sample.received_s) if autopilot_time is not None else None
-        if now_ap is not None:
-            delay.observe_age(now_ap - sample.time_s)
+        measured = getattr(self.link, "round_trip_s", None)
+        if measured is not None:
+            delay.observe_round_trip(measured)
         if sample.received_s - self._delay_logged_s >= 10.0:
             self._delay_logged_s = sample.received_s
-            sync = getattr(self.link, "clock_sync", None)
-            timesync = f", TIMESYNC round trip {1e3 * sync.rtt_s:.1f} ms" if sync and sync.rtt_s is not None else ""
             source = ("fixed (companion.delay_compensation)" if delay.fixed_delay_s is not None
-                      else f"measured: 2 x the telemetry's age{timesync}" if now_ap is not None
-                      else "not measurable yet (no autopilot clock): 0")
+                      else "measured by the link" if measured is not None else "not measured yet")
             log.info("delay compensation: round trip %.1f ms (%s)", 1e3 * delay.round_trip_s, source)
         t_pred, p, v, eta = delay.predict(sample.time_s, sample.position_m, sample.velocity_mps, sample.euler_rad)
         ahead = t_pred - sample.time_s

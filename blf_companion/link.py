@@ -166,23 +166,22 @@ class UdpPeerSocket:
         self.sock.close()
 
 
-class ClockSync:
-    """The autopilot's clock against ours (``time.perf_counter``) from MAVLink TIMESYNC round trips.
+class RoundTripMeter:
+    """The MAVLink round trip from TIMESYNC (for the delay compensation, control/delay.py).
 
-    A request carries ts1 = our time [ns]; the answer tc1 = the autopilot's (time_boot, as its
-    time_boot_ms) [ns]. Per answer, rtt = now − ts1 and offset = tc1 + rtt/2 − now (the symmetric
-    assumption); the estimate is the offset of the shortest of the last ``window`` round trips (the
-    least queued). Answers to requests we did not send (or older than ``max_rtt_s``) are ignored.
+    A request carries ts1 = our time [ns; ``time.perf_counter``]; the autopilot answers it with its
+    own clock in tc1 and our ts1 echoed, so rtt = now − ts1 on our clock alone (a simulated
+    autopilot's clock may run slower than ours under load: its offset is not needed). The
+    estimate is the median of the last ``window`` round trips; answers to requests we did not
+    send, or slower than ``max_rtt_s``, are ignored.
     """
 
     def __init__(self, window: int = 8, max_rtt_s: float = 1.0):
         self.max_rtt_s = max_rtt_s
-        self._samples: collections.deque = collections.deque(maxlen=window)   # (rtt, offset) [s]
-        self._pending: collections.deque = collections.deque(maxlen=16)       # ts1 sent [ns]
-        self.offset_s: float | None = None
-        """autopilot time − our time [s]; None until an answer came"""
-        self.rtt_s: float | None = None
-        """the round trip of the sample the offset comes from [s]"""
+        self._rtts: collections.deque = collections.deque(maxlen=window)   # [s]
+        self._pending: collections.deque = collections.deque(maxlen=16)    # ts1 sent [ns]
+        self.round_trip_s: float | None = None
+        """None until an answer came [s]"""
 
     def request(self, now_s: float) -> int:
         """The ts1 [ns] of a request sent at ``now_s`` [s; perf_counter]."""
@@ -190,16 +189,16 @@ class ClockSync:
         self._pending.append(ts1)
         return ts1
 
-    def answer(self, tc1_ns: int, ts1_ns: int, now_s: float) -> None:
-        """An answer (tc1 != 0) received at ``now_s``."""
+    def answer(self, ts1_ns: int, now_s: float) -> None:
+        """An answer (tc1 != 0) echoing ``ts1_ns``, received at ``now_s``."""
         if ts1_ns not in self._pending:
             return
         self._pending.remove(ts1_ns)
         rtt = now_s - ts1_ns * 1e-9
-        if not 0.0 <= rtt <= self.max_rtt_s:
-            return
-        self._samples.append((rtt, tc1_ns * 1e-9 + 0.5 * rtt - now_s))
-        self.rtt_s, self.offset_s = min(self._samples)
+        if 0.0 <= rtt <= self.max_rtt_s:
+            self._rtts.append(rtt)
+            ordered = sorted(self._rtts)
+            self.round_trip_s = ordered[len(ordered) // 2]
 
 
 def open_transport(url: str, counters: LinkCounters, *, source_system: int, source_component: int):
@@ -304,8 +303,8 @@ class Link:
         self._commands: dict[int, collections.deque[Command]] = collections.defaultdict(collections.deque)
         self._next_heartbeat_s = -math.inf
         self._next_timesync_s = -math.inf
-        self.clock_sync = ClockSync()
-        """the autopilot's clock from TIMESYNC (autopilot_time_s)"""
+        self.round_trips = RoundTripMeter()
+        """TIMESYNC's round trip (round_trip_s)"""
         self._boot_s = clock()
         log.info("MAVLink link %s to system %d (we are %d/%d), signing %s%s", url or "(injected)",
                  target_system, source_system, source_component,
@@ -394,7 +393,7 @@ class Link:
             log.info("autopilot says: %s", message.text)
         elif msg_id == M.MAVLINK_MSG_ID_TIMESYNC:
             if message.tc1 != 0:            # an answer (the autopilot's own requests are not answered)
-                self.clock_sync.answer(message.tc1, message.ts1, received_s)
+                self.round_trips.answer(message.ts1, received_s)
         elif self.fleet_origin is not None:
             if msg_id == M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN:
                 self._set_ekf_origin(frames.Geodetic(message.latitude * 1e-7, message.longitude * 1e-7,
@@ -523,7 +522,7 @@ class Link:
                                                   0, 0, M.MAV_STATE_ACTIVE, 3))
         if self.connected and now >= self._next_timesync_s:
             self._next_timesync_s = now + TIMESYNC_INTERVAL_S
-            self.send(M.MAVLink_timesync_message(0, self.clock_sync.request(time.perf_counter())))
+            self.send(M.MAVLink_timesync_message(0, self.round_trips.request(time.perf_counter())))
         for queue in self._commands.values():
             if not queue:
                 continue
@@ -577,11 +576,10 @@ class Link:
         return self.command(M.MAV_CMD_REQUEST_MESSAGE, msg_id, label=label or f"request message {msg_id}")
 
     # ---- sending ------------------------------------------------------------------------------
-    def autopilot_time_s(self, received_s: float) -> float | None:
-        """The autopilot's clock [s; time_boot] at our ``received_s`` [s; perf_counter] (None:
-        no TIMESYNC answer yet)."""
-        offset = self.clock_sync.offset_s
-        return None if offset is None else received_s + offset
+    @property
+    def round_trip_s(self) -> float | None:
+        """The link's round trip [s] (TIMESYNC, median of the last answers; None: none yet)."""
+        return self.round_trips.round_trip_s
 
     def send(self, message) -> None:
         """Pack (sign, with signing on) and send one message to the autopilot; record it."""

@@ -131,6 +131,8 @@ class LockstepLink:
         """impairs the telemetry (simulation.mavlink_link; None: delivered at once); commands pass"""
         self.uplink: ImpairedLink | None = None
         """impairs the setpoints (None: applied at once); commands pass"""
+        self._downlink_transit_s = 0.0      # the last sample's and setpoint's transit [s] (round_trip_s)
+        self._uplink_transit_s = 0.0
 
     def silence(self, until_s: float) -> None:
         """Nothing passes either way until plant time ``until_s`` (a cable or radio outage)."""
@@ -160,13 +162,16 @@ class LockstepLink:
         due = self.downlink.due(self.world.t)
         if not due:
             return False
-        self._pending = dataclasses.replace(due[-1][1], received_s=self.world.t)
+        sample = due[-1][1]
+        self._downlink_transit_s = self.world.t - sample.received_s      # received_s: when it was sent
+        self._pending = dataclasses.replace(sample, received_s=self.world.t)
         self._heard(self.world.t)
         return True
 
     def apply_due_setpoints(self) -> None:
         """The setpoints the uplink held that are due by now reach the autopilot, in order."""
-        for _, (euler_rad, body_rate_flu_rad_s, thrust_norm) in self.uplink.due(self.world.t):
+        for _, (sent_s, euler_rad, body_rate_flu_rad_s, thrust_norm) in self.uplink.due(self.world.t):
+            self._uplink_transit_s = self.world.t - sent_s
             self._apply_setpoint(euler_rad, body_rate_flu_rad_s, thrust_norm)
 
     def _heard(self, t: float) -> None:
@@ -217,7 +222,7 @@ class LockstepLink:
             return
         self.counters.setpoints_sent += 1
         if self.uplink is not None:
-            self.uplink.send(self.world.t, (tuple(euler_rad), tuple(body_rate_flu_rad_s), thrust_norm))
+            self.uplink.send(self.world.t, (self.world.t, tuple(euler_rad), tuple(body_rate_flu_rad_s), thrust_norm))
         else:
             self._apply_setpoint(euler_rad, body_rate_flu_rad_s, thrust_norm)
 
@@ -226,10 +231,11 @@ class LockstepLink:
             self.index, self.world.t, 0, list(frames.euler_enu_flu_to_quat_ned_frd_tuple(euler_rad)),
             frames.flu_to_frd_tuple(body_rate_flu_rad_s), thrust_norm, (0.0, 0.0, 0.0))
 
-    def autopilot_time_s(self, received_s: float) -> float:
-        """The autopilot's clock when a sample was received at ``received_s``: the plant's clock is
-        the companion's here (what TIMESYNC estimates on a real link)."""
-        return received_s
+    @property
+    def round_trip_s(self) -> float:
+        """The transit of the last sample (downlink) plus that of the last setpoint (uplink) [s]:
+        what the delay compensation measures (TIMESYNC's round trip on a real link); 0 unimpaired."""
+        return self._downlink_transit_s + self._uplink_transit_s
 
     def close(self) -> None:
         """Nothing to release (the world owns the vehicles)."""

@@ -3,17 +3,22 @@ estimate, the mission setting, TIMESYNC's clock estimate, and an offline flight 
 loss + 50 ms latency each way that completes with compensation and breaches without it."""
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
+from pymavlink.dialects.v20 import common as mavlink
 
 from blf_companion.control.delay import DelayCompensator, VehicleModel, predict_state
 from blf_companion.flight import FlightStatus
-from blf_companion.link import ClockSync
+from blf_companion.interfaces import AutopilotStatus, Command, LinkCounters
+from blf_companion.link import RoundTripMeter
 from blf_companion.mission import MissionError, mission_from_document
+from blf_companion.offboard import Offboard, OffboardState
+from blf_companion.protocol import PX4_OFFBOARD
 from blf_companion.tools import report
 from tests.perturbation import Perturbation, fly, perturbed_raw
 
@@ -72,17 +77,17 @@ def test_no_window_or_no_setpoint_is_the_measured_state():
     assert predict_state(*state, 1.0, 1.1, [], MODEL) == state
 
 
-def test_the_delay_estimate_is_twice_the_median_age_and_bounded():
+def test_the_delay_estimate_is_the_median_round_trip_and_bounded():
     comp = DelayCompensator(MODEL)
     assert comp.round_trip_s == 0.0                         # nothing measured: nothing predicted
-    for age in (0.05, 0.052, 0.3, 0.051, 0.049):           # one outlier (a burst of loss)
-        comp.observe_age(age)
-    assert comp.round_trip_s == pytest.approx(0.102)
+    for rtt in (0.10, 0.104, 0.6, 0.102, 0.098):            # one outlier (a burst of loss)
+        comp.observe_round_trip(rtt)
+    assert comp.round_trip_s == pytest.approx(0.102) and comp.downlink_s == pytest.approx(0.051)
     for _ in range(30):
-        comp.observe_age(0.5)
+        comp.observe_round_trip(0.5)
     assert comp.round_trip_s == pytest.approx(0.2)          # MAX_DELAY_S
     fixed = DelayCompensator(MODEL, fixed_delay_s=0.08)
-    fixed.observe_age(0.01)
+    fixed.observe_round_trip(0.01)
     assert fixed.round_trip_s == pytest.approx(0.08)
     fixed.sent(5.0, (0.0, 0.0, 0.0), 20.0)                  # acts 40 ms later: level, 20 N
     t1, p, v, _ = fixed.predict(5.0, (0, 0, 0), (0, 0, 0), (0.0, 0.0, 0.0))
@@ -110,17 +115,27 @@ def test_the_setting_refuses_anything_else_by_name(value):
 
 # ---- TIMESYNC ------------------------------------------------------------------------------------
 
-def test_timesync_offset_from_the_shortest_round_trip():
-    sync = ClockSync()
-    assert sync.offset_s is None
-    autopilot_ahead_s = 100.0
+def test_timesync_round_trip_is_the_median_of_our_own_answered_requests():
+    meter = RoundTripMeter()
+    assert meter.round_trip_s is None
     for sent_s, rtt_s in ((1.0, 0.12), (2.0, 0.10), (3.0, 0.30)):
-        ts1 = sync.request(sent_s)
-        tc1 = round((sent_s + rtt_s / 2 + autopilot_ahead_s) * 1e9)    # answered half-way
-        sync.answer(tc1, ts1, sent_s + rtt_s)
-    assert sync.rtt_s == pytest.approx(0.10) and sync.offset_s == pytest.approx(autopilot_ahead_s, abs=1e-6)
-    sync.answer(round(5e9), 123, 4.0)                                   # not our request: ignored
-    assert sync.offset_s == pytest.approx(autopilot_ahead_s, abs=1e-6)
+        meter.answer(meter.request(sent_s), sent_s + rtt_s)
+    assert meter.round_trip_s == pytest.approx(0.12, abs=1e-9)
+    meter.answer(123, 4.0)                                   # not our request: ignored
+    meter.answer(meter.request(5.0), 7.0)                    # slower than max_rtt_s: ignored
+    assert meter.round_trip_s == pytest.approx(0.12, abs=1e-9)
+
+
+def test_the_lockstep_link_measures_both_transits(tmp_path):
+    """Offline the round trip comes from the simulated messages' own transit, as TIMESYNC's does."""
+    raw = yaml.safe_load(PAPER.read_text())
+    raw["simulation"]["mavlink_link"] = {"delay_s": 0.03}
+    result = fly(raw, tmp_path, duration_s=0.5)
+    assert result.status is FlightStatus.COMPLETED
+    for vehicle in (1, 2, 3):
+        summary = json.loads((tmp_path / f"companion_{vehicle}.json").read_text())["delay_compensation"]
+        assert summary["setting"] == "auto"
+        assert 60.0 <= summary["round_trip_ms"] <= 64.0            # 2 x 30 ms + the 2 ms attitude grid
 
 
 # ---- the fleet at 20 % loss + 50 ms each way, offline ---------------------------------------------
@@ -146,3 +161,35 @@ def test_fifty_ms_each_way_completes_compensated_and_breaches_without(lossy_slow
     assert result.status is FlightStatus.COMPLETED, result.events[:3]
     assert m["first_breach_t_s"] is None and m["min_barrier_margin"] > 0.1
     assert m["min_separation_m"] > SEPARATION_FLOOR_M
+
+
+# ---- OFFBOARD shown by the release (SITL start under loss and latency) -----------------------------
+
+class SlowHeartbeatLink:
+    """An AutopilotLink whose OFFBOARD request is still unanswered and whose HEARTBEATs lag."""
+
+    def __init__(self):
+        self.status, self.counters, self.latest = AutopilotStatus(armed=True), LinkCounters(), None
+        self.release_ms = None
+
+    def set_mode(self, main, sub=0, label=None):
+        return Command(mavlink.MAV_CMD_DO_SET_MODE, (main, sub), label or "mode")    # not done yet
+
+    def request_message(self, msg_id, label=None):
+        return Command(mavlink.MAV_CMD_REQUEST_MESSAGE, (msg_id,), label or "request")
+
+
+def test_the_release_shows_offboard_and_older_heartbeats_do_not_fail_it():
+    link = SlowHeartbeatLink()
+    offboard = Offboard(link, clock=lambda: 1.0)
+    offboard.state, offboard._command = OffboardState.ENGAGING, link.set_mode(PX4_OFFBOARD)
+    offboard.update()
+    assert offboard.state is OffboardState.ENGAGING          # no ACK, no HEARTBEAT, no release
+    link.release_ms = 3000                                  # sim_plant released the fleet
+    offboard.update()
+    assert offboard.state is OffboardState.ENGAGED
+    offboard.update()                                       # the last HEARTBEAT (not OFFBOARD) is older
+    assert offboard.state is OffboardState.ENGAGED
+    link.status.heartbeats += 1                              # a new one, not in OFFBOARD: it left it
+    offboard.update()
+    assert offboard.state is OffboardState.FAILED

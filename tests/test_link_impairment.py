@@ -280,9 +280,11 @@ def test_a_hold_whose_acks_were_lost_counts_once_a_heartbeat_shows_it(heartbeat_
 
 # ---- one SITL flight ----------------------------------------------------------------------------
 
-def test_sitl_paper_mission_under_20_percent_loss_and_50_ms_latency_breaches_and_holds(tmp_path):
-    """The law has no delay compensation: 50 ms each way breaches a pair barrier within the first
-    second (offline too: bench/link_impairment.py); what must hold is the fleet's answer to it."""
+def test_sitl_paper_mission_under_20_percent_loss_and_50_ms_latency_completes(tmp_path):
+    """Issue 12's done-when: 20 % loss and 50 ms each way on every vehicle's link. The companion
+    predicts its state over the round trip it measures (TIMESYNC; control/delay.py), and learns
+    OFFBOARD from the release when the HEARTBEATs are slow: no breach, every pair above the floor
+    (without compensation it breached within the first second, README Faults)."""
     raw = yaml.safe_load(PAPER.read_text())
     raw["duration_s"] = 3.0
     raw["simulation"]["mavlink_link"] = {"drop_probability": 0.2, "delay_s": 0.05}
@@ -291,10 +293,8 @@ def test_sitl_paper_mission_under_20_percent_loss_and_50_ms_latency_breaches_and
     out = tmp_path / "run"
     status = fleet(["run", str(path), "--out", str(out), "--port-base", "25940", "--quiet", "--no-compare"])
     m = json.loads((out / "metrics.json").read_text())
-    assert status == 1 and m["status"] == "breach" and m["first_breach_t_s"] < 1.5
-    events = json.loads((out / "run.json").read_text())["events"]
-    held = {e["vehicle"] for e in events if e["kind"] == "failsafe_ack" and e["detail"].startswith("hold accepted")}
-    assert held == {1, 2, 3}                                                 # every Hold confirmed
+    assert status == 0 and m["status"] == "completed" and m["first_breach_t_s"] is None
+    assert m["min_separation_m"] > SEPARATION_FLOOR_M and m["min_barrier_margin"] > 0
     summary = json.loads((out / "plant_summary.json").read_text())["vehicles"]
     for vehicle in summary.values():
         for direction in ("downlink", "uplink"):
@@ -302,8 +302,3 @@ def test_sitl_paper_mission_under_20_percent_loss_and_50_ms_latency_breaches_and
             sigma = math.sqrt(0.2 * 0.8 / counts["sent"])
             assert abs(counts["dropped"] / counts["sent"] - 0.2) < 4 * sigma        # 20 % lost, within 4 sigma
             assert counts["mean_delay_ms"] == pytest.approx(50)
-    if m["min_separation_m"] <= SEPARATION_FLOOR_M:
-        # Known shortfall (README Faults): the floor is the pair barrier's edge, so a pair breach
-        # is at the floor already, closing; the Hold brakes from there (0.17-0.49 m measured).
-        pytest.xfail(f"the closest pair reached {m['min_separation_m']:.3f} m, below the "
-                     f"{SEPARATION_FLOOR_M} m floor, after the latency breach")

@@ -99,40 +99,41 @@ class DelayCompensator:
     """The setpoints sent over the last round trip and the delay estimate, for :func:`predict_state`.
 
     ``fixed_delay_s``: a configured round trip [s] (None: measured, ``auto``). The measured one is
-    2 x the sample's age (the downlink age, measured on the autopilot's clock; the uplink taken as
-    long as the downlink, as TIMESYNC's symmetric assumption), smoothed over the last
-    ``window`` samples by their median (robust to the jitter of loss), bounded to ``max_delay_s``.
+    the link's (MAVLink TIMESYNC's round trip on a real link: sample taken -> its setpoint acts is
+    the downlink plus the uplink), the median of the last ``window`` observations (robust to the
+    jitter of loss), bounded to ``max_delay_s``; the downlink is taken as half of it.
     """
 
     def __init__(self, model: VehicleModel, fixed_delay_s: float | None = None,
                  max_delay_s: float = MAX_DELAY_S, window: int = 25):
         self.model, self.fixed_delay_s, self.max_delay_s = model, fixed_delay_s, max_delay_s
-        self._ages = collections.deque(maxlen=window)
+        self._round_trips = collections.deque(maxlen=window)
         self._sent: collections.deque = collections.deque(maxlen=64)
 
-    def observe_age(self, age_s: float) -> None:
-        """A sample's measured age [s] (its arrival on the autopilot clock less its time stamp)."""
-        if math.isfinite(age_s) and age_s >= 0.0:
-            self._ages.append(age_s)
-
-    @property
-    def downlink_s(self) -> float:
-        """The telemetry's estimated age [s] (half the round trip with a fixed delay)."""
-        if self.fixed_delay_s is not None:
-            return 0.5 * self.fixed_delay_s
-        if not self._ages:
-            return 0.0
-        ages = sorted(self._ages)
-        return min(ages[len(ages) // 2], 0.5 * self.max_delay_s)
+    def observe_round_trip(self, round_trip_s: float) -> None:
+        """The link's measured round trip [s] (ignored when not finite or negative)."""
+        if math.isfinite(round_trip_s) and round_trip_s >= 0.0:
+            self._round_trips.append(round_trip_s)
 
     @property
     def round_trip_s(self) -> float:
-        """The delay compensated: sample taken -> its setpoint acts [s]."""
-        return min(2.0 * self.downlink_s, self.max_delay_s)
+        """The delay compensated: sample taken -> its setpoint acts [s] (0 until measured)."""
+        if self.fixed_delay_s is not None:
+            return min(self.fixed_delay_s, self.max_delay_s)
+        if not self._round_trips:
+            return 0.0
+        ordered = sorted(self._round_trips)
+        return min(ordered[len(ordered) // 2], self.max_delay_s)
+
+    @property
+    def downlink_s(self) -> float:
+        """The telemetry's estimated age when it arrives [s]: half the round trip."""
+        return 0.5 * self.round_trip_s
 
     def sent(self, now_s: float, euler_sp, thrust_n: float) -> None:
-        """A setpoint left at autopilot time ``now_s``: it acts half a round trip later."""
-        self._sent.append((now_s + self.round_trip_s - self.downlink_s, tuple(euler_sp), float(thrust_n)))
+        """A setpoint left at ``now_s`` [s; the autopilot's clock, i.e. the sample's time plus its
+        age]: it acts half a round trip later."""
+        self._sent.append((now_s + 0.5 * self.round_trip_s, tuple(euler_sp), float(thrust_n)))
         horizon = now_s - 2.0 * self.max_delay_s
         while len(self._sent) > 1 and self._sent[1][0] < horizon:
             self._sent.popleft()
