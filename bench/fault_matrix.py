@@ -362,10 +362,10 @@ def impaired_rows(work: Path, mission: Path, port_base: int, at: float) -> list[
     lossy = impaired_mission(work, mission, "lossy", mavlink_link={"drop_probability": 0.2, "delay_s": 0.05})
     silent = impaired_mission(work, mission, "silent", faults=[
         {"kind": "autopilot_silent", "vehicle": 2, "at_s": at, "for_s": 3.0}])
-    # Expected exit 1 for both: the latency breaches a pair barrier in the first second (README
-    # Faults: the law has no delay compensation) and the fleet holds; a silent link makes the
-    # neighbours hold.
-    return [sitl("MAVLink 20 % loss + 50 ms latency (every link)", work, lossy, port_base, None, at, 1),
+    # Expected: the lossy, slow links complete (exit 0: the companions predict their state over
+    # the round trip TIMESYNC measures, README Faults "Imperfect links"); a silent link makes the
+    # neighbours hold (exit 1).
+    return [sitl("MAVLink 20 % loss + 50 ms latency (every link)", work, lossy, port_base, None, at, 0),
             sitl("autopilot link 2 silent 3 s then back", work, silent, port_base + 100, None, at, 1)]
 
 

@@ -86,6 +86,9 @@ def test_the_delay_estimate_is_the_median_round_trip_and_bounded():
     for _ in range(30):
         comp.observe_round_trip(0.5)
     assert comp.round_trip_s == pytest.approx(0.2)          # MAX_DELAY_S
+    short = DelayCompensator(MODEL)
+    short.observe_round_trip(0.004)                         # below MIN_DELAY_S: not compensated
+    assert short.round_trip_s == 0.0
     fixed = DelayCompensator(MODEL, fixed_delay_s=0.08)
     fixed.observe_round_trip(0.01)
     assert fixed.round_trip_s == pytest.approx(0.08)

@@ -31,6 +31,11 @@ from .compensated import realised_acceleration
 
 MAX_DELAY_S = 0.2
 """the largest round trip compensated [s]: beyond it the model's error outgrows the delay's"""
+MIN_DELAY_S = 0.01
+"""a measured round trip below this (a control period at 100 Hz) is not compensated: the law is
+tuned and validated at zero delay offline, and there the model's own error is the size of the
+delay (the 10-vehicle rings SITL, loaded to 0.66x real time: 2-4 ms compensated raised the
+formation RMSE from 3.2e-5 to 3.9e-5 m) [s]"""
 SUBSTEP_S = 0.005
 """integration substep of the prediction [s]"""
 
@@ -101,7 +106,8 @@ class DelayCompensator:
     ``fixed_delay_s``: a configured round trip [s] (None: measured, ``auto``). The measured one is
     the link's (MAVLink TIMESYNC's round trip on a real link: sample taken -> its setpoint acts is
     the downlink plus the uplink), the median of the last ``window`` observations (robust to the
-    jitter of loss), bounded to ``max_delay_s``; the downlink is taken as half of it.
+    jitter of loss), 0 below MIN_DELAY_S, bounded to ``max_delay_s``; the downlink is taken as half
+    of it.
     """
 
     def __init__(self, model: VehicleModel, fixed_delay_s: float | None = None,
@@ -123,7 +129,8 @@ class DelayCompensator:
         if not self._round_trips:
             return 0.0
         ordered = sorted(self._round_trips)
-        return min(ordered[len(ordered) // 2], self.max_delay_s)
+        measured = ordered[len(ordered) // 2]
+        return 0.0 if measured < MIN_DELAY_S else min(measured, self.max_delay_s)
 
     @property
     def downlink_s(self) -> float:
