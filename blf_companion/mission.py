@@ -47,6 +47,7 @@ import numpy as np
 import yaml
 
 from blf_companion import frames
+from blf_companion.control.delay import MAX_DELAY_S
 from blf_companion.protocol import COMPANION_PORT_BASE
 from blf_companion.trajectory import Helix, Hover, Line, Offset, Trajectory, Waypoints
 
@@ -624,12 +625,14 @@ def delay_setting(value: Any) -> str | float:
     [0, control.delay.MAX_DELAY_S]."""
     if value in ("auto", "off"):
         return value
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value <= 0.2:
-        raise _Invalid(f"must be auto, off or a round trip in seconds within [0, 0.2] (got {_describe(value)})")
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value <= MAX_DELAY_S:
+        raise _Invalid(f"must be auto, off or a round trip in seconds within [0, {MAX_DELAY_S:g}] "
+                       f"(got {_describe(value)})")
     return float(value)
 
 
-delay_setting.json_schema = {"anyOf": [{"enum": ["auto", "off"]}, {"type": "number", "minimum": 0, "maximum": 0.2}]}
+delay_setting.json_schema = {"anyOf": [{"enum": ["auto", "off"]},
+                                       {"type": "number", "minimum": 0, "maximum": MAX_DELAY_S}]}
 
 
 def boolean(value: Any) -> bool:
