@@ -57,6 +57,7 @@ M = mavlink
 COMMAND_TIMEOUT_S = 0.5      # MAVSDK's default command timeout
 COMMAND_TRIES = 3            # sends per command, the first included
 HEARTBEAT_INTERVAL_S = 1.0   # the companion's own HEARTBEAT
+TIMESYNC_INTERVAL_S = 0.5   # a TIMESYNC request this often (the autopilot clock, delay compensation) [s]
 ORIGIN_WAIT_S = 1.0          # GPS_GLOBAL_ORIGIN expected this soon after its request's ACK [s]
 AUTOPILOT_COMPONENT = M.MAV_COMP_ID_AUTOPILOT1
 COMPANION_COMPONENT = M.MAV_COMP_ID_ONBOARD_COMPUTER
@@ -165,6 +166,41 @@ class UdpPeerSocket:
         self.sock.close()
 
 
+class RoundTripMeter:
+    """The MAVLink round trip from TIMESYNC (for the delay compensation, control/delay.py).
+
+    A request carries ts1 = our time [ns; ``time.perf_counter``]; the autopilot answers it with its
+    own clock in tc1 and our ts1 echoed, so rtt = now − ts1 on our clock alone (a simulated
+    autopilot's clock may run slower than ours under load: its offset is not needed). The
+    estimate is the median of the last ``window`` round trips; answers to requests we did not
+    send, or slower than ``max_rtt_s``, are ignored.
+    """
+
+    def __init__(self, window: int = 8, max_rtt_s: float = 1.0):
+        self.max_rtt_s = max_rtt_s
+        self._rtts: collections.deque = collections.deque(maxlen=window)   # [s]
+        self._pending: collections.deque = collections.deque(maxlen=16)    # ts1 sent [ns]
+        self.round_trip_s: float | None = None
+        """None until an answer came [s]"""
+
+    def request(self, now_s: float) -> int:
+        """The ts1 [ns] of a request sent at ``now_s`` [s; perf_counter]."""
+        ts1 = int(now_s * 1e9)
+        self._pending.append(ts1)
+        return ts1
+
+    def answer(self, ts1_ns: int, now_s: float) -> None:
+        """An answer (tc1 != 0) echoing ``ts1_ns``, received at ``now_s``."""
+        if ts1_ns not in self._pending:
+            return
+        self._pending.remove(ts1_ns)
+        rtt = now_s - ts1_ns * 1e-9
+        if 0.0 <= rtt <= self.max_rtt_s:
+            self._rtts.append(rtt)
+            ordered = sorted(self._rtts)
+            self.round_trip_s = ordered[len(ordered) // 2]
+
+
 def open_transport(url: str, counters: LinkCounters, *, source_system: int, source_component: int):
     """Open the autopilot connection named by ``url`` (MAVSDK's or pymavlink's forms,
     :mod:`blf_companion.link_urls`): ``udpin`` as a :class:`UdpPeerSocket` (its drops counted in
@@ -266,6 +302,9 @@ class Link:
         self._position: tuple | None = None   # (time_boot_ms, pos_ned, vel_ned)
         self._commands: dict[int, collections.deque[Command]] = collections.defaultdict(collections.deque)
         self._next_heartbeat_s = -math.inf
+        self._next_timesync_s = -math.inf
+        self.round_trips = RoundTripMeter()
+        """TIMESYNC's round trip (round_trip_s)"""
         self._boot_s = clock()
         log.info("MAVLink link %s to system %d (we are %d/%d), signing %s%s", url or "(injected)",
                  target_system, source_system, source_component,
@@ -352,6 +391,9 @@ class Link:
                 log.info("autopilot release (mission time zero) at time_boot_ms %d", self.release_ms)
         elif msg_id == M.MAVLINK_MSG_ID_STATUSTEXT:
             log.info("autopilot says: %s", message.text)
+        elif msg_id == M.MAVLINK_MSG_ID_TIMESYNC:
+            if message.tc1 != 0:            # an answer (the autopilot's own requests are not answered)
+                self.round_trips.answer(message.ts1, received_s)
         elif self.fleet_origin is not None:
             if msg_id == M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN:
                 self._set_ekf_origin(frames.Geodetic(message.latitude * 1e-7, message.longitude * 1e-7,
@@ -478,6 +520,9 @@ class Link:
             self._next_heartbeat_s = now + HEARTBEAT_INTERVAL_S
             self.send(M.MAVLink_heartbeat_message(M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID,
                                                   0, 0, M.MAV_STATE_ACTIVE, 3))
+        if self.connected and now >= self._next_timesync_s:
+            self._next_timesync_s = now + TIMESYNC_INTERVAL_S
+            self.send(M.MAVLink_timesync_message(0, self.round_trips.request(time.perf_counter())))
         for queue in self._commands.values():
             if not queue:
                 continue
@@ -531,6 +576,11 @@ class Link:
         return self.command(M.MAV_CMD_REQUEST_MESSAGE, msg_id, label=label or f"request message {msg_id}")
 
     # ---- sending ------------------------------------------------------------------------------
+    @property
+    def round_trip_s(self) -> float | None:
+        """The link's round trip [s] (TIMESYNC, median of the last answers; None: none yet)."""
+        return self.round_trips.round_trip_s
+
     def send(self, message) -> None:
         """Pack (sign, with signing on) and send one message to the autopilot; record it."""
         self._advance_signing_clock()
