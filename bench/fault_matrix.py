@@ -37,6 +37,8 @@ from pathlib import Path
 
 import yaml
 
+from blf_companion.runlog import markdown_table
+
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = ROOT / "configs" / "paper_3quads.yaml"
 FLEET = [sys.executable, "-m", "blf_companion.tools.cli"]
@@ -137,7 +139,10 @@ def run_events(run_dir: Path) -> list[dict]:
 
 
 def _confirmed(detail: str) -> bool:
-    return detail.endswith(("accepted", "confirmed"))
+    """A failsafe_ack / stop_ack detail that says the Hold/Land took ("hold accepted", "hold
+    confirmed", "hold accepted (no COMMAND_ACK: shown by HEARTBEAT)"; not "... not confirmed")."""
+    result = detail.split(" (", 1)[0]
+    return result.endswith(("accepted", "confirmed")) and not result.endswith("not confirmed")
 
 
 def confirmations(run_dir: Path, why_none: str = "") -> str:
@@ -403,10 +408,7 @@ def main() -> None:
     print(f"Fault matrix: paper mission, strike at t = {at:g} s; closest pair nominally {NOMINAL_SEPARATION_M} m, "
           f"floor {SEPARATION_FLOOR_M} m (nominal less Omega_z,pair); '!' marks a figure off its bound")
     print()
-    print("| " + " | ".join(HEADER) + " |")
-    print("|" + "---|" * len(HEADER))
-    for row in rows:
-        print("| " + " | ".join(row.cells()) + " |")
+    print(markdown_table(HEADER, [row.cells() for row in rows]))
 
 
 if __name__ == "__main__":

@@ -36,6 +36,7 @@ from pathlib import Path
 
 import yaml
 
+from blf_companion.runlog import markdown_table
 from blf_companion.tools.fleet import MESH_MAX_VEHICLES
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -121,8 +122,7 @@ def cells(m: dict) -> list[str]:
 def write_readme(path: Path, header: list[str], rows: list[list[str]]) -> None:
     """Replace the table between README_BEGIN and README_END of ``path``."""
     text = path.read_text()
-    table = "\n".join([*header, "| " + " | ".join(h for h, _, _ in COLUMNS) + " |",
-                       "|" + "---|" * len(COLUMNS), *("| " + " | ".join(r) + " |" for r in rows)])
+    table = "\n".join([*header, markdown_table([h for h, _, _ in COLUMNS], rows)])
     head, rest = text.split(README_BEGIN, 1)
     path.write_text(head + README_BEGIN + "\n" + table + "\n" + README_END + rest.split(README_END, 1)[1])
 

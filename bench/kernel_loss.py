@@ -27,7 +27,7 @@ import yaml
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from blf_companion.runlog import controller_log_path, load_log  # noqa: E402
+from blf_companion.runlog import controller_log_path, load_log, markdown_table  # noqa: E402
 
 PAPER = ROOT / "configs" / "paper_3quads.yaml"
 RUN_TIMEOUT_S = 400.0       # wall time any one run may take
@@ -89,10 +89,7 @@ def main() -> None:
     print(f"Paper mission, {raw['duration_s']:g} s, neighbour_timeout_s "
           f"{raw.get('companion', {}).get('neighbour_timeout_s', 0.2):g} s, kernel-level loss per vehicle and packet")
     print()
-    print("| " + " | ".join(header) + " |")
-    print("|" + "---|" * len(header))
-    for row in rows:
-        print("| " + " | ".join(row) + " |")
+    print(markdown_table(header, rows))
 
 
 if __name__ == "__main__":

@@ -31,6 +31,8 @@ from pathlib import Path
 
 import yaml
 
+from blf_companion.runlog import markdown_table
+
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = ROOT / "configs" / "paper_3quads.yaml"
 FLEET = [sys.executable, "-m", "blf_companion.tools.cli"]
@@ -153,10 +155,7 @@ def main() -> None:
     print(f"Link impairment: paper mission, {args.duration:g} s, default controller; MAVLink rows impair every "
           f"vehicle's link both ways (latency one way); separation floor {SEPARATION_FLOOR_M} m")
     print()
-    print("| " + " | ".join(HEADER) + " |")
-    print("|" + "---|" * len(HEADER))
-    for cells in rows:
-        print("| " + " | ".join(cells) + " |")
+    print(markdown_table(HEADER, rows))
 
 
 if __name__ == "__main__":

@@ -136,6 +136,12 @@ def figure(value, digits: int = 4) -> str:
     return f"{value:.{digits}g}" if isinstance(value, float) else str(value)
 
 
+def markdown_table(header, rows) -> str:
+    """A Markdown table (the benches' printed results): ``header`` cells, then each row's cells."""
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    return "\n".join(lines + ["| " + " | ".join(cells) + " |" for cells in rows])
+
+
 def controller_log_path(run_dir: str | os.PathLike, vehicle_id: int) -> Path:
     """Path of vehicle ``vehicle_id``'s controller log inside ``run_dir``."""
     return Path(run_dir) / f"controller_{vehicle_id}.csv"
