@@ -426,7 +426,7 @@ class VehicleFlight:
         (``round_trip_s``: TIMESYNC on MAVLink, the transit of the last sample and setpoint in
         lockstep; None: not measured yet); the estimate is logged every 10 s."""
         delay = self.delay
-        measured = getattr(self.link, "round_trip_s", None)
+        measured = self.link.round_trip_s
         if measured is not None:
             delay.observe_round_trip(measured)
         if sample.received_s - self._delay_logged_s >= 10.0:

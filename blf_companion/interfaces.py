@@ -156,6 +156,8 @@ class AutopilotLink(Protocol):
     """the newest complete sample"""
     release_ms: int | None
     """sim_plant's release instant (mission time zero) in time_boot_ms, once announced"""
+    round_trip_s: float | None
+    """the measured round trip, sample out to setpoint in [s] (delay compensation); None: not yet"""
 
     def poll(self, timeout_s: float = 0.0) -> Telemetry | None:
         """Wait up to ``timeout_s`` for data, handle it, run timers; the newest fresh sample."""

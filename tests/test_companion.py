@@ -121,6 +121,7 @@ class FakeLink:
         self.counters = LinkCounters()
         self.connected, self.connects, self.target_system = True, 1, 1
         self.latest, self.release_ms = None, None
+        self.round_trip_s = None                   # an ideal link: nothing to compensate
         self.release_probe = release_probe
         self.samples, self.setpoints, self.commands = [], [], []
 
