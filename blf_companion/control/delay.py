@@ -115,22 +115,22 @@ class DelayCompensator:
         self.model, self.fixed_delay_s, self.max_delay_s = model, fixed_delay_s, max_delay_s
         self._round_trips = collections.deque(maxlen=window)
         self._sent: collections.deque = collections.deque(maxlen=64)
+        self._estimate_s = 0.0 if fixed_delay_s is None else min(fixed_delay_s, max_delay_s)
 
     def observe_round_trip(self, round_trip_s: float) -> None:
-        """The link's measured round trip [s] (ignored when not finite or negative)."""
-        if math.isfinite(round_trip_s) and round_trip_s >= 0.0:
-            self._round_trips.append(round_trip_s)
+        """The link's measured round trip [s] (ignored when not finite or negative, or with a
+        fixed delay); the estimate is updated here, once per observation, not on every read."""
+        if self.fixed_delay_s is not None or not (math.isfinite(round_trip_s) and round_trip_s >= 0.0):
+            return
+        self._round_trips.append(round_trip_s)
+        ordered = sorted(self._round_trips)
+        measured = ordered[len(ordered) // 2]
+        self._estimate_s = 0.0 if measured < MIN_DELAY_S else min(measured, self.max_delay_s)
 
     @property
     def round_trip_s(self) -> float:
         """The delay compensated: sample taken -> its setpoint acts [s] (0 until measured)."""
-        if self.fixed_delay_s is not None:
-            return min(self.fixed_delay_s, self.max_delay_s)
-        if not self._round_trips:
-            return 0.0
-        ordered = sorted(self._round_trips)
-        measured = ordered[len(ordered) // 2]
-        return 0.0 if measured < MIN_DELAY_S else min(measured, self.max_delay_s)
+        return self._estimate_s
 
     @property
     def downlink_s(self) -> float:
