@@ -12,8 +12,10 @@ SITL rows fly ``blf-fleet run`` (real processes: sim-plant, one blf-companion pe
 on the paper mission shortened to ``--sitl-duration`` and strike at mission time ``--at``; the two
 impaired-link SITL rows write the fault into the mission instead (``simulation.mavlink_link`` 20 %
 loss + 50 ms latency on every link; an ``autopilot_silent`` fault on vehicle 2, which sim-plant
-honours on its mission clock). The kernel-level neighbour loss and disk-filled rows need root
-(and nft, mount): without, they say "skipped" and why.
+honours on its mission clock). The disk-full rows put vehicle 2's controller log on /dev/full
+(offline and SITL: its companion refuses to fly, companion.require_log, and the others are
+stopped). The kernel-level neighbour loss and disk-filled rows need root (and nft, mount):
+without, they say "skipped" and why.
 Usage:
   .venv/bin/python bench/fault_matrix.py                 # every row (about 7 min on 2 cores)
   .venv/bin/python bench/fault_matrix.py --offline-only  # the cheap rows (about 1 min)
@@ -195,6 +197,11 @@ def offline(name: str, work: Path, *flags: str, expected: int, prepare=None, dur
 def full_disk_for_vehicle_2(out: Path) -> None:
     out.mkdir(parents=True)
     (out / "controller_2.csv").symlink_to("/dev/full")      # every write: ENOSPC
+
+
+def _prepared(out: Path, prepare) -> Path:
+    prepare(out)
+    return out
 
 
 def output_is_a_file(work: Path) -> Row:
@@ -388,7 +395,8 @@ def main() -> None:
         rows.append(offline("autopilot link 2 silent 3 s", work, "--fault", f"autopilot_silent:2@{at:g}+3", expected=1))
         rows.append(offline("neighbour records 20 % lost", work, "--neighbour-drop", "0.2", expected=0))
         rows.append(offline("neighbour records 50 ms late", work, "--neighbour-delay", "0.05", expected=0))
-        rows.append(offline("disk full under vehicle 2's log", work, expected=0, prepare=full_disk_for_vehicle_2))
+        # Expected: vehicle 2 refuses to fly without its log (companion.require_log), the others are stopped (exit 1).
+        rows.append(offline("disk full under vehicle 2's log", work, expected=1, prepare=full_disk_for_vehicle_2))
         rows.append(output_is_a_file(work))
         if not args.offline_only:
             mission = sitl_mission(work, args.sitl_duration)
@@ -401,6 +409,8 @@ def main() -> None:
             for k, (name, strike, expected, report_after, why_none) in enumerate(cases):
                 rows.append(sitl(name, work, mission, PORT_BASE + 100 * k, strike, at, expected, report_after,
                                  why_none=why_none))
+            rows.append(sitl("disk full under companion 2's log (/dev/full)", work, mission, PORT_BASE + 100 * len(cases),
+                             None, at, 1, out=_prepared(work / "dev_full", full_disk_for_vehicle_2)))
             rows.append(ports_taken(work, mission, PORT_BASE + 100 * len(cases)))
             rows.append(kernel_neighbour_loss(work, mission, PORT_BASE + 100 * (len(cases) + 1), at))
             rows.append(disk_filled_mid_flight(work, mission, PORT_BASE + 100 * (len(cases) + 2), at))

@@ -9,8 +9,9 @@ autopilot and dynamics in lockstep, an in-memory bus, the simulated clock).
 
 Phases (one at a time, logged at INFO):
 
-    PREFLIGHT   first HEARTBEAT, telemetry streams, first sample; the barrier precondition
-                (|e(0)| < Omega) checked against the vehicle's real state
+    PREFLIGHT   first HEARTBEAT, telemetry streams, first sample; the logs writable
+                (companion.require_log); the barrier precondition (|e(0)| < Omega) checked
+                against the vehicle's real state. Nothing is published before it passes.
     WAIT_FLEET  every graph neighbour alive (liveliness token) and publishing; the pair
                 precondition checked with their real positions
     ENGAGE      stream setpoints, arm, optional takeoff, OFFBOARD (offboard.Offboard)
@@ -443,8 +444,9 @@ class VehicleFlight:
         barrier watch, the next reference."""
         a, out, sample = answer, answer.out, answer.sample
         flags = self._flags if out.breach is None else self._flags | StatusFlags.BREACH
-        self.bus.publish(a.t if a.started else 0.0, sample.position_m, sample.velocity_mps, out.error,
-                         out.error_rate, flags)
+        if self.phase is not Phase.PREFLIGHT:     # heard by the fleet once its own checks passed
+            self.bus.publish(a.t if a.started else 0.0, sample.position_m, sample.velocity_mps, out.error,
+                             out.error_rate, flags)
         if self.exchanges_plans:
             self.bus.publish_plan(self.controller.plan_record(a.t if a.started else 0.0))
         if a.logged:
@@ -545,10 +547,27 @@ class VehicleFlight:
                             f"GPS_GLOBAL_ORIGIN or HOME_POSITION within {self.settings.connect_timeout_s:g} s): its "
                             "positions cannot be put in the fleet frame (frame.origin), refusing to start")
             return
-        if self._precondition_refused({self.vehicle_id: link.latest.position_m}):
+        if self._log_refused() or self._precondition_refused({self.vehicle_id: link.latest.position_m}):
             return
         self._fleet_deadline_s = now + self.settings.fleet_timeout_s
         self.enter(Phase.WAIT_FLEET)
+
+    def _log_refused(self) -> bool:
+        """Refuse to fly, before commanding anything, when this vehicle's logs cannot be written
+        (companion.require_log, as PX4's COM_ARM_SDCARD): the controller CSV (its header was
+        flushed on open) and the tlog (the frames heard so far are flushed now). True when refused."""
+        tlog = getattr(self.link, "tlog", None)
+        if tlog is not None:
+            tlog.flush()
+        unwritable = [f"{w.path.name} ({w.error})" for w in (self.csv, tlog) if w is not None and w.error]
+        if not unwritable:
+            return False
+        if not self.settings.require_log:
+            log.warning("flying without a log (companion.require_log false): cannot write %s", ", ".join(unwritable))
+            return False
+        self.finish(FlightStatus.REFUSED, EXIT_FAILED, f"cannot write {', '.join(unwritable)}: refusing to fly "
+                    "without a log (companion.require_log: false flies anyway, counting what is lost)")
+        return True
 
     def _precondition_refused(self, positions: dict) -> bool:
         """Refuse to start when the barrier precondition fails at mission time 0 (no join)."""
@@ -755,7 +774,21 @@ class VehicleFlight:
             self.enter(Phase.STOPPING)
         else:
             self.event(EventKind.STOP, f"signal in phase {self.phase.value}")
+            self._state_uncommanded()
             self._finish_stopped()
+
+    def _state_uncommanded(self) -> None:
+        """A stop before this companion commanded anything: the vehicle is where its autopilot
+        keeps it; the last HEARTBEAT says whether that is a Hold or the ground (STOP_ACK)."""
+        status = self.link.status
+        if not status.heartbeats:
+            return
+        if not status.armed:
+            self.event(EventKind.STOP_ACK, "disarmed confirmed (never commanded)")
+        elif status.in_mode(PX4_AUTO, PX4_AUTO_LOITER):
+            self.event(EventKind.STOP_ACK, "hold confirmed (never commanded: the autopilot's own)")
+        else:
+            self.event(EventKind.STOP_ACK, f"never commanded: the autopilot flies {status.mode_name}", logging.WARNING)
 
     def _stopping(self, now: float) -> None:
         """Wait (up to STOP_TIMEOUT_S) for a HEARTBEAT to confirm the stop's Hold (AUTO.LOITER) or

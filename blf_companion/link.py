@@ -92,6 +92,10 @@ class Tlog:
     def write(self, frame: bytes, unix_time_s: float) -> None:
         self._file.write(struct.pack(">Q", int(unix_time_s * 1e6)) + frame)
 
+    def flush(self) -> None:
+        """Hand buffered frames to the OS now (a disk that refuses them sets ``error``)."""
+        self._file.flush()
+
     def close(self) -> None:
         self._file.close()
 

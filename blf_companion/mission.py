@@ -246,6 +246,9 @@ class CompanionConfig:
     """after duration_s: 'land' (then wait for the disarm) or 'hold'"""
     stop_action: HandBack
     """on SIGINT / SIGTERM in flight: 'hold' or 'land'"""
+    require_log: bool
+    """refuse to fly (before commanding anything) when this vehicle's controller log or tlog
+    cannot be written, like PX4's COM_ARM_SDCARD; False: fly, count what the log lost"""
     link_timeout_s: float
     """autopilot silent this long [s] -> stop streaming, wait for it or exit (link_loss)"""
     link_loss: LinkLoss
@@ -847,6 +850,7 @@ SCHEMA = Section({
     }),
     "companion": Section({
         "log_dir": Key(nullable(text(r".+")), None),
+        "require_log": Key(boolean, True),
         "neighbour_timeout_s": Key(positive, 0.2),
         "neighbour_loss_policy": Key(choice(*LossPolicy), LossPolicy.HOLD.value),
         "start": Key(choice(*StartMode), StartMode.AUTO.value),

@@ -3,13 +3,16 @@ that fills mid-flight never raises (the flight goes on, the loss is counted), an
 folder, a partial one too, gets a report that says what is missing."""
 
 import contextlib
+import dataclasses
 import json
 import os
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
+import yaml
 
 from blf_companion import companion_cli
 from blf_companion.link import Tlog
@@ -124,9 +127,49 @@ def test_writers_on_a_full_disk_count_what_they_lose_and_never_raise(tmp_path):
 
 
 @needs_dev_full
-def test_a_companion_whose_log_cannot_be_written_flies_its_mission_and_counts_the_loss(tmp_path):
+def test_a_vehicle_whose_log_cannot_be_written_refuses_to_fly_and_the_fleet_stays_down(tmp_path):
     mission = load_mission(PAPER)
     controller_log_path(tmp_path, 2).symlink_to(DEV_FULL)      # vehicle 2's disk is full
+    result = simulate(mission, tmp_path, duration_s=3.0)
+    assert result.status is FlightStatus.ABORTED and result.end_time_s == 0.0       # nobody was released
+    summaries = {v: json.loads((tmp_path / f"companion_{v}.json").read_text()) for v in (1, 2, 3)}
+    assert [summaries[v]["status"] for v in (1, 2, 3)] == ["stopped", "refused", "stopped"]
+    assert summaries[2]["exit_code"] == 3                                       # never commanded: safe to retry
+    kinds = {(e["kind"], e["vehicle"]) for e in result.events}
+    assert ("aborted", None) in kinds and not {k for k, _ in kinds} & {"start", "fleet_ready", "failsafe"}
+    m = report.write_report(tmp_path)
+    assert m["log_lost"]["seconds"] == 0.0 and m["log_lost"]["controller_rows"] == 0
+
+
+@needs_dev_full
+def test_a_sitl_companion_that_cannot_log_refuses_and_the_launcher_stops_the_fleet(tmp_path):
+    # Real processes: companion 2 exits 3 (never commanded), the launcher stops the other two at
+    # once instead of letting them wait out fleet_timeout_s; none of them was commanded either.
+    raw = yaml.safe_load(PAPER.read_text())
+    raw["duration_s"] = 5.0
+    mission = tmp_path / "paper_5s.yaml"
+    mission.write_text(yaml.safe_dump(raw, sort_keys=False))
+    out = tmp_path / "run"
+    out.mkdir()
+    controller_log_path(out, 2).symlink_to(DEV_FULL)
+    done = subprocess.run([sys.executable, "-m", "blf_companion.tools.cli", "run", str(mission), "--out", str(out),
+                           "--quiet", "--no-compare", "--port-base", "25740"], cwd=ROOT, capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 1, done.stderr
+    info = json.loads((out / RUN_INFO_FILE).read_text())
+    assert [e["vehicle"] for e in info["events"] if e["kind"] == "aborted"] == [None]
+    summaries = {v: json.loads((out / f"companion_{v}.json").read_text()) for v in (1, 2, 3)}
+    assert summaries[2]["status"] == "refused" and summaries[2]["exit_code"] == 3
+    assert {summaries[v]["status"] for v in (1, 3)} == {"stopped"}
+    assert not [e for e in info["events"] if e["kind"] in ("fleet_ready", "start")]   # nobody engaged
+    assert "Traceback" not in done.stdout + done.stderr
+
+
+@needs_dev_full
+def test_with_require_log_false_a_vehicle_flies_without_its_log_and_counts_the_loss(tmp_path):
+    loaded = load_mission(PAPER)
+    mission = dataclasses.replace(loaded, companion=dataclasses.replace(loaded.companion, require_log=False))
+    controller_log_path(tmp_path, 2).symlink_to(DEV_FULL)
     result = simulate(mission, tmp_path, duration_s=3.0)
     assert result.status is FlightStatus.COMPLETED
     summary = json.loads((tmp_path / "companion_2.json").read_text())

@@ -3,6 +3,7 @@ fault times from the logs, the live status per phase; the fault matrix's cheap r
 
 import json
 import os
+import re
 import subprocess
 import sys
 import threading
@@ -26,6 +27,7 @@ from test_report import make_run, times, write_log
 from waiting import wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
+CONTROL_PERIOD_S = 0.01       # the paper mission's control rate is 100 Hz
 
 
 def test_separation_after_the_controller_logs_end_comes_from_the_plant_logs(tmp_path):
@@ -88,7 +90,8 @@ def test_companion_killed_at_8_s_offline_shows_at_8_s_with_the_post_fault_separa
     assert result.status is FlightStatus.ABORTED
     m = report.compute_metrics(tmp_path)
     assert m["first_fault_t_s"] == pytest.approx(8.0, abs=0.05)
-    assert m["status_detail"].startswith("aborted at t=8.002 s (vehicle 2: exited -9")   # the fault itself
+    dated = re.match(r"aborted at t=([\d.]+) s \(vehicle 2: exited -9", m["status_detail"])   # the fault itself
+    assert dated and float(dated.group(1)) == pytest.approx(8.0, abs=2 * CONTROL_PERIOD_S)
     # Independently: the plant logs share one time grid offline; separation from t = 8 s on.
     plant = {v: load_log(plant_log_path(tmp_path, v)) for v in mission.vehicle_ids}
     n = min(len(p) for p in plant.values())

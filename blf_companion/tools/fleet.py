@@ -39,7 +39,7 @@ import zenoh
 
 from .. import assembly
 from ..bus import BusConfig, NeighbourState, StatusFlags, build_zenoh_config, state_key
-from ..flight import EXIT_FAILED, EXIT_OK
+from ..flight import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_NOT_STARTED, EXIT_OK
 from ..mission import Mission
 from ..neighbours import DecodeError
 from ..protocol import COMPANION_PORT_BASE, GCS_PORT
@@ -476,6 +476,12 @@ def run_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: flo
                                   timeout=STATUS_PERIOD_S)
             running = [c for c in plan.companion_processes if c.returncode is None]
             if not running:
+                break
+            gave_up = [c for c in plan.companion_processes if c.returncode in (EXIT_BAD_INPUT, EXIT_NOT_STARTED)]
+            if gave_up and running:           # it never commanded its vehicle: the fleet cannot fly as planned
+                events.append(make_event(board.mission_time(), EventKind.ABORTED, None,
+                                         f"{gave_up[0].name} exited {gave_up[0].returncode} without flying "
+                                         "(see its log): the others are stopped"))
                 break
             if plan.plant is not None and plan.plant.returncode is not None:
                 events.append(make_event(board.mission_time(), EventKind.ABORTED, None,

@@ -37,7 +37,7 @@ import numpy as np
 import yaml
 
 from .. import assembly
-from ..flight import EXIT_FAILED, Phase, VehicleFlight, VehicleTag, serving
+from ..flight import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_NOT_STARTED, Phase, VehicleFlight, VehicleTag, serving
 from ..mission import FaultConfig, FaultKind, Mission
 from ..runlog import (CONFIG_FILE, EventKind, FlightStatus, controller_log_path, fleet_outcome, last_logged_time,
                       make_event, write_run_info)
@@ -186,6 +186,8 @@ def _fly(mission: Mission, world: LockstepWorld, run_dir: Path, duration: float,
                     if flight.phase is Phase.DONE:
                         outcomes[flight.vehicle_id] = (flight.exit_code, flight.close())
                         active.remove(flight)
+                        if flight.exit_code in (EXIT_BAD_INPUT, EXIT_NOT_STARTED) and active:
+                            _stop_the_others(flight, active, mission_t, run_events)
             if progress is not None and mission_t >= next_progress:
                 progress(min(mission_t, duration), duration)
                 next_progress += progress_every
@@ -206,6 +208,16 @@ def _fly(mission: Mission, world: LockstepWorld, run_dir: Path, duration: float,
     lost = {vid: summary["log_lost"]["controller_rows"] for vid, (_, summary) in outcomes.items()
             if summary and summary["log_lost"]["controller_rows"]}
     return SimulationResult(run_dir, status, events, end_t, lost)
+
+
+def _stop_the_others(quitter: VehicleFlight, active: list[VehicleFlight], mission_t: float, run_events: list) -> None:
+    """A vehicle gave up without flying (refused, not started): the fleet cannot fly as planned,
+    so the others are stopped as blf-fleet run's SIGINT stops them (a flying one holds)."""
+    run_events.append(make_event(max(mission_t, 0.0), EventKind.ABORTED, None,
+                                 f"vehicle {quitter.vehicle_id} exited {quitter.exit_code} without flying: "
+                                 "the others are stopped"))
+    for flight in active:
+        flight.stop.set()
 
 
 def _inject(fault: FaultConfig, world: LockstepWorld, flight: VehicleFlight, k: int, run_events: list,
