@@ -236,6 +236,7 @@ class VehicleFlight:
         self._margin_low = False
         self._fleet_deadline_s = math.inf
         self._prefetched: tuple = (math.nan, None)     # (mission time, reference) sampled ahead
+        self._reference_zero: tuple | None = None        # (p_d, v_d) at mission time 0 [m, m/s; ENU]
         self._last_t = math.nan
         self._policy_command = None
         self._stop_command = None                        # the Hold/Land a signal commanded
@@ -378,6 +379,8 @@ class VehicleFlight:
         if self.hover_point is not None:
             p_d, v_d, a_d, j_d = join_reference(p_d, v_d, a_d, j_d, self.hover_point, t,
                                                 self.settings.join_s)
+        if not started:
+            self._reference_zero = (p_d, v_d)
         states = self.bus.latest_states()
         if self.phase in (Phase.WAIT_START, Phase.TRACK):
             if self._check_engaged_and_neighbours(states):
@@ -390,8 +393,12 @@ class VehicleFlight:
             state = states[j]
             if (state is not None and state.flags & _ENGAGED and received_ages[j] <= timeout_s
                     and not self._stale(state, t)):
-                age_s = t - state.sample_time
-                e_j, de_j = predict_neighbour_error(state.error, state.error_rate, age_s)
+                if started and state.sample_time <= 0.0 and self._reference_zero is not None:
+                    age_s = received_ages[j]
+                    e_j, de_j = self._unstarted_neighbour_error(state, age_s, p_d, v_d)
+                else:
+                    age_s = t - state.sample_time
+                    e_j, de_j = predict_neighbour_error(state.error, state.error_rate, age_s)
                 neighbours.append((j, e_j, de_j))
                 age_max_s = max(age_max_s, age_s)
         plans = {"plans": self.bus.latest_plans()} if self.exchanges_plans else {}
@@ -420,6 +427,19 @@ class VehicleFlight:
         self.steps += 1
         return Answer(t, started, self.phase is Phase.TRACK and sent, sample, p_d, v_d, out, rate_ff,
                       compute_us, latency_ms, age_max_s * 1e3 if neighbours else math.nan)
+
+    def _unstarted_neighbour_error(self, state, age_s: float, p_d, v_d) -> tuple:
+        """(e_j, ė_j) at our mission time of a neighbour that has not heard the start yet (its
+        release arrived later than ours, e.g. over a lossy link): its records are stamped 0 and
+        its error is against its reference at t = 0, but measured just now (``age_s`` [s]: since
+        the record arrived). Carried to our reference time by our own reference's motion since
+        t = 0 (the formation moves every reference alike; a join's blends differ by s(t)·(offsets),
+        negligible this early), then over ``age_s`` at constant ė (predict_neighbour_error).
+        Carrying the held stamp instead would add ė·t, growing with the skew."""
+        p_0, v_0 = self._reference_zero
+        error = tuple(state.error[k] - (p_d[k] - p_0[k]) for k in range(3))
+        error_rate = tuple(state.error_rate[k] - (v_d[k] - v_0[k]) for k in range(3))
+        return predict_neighbour_error(error, error_rate, age_s)
 
     def _predict_over_delay(self, sample: Telemetry, t: float, started: bool) -> tuple[Telemetry, float]:
         """The sample carried forward to when this step's setpoint will act (control/delay.py), and

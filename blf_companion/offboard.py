@@ -43,6 +43,7 @@ STREAM_WARMUP_SETPOINTS = 5
 CONFIRM_TIMEOUT_S = 3.0        # a HEARTBEAT must confirm an accepted arm / mode change by then
 CONFIRM_REQUEST_S = 0.1        # a HEARTBEAT asked for again this often until one confirms it
 OFFBOARD_REQUESTS = 3          # OFFBOARD denials tolerated (the stream may not be seen yet)
+ARM_REQUESTS = 3               # arm commands sent at most while none is answered or shown (lossy links)
 TAKEOFF_TOLERANCE_M = 0.1      # takeoff done within this height of the target ...
 TAKEOFF_SETTLED_MPS = 0.05     # ... and this slow vertically (the join starts at rest)
 TAKEOFF_TIMEOUT_S = 30.0
@@ -56,8 +57,8 @@ class Offboard:
     ``takeoff_height_m`` above the current position → stream → OFFBOARD. ``streaming`` tells the
     companion when to send setpoints. Arm and mode changes count only once a HEARTBEAT shows
     them; one whose COMMAND_ACKs never came (a lossy link) counts too if a HEARTBEAT shows it within
-    CONFIRM_TIMEOUT_S of the timeout (an unanswered OFFBOARD request is asked again, as a denied
-    one is). Once ENGAGED, leaving OFFBOARD or disarming (autopilot fail-safe, pilot) is FAILED.
+    CONFIRM_TIMEOUT_S of the timeout (an unanswered arm or OFFBOARD request is asked again, as a
+    denied OFFBOARD is). Once ENGAGED, leaving OFFBOARD or disarming (autopilot fail-safe, pilot) is FAILED.
     :meth:`hold` / :meth:`land` take the vehicle back (Hold confirmed from HEARTBEAT; Land
     ends LANDED on the disarm).
     """
@@ -74,6 +75,7 @@ class Offboard:
     _since_s: float = 0.0
     _command: Command | None = None
     _offboard_requests: int = 0
+    _arm_requests: int = 0
     _stream_started_s: float = 0.0
     _setpoints_at_stream_start: int = 0
     _takeoff_height_m: float | None = None
@@ -126,7 +128,11 @@ class Offboard:
         if state is OffboardState.ARMING:
             accepted = self._accepted(command, status.armed, now)
             if command.done and not accepted and not self.awaiting_heartbeat(command, now):
-                self._fail(f"arm {command.result.value} (MAV_RESULT {command.mav_result})")
+                if command.result is CommandResult.TIMEOUT and self._arm_requests < ARM_REQUESTS:
+                    log.info("arm: unanswered and not shown (%d/%d): asking again", self._arm_requests, ARM_REQUESTS)
+                    self._arm()
+                else:
+                    self._fail(f"arm {command.result.value} (MAV_RESULT {command.mav_result})")
             elif accepted and status.armed:
                 if self._takeoff_height_m is None:
                     self._request_offboard()
@@ -214,11 +220,18 @@ class Offboard:
         return (self.clock() if now is None else now) - self._unanswered[1] <= CONFIRM_TIMEOUT_S
 
     def _accepted(self, command: Command, shown: bool, now: float) -> bool:
-        """Whether ``command`` counts as accepted: its COMMAND_ACK said so, or none came (TIMEOUT:
-        a lossy link lost the command or every answer to it) and within CONFIRM_TIMEOUT_S of
-        the timeout a HEARTBEAT ``shown`` what it asked for (the change happened all the same; a
+        """Whether ``command`` counts as accepted: its COMMAND_ACK said so, or a HEARTBEAT
+        ``shown`` what it asked for while no answer had come yet (its retries pending), or none
+        came (TIMEOUT: a lossy link lost the command or every answer to it) and within
+        CONFIRM_TIMEOUT_S of the timeout a HEARTBEAT showed it (the change happened all the same; a
         HEARTBEAT is requested at the timeout). Once shown, it stays accepted."""
         if command.accepted or self._shown_unanswered is command:
+            return True
+        if shown and not command.done:
+            # Seen before any answer (the ACK lost, its retry pending): the change happened. Waiting
+            # for the retry's ACK once flew a vehicle 0.4 s of a released mission on held setpoints.
+            log.info("%s: shown by heartbeat before its COMMAND_ACK", command.label)
+            self._shown_unanswered = command
             return True
         if command.result is not CommandResult.TIMEOUT:
             return False
@@ -247,6 +260,7 @@ class Offboard:
         self._enter(OffboardState.FAILED)
 
     def _arm(self) -> None:
+        self._arm_requests += 1
         self._command = self.link.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, label="arm")
         self._enter(OffboardState.ARMING)
 

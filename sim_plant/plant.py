@@ -88,7 +88,7 @@ from sim_plant.fleet_sim import FleetSim
 from sim_plant.endpoint import HEADER_LEN, Endpoint, MessageSigning
 from sim_plant.impairment import ImpairedLink, Impairment
 from sim_plant.params import ParameterStore
-from sim_plant.telemetry import (FTP_ERROR_FILE_NOT_FOUND, RELEASE_INTERVAL_S, Home, LocalFrames, MessageBuilder,
+from sim_plant.telemetry import (FTP_ERROR_FILE_NOT_FOUND, RELEASE_BURST_INTERVAL_S, RELEASE_BURST_S, RELEASE_INTERVAL_S, Home, LocalFrames, MessageBuilder,
                                  Snapshot, StreamSchedule, local_ned)
 
 log = logging.getLogger("sim_plant")
@@ -230,6 +230,7 @@ class Plant(FleetSim):
         self._outages = [(self.endpoints[index[vehicle_id]], start_s, end_s)     # both links exist for these
                          for vehicle_id, start_s, end_s in config.link_impairment.outages]
         self._release_clocks: tuple[float, float] | None = None   # (wall [s; monotonic], process CPU [s])
+        self._release_burst_until_s = math.inf   # REL_MS at the burst rate until then [s; plant time]
         self._last_step_wall_s = math.nan                       # wall time of the last step [s; monotonic]
         self.real_time_factor = math.nan                    # over the last status interval
         self._load_permille = 0
@@ -305,6 +306,8 @@ class Plant(FleetSim):
             if self._outages and self.release_time_s is not None:
                 self._silence_links()
             self._send_notices()
+            if self.t >= self._release_burst_until_s:
+                self._end_release_burst()
             self._send_telemetry(self.t, measured)
             now = self._last_step_wall_s = time.monotonic()
             if now - status_wall >= cfg.status_interval_s:
@@ -371,7 +374,8 @@ class Plant(FleetSim):
         if not super().release(t, why):
             return False
         self._release_clocks = (time.monotonic(), time.process_time())
-        self.schedule.set_interval(slice(None), M.MAVLINK_MSG_ID_NAMED_VALUE_INT, RELEASE_INTERVAL_S * 1e6, t)
+        self.schedule.set_interval(slice(None), M.MAVLINK_MSG_ID_NAMED_VALUE_INT, RELEASE_BURST_INTERVAL_S * 1e6, t)
+        self._release_burst_until_s = t + RELEASE_BURST_S
         self.schedule.send_now(slice(None), M.MAVLINK_MSG_ID_NAMED_VALUE_INT, t)   # companions start now
         if self.config.log_dir is not None:
             self._setpoint_logs = [CsvLog(setpoint_log_path(self.config.log_dir, v.vehicle_id), SETPOINT_COLUMNS)
@@ -667,6 +671,11 @@ class Plant(FleetSim):
         self._statustext_id = self._statustext_id % 0xFFFF + 1
         for message in MessageBuilder.statustext(severity, text, self._statustext_id):
             self.endpoints[i].queue(message)
+
+    def _end_release_burst(self) -> None:
+        """REL_MS from the burst's rate down to RELEASE_INTERVAL_S (see telemetry.RELEASE_BURST_S)."""
+        self.schedule.set_interval(slice(None), M.MAVLINK_MSG_ID_NAMED_VALUE_INT, RELEASE_INTERVAL_S * 1e6, self.t)
+        self._release_burst_until_s = math.inf
 
     def _send_notices(self) -> None:
         """The autopilot's notices out as STATUSTEXT."""

@@ -4,9 +4,10 @@ Streams (default rates; MAV_CMD_SET_MESSAGE_INTERVAL changes them per vehicle an
 
     HEARTBEAT 1 Hz, SYS_STATUS 1 Hz, EXTENDED_SYS_STATE 5 Hz, HOME_POSITION 0.5 Hz,
     ATTITUDE, ATTITUDE_QUATERNION, LOCAL_POSITION_NED at the telemetry rate (100 Hz),
-    GLOBAL_POSITION_INT 10 Hz, GPS_RAW_INT 5 Hz, NAMED_VALUE_INT "REL_MS" 10 Hz once the
-    mission is released (often enough that a lossy link delays a companion's start by ~0.1 s,
-    not 1 s: a start skewed by 0.6 s between vehicles breached a pair barrier under 20 % loss).
+    GLOBAL_POSITION_INT 10 Hz, GPS_RAW_INT 5 Hz, NAMED_VALUE_INT "REL_MS" once the mission is
+    released: 100 Hz for its first second, then 10 Hz (so a lossy link delays a companion's start
+    by ~10 ms per lost announcement: a start skewed by 0.4-0.6 s between vehicles breached
+    barriers under 20 % loss).
 
 Intervals are in plant (simulation) time, like every time stamp: time_boot_ms / time_usec count
 from plant start, so a plant running faster than real time speeds its clients up consistently.
@@ -53,6 +54,10 @@ DEFAULT_INTERVALS_S = {
     M.MAVLINK_MSG_ID_NAMED_VALUE_INT: math.inf,    # switched to RELEASE_INTERVAL_S at release
 }
 RELEASE_INTERVAL_S = 0.1
+RELEASE_BURST_INTERVAL_S, RELEASE_BURST_S = 0.01, 1.0
+"""REL_MS every 10 ms for the first second after the release, then every RELEASE_INTERVAL_S: on a
+lossy link each lost announcement then delays a companion's start by 10 ms, not 100 (four lost
+in a row had one vehicle fly 0.4 s of a released mission on its held setpoints)"""
 _STATE_STREAMS = (M.MAVLINK_MSG_ID_ATTITUDE, M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
                   M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
                   M.MAVLINK_MSG_ID_GPS_RAW_INT)

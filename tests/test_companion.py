@@ -314,6 +314,40 @@ def test_no_setpoint_is_computed_from_a_stale_neighbour_sample(tmp_path, stale):
     assert [e["kind"] for e in flight.companion.events][-3:] == ["neighbour_lost", "failsafe", "failsafe_ack"]
 
 
+def test_a_neighbour_that_has_not_heard_the_start_counts_as_measured_when_its_record_arrived(tmp_path):
+    """A neighbour whose release came late (a lossy link) stamps its fresh records 0, its error
+    against its reference at t = 0. At our t its error is that less the reference's motion since
+    (exactly the record a started neighbour would send), not that carried over t at its rate
+    (which adds the neighbour's velocity times t)."""
+    speed = 0.2                                    # [m/s] along x: the reference, we and they fly it
+
+    def line(document):
+        document["reference"] = {"type": "line", "start_m": HOVER, "velocity_mps": [speed, 0.0, 0.0]}
+    setpoints = {}
+    for case in ("started", "not started"):
+        (tmp_path / case.replace(" ", "_")).mkdir()
+        flight = Flight(tmp_path / case.replace(" ", "_"), edit=line)
+        flight.fly_to_tracking()
+        for _ in range(15):                        # 0.15 s into the mission, on our reference
+            flight.neighbour_states()
+            t_next = flight.companion.mission_time_s + 0.01
+            flight.step(position=(HOVER[0] + speed * t_next, HOVER[1], HOVER[2]))
+        t_next = flight.companion.mission_time_s + 0.01      # the step below
+        for j in flight.bus.neighbour_ids:         # each 5 mm ahead of its slot, moving with the reference
+            held = case == "not started"           # its reference held at t = 0: speed t behind
+            error = (0.005 + (speed * t_next if held else 0.0), 0.0, 0.0)
+            flight.bus.states[j] = NeighbourState(j, 99, 0.0 if held else t_next, (j - 1.0, 0.0, 5.0),
+                                                  (speed, 0.0, 0.0), error, (0.0, 0.0, 0.0),
+                                                  StatusFlags.HOLD if held else StatusFlags.TRACKING)
+        sent = len(flight.link.setpoints)
+        flight.step(position=(HOVER[0] + speed * t_next, HOVER[1], HOVER[2]))
+        assert len(flight.link.setpoints) == sent + 1 and flight.companion.phase is F.Phase.TRACK
+        setpoints[case] = flight.link.setpoints[-1]
+    assert 0.001 < abs(setpoints["started"][0][1]) < 0.5      # the pair terms tilt it, short of the limit
+    assert setpoints["not started"][0] == pytest.approx(setpoints["started"][0], abs=1e-6)
+    assert setpoints["not started"][2] == pytest.approx(setpoints["started"][2], abs=1e-6)
+
+
 def test_a_neighbour_not_yet_engaged_adds_no_pair_terms(tmp_path):
     """Before it engages, a neighbour's error is relative to a reference it does not fly."""
     flight = Flight(tmp_path)

@@ -16,7 +16,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from blf_companion.flight import FlightStatus
 from blf_companion.interfaces import AutopilotStatus, Command, CommandResult, LinkCounters
-from blf_companion.offboard import CONFIRM_TIMEOUT_S, Offboard, OffboardState
+from blf_companion.offboard import ARM_REQUESTS, CONFIRM_TIMEOUT_S, Offboard, OffboardState
 from blf_companion.protocol import PX4_OFFBOARD
 from blf_companion.mission import mission_from_document
 from blf_companion.tools import report
@@ -276,6 +276,54 @@ def test_a_hold_whose_acks_were_lost_counts_once_a_heartbeat_shows_it(heartbeat_
     offboard.update()
     assert offboard.state is (OffboardState.HELD if heartbeat_shows else OffboardState.FAILED)
     assert offboard.confirmed_without_ack(command) is heartbeat_shows
+
+
+class SlowAckLink:
+    """An AutopilotLink whose commands are pending (retrying) until the test says how they ended;
+    ``takes`` says whether a command reaches the autopilot (its HEARTBEATs then show it)."""
+
+    def __init__(self, takes=True):
+        self.status, self.counters, self.latest = AutopilotStatus(), LinkCounters(), None
+        self.release_ms, self.takes, self.sent = None, takes, []
+
+    def command(self, command_id, *params, label=None):
+        if command_id == mavlink.MAV_CMD_COMPONENT_ARM_DISARM and self.takes:
+            self.status.armed = True
+        self.sent.append(Command(command_id, params, label or str(command_id)))
+        return self.sent[-1]
+
+    def set_mode(self, main, sub=0, label=None):
+        if self.takes:
+            self.status.main_mode, self.status.sub_mode = main, sub
+        self.sent.append(Command(mavlink.MAV_CMD_DO_SET_MODE, (main, sub), label or "mode"))
+        return self.sent[-1]
+
+    def request_message(self, msg_id, label=None):
+        return Command(mavlink.MAV_CMD_REQUEST_MESSAGE, (msg_id,), label or "request")
+
+
+def test_an_offboard_switch_a_heartbeat_shows_counts_before_its_ack_comes():
+    link = SlowAckLink()
+    link.status.armed = True
+    offboard = Offboard(link, clock=lambda: 0.0)
+    offboard._request_offboard()
+    assert offboard.state is OffboardState.ENGAGING and not link.sent[-1].done
+    offboard.update()                        # the HEARTBEAT shows OFFBOARD; the ACK is still out
+    assert offboard.state is OffboardState.ENGAGED and offboard.confirmed_without_ack(link.sent[-1])
+
+
+def test_an_arm_that_is_neither_answered_nor_shown_is_asked_again_then_fails():
+    clock = [0.0]
+    link = SlowAckLink(takes=False)          # every arm lost on the way
+    offboard = Offboard(link, clock=lambda: clock[0])
+    offboard._arm()
+    for _ in range(ARM_REQUESTS):
+        link.sent[-1].result = CommandResult.TIMEOUT
+        offboard.update()                    # starts the wait for a HEARTBEAT
+        clock[0] += CONFIRM_TIMEOUT_S + 0.1
+        offboard.update()                    # none showed it: asked again, or given up
+    arms = [c for c in link.sent if c.command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM]
+    assert len(arms) == ARM_REQUESTS and offboard.state is OffboardState.FAILED
 
 
 # ---- one SITL flight ----------------------------------------------------------------------------
