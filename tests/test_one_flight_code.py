@@ -20,9 +20,11 @@ from waiting import wait_for
 
 ROOT = Path(__file__).resolve().parent.parent
 CONTROL_PERIOD_S = 0.01
-# A killed companion's fail-safes offline and in the SITL: within one control period, plus the few
-# ms zenoh takes to see a killed session's link close (the offline bus sees it at once).
-FAILSAFE_TOLERANCE_S = CONTROL_PERIOD_S + 0.005
+# A killed companion's fail-safes offline and in the SITL: the offline bus sees the death at once,
+# zenoh when the killed session's link closes (a few ms on an idle machine, tens under load), and
+# at the latest the neighbour timeout (companion.neighbour_timeout_s, 0.2 s by default)
+# would: the bound the flight logic promises whatever the scheduling.
+FAILSAFE_TOLERANCE_S = 0.2
 # Per shipped SITL mission: a shortened duration [s] (past its join) and the SITL speed (1: at
 # speed 2 two shared cores add timing jitter that the figures compared here would show).
 SHIPPED = {"paper_3quads.yaml": (6.0, 1.0), "ground_helix_3quads.yaml": (9.0, 1.0),
