@@ -7,6 +7,7 @@ import re
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -213,3 +214,26 @@ def test_a_killed_launcher_leaves_every_vehicle_in_a_confirmed_hold(tmp_path):
     lost = json.loads((out / "plant_summary.json").read_text())["launcher_lost"]
     assert lost["all_out_of_offboard"] and lost["lingered_s"] < 3.0
     assert {v["mode"] for v in lost["vehicles"].values()} == {"AUTO_LOITER"}
+
+
+def test_the_launcher_strikes_a_missions_companion_dies_on_the_mission_clock_it_reads():
+    """blf-fleet run honours simulation.faults' companion_dies: the mission clock, read from the
+    status board, runs at half wall speed here (a loaded plant): the kill waits for mission time,
+    it does not fire when wall time says so."""
+    from blf_companion.tools.fleet import CompanionKills
+    killed = []
+    process = SimpleNamespace(kill=lambda: killed.append(time.time()))
+    plan = SimpleNamespace(companions={2: SimpleNamespace(returncode=None, process=process)})
+    mission = SimpleNamespace(simulation=SimpleNamespace(faults=[FaultConfig(FaultKind.COMPANION_DIES, 2, 1.7, 0.0)]))
+    events = []
+    kills = CompanionKills(mission, plan, events, speed=1.0)
+    now = time.time()
+    kills.schedule(now - 1.0, 1.0)            # the first reading: the clock's rate is not known yet
+    assert not kills._timers
+    kills.schedule(now, 1.5)                  # 0.5 mission s per wall s: 1.7 s is 0.4 s away, not 0.2
+    wait_for(lambda: killed, 10.0, "the kill")
+    assert killed[0] >= now + 0.35
+    assert [(e["kind"], e["vehicle"], e["t_s"]) for e in events] == [("fault", 2, 1.7)]
+    kills.schedule(time.time(), 2.0)          # struck once
+    kills.cancel()
+    assert len(killed) == 1

@@ -364,6 +364,10 @@ def _run(args) -> int:
     if refusal is not None:
         error(refusal)
         return EXIT_BAD_INPUT
+    if args.vehicles_per_process != 1 and any(f.kind is FaultKind.COMPANION_DIES for f in mission.simulation.faults):
+        error(f"{args.config}: simulation.faults: companion_dies kills its vehicle's companion process: "
+              "needs --vehicles-per-process 1")
+        return EXIT_BAD_INPUT
     out = args.out or _default_run_dir(mission, "run")
     needed = estimated_bytes(mission, SITL_PARTS) + (0 if args.no_compare else estimated_bytes(mission, SIM_PARTS))
     if not _output_dir_ok(out, needed):

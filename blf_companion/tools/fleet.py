@@ -40,7 +40,7 @@ import zenoh
 from .. import assembly
 from ..bus import BusConfig, NeighbourState, StatusFlags, build_zenoh_config, state_key
 from ..flight import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_NOT_STARTED, EXIT_OK
-from ..mission import Mission
+from ..mission import FaultKind, Mission
 from ..neighbours import DecodeError
 from ..protocol import COMPANION_PORT_BASE, GCS_PORT
 from ..record_seal import RecordSeal, load_fleet_key, new_key_file
@@ -455,6 +455,7 @@ def run_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: flo
     note_run(FlightStatus.RUNNING.value)
     seal = RecordSeal(load_fleet_key(key_path)) if key_path is not None else None
     board = StatusBoard(mission, seal)
+    kills = CompanionKills(mission, plan, events, speed)
     interrupted = False
     tty = sys.stdout.isatty() and not quiet
     session = None
@@ -465,12 +466,14 @@ def run_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: flo
                 _wait_for_router(plan)
         session = zenoh.open(build_zenoh_config(plan.watch_bus))
         deadline = time.monotonic() + _wall_budget_s(mission, speed)
-        shown, next_line, replies = 0, 0.0, None
+        shown, next_line, replies, asked_unix_s = 0, 0.0, None, math.nan
         while True:
             # Once per refresh, ask every vehicle for its latest record (answers arrive while we
             # wait below): a 50-vehicle fleet publishes 5000 records a second, none of them for us.
             if replies is not None:
                 board.read(replies)
+                kills.schedule(asked_unix_s, board.mission_time())
+            asked_unix_s = time.time()
             replies = session.get(state_key(mission.fleet, "*"), zenoh.handlers.FifoChannel(4 * len(plan.companions)),
                                   target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE,
                                   timeout=STATUS_PERIOD_S)
@@ -507,6 +510,7 @@ def run_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: flo
         events.append(make_event(board.mission_time(), EventKind.ABORTED, None,
                                  "interrupted (Ctrl-C): companions told to stop"))
     finally:
+        kills.cancel()
         # Every companion at once: one that stops first would look like a lost neighbour
         # (holding) to the others and turn their clean stop into a fail-safe.
         for child in plan.companion_processes:
@@ -547,6 +551,58 @@ def run_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: flo
     if interrupted:
         return EXIT_INTERRUPTED
     return EXIT_OK if status is FlightStatus.COMPLETED and not metrics["unwritten"] else EXIT_FAILED
+
+
+class CompanionKills:
+    """The mission's ``companion_dies`` faults (simulation.faults) struck by the launcher, as
+    ``blf-fleet simulate`` injects them: SIGKILL to the vehicle's companion process at the fault's
+    mission time. The mission clock is read from the status board at each refresh (the latest
+    record's mission time and when it was asked for: records are answered at once) and
+    extrapolated at the rate it ran since the previous reading (a loaded plant runs slower than
+    wall time), so from the second reading on (a kill due before it, about 2 s into the mission,
+    strikes late); each kill's timer is re-aimed at every reading; a kill is a ``fault`` event."""
+
+    def __init__(self, mission: Mission, plan: FleetPlan, events: list, speed: float):
+        self.pending = {vehicle: at_s for at_s, vehicle in sorted(
+            (f.at_s, f.vehicle) for f in mission.simulation.faults if f.kind is FaultKind.COMPANION_DIES)}
+        self.plan, self.events, self.speed = plan, events, speed
+        self._reading: tuple[float, float] | None = None     # (wall [s; UNIX], mission time [s])
+        self._timers: dict[int, threading.Timer] = {}
+        self._lock = threading.Lock()
+
+    def schedule(self, asked_unix_s: float, mission_time_s: float) -> None:
+        """A reading of the mission clock (``mission_time_s`` as of ``asked_unix_s``): aim a
+        timer at each pending kill due within two refreshes."""
+        if mission_time_s <= 0.0:
+            return
+        previous, self._reading = self._reading, (asked_unix_s, mission_time_s)
+        if previous is None or asked_unix_s - previous[0] < 0.5 * STATUS_PERIOD_S:
+            return                            # the clock's rate is not known yet
+        rate = max((mission_time_s - previous[1]) / (asked_unix_s - previous[0]), 0.05 * self.speed)
+        with self._lock:
+            for vehicle, at_s in self.pending.items():
+                due_unix_s = asked_unix_s + (at_s - mission_time_s) / rate
+                if due_unix_s < time.time() + 2 * STATUS_PERIOD_S:
+                    if vehicle in self._timers:
+                        self._timers[vehicle].cancel()
+                    timer = threading.Timer(max(due_unix_s - time.time(), 0.0), self._kill, (at_s, vehicle))
+                    timer.daemon = True
+                    timer.start()
+                    self._timers[vehicle] = timer
+
+    def _kill(self, at_s: float, vehicle: int) -> None:
+        with self._lock:
+            if self.pending.pop(vehicle, None) is None:
+                return
+        child = self.plan.companions[vehicle]
+        if child.returncode is None:
+            child.process.kill()
+            self.events.append(make_event(at_s, EventKind.FAULT, vehicle, "companion_dies: SIGKILL by the launcher"))
+
+    def cancel(self) -> None:
+        with self._lock:
+            for timer in self._timers.values():
+                timer.cancel()
 
 
 def impair_neighbours(plan: FleetPlan, probability: float) -> dict:
