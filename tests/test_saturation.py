@@ -240,12 +240,14 @@ def test_compensated_holds_every_asymmetric_start(tmp_path, case):
 
 @pytest.mark.parametrize("variant", [REGULARIZED, PAPER])
 def test_the_symmetric_start_laws_breach_off_the_symmetric_start(tmp_path, variant):
-    """paper / regularized: most of issue 9's starts breach within 2.5 s (which ones depends on
-    timing details: the lockstep simulator's staggered telemetry moved x ±5 cm and ±2 cm/s)."""
+    """paper / regularized: most of issue 9's starts breach within 4 s (which ones, and when,
+    depends on timing details: the lockstep simulator's staggered telemetry moved x ±5 cm and
+    ±2 cm/s; carrying a not-yet-started neighbour by the reference's motion moved the paper law's
+    ±2 cm/s breach past 2.5 s)."""
     breached = []
     for case, edit in sorted(ASYMMETRIC.items()):
         res = fly(paper_with(edit), tmp_path / case.replace(" ", "_").replace("/", "-"), variant=variant,
-                  duration_s=2.5)
+                  duration_s=4.0)
         if res.status == "breach":
             assert any(e["kind"] == "breach" for e in res.events)
             breached.append(case)
