@@ -350,8 +350,8 @@ def test_sitl_paper_mission_under_20_percent_loss_and_50_ms_latency_completes(tm
             assert abs(counts["dropped"] / counts["sent"] - 0.2) < 4 * sigma        # 20 % lost, within 4 sigma
             assert counts["mean_delay_ms"] == pytest.approx(50)
     if m["status"] == "breach":
-        # Known shortfall (README Faults, "Imperfect links"): 1 of 9 15 s runs breached early
-        # (0.56 s), above the floor; what must hold then is the fleet's answer to it.
+        # Known shortfall (README Faults, "Imperfect links"): since the start fixes, 1 of 12 15 s
+        # runs breached (0.61 s, the machine at load 8); what must hold then is the fleet's answer.
         events = json.loads((out / "run.json").read_text())["events"]
         held = {e["vehicle"] for e in events if e["kind"] == "failsafe_ack" and e["detail"].startswith("hold accepted")}
         assert status == 1 and held == {1, 2, 3}                             # every Hold confirmed
