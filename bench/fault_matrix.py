@@ -393,6 +393,8 @@ def main() -> None:
         work = Path(tmp)
         rows.append(offline("companion 2 killed", work, "--fault", f"companion_dies:2@{at:g}", expected=1))
         rows.append(offline("autopilot link 2 silent 3 s", work, "--fault", f"autopilot_silent:2@{at:g}+3", expected=1))
+        rows.append(offline("neighbour link 2 silent 1 s then back", work, "--fault", f"neighbour_silent:2@{at:g}+1",
+                            expected=1))
         rows.append(offline("neighbour records 20 % lost", work, "--neighbour-drop", "0.2", expected=0))
         rows.append(offline("neighbour records 50 ms late", work, "--neighbour-delay", "0.05", expected=0))
         # Expected: vehicle 2 refuses to fly without its log (companion.require_log), the others are stopped (exit 1).

@@ -354,6 +354,13 @@ class FaultKind(enum.StrEnum):
                                            # setpoints, no state records, its liveliness token gone
     AUTOPILOT_SILENT = "autopilot_silent"  # the companion-autopilot link carries nothing, both ways,
                                            # for ``for_s`` seconds
+    NEIGHBOUR_SILENT = "neighbour_silent"  # the vehicle's neighbour link carries nothing, both ways,
+                                           # for ``for_s`` seconds (a radio out of range; its session
+                                           # and liveliness token stay): offline only
+
+
+TIMED_FAULTS = (FaultKind.AUTOPILOT_SILENT, FaultKind.NEIGHBOUR_SILENT)
+"""fault kinds that last ``for_s`` seconds"""
 
 
 @dataclass(frozen=True)
@@ -575,10 +582,10 @@ def fault_entry(value: Any) -> dict:
     kinds = [k.value for k in FaultKind]
     entry = {"kind": choice(*kinds)(value.get("kind")), "vehicle": integer(ge=1)(value.get("vehicle")),
              "at_s": number(ge=0)(value.get("at_s"))}
-    if entry["kind"] == FaultKind.AUTOPILOT_SILENT:
+    if entry["kind"] in TIMED_FAULTS:
         entry["for_s"] = number(gt=0)(value.get("for_s"))
     elif "for_s" in value:
-        raise _Invalid(f"for_s applies to {FaultKind.AUTOPILOT_SILENT.value} only")
+        raise _Invalid(f"for_s applies to {' and '.join(k.value for k in TIMED_FAULTS)} only")
     return entry
 
 
@@ -587,7 +594,7 @@ fault_entry.json_schema = {
     "properties": {"kind": {"enum": [k.value for k in FaultKind]}, "vehicle": {"type": "integer", "minimum": 1},
                    "at_s": {"type": "number", "minimum": 0},
                    "for_s": {"type": "number", "exclusiveMinimum": 0,
-                             "description": f"{FaultKind.AUTOPILOT_SILENT.value} only"}}}
+                             "description": f"{' and '.join(k.value for k in TIMED_FAULTS)} only"}}}
 
 
 def integer(*, ge: int | None = None, le: int | None = None) -> Callable[[Any], int]:

@@ -10,7 +10,7 @@ the GCS port 14550, PX4-style (HEARTBEAT, ATTITUDE[_QUATERNION], LOCAL_POSITION_
 Vehicles placed in the air are frozen until the release: the instant every vehicle is armed and
 in OFFBOARD, or a COMMAND_LONG MAV_CMD_USER_1 (31010) with param1 = 1 to any vehicle. That
 instant is mission time zero; each vehicle then sends NAMED_VALUE_INT "REL_MS" (value = the
-release time in the time_boot_ms clock) at 10 Hz. Details: sim_plant/plant.py.
+release time in the time_boot_ms clock) at 100 Hz for a second, then 10 Hz. Details: sim_plant/plant.py.
 
 SIGUSR1 means "the launcher died": ``blf-fleet run`` makes it the plant's parent-death signal
 (PR_SET_PDEATHSIG; the companions get SIGTERM at the same instant and hand their vehicles to

@@ -271,6 +271,13 @@ class MemoryNetwork:
         self.alive: set[int] = set()
         self.buses: dict[int, MemoryBus] = {}
         self.start: MissionStart | None = None
+        self.silent_until_s: dict[int, float] = {}   # vehicle -> its link carries nothing until then [s]
+        self.silenced = 0                             # records lost to a silent link
+
+    def silence(self, vehicle_id: int, until_s: float) -> None:
+        """Nothing to or from ``vehicle_id`` passes until plant time ``until_s`` (a radio out of
+        range: its liveliness stays)."""
+        self.silent_until_s[vehicle_id] = until_s
 
     def bus(self, vehicle_id: int, neighbour_ids, neighbour_timeout_s: float,
             plausibility: Plausibility | None = None) -> MemoryBus:
@@ -282,7 +289,11 @@ class MemoryNetwork:
     def send(self, sender_id: int, record: bytes, receivers, plan: bool = False) -> None:
         """Queue ``record`` (a state record, or with ``plan`` a plans.Plan record) to ``receivers``."""
         now = self.clock()
+        silent = self.silent_until_s
         for receiver in receivers:
+            if silent and (now < silent.get(sender_id, -math.inf) or now < silent.get(receiver, -math.inf)):
+                self.silenced += 1
+                continue
             self.link.send(now, (receiver, sender_id, record, plan))
 
     def deliver_due(self) -> None:

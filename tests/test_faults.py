@@ -129,6 +129,20 @@ def test_status_board_shows_no_breach_or_margin_off_the_formation_and_stops_its_
 SEPARATION_FLOOR_M = 0.4     # paper formation: closest pair 0.5 m, less Omega_z,pair 0.1 m
 
 
+def test_neighbour_link_silent_then_back_every_vehicle_holds_within_the_timeout(tmp_path):
+    mission = load_mission(ROOT / "configs" / "paper_3quads.yaml")
+    result = simulate(mission, tmp_path, duration_s=5.0,
+                      faults=[FaultConfig(FaultKind.NEIGHBOUR_SILENT, 2, 3.0, 1.0)])
+    assert result.status is FlightStatus.ABORTED
+    lost = {e["vehicle"]: e["t_s"] for e in result.events if e["kind"] == EventKind.NEIGHBOUR_LOST}
+    assert set(lost) == {1, 2, 3}                      # vehicle 2 loses them as they lose it
+    timeout = mission.companion.neighbour_timeout_s
+    assert all(3.0 < t <= 3.0 + timeout + 2 * CONTROL_PERIOD_S for t in lost.values()), lost
+    acks = {e["vehicle"]: e["detail"] for e in result.events if e["kind"] == EventKind.FAILSAFE_ACK}
+    assert sorted(acks) == [1, 2, 3] and all(a.startswith("hold accepted") for a in acks.values())
+    assert report.compute_metrics(tmp_path)["min_separation_after_fault_m"] > SEPARATION_FLOOR_M
+
+
 def test_autopilot_link_silent_the_neighbours_hold_confirmed_and_keep_their_distance(tmp_path):
     mission = load_mission(ROOT / "configs" / "paper_3quads.yaml")
     result = simulate(mission, tmp_path, duration_s=6.0,

@@ -23,7 +23,7 @@ from ..control.feasibility import check_feasibility
 from ..assembly import CONTROLLER_VARIANTS
 from ..control.dmpc import DMPC
 from ..control.formation import COMPENSATED, PAPER, REGULARIZED
-from ..mission import FaultConfig, FaultKind, MissionError, load_mission, mission_from_document
+from ..mission import TIMED_FAULTS, FaultConfig, FaultKind, MissionError, load_mission, mission_from_document
 from ..outdir import REPORT_BYTES, SIM_PARTS, SITL_PARTS, OutputDirError, check_output_dir, estimated_bytes
 from ..protocol import COMPANION_PORT_BASE
 from ..runlog import CONFIG_FILE, EventKind, FlightStatus, figure
@@ -115,7 +115,8 @@ def _fleet_parser() -> argparse.ArgumentParser:
     sim.add_argument("--fault", action="append", default=[], metavar="KIND:VEHICLE@T[+S]",
                      help="inject a fault at mission time T [s]: companion_dies:2@8 (vehicle 2's companion "
                           "stops dead, as a SIGKILL), autopilot_silent:1@5+2 (vehicle 1's autopilot link "
-                          "carries nothing for 2 s); repeat for more")
+                          "carries nothing for 2 s), neighbour_silent:2@8+1 (vehicle 2's neighbour link "
+                          "carries nothing for 1 s, both ways); repeat for more")
     sim.add_argument("--neighbour-delay", type=float, default=None, metavar="S",
                      help="extra delay of every neighbour record [s] (default: simulation.neighbour_link.delay_s)")
     sim.add_argument("--neighbour-drop", type=float, default=None, metavar="P",
@@ -223,10 +224,11 @@ def parse_fault(text: str, mission) -> FaultConfig:
     kind, vehicle, at_s = FaultKind(match.group(1)), int(match.group(2)), float(match.group(3))
     if vehicle not in mission.vehicle_ids:
         raise ValueError(f"--fault {text!r}: no vehicle {vehicle} in the mission")
-    if (kind is FaultKind.AUTOPILOT_SILENT) != (match.group(4) is not None):
-        raise ValueError(f"--fault {text!r}: +S (a duration) goes with {FaultKind.AUTOPILOT_SILENT.value} only")
+    if (kind in TIMED_FAULTS) != (match.group(4) is not None):
+        raise ValueError(f"--fault {text!r}: +S (a duration) goes with {' and '.join(k.value for k in TIMED_FAULTS)} "
+                         "only")
     for_s = float(match.group(4)) if match.group(4) is not None else math.inf
-    if kind is FaultKind.AUTOPILOT_SILENT and not for_s > 0:
+    if kind in TIMED_FAULTS and not for_s > 0:
         raise ValueError(f"--fault {text!r}: the duration must be > 0")
     return FaultConfig(kind, vehicle, at_s, for_s)
 
@@ -363,6 +365,10 @@ def _run(args) -> int:
     refusal = _neighbour_loss_refusal(args, mission)
     if refusal is not None:
         error(refusal)
+        return EXIT_BAD_INPUT
+    if any(f.kind is FaultKind.NEIGHBOUR_SILENT for f in mission.simulation.faults):
+        error(f"{args.config}: simulation.faults: neighbour_silent is offline only (blf-fleet simulate); for real "
+              "processes see --neighbour-loss-kernel")
         return EXIT_BAD_INPUT
     if args.vehicles_per_process != 1 and any(f.kind is FaultKind.COMPANION_DIES for f in mission.simulation.faults):
         error(f"{args.config}: simulation.faults: companion_dies kills its vehicle's companion process: "

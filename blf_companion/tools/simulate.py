@@ -14,7 +14,9 @@ fault gives the same fail-safe events. Per attitude period (plant time):
 Neighbour records therefore reach a step as old as the staggering makes them (up to one control
 period), plus the mission's ``simulation.neighbour_link.delay_s``. Faults (``simulation.faults`` or ``faults=``) strike at
 mission time: ``companion_dies`` (no setpoints, no records, token gone, no summary: as a
-SIGKILL), ``autopilot_silent`` (the link carries nothing, both ways, for ``for_s``).
+SIGKILL), ``autopilot_silent`` (the link carries nothing, both ways, for ``for_s``),
+``neighbour_silent`` (the vehicle's neighbour records, to and from it, lost for ``for_s``; its
+liveliness stays).
 
 Deterministic: the same mission and seed give byte-identical controller/plant CSVs and
 run.json (nothing is timed: the compute-time and latency columns are NaN; time the step with
@@ -231,6 +233,9 @@ def _inject(fault: FaultConfig, world: LockstepWorld, flight: VehicleFlight, k: 
         flight.csv.close()                           # what it flushed survives; no summary
         flight.bus.close()
         outcomes[fault.vehicle] = (KILLED_EXIT, {})
+    elif fault.kind is FaultKind.NEIGHBOUR_SILENT:
+        detail = f"neighbour link silent for {fault.for_s:g} s"
+        world.network.silence(fault.vehicle, world.t + fault.for_s)
     else:
         detail = f"autopilot link silent for {fault.for_s:g} s"
         world.links[k].silence(world.t + fault.for_s)
