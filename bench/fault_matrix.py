@@ -106,6 +106,8 @@ def outcome(run_dir: Path) -> tuple:
             ack = (e["t_s"], e["detail"])
         by_vehicle[e["vehicle"]] = (first, ack)
     statuses = {s["vehicle"]: s["status"] for s in map(_read_json, sorted(run_dir.glob("companion_*.json"))) if s}
+    statuses.update({e["vehicle"]: e["detail"].split(": refusing", 1)[0] for e in events      # why it refused
+                     if e["kind"] == "finish" and e["detail"].startswith("refused: ")})
     parts = [metrics["status"]]
     for v in sorted(set(by_vehicle) | set(statuses)):
         first, ack = by_vehicle.get(v, (None, None))
