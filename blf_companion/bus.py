@@ -48,6 +48,7 @@ STATE_RING_CAPACITY = 64  # per neighbour: newest samples zenoh keeps between tw
 STATE_POLL_S = 0.005  # wait_for re-reads the state rings this often [s]
 
 _FLEET_NAME = re.compile(r"[A-Za-z0-9_-]+")  # no '/', '*', '$', '?', '#': one plain key chunk
+_LINK_RELIABILITY = re.compile(r"\?(?:[^#]*;)?rel=([01])")  # zenoh endpoint metadata: tcp/h:p?rel=1;prio=...
 
 
 def state_key(fleet: str, vehicle_id: int | str) -> str:
@@ -100,7 +101,19 @@ def build_zenoh_config(config: BusConfig) -> zenoh.Config:
         zconfig.insert_json5("connect/endpoints", json.dumps(list(config.connect)))
     if config.multicast_scouting is not None:
         zconfig.insert_json5("scouting/multicast/enabled", json.dumps(config.multicast_scouting))
+    links = links_per_peer([*config.listen, *config.connect])
+    if links > json.loads(zconfig.get_json("transport/unicast/max_links")):
+        zconfig.insert_json5("transport/unicast/max_links", json.dumps(links))
     return zconfig
+
+
+def links_per_peer(endpoints: Iterable[str]) -> int:
+    """How many links Zenoh's multi-link transport needs to one peer for ``endpoints``: one per
+    link reliability they name (endpoint metadata ``?rel=1`` reliable, ``?rel=0`` best effort;
+    zenoh routes each message over the link whose reliability matches the message's), else 1.
+    Zenoh admits only ``transport/unicast/max_links`` links per peer (default 1), so
+    :func:`build_zenoh_config` raises it to this."""
+    return max(1, len({m.group(1) for e in endpoints if (m := _LINK_RELIABILITY.search(e))}))
 
 
 def _on_network_thread(callback: Callable) -> zenoh.handlers.Callback:
@@ -216,6 +229,10 @@ class NeighbourBus:
             congestion_control=zenoh.CongestionControl.DROP,  # never block the control loop
             priority=zenoh.Priority.REAL_TIME,
             express=False,  # batched by zenoh per session (one shared by a process's vehicles)
+            # The next record follows one control step later: over a multi-link session (tcp+udp) it takes the
+            # best-effort link, lost for good if lost, as on a radio, while declarations, liveliness
+            # and queries keep the reliable one. Over a single link it travels as before.
+            reliability=zenoh.Reliability.BEST_EFFORT,
         )
         self._token = session.liveliness().declare_token(alive_key(self.fleet, self.vehicle_id))
         # Undeclared in reverse on close() of a shared session: the token first.

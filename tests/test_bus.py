@@ -229,6 +229,15 @@ def test_config_without_file_listens_only_where_told():
     assert json.loads(config.get_json("scouting/multicast/enabled")) is False
 
 
+def test_endpoints_with_one_link_per_reliability_get_a_link_each_from_zenoh():
+    multi = build_zenoh_config(BusConfig(listen=["tcp/127.0.0.1:7447?rel=1", "udp/127.0.0.1:7447?rel=0"],
+                                         connect=["tcp/127.0.0.1:7448?rel=1", "udp/127.0.0.1:7448?prio=0-7;rel=0"]))
+    assert json.loads(multi.get_json("transport/unicast/max_links")) == 2
+    for endpoints in (["tcp/127.0.0.1:7447"], ["tcp/127.0.0.1:7447?rel=1", "tcp/127.0.0.1:7448?rel=1"]):
+        single = build_zenoh_config(BusConfig(connect=endpoints))
+        assert json.loads(single.get_json("transport/unicast/max_links")) == 1   # zenoh's default, kept
+
+
 def test_secure_example_is_passed_through():
     original = zenoh.Config.from_file(str(SECURE_EXAMPLE))  # zenoh rejects unknown keys
     overridden = build_zenoh_config(

@@ -11,6 +11,8 @@ from pathlib import Path
 import pytest
 import yaml
 
+from blf_companion.mission import load_mission
+from blf_companion.runlog import controller_log_path, load_log
 from blf_companion.tools import netns
 from blf_companion.tools.cli import fleet
 
@@ -30,7 +32,7 @@ r = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
 r.setsockopt(socket.SOL_SOCKET, 33, 1 << 23)                  # SO_RCVBUFFORCE: hold them all
 r.bind(("127.0.0.1", 0))
 port = r.getsockname()[1]
-netns.install([7], [port], 0.5)
+netns.install([7], [port], 0.5, protocol="udp")
 send = ("import socket; s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)\n"
         "for _ in range({n}): s.sendto(b'{tag}', ('127.0.0.1', %d))" % port)
 subprocess.run([sys.executable, "-c", send.format(n=1000, tag="v")], group=netns.vehicle_gid(7), check=True)
@@ -89,6 +91,35 @@ def test_paper_mission_with_a_fifth_of_the_zenoh_packets_dropped_completes_or_ho
         assert metrics["min_separation_m"] > SEPARATION_FLOOR_M
 
 
+@needs_kernel_loss
+def test_with_records_over_udp_a_fifth_of_them_lost_the_paper_mission_completes(tmp_path):
+    # tcp+udp: the session, declarations and liveliness over TCP, the records (best effort) over
+    # UDP, and only the UDP packets dropped. The records did take the lossy link (the kernel saw
+    # about one packet per record and neighbour), a fifth were lost, and no neighbour was.
+    raw = yaml.safe_load(PAPER.read_text())
+    raw["duration_s"] = 6.0
+    mission_path = tmp_path / "paper_6s.yaml"
+    mission_path.write_text(yaml.safe_dump(raw, sort_keys=False))
+    mission = load_mission(mission_path)
+    out = tmp_path / "run"
+    done = subprocess.run([sys.executable, "-m", "blf_companion.tools.cli", "run", str(mission_path), "--out", str(out),
+                           "--quiet", "--no-compare", "--port-base", "29640", "--zenoh-transport", "tcp+udp",
+                           "--neighbour-loss-kernel", "0.2"], capture_output=True, text=True, timeout=240, cwd=ROOT)
+    info = json.loads((out / "run.json").read_text())
+    assert info["neighbour_loss_kernel"]["protocol"] == "udp"
+    packets = info["neighbour_loss_kernel"]["packets"]
+    for vid in mission.vehicle_ids:
+        steps = len(load_log(controller_log_path(out, vid)))           # one record per control step
+        records = steps * len(mission.neighbours(vid))                  # to each neighbour
+        assert packets[str(vid)]["sent"] > 0.9 * records                # they went over UDP, not TCP
+    sent, dropped = (sum(p[k] for p in packets.values()) for k in ("sent", "dropped"))
+    assert 0.15 < dropped / sent < 0.25                           # P = 0.2 (±6 sigma at 3000 packets)
+    assert [e for e in info["events"] if e["kind"] == "neighbour_lost"] == []
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert done.returncode == 0 and metrics["status"] == "completed", done.stderr
+    assert metrics["min_barrier_margin"] > 0 and metrics["min_separation_m"] > SEPARATION_FLOOR_M
+
+
 def test_kernel_loss_is_refused_in_one_line_where_it_cannot_be_had(tmp_path, capsys, monkeypatch):
     assert fleet(["run", str(PAPER), "--out", str(tmp_path / "a"), "--neighbour-loss-kernel", "1.5"]) == 2
     assert capsys.readouterr().err.strip() == "blf-fleet: --neighbour-loss-kernel must be in [0, 1)"
@@ -96,3 +127,19 @@ def test_kernel_loss_is_refused_in_one_line_where_it_cannot_be_had(tmp_path, cap
     assert fleet(["run", str(PAPER), "--out", str(tmp_path / "b"), "--neighbour-loss-kernel", "0.2"]) == 2
     lines = capsys.readouterr().err.strip().splitlines()
     assert lines == ["blf-fleet: --neighbour-loss-kernel needs root (a private network namespace and nftables rules)"]
+
+
+def test_the_multi_link_transport_is_refused_behind_a_router_or_over_a_vehicles_own_zenoh_config(tmp_path, capsys):
+    rings = ROOT / "configs" / "rings_10quads.yaml"                # 10 vehicles: a router, not the mesh
+    assert fleet(["run", str(rings), "--out", str(tmp_path / "a"), "--zenoh-transport", "tcp+udp"]) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [
+        "blf-fleet: --zenoh-transport tcp+udp needs the mesh of peers (at most 5 vehicles; 10 fly behind a router)"]
+    raw = yaml.safe_load(PAPER.read_text())
+    raw["vehicles"][1]["zenoh"] = {"config_file": str(ROOT / "configs" / "zenoh_secure_example.json5")}
+    secured = tmp_path / "secured.yaml"
+    secured.write_text(yaml.safe_dump(raw, sort_keys=False))
+    assert fleet(["run", str(secured), "--out", str(tmp_path / "b"), "--zenoh-transport", "tcp+udp"]) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [
+        f"blf-fleet: --zenoh-transport tcp+udp brings its own Zenoh config; vehicle {raw['vehicles'][1]['id']} "
+        "has zenoh.config_file set"]
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()   # nothing started or written

@@ -314,10 +314,14 @@ def _comparison_variant(variant: str, mission_variant: str) -> str:
 
 def _add_neighbour_link_flags(run: argparse.ArgumentParser) -> None:
     """``blf-fleet run``'s neighbour-link flags: Zenoh's transport and kernel-level loss."""
-    run.add_argument("--zenoh-transport", choices=("tcp", "udp"), default="tcp",
+    from .fleet import ZENOH_TRANSPORTS
+    run.add_argument("--zenoh-transport", choices=tuple(ZENOH_TRANSPORTS), default="tcp",
                      help="Zenoh's links between the vehicles, on 127.0.0.1: tcp (default; a lost "
-                          "segment is sent again, late) or udp (unicast datagrams: a lost one is gone, "
-                          "as on a radio)")
+                          "segment is sent again, late), udp (unicast datagrams: a lost one is gone, "
+                          "as on a radio, declarations and liveliness tokens too) or tcp+udp (Zenoh "
+                          "multi-link, up to 5 vehicles: the session, declarations, liveliness and "
+                          "queries over TCP, the neighbour records over UDP; --neighbour-loss-kernel "
+                          "then drops only the UDP packets: record loss)")
     run.add_argument("--neighbour-loss-kernel", type=float, default=None, metavar="P",
                      help="fly the fleet in a private network namespace (its own loopback; the host's "
                           "network and firewall untouched) where the kernel (nftables, numgen random) "
@@ -327,10 +331,12 @@ def _add_neighbour_link_flags(run: argparse.ArgumentParser) -> None:
 
 
 def _neighbour_loss_refusal(args, mission) -> str | None:
-    """Why ``--neighbour-loss-kernel`` cannot be honoured (one line), or None."""
+    """Why ``--zenoh-transport`` or ``--neighbour-loss-kernel`` cannot be honoured (one line), or None."""
     from . import netns
-    if args.neighbour_loss_kernel is None:
-        return None
+    from .fleet import transport_refusal
+    why = transport_refusal(args.zenoh_transport, mission)
+    if why is not None or args.neighbour_loss_kernel is None:
+        return why
     if not 0.0 <= args.neighbour_loss_kernel < 1.0:
         return "--neighbour-loss-kernel must be in [0, 1)"
     why = netns.unavailable()

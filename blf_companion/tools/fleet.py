@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import ctypes
 import functools
+import json
 import math
 import signal
 import socket
@@ -165,7 +166,8 @@ class FleetPlan:
     """the router's TCP port on 127.0.0.1 (None: a mesh of peers)"""
     network: dict = field(default_factory=dict)
     """what binds which UDP port on 127.0.0.1: {"companions": {id: port}, "plant": {id: port}},
-    plus "gcs" (the port the plant streams to) and "zenoh" (id or "router" -> endpoint)"""
+    plus "gcs" (the port the plant streams to), "zenoh" (id or "router" -> the endpoint of the Zenoh
+    session) and, with a multi-link transport, "zenoh_records" (id -> the records' endpoint)"""
 
 
     @property
@@ -197,31 +199,83 @@ def _wait_for_router(plan: FleetPlan, timeout_s: float = ROUTER_START_TIMEOUT_S)
             pass
 
 
+ZENOH_TRANSPORTS = {
+    # --zenoh-transport -> the links from one vehicle to each other: (protocol, endpoint metadata)
+    "tcp": (("tcp", ""),),
+    "udp": (("udp", ""),),
+    "tcp+udp": (("tcp", "?rel=1"), ("udp", "?rel=0")),
+}
+"""Zenoh's links between the vehicles (see ``blf-fleet run --help``). "tcp+udp" is Zenoh's
+multi-link transport: each message takes the link of its reliability (bus.links_per_peer), so
+declarations, liveliness, queries and the mission start go over TCP and the neighbour records
+(published best effort) over UDP."""
+MULTILINK_CONFIG_FILE = "zenoh_multilink.json5"
+MULTILINK_ZENOH_CONFIG = {
+    # The companions' Zenoh config with a multi-link transport (the run folder's
+    # MULTILINK_CONFIG_FILE). A link's handshake is four messages; over a lossy UDP link one is
+    # lost often (at 20 % loss, 59 % of the attempts), and Zenoh's defaults (10 s handshake
+    # timeout, retries from 1 s) would leave the records on the TCP link (a message takes any
+    # link when none of its reliability is up) for many seconds: on loopback 0.5 s is ample.
+    "transport": {"unicast": {"open_timeout": 500, "accept_timeout": 500}},                     # [ms]
+    "connect": {"retry": {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2}},
+    "scouting": {"multicast": {"enabled": False}},   # explicit loopback endpoints only
+}
+
+
+def transport_refusal(transport: str, mission: Mission) -> str | None:
+    """Why ``--zenoh-transport transport`` cannot carry ``mission``'s fleet (one line), or None.
+    A multi-link transport needs the mesh of peers (the router's clients hold one link) and
+    gives the companions its own Zenoh config (MULTILINK_ZENOH_CONFIG), which must not replace
+    a vehicle's (TLS, authentication, access control)."""
+    if len(ZENOH_TRANSPORTS[transport]) == 1:
+        return None
+    if len(mission.vehicles) > MESH_MAX_VEHICLES:
+        return (f"--zenoh-transport {transport} needs the mesh of peers (at most {MESH_MAX_VEHICLES} "
+                f"vehicles; {len(mission.vehicles)} fly behind a router)")
+    configured = [v.id for v in mission.vehicles if v.zenoh.config_file]
+    if configured:
+        return (f"--zenoh-transport {transport} brings its own Zenoh config; vehicle "
+                f"{configured[0]} has zenoh.config_file set")
+    return None
+
+
 def plan_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: float,
                port_base: int, vehicles_per_process: int = 1, key_file: Path | None = None,
                transport: str = "tcp") -> FleetPlan:
     """The processes of a run: Zenoh layout, the plant (SITL missions) and the companions (one
     process per vehicle; with a router, up to ``vehicles_per_process`` vehicles per process).
     ``key_file``: the run's key, signing MAVLink (plant and companions) and authenticating the
-    neighbour records (None: unsigned). ``transport``: Zenoh's link protocol on 127.0.0.1,
-    "tcp" or "udp" (unicast datagrams: a lost one is not sent again)."""
+    neighbour records (None: unsigned). ``transport``: Zenoh's links on 127.0.0.1, a key of
+    ZENOH_TRANSPORTS (a multi-link one only for the mesh: see transport_refusal)."""
     python = sys.executable
     ids = mission.vehicle_ids
-    ports = free_tcp_ports(len(ids) + 1, socket.SOCK_DGRAM if transport == "udp" else socket.SOCK_STREAM)
+    links = ZENOH_TRANSPORTS[transport]
+    ports = {protocol: free_tcp_ports(len(ids) + 1, socket.SOCK_DGRAM if protocol == "udp" else socket.SOCK_STREAM)
+             for protocol, _ in links}
+    session_protocol = links[0][0]
     router = None
     if len(ids) > MESH_MAX_VEHICLES:
-        router_endpoint = f"{transport}/127.0.0.1:{ports[-1]}"
+        router_endpoint = f"{session_protocol}/127.0.0.1:{ports[session_protocol][-1]}"
         router = Child("router", [python, "-m", "blf_companion.tools.router", "--listen", router_endpoint],
                        run_dir / "router.log")
         zenoh_args = {vid: ["--zenoh-connect", router_endpoint, "--zenoh-mode", "client"] for vid in ids}
         watch = BusConfig(connect=[router_endpoint], mode="client")
+        network: dict = {"zenoh": {"router": router_endpoint}}
     else:
-        endpoints = {vid: f"{transport}/127.0.0.1:{port}" for vid, port in zip(ids, ports)}
-        zenoh_args = {vid: ["--zenoh-listen", endpoints[vid]]
-                      + [a for j in ids if j != vid for a in ("--zenoh-connect", endpoints[j])] for vid in ids}
-        watch = BusConfig(connect=list(endpoints.values()), mode="peer")
+        endpoints = {vid: [f"{protocol}/127.0.0.1:{ports[protocol][k]}{tag}" for protocol, tag in links]
+                     for k, vid in enumerate(ids)}
+        zenoh_args = {vid: [a for e in endpoints[vid] for a in ("--zenoh-listen", e)]
+                      + [a for j in ids if j != vid for e in endpoints[j] for a in ("--zenoh-connect", e)]
+                      for vid in ids}
+        # The launcher only asks (queries: reliable), so it joins over the session's link alone.
+        watch = BusConfig(connect=[e[0] for e in endpoints.values()], mode="peer")
+        network = {"zenoh": {vid: e[0] for vid, e in endpoints.items()}}
+        if len(links) > 1:
+            network["zenoh_records"] = {vid: e[1] for vid, e in endpoints.items()}
+            config_file = run_dir / MULTILINK_CONFIG_FILE
+            config_file.write_text(json.dumps(MULTILINK_ZENOH_CONFIG, indent=2) + "\n")
+            zenoh_args = {vid: [*a, "--zenoh-config", str(config_file)] for vid, a in zenoh_args.items()}
     key_args = [] if key_file is None else ["--signing-key-file", str(key_file)]
-    network: dict = {"zenoh": {"router": router_endpoint} if router else endpoints}
     plant = None
     urls = {v.id: v.autopilot_url for v in mission.vehicles}
     if mission.autopilots == "sitl":
@@ -251,7 +305,7 @@ def plan_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: fl
                              *key_args],
                       run_dir / f"{name.replace(' ', '_')}.out")
         companions.update(dict.fromkeys(group, child))
-    return FleetPlan(router, plant, companions, watch, router_port=ports[-1] if router else None,
+    return FleetPlan(router, plant, companions, watch, router_port=ports[session_protocol][-1] if router else None,
                      network=network)
 
 
@@ -546,13 +600,16 @@ def run_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: flo
 def impair_neighbours(plan: FleetPlan, probability: float) -> dict:
     """Kernel-level neighbour loss for ``plan`` (already inside its private network namespace):
     each companion runs with its vehicle's group id, and nftables drops that vehicle's Zenoh
-    packets with ``probability`` (netns). Returns run.json's ``neighbour_loss_kernel`` (without
-    its counters)."""
+    packets with ``probability`` (netns): those of the records' link where the transport has one
+    (tcp+udp: the UDP link only, the session's TCP link untouched), else of its only link.
+    Returns run.json's ``neighbour_loss_kernel`` (without its counters)."""
     for vid, child in plan.companions.items():
         child.gid = netns.vehicle_gid(vid)
-    ports = [int(endpoint.rsplit(":", 1)[1]) for endpoint in plan.network["zenoh"].values()]
-    netns.install(list(plan.companions), ports, probability)
-    return {"probability": probability, "zenoh_ports": ports}
+    endpoints = list(plan.network.get("zenoh_records", plan.network["zenoh"]).values())
+    protocol = endpoints[0].partition("/")[0]
+    ports = [int(endpoint.partition("?")[0].rsplit(":", 1)[1]) for endpoint in endpoints]
+    netns.install(list(plan.companions), ports, probability, protocol=protocol)
+    return {"probability": probability, "protocol": protocol, "zenoh_ports": ports}
 
 
 def _fleet_status(plan: FleetPlan, run_dir: Path, events: list) -> str:

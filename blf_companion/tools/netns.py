@@ -15,7 +15,10 @@ vehicle and per packet:
 
 Over Zenoh's TCP links a lost segment is retransmitted (fast retransmit after three duplicate
 ACKs, else after the RTO, 200 ms at least on Linux), so loss turns into late, bunched records;
-over UDP links (``--zenoh-transport udp``) a lost datagram is gone, as on a radio.
+over UDP links (``--zenoh-transport udp``) a lost datagram is gone, as on a radio, but so are
+Zenoh's declarations and liveliness tokens sent over them. With ``--zenoh-transport tcp+udp``
+(Zenoh's multi-link: the session and its declarations over TCP, the neighbour records, published
+best effort, over UDP) only the UDP packets are dropped: the loss is record loss.
 
 Needs root (CAP_SYS_ADMIN for unshare, CAP_NET_ADMIN for nft) and the ``nft`` command;
 :func:`unavailable` says why not, in one line.
@@ -69,9 +72,10 @@ def enter_private_network() -> None:
         fcntl.ioctl(s, SIOCSIFFLAGS, struct.pack("16sh", b"lo", flags | IFF_UP))
 
 
-def ruleset(vehicle_ids, zenoh_ports, probability: float) -> str:
-    """The nftables table (``nft -f`` syntax): each vehicle's Zenoh packets marked on output and
-    dropped with ``probability`` on input; named counters per vehicle."""
+def ruleset(vehicle_ids, zenoh_ports, probability: float, *, protocol: str) -> str:
+    """The nftables table (``nft -f`` syntax): each vehicle's Zenoh packets (``protocol``, "tcp"
+    or "udp", to or from one of ``zenoh_ports``) marked on output and dropped with
+    ``probability`` on input; named counters per vehicle."""
     ports = ", ".join(str(p) for p in sorted(zenoh_ports))
     threshold = round(probability * RESOLUTION)
     lines = [f"table inet {TABLE} {{"]
@@ -80,7 +84,8 @@ def ruleset(vehicle_ids, zenoh_ports, probability: float) -> str:
     for v in vehicle_ids:
         gid = vehicle_gid(v)
         for direction in ("dport", "sport"):
-            lines.append(f"    meta skgid {gid} th {direction} {{ {ports} }} meta mark set {gid} counter name sent_{v}")
+            lines.append(f"    meta skgid {gid} meta l4proto {protocol} th {direction} {{ {ports} }} "
+                         f"meta mark set {gid} counter name sent_{v}")
     lines.append("  }")
     lines.append("  chain drop_in { type filter hook input priority 0; policy accept;")
     lines += [f"    meta mark {vehicle_gid(v)} numgen random mod {RESOLUTION} < {threshold} counter name dropped_{v} drop"
@@ -89,9 +94,9 @@ def ruleset(vehicle_ids, zenoh_ports, probability: float) -> str:
     return "\n".join(lines) + "\n"
 
 
-def install(vehicle_ids, zenoh_ports, probability: float) -> None:
+def install(vehicle_ids, zenoh_ports, probability: float, *, protocol: str) -> None:
     """Load :func:`ruleset` into this namespace's nftables; raises KernelLossError with nft's message."""
-    done = subprocess.run(["nft", "-f", "-"], input=ruleset(vehicle_ids, zenoh_ports, probability),
+    done = subprocess.run(["nft", "-f", "-"], input=ruleset(vehicle_ids, zenoh_ports, probability, protocol=protocol),
                           capture_output=True, text=True)
     if done.returncode != 0:
         raise KernelLossError(f"nft refused the rules: {done.stderr.strip().splitlines()[0]}")
