@@ -106,7 +106,7 @@ def test_with_records_over_udp_a_fifth_of_them_lost_the_paper_mission_completes(
                            "--quiet", "--no-compare", "--port-base", "29640", "--zenoh-transport", "tcp+udp",
                            "--neighbour-loss-kernel", "0.2"], capture_output=True, text=True, timeout=240, cwd=ROOT)
     info = json.loads((out / "run.json").read_text())
-    assert info["neighbour_loss_kernel"]["protocol"] == "udp"
+    assert info["neighbour_loss_kernel"]["protocol"] == "udp" and info["neighbour_loss_kernel"]["data_only"]
     packets = info["neighbour_loss_kernel"]["packets"]
     for vid in mission.vehicle_ids:
         steps = len(load_log(controller_log_path(out, vid)))           # one record per control step

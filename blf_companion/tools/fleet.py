@@ -212,12 +212,10 @@ declarations, liveliness, queries and the mission start go over TCP and the neig
 MULTILINK_CONFIG_FILE = "zenoh_multilink.json5"
 MULTILINK_ZENOH_CONFIG = {
     # The companions' Zenoh config with a multi-link transport (the run folder's
-    # MULTILINK_CONFIG_FILE). A link's handshake is four messages; over a lossy UDP link one is
-    # lost often (at 20 % loss, 59 % of the attempts), and Zenoh's defaults (10 s handshake
-    # timeout, retries from 1 s) would leave the records on the TCP link (a message takes any
-    # link when none of its reliability is up) for many seconds: on loopback 0.5 s is ample.
-    "transport": {"unicast": {"open_timeout": 500, "accept_timeout": 500}},                     # [ms]
-    "connect": {"retry": {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2}},
+    # MULTILINK_CONFIG_FILE). A message takes any link when none of its reliability is up, so
+    # until a vehicle's UDP links are up its records go over TCP: a vehicle that connects before
+    # its neighbour listens retries after 0.1 s, not Zenoh's 1 s doubling to 4 s.
+    "connect": {"retry": {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2}},   # [ms]
     "scouting": {"multicast": {"enabled": False}},   # explicit loopback endpoints only
 }
 
@@ -600,16 +598,18 @@ def run_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: flo
 def impair_neighbours(plan: FleetPlan, probability: float) -> dict:
     """Kernel-level neighbour loss for ``plan`` (already inside its private network namespace):
     each companion runs with its vehicle's group id, and nftables drops that vehicle's Zenoh
-    packets with ``probability`` (netns): those of the records' link where the transport has one
-    (tcp+udp: the UDP link only, the session's TCP link untouched), else of its only link.
-    Returns run.json's ``neighbour_loss_kernel`` (without its counters)."""
+    packets with ``probability`` (netns): where the transport has a records' link (tcp+udp), that
+    link's data datagrams only (the records; its handshake and keep-alives, and the session's TCP
+    link, untouched), else every packet of its only link. Returns run.json's
+    ``neighbour_loss_kernel`` (without its counters)."""
     for vid, child in plan.companions.items():
         child.gid = netns.vehicle_gid(vid)
     endpoints = list(plan.network.get("zenoh_records", plan.network["zenoh"]).values())
     protocol = endpoints[0].partition("/")[0]
     ports = [int(endpoint.partition("?")[0].rsplit(":", 1)[1]) for endpoint in endpoints]
-    netns.install(list(plan.companions), ports, probability, protocol=protocol)
-    return {"probability": probability, "protocol": protocol, "zenoh_ports": ports}
+    data_only = "zenoh_records" in plan.network
+    netns.install(list(plan.companions), ports, probability, protocol=protocol, data_only=data_only)
+    return {"probability": probability, "protocol": protocol, "data_only": data_only, "zenoh_ports": ports}
 
 
 def _fleet_status(plan: FleetPlan, run_dir: Path, events: list) -> str:

@@ -18,7 +18,8 @@ ACKs, else after the RTO, 200 ms at least on Linux), so loss turns into late, bu
 over UDP links (``--zenoh-transport udp``) a lost datagram is gone, as on a radio, but so are
 Zenoh's declarations and liveliness tokens sent over them. With ``--zenoh-transport tcp+udp``
 (Zenoh's multi-link: the session and its declarations over TCP, the neighbour records, published
-best effort, over UDP) only the UDP packets are dropped: the loss is record loss.
+best effort, over UDP) only the UDP link's data datagrams are dropped (``data_only``): the loss
+is record loss, and the UDP link itself (handshake, keep-alives) stays up.
 
 Needs root (CAP_SYS_ADMIN for unshare, CAP_NET_ADMIN for nft) and the ``nft`` command;
 :func:`unavailable` says why not, in one line.
@@ -39,6 +40,7 @@ SIOCGIFFLAGS, SIOCSIFFLAGS, IFF_UP = 0x8913, 0x8914, 0x1
 GID_BASE = 0x7B1F0000         # vehicle i's companion runs with group id GID_BASE + i (also its packets' mark)
 TABLE = "blf_loss"
 RESOLUTION = 10000            # the drop probability in steps of 1 / RESOLUTION
+ZENOH_DATA_IDS = (0x05, 0x06)  # Zenoh transport message ids FRAME and FRAGMENT (zenoh-protocol transport::id)
 
 
 class KernelLossError(RuntimeError):
@@ -72,11 +74,17 @@ def enter_private_network() -> None:
         fcntl.ioctl(s, SIOCSIFFLAGS, struct.pack("16sh", b"lo", flags | IFF_UP))
 
 
-def ruleset(vehicle_ids, zenoh_ports, probability: float, *, protocol: str) -> str:
+def ruleset(vehicle_ids, zenoh_ports, probability: float, *, protocol: str, data_only: bool = False) -> str:
     """The nftables table (``nft -f`` syntax): each vehicle's Zenoh packets (``protocol``, "tcp"
     or "udp", to or from one of ``zenoh_ports``) marked on output and dropped with
-    ``probability`` on input; named counters per vehicle."""
+    ``probability`` on input; named counters per vehicle.
+
+    ``data_only`` (UDP links): only the datagrams that carry data. A Zenoh UDP datagram is one
+    batch, and its first byte the header of its first transport message, the message id in the
+    low 5 bits (bits 3-7 after the 8-byte UDP header): FRAME or FRAGMENT (ZENOH_DATA_IDS) is
+    data; the link's handshake (INIT, OPEN), KEEP_ALIVE and CLOSE are spared."""
     ports = ", ".join(str(p) for p in sorted(zenoh_ports))
+    data = f" @th,67,5 {{ {', '.join(str(i) for i in ZENOH_DATA_IDS)} }}" if data_only else ""
     threshold = round(probability * RESOLUTION)
     lines = [f"table inet {TABLE} {{"]
     lines += [f"  counter sent_{v} {{ }}\n  counter dropped_{v} {{ }}" for v in vehicle_ids]
@@ -84,7 +92,7 @@ def ruleset(vehicle_ids, zenoh_ports, probability: float, *, protocol: str) -> s
     for v in vehicle_ids:
         gid = vehicle_gid(v)
         for direction in ("dport", "sport"):
-            lines.append(f"    meta skgid {gid} meta l4proto {protocol} th {direction} {{ {ports} }} "
+            lines.append(f"    meta skgid {gid} meta l4proto {protocol} th {direction} {{ {ports} }}{data} "
                          f"meta mark set {gid} counter name sent_{v}")
     lines.append("  }")
     lines.append("  chain drop_in { type filter hook input priority 0; policy accept;")
@@ -94,9 +102,10 @@ def ruleset(vehicle_ids, zenoh_ports, probability: float, *, protocol: str) -> s
     return "\n".join(lines) + "\n"
 
 
-def install(vehicle_ids, zenoh_ports, probability: float, *, protocol: str) -> None:
+def install(vehicle_ids, zenoh_ports, probability: float, *, protocol: str, data_only: bool = False) -> None:
     """Load :func:`ruleset` into this namespace's nftables; raises KernelLossError with nft's message."""
-    done = subprocess.run(["nft", "-f", "-"], input=ruleset(vehicle_ids, zenoh_ports, probability, protocol=protocol),
+    done = subprocess.run(["nft", "-f", "-"], input=ruleset(vehicle_ids, zenoh_ports, probability, protocol=protocol,
+                                                           data_only=data_only),
                           capture_output=True, text=True)
     if done.returncode != 0:
         raise KernelLossError(f"nft refused the rules: {done.stderr.strip().splitlines()[0]}")
