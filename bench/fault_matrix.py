@@ -304,17 +304,20 @@ def skipped(fault: str, why: str) -> Row:
 
 
 def kernel_neighbour_loss(work: Path, mission: Path, port_base: int, at_s: float, loss: float = 0.2) -> Row:
-    """The fleet in a private network namespace, each vehicle's Zenoh packets dropped by the
-    kernel with ``loss`` (blf-fleet run --neighbour-loss-kernel); no other strike."""
+    """The fleet in a private network namespace over Zenoh's multi-link transport (session and
+    declarations over TCP, records over UDP), each vehicle's UDP packets, i.e. its neighbour
+    records, dropped by the kernel with ``loss`` (blf-fleet run --zenoh-transport tcp+udp
+    --neighbour-loss-kernel); no other strike. Expected: completes (exit 0)."""
     from blf_companion.tools import netns
-    name = f"neighbour records {loss:.0%} lost (kernel, Zenoh over TCP)".replace("%", " %")
+    name = f"neighbour records {loss:.0%} lost (kernel, records over UDP)".replace("%", " %")
     why = netns.unavailable()
     if why is not None:
         return skipped(f"SITL: {name}", why)
-    row = sitl(name, work, mission, port_base, None, at_s, 1, flags=("--neighbour-loss-kernel", str(loss)))
+    row = sitl(name, work, mission, port_base, None, at_s, 0,
+               flags=("--zenoh-transport", "tcp+udp", "--neighbour-loss-kernel", str(loss)))
     packets = json.loads((work / name.replace(" ", "_") / "run.json").read_text())["neighbour_loss_kernel"]["packets"]
     sent, dropped = (sum(p.get(k, 0) for p in packets.values()) for k in ("sent", "dropped"))
-    row.did += f" (kernel dropped {dropped} of {sent} Zenoh packets, {dropped / max(sent, 1):.1%})"
+    row.did += f" (kernel dropped {dropped} of {sent} record packets, {dropped / max(sent, 1):.1%})"
     return row
 
 

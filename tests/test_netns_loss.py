@@ -64,6 +64,44 @@ def test_the_kernel_drops_a_vehicles_packets_with_the_probability_and_counts_the
     assert subprocess.run(["nft", "list", "ruleset"], capture_output=True, text=True).stdout == host_rules
 
 
+# data_only: vehicle 7 sends 1000 datagrams that open with a Zenoh FRAME header (id 5; 0x25 with
+# its reliable flag set) and 300 that open with a KEEP_ALIVE header (id 4).
+PROBE_DATA = r"""
+import json, socket, subprocess, sys
+from blf_companion.tools import netns
+netns.enter_private_network()
+r = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+r.setsockopt(socket.SOL_SOCKET, 33, 1 << 23)
+r.bind(("127.0.0.1", 0))
+port = r.getsockname()[1]
+netns.install([7], [port], 0.5, protocol="udp", data_only=True)
+send = ("import socket; s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)\n"
+        "for k in range(1300): s.sendto((b'\\x05', b'\\x25', b'\\x04')[0 if k < 500 else 1 if k < 1000 else 2] + b'rec',"
+        " ('127.0.0.1', %d))" % port)
+subprocess.run([sys.executable, "-c", send], group=netns.vehicle_gid(7), check=True)
+r.setblocking(False)
+got = {"data": 0, "keep_alive": 0}
+try:
+    for _ in range(2000):
+        got["keep_alive" if r.recv(8)[0] == 4 else "data"] += 1
+except BlockingIOError:
+    pass
+print(json.dumps({"received": got, "counters": netns.counters()["7"]}))
+"""
+
+
+@needs_kernel_loss
+def test_with_data_only_the_kernel_drops_zenoh_data_datagrams_and_spares_the_links_own_messages():
+    done = subprocess.run([sys.executable, "-c", PROBE_DATA], capture_output=True, text=True, timeout=60,
+                          cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert done.returncode == 0, done.stderr
+    result = json.loads(done.stdout)
+    counters, received = result["counters"], result["received"]
+    assert counters["sent"] == 1000                               # the data datagrams, both headers
+    assert counters["dropped"] + received["data"] == 1000 and 400 < counters["dropped"] < 600
+    assert received["keep_alive"] == 300                          # never marked, never dropped
+
+
 @needs_kernel_loss
 def test_paper_mission_with_a_fifth_of_the_zenoh_packets_dropped_completes_or_holds_confirmed(tmp_path):
     raw = yaml.safe_load(PAPER.read_text())
@@ -113,7 +151,7 @@ def test_with_records_over_udp_a_fifth_of_them_lost_the_paper_mission_completes(
         records = steps * len(mission.neighbours(vid))                  # to each neighbour
         assert packets[str(vid)]["sent"] > 0.9 * records                # they went over UDP, not TCP
     sent, dropped = (sum(p[k] for p in packets.values()) for k in ("sent", "dropped"))
-    assert 0.15 < dropped / sent < 0.25                           # P = 0.2 (±6 sigma at 3000 packets)
+    assert 0.15 < dropped / sent < 0.25                           # P = 0.2 (±0.05: over 6 sigma from 2600 packets)
     assert [e for e in info["events"] if e["kind"] == "neighbour_lost"] == []
     metrics = json.loads((out / "metrics.json").read_text())
     assert done.returncode == 0 and metrics["status"] == "completed", done.stderr
