@@ -1,8 +1,8 @@
 """How the fleet fares when the kernel drops its neighbour records: blf-fleet run
 --neighbour-loss-kernel P (a private network namespace, nftables ``numgen random`` per vehicle
 and packet), swept over loss and Zenoh transport, on the paper mission. With the transport
-tcp+udp (Zenoh multi-link) the kernel drops only the UDP link's packets, i.e. the neighbour
-records; over tcp or udp, every Zenoh packet.
+tcp+udp (Zenoh multi-link) the kernel drops only the UDP link's data datagrams, i.e. the
+neighbour records; over tcp or udp, every Zenoh packet.
 
 Prints one Markdown table: transport, loss P, the share the kernel actually dropped, the packets
 the kernel saw per record published to a neighbour (about 1 when every record took a lossy link:

@@ -229,9 +229,10 @@ class NeighbourBus:
             congestion_control=zenoh.CongestionControl.DROP,  # never block the control loop
             priority=zenoh.Priority.REAL_TIME,
             express=False,  # batched by zenoh per session (one shared by a process's vehicles)
-            # The next record follows one control step later: over a multi-link session (tcp+udp) it takes the
-            # best-effort link, lost for good if lost, as on a radio, while declarations, liveliness
-            # and queries keep the reliable one. Over a single link it travels as before.
+            # The next record follows one control step later: over a multi-link session (tcp+udp)
+            # the records take the best-effort link, lost for good if lost, as on a radio, while
+            # declarations, liveliness and queries keep the reliable one. Over a single link they
+            # travel as before.
             reliability=zenoh.Reliability.BEST_EFFORT,
         )
         self._token = session.liveliness().declare_token(alive_key(self.fleet, self.vehicle_id))
