@@ -15,11 +15,13 @@ fields of a few telemetry messages and one SET_ATTITUDE_TARGET, so for those:
   frame it holds from the last read exactly the bytes it still needs), and the fast path only
   runs while pymavlink holds nothing, so the messages and BAD_DATA that come out are the ones
   pymavlink alone would yield, in the same order (tests/test_fast_mavlink.py).
-- :class:`AttitudeTargetEncoder` packs SET_ATTITUDE_TARGET byte for byte as pymavlink's ``pack``
-  does (trailing zeros stripped, header, CRC with crc_extra, and with signing the 13-byte block:
+- :class:`FrameEncoder` frames a wire-order payload byte for byte as pymavlink's ``pack`` does
+  (trailing zeros stripped, header, CRC with crc_extra, and with signing the 13-byte block:
   link id, 48-bit timestamp [10 µs since 2015-01-01], the first 6 bytes of SHA-256(key + frame
   so far), as the MAVLink 2 signing spec and pymavlink compute it), sharing the sequence
-  number and signing timestamp of the link's pymavlink sender so both can be interleaved.
+  number and signing timestamp of the sender's pymavlink MAVLink object so both can be
+  interleaved. :class:`AttitudeTargetEncoder` packs the companion's SET_ATTITUDE_TARGET with it;
+  :class:`MessageEncoder` packs any pymavlink message object with it (sim_plant's telemetry).
 
 Signatures of incoming frames are not checked here: the link checks every frame, fast or not,
 with :class:`blf_companion.signing.MessageSigning`.
@@ -28,6 +30,7 @@ from __future__ import annotations
 
 import hashlib
 import operator
+import re
 import struct
 from typing import Callable
 
@@ -152,29 +155,28 @@ class FastDecoder:
         return out
 
 
-class AttitudeTargetEncoder:
-    """SET_ATTITUDE_TARGET packed as pymavlink's ``pack(mav)`` would, from ``mav``'s state
-    (seq, source ids, signing); like ``pack``, it advances the signing timestamp, not ``seq``."""
+class FrameEncoder:
+    """Frames of one message type as pymavlink's ``pack(mav)`` builds them, from a payload packed
+    in wire order (``payload``: the type's own precompiled struct): trailing zeros stripped
+    (MAVLink 2 zero truncation, at least one byte kept), header with ``mav``'s sequence number and
+    source ids, CRC with crc_extra and, when ``mav`` signs, the 13-byte signature block (link id,
+    48-bit timestamp [10 µs since 2015-01-01], the first 6 bytes of SHA-256(key + frame so far))
+    with the signing timestamp advanced by one. Like ``pack``, it does not advance ``mav.seq``."""
 
-    _payload = struct.Struct(M.MAVLink_set_attitude_target_message.unpacker.format)
-    _extra = bytes([M.MAVLink_set_attitude_target_message.crc_extra])
-    _msg_id = M.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET
+    __slots__ = ("payload", "_extra", "_id_low", "_id_high")
 
-    def __init__(self, mav: mavlink.MAVLink):
-        self.mav = mav
+    def __init__(self, msgtype: type):
+        self.payload = struct.Struct(msgtype.unpacker.format)
+        self._extra = bytes([msgtype.crc_extra])
+        self._id_low, self._id_high = msgtype.id & 0xFFFF, msgtype.id >> 16
 
-    def pack(self, time_boot_ms: int, target_system: int, target_component: int, type_mask: int,
-             q, body_rates, thrust: float) -> bytes:
-        """``q`` (w, x, y, z) [NED/FRD], ``body_rates`` [rad/s; FRD], ``thrust`` [0..1]."""
-        mav = self.mav
-        payload = self._payload.pack(time_boot_ms, q[0], q[1], q[2], q[3], body_rates[0], body_rates[1],
-                                     body_rates[2], thrust, target_system, target_component, type_mask)
-        payload = payload.rstrip(b"\0") or b"\0"       # MAVLink 2 zero truncation, ≥ 1 byte kept
+    def frame(self, mav: mavlink.MAVLink, payload: bytes) -> bytes:
+        """The whole frame around ``payload`` (the full, untruncated wire-order payload)."""
+        payload = payload.rstrip(b"\0") or b"\0"
         signing = mav.signing
         signed = signing.sign_outgoing
         frame = _HEADER.pack(M.PROTOCOL_MARKER_V2, len(payload), M.MAVLINK_IFLAG_SIGNED if signed else 0, 0,
-                             mav.seq, mav.srcSystem, mav.srcComponent, self._msg_id & 0xFFFF,
-                             self._msg_id >> 16) + payload
+                             mav.seq, mav.srcSystem, mav.srcComponent, self._id_low, self._id_high) + payload
         crc = _mcrf4xx(self._extra, _mcrf4xx(frame[1:], 0xFFFF))
         frame += bytes((crc & 0xFF, crc >> 8))
         if signed:
@@ -182,3 +184,60 @@ class AttitudeTargetEncoder:
             frame += hashlib.sha256(signing.secret_key + frame).digest()[:6]
             signing.timestamp += 1
         return frame
+
+    def pack(self, mav: mavlink.MAVLink, *values) -> bytes:
+        """The frame of the payload ``values`` (wire order, arrays flattened)."""
+        return self.frame(mav, self.payload.pack(*values))
+
+
+class MessageEncoder:
+    """Any pymavlink message object of one type framed as its ``pack(mav)`` would (the sim_plant's
+    send path, issue 15): the fields are read in wire order - char arrays as the raw bytes
+    pymavlink packs (``_<name>_raw``), numeric arrays flattened - and framed by a
+    :class:`FrameEncoder`. :meth:`for_type` keeps one per message type."""
+
+    __slots__ = ("frames", "_get", "_arrays")
+    _by_type: dict = {}
+
+    def __init__(self, msgtype: type):
+        self.frames = FrameEncoder(msgtype)
+        items = re.findall(r"(\d*)([a-zA-Z?])", msgtype.unpacker.format.lstrip("<"))   # one per wire field
+        names = [f"_{name}_raw" if letter == "s" else name
+                 for name, (_, letter) in zip(msgtype.ordered_fieldnames, items)]
+        self._arrays = [(k, int(count)) for k, (count, letter) in enumerate(items) if count and letter != "s"]
+        # attrgetter of one name returns the value itself, not a tuple: always make it a tuple.
+        self._get = (operator.attrgetter(*names) if len(names) > 1
+                     else lambda message, name=names[0]: (getattr(message, name),))
+
+    @classmethod
+    def for_type(cls, msgtype: type) -> "MessageEncoder":
+        encoder = cls._by_type.get(msgtype)
+        if encoder is None:
+            encoder = cls._by_type[msgtype] = cls(msgtype)
+        return encoder
+
+    def pack(self, mav: mavlink.MAVLink, message) -> bytes:
+        """``message.pack(mav)``'s bytes (its signing timestamp advanced alike; ``seq`` not)."""
+        values = self._get(message)
+        if self._arrays:
+            flat = list(values)
+            for k, count in reversed(self._arrays):
+                flat[k:k + 1] = flat[k][:count]
+            values = flat
+        return self.frames.frame(mav, self.frames.payload.pack(*values))
+
+
+class AttitudeTargetEncoder:
+    """SET_ATTITUDE_TARGET packed as pymavlink's ``pack(mav)`` would, from ``mav``'s state
+    (seq, source ids, signing); like ``pack``, it advances the signing timestamp, not ``seq``."""
+
+    _frames = FrameEncoder(M.MAVLink_set_attitude_target_message)
+
+    def __init__(self, mav: mavlink.MAVLink):
+        self.mav = mav
+
+    def pack(self, time_boot_ms: int, target_system: int, target_component: int, type_mask: int,
+             q, body_rates, thrust: float) -> bytes:
+        """``q`` (w, x, y, z) [NED/FRD], ``body_rates`` [rad/s; FRD], ``thrust`` [0..1]."""
+        return self._frames.pack(self.mav, time_boot_ms, q[0], q[1], q[2], q[3], body_rates[0], body_rates[1],
+                                 body_rates[2], thrust, target_system, target_component, type_mask)

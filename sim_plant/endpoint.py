@@ -13,7 +13,8 @@ truncated frames, bad CRCs, MAVLink 1 frames and unknown message ids are all dro
 
 Send path: :meth:`Endpoint.queue` packs a message (one pymavlink MAVLink object per vehicle
 keeps the sequence number and the signing state; message objects may be shared by all
-vehicles) and :meth:`Endpoint.flush` sends everything queued as few datagrams as possible
+vehicles; the bytes are pymavlink's ``pack``'s, built by blf_companion.fast_mavlink's
+precompiled encoder at a third of its cost) and :meth:`Endpoint.flush` sends everything queued as few datagrams as possible
 (≤ ``MAX_DATAGRAM_BYTES`` each, well below MAVSDK's 2048-byte receive buffer) to every peer.
 
 Impairment (sim_plant.impairment): with ``downlink`` / ``uplink`` set, what is sent / received
@@ -40,6 +41,7 @@ from dataclasses import dataclass, fields
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from blf_companion.fast_mavlink import MessageEncoder
 from blf_companion.signing import IFLAG_SIGNED, MessageSigning, signing_clock_now
 from sim_plant.impairment import ImpairedLink
 
@@ -117,9 +119,10 @@ class Endpoint:
 
     # ---- sending --------------------------------------------------------------------------
     def queue(self, message: mavlink.MAVLink_message) -> None:
-        """Pack ``message`` as this vehicle (next sequence number; signed if signing is on)."""
+        """Pack ``message`` as this vehicle (next sequence number; signed if signing is on), with
+        the precompiled :class:`MessageEncoder` of its type (pymavlink's ``pack`` byte for byte)."""
         tx = self._tx
-        self._queued.append(message.pack(tx))
+        self._queued.append(MessageEncoder.for_type(type(message)).pack(tx, message))
         tx.seq = (tx.seq + 1) & 0xFF
 
     def flush(self) -> float | None:

@@ -11,6 +11,7 @@ pymavlink's pack(), which parses (and verifies) it.
 """
 import math
 import random
+import re
 import struct
 
 import pytest
@@ -48,20 +49,17 @@ def random_value(rng: random.Random, kind: str):
 
 
 def random_message(rng: random.Random, msgtype):
-    """An instance of ``msgtype`` with random fields (declared order; arrays as lists)."""
-    kinds = struct.Struct(msgtype.unpacker.format).format.lstrip("<")
-    flat = []                                # wire-order format letters, arrays expanded
-    i = 0
-    while i < len(kinds):
-        count = ""
-        while kinds[i].isdigit():
-            count += kinds[i]
-            i += 1
-        flat += [kinds[i]] * int(count or 1)
-        i += 1
+    """An instance of ``msgtype`` with random fields (declared order; arrays as lists; char
+    arrays as bytes of random length up to theirs, NULs included)."""
+    flat = []             # wire-order items, numeric arrays expanded: a format letter, or a char size
+    for count, kind in re.findall(r"(\d*)([a-zA-Z?])", msgtype.unpacker.format.lstrip("<")):
+        flat += [int(count)] if kind == "s" else [kind] * int(count or 1)
     args = []
     for name, order in zip(msgtype.fieldnames, msgtype.orders):
         start, length = sum(msgtype.lengths[:order]), msgtype.lengths[order]
+        if isinstance(flat[start], int):
+            args.append(bytes(rng.getrandbits(8) for _ in range(rng.randint(0, flat[start]))))
+            continue
         values = [random_value(rng, kind) for kind in flat[start:start + length]]
         args.append(values if length > 1 else values[0])
     return msgtype(*args)
