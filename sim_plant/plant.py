@@ -3,7 +3,7 @@
 One thread, one event loop over non-blocking UDP sockets (selectors). Each iteration is one
 attitude-loop period (default 2 ms of plant time):
 
-    wait until wall time catches up with plant time / speed, handling datagrams as they arrive
+    wait until wall time catches up with plant time / speed, then handle the datagrams that arrived
     → autopilot step (fail-safes, Eq. 30) on the state at t → k physics steps (RK4, default
     2 × 1 ms) with thrust and torques held → measure at t + dt → send the telemetry that is due.
 
@@ -95,6 +95,7 @@ log = logging.getLogger("sim_plant")
 M = mavlink
 
 MAX_LAG_S = 0.1            # behind wall time by more than this: stop trying to catch up
+MAX_DATAGRAMS_PER_SERVE = 64   # per vehicle and wake-up, so a flooded vehicle cannot stall the loop
 LOG_WINDOW_S = 10.0        # per vehicle, at most LOG_LINES_PER_WINDOW command/rejection lines per
 LOG_LINES_PER_WINDOW = 20  # window of wall time, so a flood of bad commands cannot flood the log
 _THRUST_BODY = struct.Struct("<3f")
@@ -326,17 +327,27 @@ class Plant(FleetSim):
             idle += self._serve(remaining)
 
     def _serve(self, timeout: float) -> float:
-        """Wait up to ``timeout`` s for datagrams and handle them; returns the time spent waiting.
-        Held (impaired) datagrams due are sent and handled first, and the wait ends when the next
-        is due."""
+        """Sleep ``timeout`` s, then handle every datagram that arrived; returns the time slept.
+        Held (impaired) datagrams due are sent and handled first, and the sleep ends when the next
+        is due.
+
+        One wake-up per loop period rather than one per datagram: what arrives meanwhile waits in
+        the socket, stamped with its kernel arrival time, and is handled before the next step,
+        as it would have been on arrival (a COMMAND_ACK may leave up to one period later)."""
         if self._impaired:
             timeout = min(timeout, max(self._serve_held(), 0.0))
         start = time.monotonic()
-        ready = self.selector.select(timeout)
+        if timeout > 0:
+            time.sleep(timeout)
         waited = time.monotonic() - start
-        for key, _ in ready:
-            i = key.data
-            self._handle(i, self.endpoints[i].receive_timed())
+        endpoints = self.endpoints
+        for _ in range(MAX_DATAGRAMS_PER_SERVE):      # a datagram per ready vehicle per round: fair
+            ready = self.selector.select(0)
+            if not ready:
+                break
+            for key, _ in ready:
+                i = key.data
+                self._handle(i, endpoints[i].receive_timed(1))
         return waited
 
     def _serve_held(self) -> float:
@@ -509,7 +520,7 @@ class Plant(FleetSim):
         for k in range(len(sent) - 1, -1, -1):
             if sent[k][0] == sample_ms:
                 # late: a newer sample had gone out before this answer arrived
-                late = any(sent_s < arrival_s for _, sent_s in list(sent)[k + 1:])
+                late = any(sent[j][1] < arrival_s for j in range(k + 1, len(sent)))
                 self.setpoints_late[i] += late
                 if self._setpoint_logs and self.release_time_s is not None:
                     self._setpoint_logs[i].write((sample_ms / 1000 - self.release_time_s,

@@ -38,7 +38,7 @@ SPECIAL_FLOATS = (0.0, -0.0, math.inf, -math.inf, math.nan, 1e-45, 3.4e38)
 
 def random_value(rng: random.Random, kind: str):
     """A random value of a struct format letter (floats: ordinary, special or zero)."""
-    if kind == "f":
+    if kind in "fd":
         pick = rng.random()
         return rng.choice(SPECIAL_FLOATS) if pick < 0.2 else 0.0 if pick < 0.35 else rng.uniform(-1e3, 1e3)
     bits = {"B": 8, "b": 8, "H": 16, "h": 16, "I": 32, "i": 32, "Q": 64, "q": 64}[kind]

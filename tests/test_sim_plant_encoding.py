@@ -1,0 +1,110 @@
+"""sim-plant's send path against pymavlink, the reference: every frame byte for byte.
+
+The plant packs with blf_companion.fast_mavlink.MessageEncoder instead of pymavlink's ``pack``
+(issue 15). Here, unsigned and signed: random instances of every message type of the dialect
+(the plant's included) pack to pymavlink's own bytes and leave the signing state as pymavlink
+would; and every kind of message the plant builds, queued on an Endpoint and sent over loopback,
+arrives as the frames pymavlink packs from the same message, sequence number and signing
+timestamp, which pymavlink parses and whose signatures it accepts.
+"""
+import random
+import socket
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as M
+
+from blf_companion.fast_mavlink import MessageEncoder
+from blf_companion.signing import MessageSigning, signing_clock_now
+from sim_plant.endpoint import Endpoint
+from sim_plant.telemetry import Home, MessageBuilder, Snapshot
+from test_fast_mavlink import KEY, random_message, reference_parser, sender
+
+SEED = 151
+PER_TYPE = 4          # random instances of each message type
+
+
+def checker(key):
+    parser = reference_parser()
+    if key is not None:
+        parser.signing.secret_key = key           # pymavlink verifies each signature
+    return parser
+
+
+@pytest.mark.parametrize("key", [None, KEY], ids=["unsigned", "signed"])
+def test_every_message_type_packs_as_pymavlink_packs_it(key):
+    rng = random.Random(SEED)
+    ours, theirs = sender(7, 1, key, seq=200), sender(7, 1, key, seq=200)
+    if key is not None:
+        start = signing_clock_now() - 1000
+        for mav in (ours, theirs):
+            mav.signing.link_id, mav.signing.timestamp = 2, start
+    parser, frames = checker(key), 0
+    for msgtype in sorted(M.mavlink_map.values(), key=lambda t: t.id):
+        for _ in range(PER_TYPE):
+            message = random_message(rng, msgtype)
+            frame = MessageEncoder.for_type(msgtype).pack(ours, message)
+            assert frame == message.pack(theirs), msgtype.msgname
+            assert ours.signing.timestamp == theirs.signing.timestamp
+            for mav in (ours, theirs):
+                mav.seq = (mav.seq + 1) & 0xFF
+            [parsed] = parser.parse_buffer(frame)
+            assert parsed.get_type() == msgtype.msgname
+            frames += 1
+    assert frames == PER_TYPE * len(M.mavlink_map)
+    if key is not None:
+        assert parser.signing.goodsig_count == frames
+
+
+def plant_messages():
+    """One of each kind of message the plant sends, from its own builders (two vehicles,
+    off-symmetric states) and constructors."""
+    rng = np.random.default_rng(SEED)
+    home = Home()
+    builder = MessageBuilder(home, rng.normal(0.0, 5.0, (2, 3)))
+    s = Snapshot(rng.normal(0.0, 30.0, (2, 3)), rng.normal(0.0, 3.0, (2, 3)), rng.normal(0.0, 0.5, (2, 3)),
+                 rng.normal(0.0, 0.5, (2, 3)), home)
+    copy = lambda m: type(m)(*(getattr(m, name) if not isinstance(getattr(m, name), str)      # noqa: E731
+                               else getattr(m, f"_{name}_raw") for name in m.fieldnames))
+    # The builders fill one shared object per type: copy each so the reference packs what was sent.
+    return [copy(m) for m in (
+        builder.fill_attitude(1, 12345, s), builder.fill_attitude_quaternion(1, 12345, s),
+        builder.fill_local_position(1, 12345, s), builder.fill_global_position(0, 12345, s),
+        builder.fill_gps_raw(1, 12345678, s), builder.fill_heartbeat(True, 6 << 16, 6, False),
+        builder.fill_sys_status(420, 3, 2, 1), builder.fill_extended_sys_state(2),
+        builder.fill_home_position(1, 12345678), builder.fill_release(12345, 2000),
+        builder.gps_global_origin(0, 12345678), MessageBuilder.autopilot_version(2),
+        MessageBuilder.param_value("MPC_XY_VEL_MAX", 12.0, 9, 3),
+        MessageBuilder.ftp_nak([7, 0, 4, 1] + [0] * 247, 10, 245, 190),
+        M.MAVLink_command_ack_message(400, 0, 0, 0, 245, 190), M.MAVLink_timesync_message(123456789, 987),
+        M.MAVLink_message_interval_message(31, 10000))] + MessageBuilder.statustext(
+            4, "SET_ATTITUDE_TARGET rejected: a reason long enough to need two chunks of text", 9)
+
+
+@pytest.mark.parametrize("key", [None, KEY], ids=["unsigned", "signed"])
+def test_the_plants_messages_go_out_as_pymavlink_packs_them(key):
+    messages = plant_messages()
+    peer = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    peer.bind(("127.0.0.1", 0))
+    peer.settimeout(2.0)
+    endpoint = Endpoint(3, ("127.0.0.1", 0), [peer.getsockname()], MessageSigning(KEY) if key else None)
+    try:
+        for message in messages:
+            endpoint.queue(message)
+        endpoint.flush()
+        parser, parsed = checker(key), []
+        while len(parsed) < len(messages):         # bounded: recv times out after 2 s
+            parsed += parser.parse_buffer(peer.recv(65535)) or []
+    finally:
+        endpoint.close()
+        peer.close()
+    assert [p.get_type() for p in parsed] == [m.get_type() for m in messages]
+    for seq, (message, got) in enumerate(zip(messages, parsed)):
+        frame = bytes(got.get_msgbuf())
+        assert frame[4] == seq                      # one sequence number per frame
+        twin = sender(3, 1, key, seq=seq)
+        if key is not None:                         # pymavlink packing from the frame's signing state
+            twin.signing.link_id, twin.signing.timestamp = frame[-13], int.from_bytes(frame[-12:-6], "little")
+        assert frame == message.pack(twin), message.get_type()
+    if key is not None:
+        assert parser.signing.goodsig_count == len(messages)
