@@ -227,6 +227,69 @@ class MessageEncoder:
         return self.frames.frame(mav, self.frames.payload.pack(*values))
 
 
+class MessageDecoder:
+    """A whole MAVLink 2 frame of one type decoded into the message object pymavlink's
+    ``MAVLink.decode`` builds for a parser without a signing key (the sim_plant's receive path,
+    issue 15): the same length and CRC (with crc_extra) checks, raising MAVError as it does, the
+    payload zero-padded or cut to the type's size, arrays and NUL-terminated strings as pymavlink
+    gives them, and the same ``_header``, ``_crc``, ``_msgbuf``, ``_payload`` and ``_signed``
+    (False: signatures are the caller's business). Only the parser's signing counters, which
+    nothing reads without a key, are not kept. :meth:`for_id` keeps one per message id."""
+
+    __slots__ = ("msgtype", "_struct", "_size", "_zeros", "_extra", "_fields", "_strings")
+    _by_id: dict = {}
+
+    def __init__(self, msgtype: type):
+        self.msgtype = msgtype
+        self._struct = struct.Struct(msgtype.unpacker.format)
+        self._size = self._struct.size
+        self._zeros = bytes(self._size)
+        self._extra = bytes([msgtype.crc_extra])
+        lengths = msgtype.lengths
+        # Declared field i is wire item tip (a scalar, or a string) or items tip..tip+L (an array).
+        self._fields = [(sum(lengths[:order]), lengths[order]) for order in msgtype.orders]
+        unpacked = [letter for count, letter in re.findall(r"(\d*)([a-zA-Z?])", msgtype.unpacker.format.lstrip("<"))
+                    for letter in [letter] * (1 if letter == "s" else int(count or 1))]   # one per tuple item
+        self._strings = [i for i, (tip, _) in enumerate(self._fields) if unpacked[tip] == "s"]
+
+    @classmethod
+    def for_id(cls, msg_id: int) -> "MessageDecoder | None":
+        """The decoder of message id ``msg_id`` (None: not in the dialect)."""
+        decoder = cls._by_id.get(msg_id)
+        if decoder is None:
+            msgtype = M.mavlink_map.get(msg_id)
+            if msgtype is None:
+                return None
+            decoder = cls._by_id[msg_id] = cls(msgtype)
+        return decoder
+
+    def decode(self, frame: bytes):
+        """The message of ``frame`` (one whole MAVLink 2 frame of this type, signed or not)."""
+        signature_len = SIGNATURE_LEN if frame[2] & M.MAVLINK_IFLAG_SIGNED else 0
+        mlen = frame[1]
+        if mlen != len(frame) - (HEADER_LEN + CRC_LEN + signature_len):
+            raise M.MAVError(f"invalid MAVLink message length: {len(frame)} bytes for payload {mlen}")
+        payload_end = HEADER_LEN + mlen
+        crc = frame[payload_end] | frame[payload_end + 1] << 8
+        if _mcrf4xx(self._extra, _mcrf4xx(frame[1:payload_end], 0xFFFF)) != crc:
+            raise M.MAVError(f"invalid MAVLink CRC in msgID {self.msgtype.id}")
+        if mlen >= self._size:
+            t = self._struct.unpack_from(frame, HEADER_LEN)
+        else:                                   # zero-truncated payload (MAVLink 2)
+            t = self._struct.unpack(frame[HEADER_LEN:payload_end] + self._zeros[mlen:])
+        values = [t[tip] if length == 1 else list(t[tip:tip + length]) for tip, length in self._fields]
+        for i in self._strings:
+            values[i] = values[i].rstrip(b"\0")
+        message = self.msgtype(*values)
+        message._signed = False
+        message._msgbuf = bytearray(frame)
+        message._payload = message._msgbuf[6:-(CRC_LEN + signature_len)]     # pymavlink's own slice
+        message._crc = crc
+        message._header = M.MAVLink_header(frame[7] | frame[8] << 8 | frame[9] << 16, frame[2], frame[3], mlen,
+                                           frame[4], frame[5], frame[6])
+        return message
+
+
 class AttitudeTargetEncoder:
     """SET_ATTITUDE_TARGET packed as pymavlink's ``pack(mav)`` would, from ``mav``'s state
     (seq, source ids, signing); like ``pack``, it advances the signing timestamp, not ``seq``."""

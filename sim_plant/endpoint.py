@@ -6,8 +6,9 @@ an accepted message becomes a peer too (at most ``MAX_LEARNED_PEERS``), so ``udp
 also get telemetry and their COMMAND_ACKs.
 
 Receive path, per datagram (a datagram holds whole frames; nothing is carried over to the next):
-find each MAVLink 2 frame, decode it with pymavlink (CRC with crc_extra, payload), and, with
-signing on, verify it. Every failure is counted by reason (:class:`LinkCounters`) and the bytes
+find each MAVLink 2 frame, decode it into pymavlink's message object (CRC with crc_extra,
+payload; blf_companion.fast_mavlink.MessageDecoder, pymavlink's ``decode`` at a fraction of its
+cost; unknown ids through pymavlink), and, with signing on, verify it. Every failure is counted by reason (:class:`LinkCounters`) and the bytes
 after it are searched for the next frame; nothing raises out of :meth:`Endpoint.receive`. Junk,
 truncated frames, bad CRCs, MAVLink 1 frames and unknown message ids are all dropped.
 
@@ -41,7 +42,7 @@ from dataclasses import dataclass, fields
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from blf_companion.fast_mavlink import MessageEncoder
+from blf_companion.fast_mavlink import MessageDecoder, MessageEncoder
 from blf_companion.signing import IFLAG_SIGNED, MessageSigning, signing_clock_now
 from sim_plant.impairment import ImpairedLink
 
@@ -244,8 +245,9 @@ class Endpoint:
                 i = start + 1
                 continue
             frame = data[start:start + length]
+            decoder = MessageDecoder.for_id(frame[7] | frame[8] << 8 | frame[9] << 16)
             try:
-                message = self._rx.decode(bytearray(frame))
+                message = self._rx.decode(bytearray(frame)) if decoder is None else decoder.decode(frame)
             except Exception:                       # noqa: BLE001 - untrusted input, never fatal
                 counters.bad_frames += 1
                 i = start + 1

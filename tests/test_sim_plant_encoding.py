@@ -1,20 +1,25 @@
-"""sim-plant's send path against pymavlink, the reference: every frame byte for byte.
+"""sim-plant's MAVLink codec against pymavlink, the reference: every frame byte for byte, every
+decoded message field for field.
 
 The plant packs with blf_companion.fast_mavlink.MessageEncoder instead of pymavlink's ``pack``
-(issue 15). Here, unsigned and signed: random instances of every message type of the dialect
-(the plant's included) pack to pymavlink's own bytes and leave the signing state as pymavlink
-would; and every kind of message the plant builds, queued on an Endpoint and sent over loopback,
-arrives as the frames pymavlink packs from the same message, sequence number and signing
-timestamp, which pymavlink parses and whose signatures it accepts.
+and decodes with MessageDecoder instead of its ``decode`` (issue 15). Here, unsigned and signed:
+random instances of every message type of the dialect (the plant's included) pack to pymavlink's
+own bytes and leave the signing state as pymavlink would; every kind of message the plant
+builds, queued on an Endpoint and sent over loopback, arrives as the frames pymavlink packs from
+the same message, sequence number and signing timestamp, which pymavlink parses and whose
+signatures it accepts; and every type decodes to pymavlink's message (fields, header, CRC,
+buffers), zero-truncated or longer than the dialect knows, and a broken CRC raises as there.
 """
 import random
 import socket
+import struct
 
 import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as M
+from pymavlink.generator.mavcrc import x25crc
 
-from blf_companion.fast_mavlink import MessageEncoder
+from blf_companion.fast_mavlink import MessageDecoder, MessageEncoder
 from blf_companion.signing import MessageSigning, signing_clock_now
 from sim_plant.endpoint import Endpoint
 from sim_plant.telemetry import Home, MessageBuilder, Snapshot
@@ -108,3 +113,48 @@ def test_the_plants_messages_go_out_as_pymavlink_packs_them(key):
         assert frame == message.pack(twin), message.get_type()
     if key is not None:
         assert parser.signing.goodsig_count == len(messages)
+
+
+def decoded(message) -> tuple:
+    """Everything a decoded message holds: its type, every attribute (fields, raw strings, CRC,
+    buffers, signed flag; repr, so that NaN equals NaN) and its header's."""
+    return (type(message), {name: repr(value) for name, value in vars(message).items() if name != "_header"},
+            vars(message._header))
+
+
+@pytest.mark.parametrize("key", [None, KEY], ids=["unsigned", "signed"])
+def test_every_message_type_decodes_as_pymavlink_decodes_it(key):
+    """Random instances of every type, whole, zero-truncated by pymavlink's pack, with a longer
+    payload than the dialect knows (a newer sender's extension) and with a broken CRC."""
+    rng = random.Random(SEED + 1)
+    mav, reference = sender(9, 1, key), M.MAVLink(None)      # the plant's parser has no key
+    extensions = 0
+    for msgtype in sorted(M.mavlink_map.values(), key=lambda t: t.id):
+        decoder = MessageDecoder.for_id(msgtype.id)
+        for _ in range(PER_TYPE):
+            frame = random_message(rng, msgtype).pack(mav)
+            mav.seq = (mav.seq + 1) & 0xFF
+            assert decoded(decoder.decode(frame)) == decoded(reference.decode(bytearray(frame))), msgtype.msgname
+        if frame[1] <= 252:                   # room for three more payload bytes
+            longer = extended(frame, rng.randbytes(3))
+            assert decoded(decoder.decode(longer)) == decoded(reference.decode(bytearray(longer)))
+            extensions += 1
+        broken = frame[:-3 if key is None else -16] + bytes([frame[-3 if key is None else -16] ^ 0x55]) + \
+            frame[-2 if key is None else -15:]
+        for decode in (decoder.decode, lambda f: reference.decode(bytearray(f))):
+            with pytest.raises(M.MAVError):
+                decode(broken)
+    assert extensions > 0.9 * len(M.mavlink_map)
+    assert MessageDecoder.for_id(0xFFFFFF) is None
+
+
+def extended(frame: bytes, extra: bytes) -> bytes:
+    """``frame`` (unsigned or signed) with ``extra`` appended to its payload, CRC recomputed, the
+    signature block kept (its bytes are not checked by a parser without a key)."""
+    signature = frame[2] & M.MAVLINK_IFLAG_SIGNED and M.MAVLINK_SIGNATURE_BLOCK_LEN
+    body = frame[:10 + frame[1]] + extra
+    body = body[:1] + bytes([len(body) - 10]) + body[2:]
+    msgtype = M.mavlink_map[frame[7] | frame[8] << 8 | frame[9] << 16]
+    crc = x25crc(body[1:])
+    crc.accumulate(bytes([msgtype.crc_extra]))
+    return body + struct.pack("<H", crc.crc) + (frame[-signature:] if signature else b"")
