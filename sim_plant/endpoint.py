@@ -42,7 +42,7 @@ from dataclasses import dataclass, fields
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from blf_companion.fast_mavlink import MessageDecoder, MessageEncoder
+from blf_companion.fast_mavlink import FrameEncoder, MessageDecoder, MessageEncoder
 from blf_companion.signing import IFLAG_SIGNED, MessageSigning, signing_clock_now
 from sim_plant.impairment import ImpairedLink
 
@@ -124,6 +124,13 @@ class Endpoint:
         the precompiled :class:`MessageEncoder` of its type (pymavlink's ``pack`` byte for byte)."""
         tx = self._tx
         self._queued.append(MessageEncoder.for_type(type(message)).pack(tx, message))
+        tx.seq = (tx.seq + 1) & 0xFF
+
+    def queue_payload(self, frames: FrameEncoder, payload: bytes) -> None:
+        """As :meth:`queue`, for a message already packed into its wire-order ``payload``
+        (``frames``: its type's framer)."""
+        tx = self._tx
+        self._queued.append(frames.frame(tx, payload))
         tx.seq = (tx.seq + 1) & 0xFF
 
     def flush(self) -> float | None:

@@ -88,8 +88,8 @@ from sim_plant.fleet_sim import FleetSim
 from sim_plant.endpoint import HEADER_LEN, Endpoint, MessageSigning
 from sim_plant.impairment import ImpairedLink, Impairment
 from sim_plant.params import ParameterStore
-from sim_plant.telemetry import (FTP_ERROR_FILE_NOT_FOUND, RELEASE_BURST_INTERVAL_S, RELEASE_BURST_S, RELEASE_INTERVAL_S, Home, LocalFrames, MessageBuilder,
-                                 Snapshot, StreamSchedule, local_ned)
+from sim_plant.telemetry import (FTP_ERROR_FILE_NOT_FOUND, RELEASE_BURST_INTERVAL_S, RELEASE_BURST_S, RELEASE_INTERVAL_S,
+                                 STATE_FRAMES, Home, LocalFrames, MessageBuilder, Snapshot, StreamSchedule, local_ned)
 
 log = logging.getLogger("sim_plant")
 M = mavlink
@@ -251,6 +251,7 @@ class Plant(FleetSim):
         self.setpoints_received = np.zeros(n, dtype=int)
         self.setpoints_late = np.zeros(n, dtype=int)
         self._snapshot: Snapshot | None = None
+        self._state_payloads = (b"", b"", b"")         # the snapshot's (Snapshot.state_payloads)
         self._handlers = {
             M.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET: self._on_set_attitude_target,
             M.MAVLINK_MSG_ID_COMMAND_LONG: self._on_command_long,
@@ -409,11 +410,14 @@ class Plant(FleetSim):
         if not due.any():
             return
         rows = self.schedule.row
+        time_ms, time_us = round(t * 1000), round(t * 1e6)
         if due[self.schedule.state_rows].any():
             self._snapshot = Snapshot(measured.position, measured.velocity, measured.euler,
                                       measured.euler_rate, self.config.home, self.local_frames)
+            self._state_payloads = self._snapshot.state_payloads(time_ms)
         snapshot = self._snapshot
-        time_ms, time_us = round(t * 1000), round(t * 1e6)
+        (attitude, quaternion, local), (f_att, f_quat, f_local) = self._state_payloads, STATE_FRAMES
+        s_att, s_quat, s_local = f_att.payload.size, f_quat.payload.size, f_local.payload.size
         builder, ap = self.builder, self.autopilot
         r_hb, r_sys, r_ext, r_home = (rows[M.MAVLINK_MSG_ID_HEARTBEAT], rows[M.MAVLINK_MSG_ID_SYS_STATUS],
                                       rows[M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE], rows[M.MAVLINK_MSG_ID_HOME_POSITION])
@@ -426,14 +430,14 @@ class Plant(FleetSim):
         for i in np.flatnonzero(due.any(axis=0)).tolist():
             d = due_t[i]
             endpoint = self.endpoints[i]
-            queue = endpoint.queue
+            queue, queue_payload = endpoint.queue, endpoint.queue_payload
             if d[r_att]:
-                queue(builder.fill_attitude(i, time_ms, snapshot))
+                queue_payload(f_att, attitude[i * s_att:(i + 1) * s_att])
                 self._samples_sent[i].append((time_ms, time.time()))
             if d[r_quat]:
-                queue(builder.fill_attitude_quaternion(i, time_ms, snapshot))
+                queue_payload(f_quat, quaternion[i * s_quat:(i + 1) * s_quat])
             if d[r_local]:
-                queue(builder.fill_local_position(i, time_ms, snapshot))
+                queue_payload(f_local, local[i * s_local:(i + 1) * s_local])
             if d[r_global]:
                 queue(builder.fill_global_position(i, time_ms, snapshot))
             if d[r_gps]:

@@ -25,7 +25,9 @@ never refuses to arm.
 HOME_POSITION is each vehicle's start point. Attitude is NED/FRD; body rates are FRD.
 
 The builders fill one shared pymavlink message object per message type and return it; the
-caller packs it at once (Endpoint.queue), so no message object is created per send.
+caller packs it at once (Endpoint.queue), so no message object is created per send. The three
+state streams at the telemetry rate are packed for the whole fleet at once instead
+(:meth:`Snapshot.state_payloads`, framed per vehicle by Endpoint.queue_payload).
 """
 from __future__ import annotations
 
@@ -36,6 +38,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from blf_companion import frames
+from blf_companion.fast_mavlink import FrameEncoder
 from blf_companion.protocol import REL_MS_NAME
 
 EARTH_RADIUS_M = 6_378_137.0
@@ -181,25 +184,41 @@ class StreamSchedule:
         return due
 
 
+# The state streams at the telemetry rate, packed for the whole fleet at once (numpy records in
+# pymavlink's wire order, float32 rounded to nearest as struct's "f" does) and framed per vehicle
+# by fast_mavlink.FrameEncoder: pymavlink's bytes (tests/test_sim_plant_encoding.py).
+_ATTITUDE_WIRE = np.dtype([("time_boot_ms", "<u4"), ("euler", "<f4", 3), ("rates", "<f4", 3)])
+_QUATERNION_WIRE = np.dtype([("time_boot_ms", "<u4"), ("q", "<f4", 4), ("rates", "<f4", 3),
+                             ("repr_offset_q", "<f4", 4)])
+_LOCAL_POSITION_WIRE = np.dtype([("time_boot_ms", "<u4"), ("position", "<f4", 3), ("velocity", "<f4", 3)])
+STATE_FRAMES = (FrameEncoder(M.MAVLink_attitude_message), FrameEncoder(M.MAVLink_attitude_quaternion_message),
+                FrameEncoder(M.MAVLink_local_position_ned_message))
+"""framers of :meth:`Snapshot.state_payloads`' three payloads, in that order"""
+for _wire, _frames in zip((_ATTITUDE_WIRE, _QUATERNION_WIRE, _LOCAL_POSITION_WIRE), STATE_FRAMES):
+    assert _wire.itemsize == _frames.payload.size
+
+
 class Snapshot:
-    """Telemetry quantities of all vehicles at one instant, as Python lists for cheap indexing."""
+    """Telemetry quantities of all vehicles at one instant: arrays (N,3)/(N,4) for the state
+    streams (:meth:`state_payloads`), Python lists for cheap indexing for the others."""
 
     def __init__(self, position_enu, velocity_enu, euler_enu, euler_rate, home: Home,
                  local_frames: LocalFrames | None = None):
         pos_ned = frames.enu_to_ned(position_enu)
         vel_ned = frames.enu_to_ned(velocity_enu)
-        rates_frd = frames.flu_to_frd(frames.euler_rates_to_body_rates(euler_enu, euler_rate))
+        self.rates_frd = frames.flu_to_frd(frames.euler_rates_to_body_rates(euler_enu, euler_rate))
+        """body rates [rad/s; FRD]"""
         if local_frames is not None:        # each vehicle's own EKF origin (absolute positions below stay world)
             euler_enu = np.column_stack([euler_enu[:, :2], euler_enu[:, 2] + local_frames.yaw_offset_rad])
-            self.pos_ned = frames.enu_to_ned(local_frames.position(position_enu)).tolist()
-            self.vel_ned = frames.enu_to_ned(local_frames.vector(velocity_enu)).tolist()
+            self.pos_ned = frames.enu_to_ned(local_frames.position(position_enu))
+            self.vel_ned = frames.enu_to_ned(local_frames.vector(velocity_enu))
         else:
-            self.pos_ned = pos_ned.tolist()
-            self.vel_ned = vel_ned.tolist()
-        euler_ned = frames.euler_enu_flu_to_euler_ned_frd(euler_enu)
-        self.euler_ned = euler_ned.tolist()
-        self.quat = frames.euler_to_quat(euler_ned).tolist()
-        self.rates_frd = rates_frd.tolist()
+            self.pos_ned, self.vel_ned = pos_ned, vel_ned
+        """position [m] and velocity [m/s] in each vehicle's LOCAL_POSITION_NED frame"""
+        euler_ned = self.euler_ned = frames.euler_enu_flu_to_euler_ned_frd(euler_enu)
+        """roll, pitch, yaw [rad; NED/FRD, yaw in the local frame]"""
+        self.quat = frames.euler_to_quat(euler_ned)
+        """attitude quaternion (w, x, y, z) [NED/FRD]"""
         lat, lon, alt = geodetic(pos_ned, home)
         self.lat_e7 = np.round(lat * 1e7).astype(np.int64).tolist()
         self.lon_e7 = np.round(lon * 1e7).astype(np.int64).tolist()
@@ -209,6 +228,19 @@ class Snapshot:
         cog = np.degrees(np.arctan2(vel_ned[:, 1], vel_ned[:, 0])) % 360.0
         self.course_cdeg = (np.round(cog * 100.0).astype(np.int64) % 36000).tolist()
         self.heading_cdeg = (np.round(np.degrees(euler_ned[:, 2]) * 100.0).astype(np.int64) % 36000).tolist()
+
+    def state_payloads(self, time_ms: int) -> tuple[bytes, bytes, bytes]:
+        """ATTITUDE, ATTITUDE_QUATERNION and LOCAL_POSITION_NED payloads stamped ``time_ms``
+        [ms; time_boot_ms]: each N whole wire-order payloads end to end (vehicle i's is bytes
+        i·size..(i+1)·size; :data:`STATE_FRAMES` frames them)."""
+        n = len(self.pos_ned)
+        attitude = np.empty(n, _ATTITUDE_WIRE)
+        attitude["time_boot_ms"], attitude["euler"], attitude["rates"] = time_ms, self.euler_ned, self.rates_frd
+        quaternion = np.zeros(n, _QUATERNION_WIRE)
+        quaternion["time_boot_ms"], quaternion["q"], quaternion["rates"] = time_ms, self.quat, self.rates_frd
+        local = np.empty(n, _LOCAL_POSITION_WIRE)
+        local["time_boot_ms"], local["position"], local["velocity"] = time_ms, self.pos_ned, self.vel_ned
+        return attitude.tobytes(), quaternion.tobytes(), local.tobytes()
 
 
 def geodetic(pos_ned, home: Home):
@@ -251,9 +283,6 @@ class MessageBuilder:
         self.home_alt_mm = np.round(h_alt * 1e3).astype(np.int64).tolist()
         self.heartbeat = M.MAVLink_heartbeat_message(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, 0, 0,
                                                      M.MAV_STATE_STANDBY, 3)
-        self.attitude = M.MAVLink_attitude_message(0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-        self.attitude_quaternion = M.MAVLink_attitude_quaternion_message(0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-        self.local_position = M.MAVLink_local_position_ned_message(0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
         self.global_position = M.MAVLink_global_position_int_message(0, 0, 0, 0, 0, 0, 0, 0, 0)
         self.gps_raw = M.MAVLink_gps_raw_int_message(0, M.GPS_FIX_TYPE_3D_FIX, 0, 0, 0, *GPS_EPH_EPV, 0, 0,
                                                      GPS_SATELLITES, 0, 300, 500, 100, 0, 0)
@@ -270,27 +299,6 @@ class MessageBuilder:
         msg.custom_mode = custom_mode
         msg.system_status = (M.MAV_STATE_CRITICAL if failsafe else
                              M.MAV_STATE_ACTIVE if armed else M.MAV_STATE_STANDBY)
-        return msg
-
-    def fill_attitude(self, i: int, time_ms: int, s: Snapshot):
-        msg = self.attitude
-        msg.time_boot_ms = time_ms
-        msg.roll, msg.pitch, msg.yaw = s.euler_ned[i]
-        msg.rollspeed, msg.pitchspeed, msg.yawspeed = s.rates_frd[i]
-        return msg
-
-    def fill_attitude_quaternion(self, i: int, time_ms: int, s: Snapshot):
-        msg = self.attitude_quaternion
-        msg.time_boot_ms = time_ms
-        msg.q1, msg.q2, msg.q3, msg.q4 = s.quat[i]
-        msg.rollspeed, msg.pitchspeed, msg.yawspeed = s.rates_frd[i]
-        return msg
-
-    def fill_local_position(self, i: int, time_ms: int, s: Snapshot):
-        msg = self.local_position
-        msg.time_boot_ms = time_ms
-        msg.x, msg.y, msg.z = s.pos_ned[i]
-        msg.vx, msg.vy, msg.vz = s.vel_ned[i]
         return msg
 
     def fill_global_position(self, i: int, time_ms: int, s: Snapshot):

@@ -22,7 +22,7 @@ from pymavlink.generator.mavcrc import x25crc
 from blf_companion.fast_mavlink import MessageDecoder, MessageEncoder
 from blf_companion.signing import MessageSigning, signing_clock_now
 from sim_plant.endpoint import Endpoint
-from sim_plant.telemetry import Home, MessageBuilder, Snapshot
+from sim_plant.telemetry import STATE_FRAMES, Home, LocalFrames, MessageBuilder, Snapshot
 from test_fast_mavlink import KEY, random_message, reference_parser, sender
 
 SEED = 151
@@ -61,41 +61,52 @@ def test_every_message_type_packs_as_pymavlink_packs_it(key):
         assert parser.signing.goodsig_count == frames
 
 
-def plant_messages():
-    """One of each kind of message the plant sends, from its own builders (two vehicles,
-    off-symmetric states) and constructors."""
+def plant_sends():
+    """One of each kind of message the plant sends, as (message, how the plant queues it on an
+    Endpoint): its builders' (three vehicles, off-symmetric states and one all zero, so that
+    payloads get truncated), its constructors' and the state streams packed for the fleet."""
     rng = np.random.default_rng(SEED)
     home = Home()
-    builder = MessageBuilder(home, rng.normal(0.0, 5.0, (2, 3)))
-    s = Snapshot(rng.normal(0.0, 30.0, (2, 3)), rng.normal(0.0, 3.0, (2, 3)), rng.normal(0.0, 0.5, (2, 3)),
-                 rng.normal(0.0, 0.5, (2, 3)), home)
+    states = rng.normal(0.0, [30.0, 3.0, 0.5, 0.5], (3, 3, 4)).transpose(2, 0, 1)  # position, velocity, euler, rate
+    states[:, 2] = 0.0
+    builder = MessageBuilder(home, rng.normal(0.0, 5.0, (3, 3)))
+    s = Snapshot(*states, home, LocalFrames(home, rng.normal(0.0, 20.0, (3, 3))))
     copy = lambda m: type(m)(*(getattr(m, name) if not isinstance(getattr(m, name), str)      # noqa: E731
                                else getattr(m, f"_{name}_raw") for name in m.fieldnames))
     # The builders fill one shared object per type: copy each so the reference packs what was sent.
-    return [copy(m) for m in (
-        builder.fill_attitude(1, 12345, s), builder.fill_attitude_quaternion(1, 12345, s),
-        builder.fill_local_position(1, 12345, s), builder.fill_global_position(0, 12345, s),
-        builder.fill_gps_raw(1, 12345678, s), builder.fill_heartbeat(True, 6 << 16, 6, False),
-        builder.fill_sys_status(420, 3, 2, 1), builder.fill_extended_sys_state(2),
-        builder.fill_home_position(1, 12345678), builder.fill_release(12345, 2000),
+    sends = [(copy(m), lambda endpoint, m=m: endpoint.queue(m)) for m in (
+        builder.fill_global_position(0, 12345, s), builder.fill_gps_raw(1, 12345678, s),
+        builder.fill_heartbeat(True, 6 << 16, 6, False), builder.fill_sys_status(420, 3, 2, 1),
+        builder.fill_extended_sys_state(2), builder.fill_home_position(1, 12345678), builder.fill_release(12345, 2000),
         builder.gps_global_origin(0, 12345678), MessageBuilder.autopilot_version(2),
         MessageBuilder.param_value("MPC_XY_VEL_MAX", 12.0, 9, 3),
         MessageBuilder.ftp_nak([7, 0, 4, 1] + [0] * 247, 10, 245, 190),
         M.MAVLink_command_ack_message(400, 0, 0, 0, 245, 190), M.MAVLink_timesync_message(123456789, 987),
-        M.MAVLink_message_interval_message(31, 10000))] + MessageBuilder.statustext(
-            4, "SET_ATTITUDE_TARGET rejected: a reason long enough to need two chunks of text", 9)
+        M.MAVLink_message_interval_message(31, 10000),
+        *MessageBuilder.statustext(4, "SET_ATTITUDE_TARGET rejected: a reason long enough for two chunks", 9))]
+    payloads = s.state_payloads(12345)
+    for i in range(3):
+        for message, frames, payload in zip(
+                (M.MAVLink_attitude_message(12345, *s.euler_ned[i], *s.rates_frd[i]),
+                 M.MAVLink_attitude_quaternion_message(12345, *s.quat[i], *s.rates_frd[i]),
+                 M.MAVLink_local_position_ned_message(12345, *s.pos_ned[i], *s.vel_ned[i])), STATE_FRAMES, payloads):
+            size = frames.payload.size
+            sends.append((message, lambda endpoint, f=frames, p=payload[i * size:(i + 1) * size]:
+                          endpoint.queue_payload(f, p)))
+    return sends
 
 
 @pytest.mark.parametrize("key", [None, KEY], ids=["unsigned", "signed"])
 def test_the_plants_messages_go_out_as_pymavlink_packs_them(key):
-    messages = plant_messages()
+    sends = plant_sends()
+    messages = [message for message, _ in sends]
     peer = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     peer.bind(("127.0.0.1", 0))
     peer.settimeout(2.0)
     endpoint = Endpoint(3, ("127.0.0.1", 0), [peer.getsockname()], MessageSigning(KEY) if key else None)
     try:
-        for message in messages:
-            endpoint.queue(message)
+        for _, queue in sends:
+            queue(endpoint)
         endpoint.flush()
         parser, parsed = checker(key), []
         while len(parsed) < len(messages):         # bounded: recv times out after 2 s
@@ -104,6 +115,7 @@ def test_the_plants_messages_go_out_as_pymavlink_packs_them(key):
         endpoint.close()
         peer.close()
     assert [p.get_type() for p in parsed] == [m.get_type() for m in messages]
+    truncated = 0
     for seq, (message, got) in enumerate(zip(messages, parsed)):
         frame = bytes(got.get_msgbuf())
         assert frame[4] == seq                      # one sequence number per frame
@@ -111,6 +123,8 @@ def test_the_plants_messages_go_out_as_pymavlink_packs_them(key):
         if key is not None:                         # pymavlink packing from the frame's signing state
             twin.signing.link_id, twin.signing.timestamp = frame[-13], int.from_bytes(frame[-12:-6], "little")
         assert frame == message.pack(twin), message.get_type()
+        truncated += frame[1] < message.unpacker.size
+    assert truncated >= 3                           # the all-zero vehicle's state streams at least
     if key is not None:
         assert parser.signing.goodsig_count == len(messages)
 
