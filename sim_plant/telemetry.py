@@ -33,6 +33,8 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
+from typing import NamedTuple
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
@@ -198,9 +200,22 @@ for _wire, _frames in zip((_ATTITUDE_WIRE, _QUATERNION_WIRE, _LOCAL_POSITION_WIR
     assert _wire.itemsize == _frames.payload.size
 
 
+class GlobalFields(NamedTuple):
+    """Per vehicle (lists), world frame: latitude, longitude [1e-7 deg], altitude [mm AMSL],
+    NED velocity [cm/s], ground speed [cm/s], course over ground and heading [cdeg, 0..35999]."""
+
+    lat_e7: list
+    lon_e7: list
+    alt_mm: list
+    vel_cm_s: list
+    ground_speed_cm_s: list
+    course_cdeg: list
+    heading_cdeg: list
+
+
 class Snapshot:
     """Telemetry quantities of all vehicles at one instant: arrays (N,3)/(N,4) for the state
-    streams (:meth:`state_payloads`), Python lists for cheap indexing for the others."""
+    streams (:meth:`state_payloads`), Python lists for cheap indexing for the others (:attr:`geo`)."""
 
     def __init__(self, position_enu, velocity_enu, euler_enu, euler_rate, home: Home,
                  local_frames: LocalFrames | None = None):
@@ -219,15 +234,23 @@ class Snapshot:
         """roll, pitch, yaw [rad; NED/FRD, yaw in the local frame]"""
         self.quat = frames.euler_to_quat(euler_ned)
         """attitude quaternion (w, x, y, z) [NED/FRD]"""
-        lat, lon, alt = geodetic(pos_ned, home)
-        self.lat_e7 = np.round(lat * 1e7).astype(np.int64).tolist()
-        self.lon_e7 = np.round(lon * 1e7).astype(np.int64).tolist()
-        self.alt_mm = np.round(alt * 1e3).astype(np.int64).tolist()
-        self.vel_cm_s = np.clip(np.round(vel_ned * 100.0), -32767, 32767).astype(np.int64).tolist()
-        self.ground_speed_cm_s = np.round(np.hypot(vel_ned[:, 0], vel_ned[:, 1]) * 100.0).astype(np.int64).tolist()
+        self._world_ned, self._home = (pos_ned, vel_ned), home
+
+    @cached_property
+    def geo(self) -> "GlobalFields":
+        """GLOBAL_POSITION_INT's and GPS_RAW_INT's quantities, computed on first use (those
+        streams are due on few loop periods)."""
+        (pos_ned, vel_ned), euler_ned = self._world_ned, self.euler_ned
+        lat, lon, alt = geodetic(pos_ned, self._home)
         cog = np.degrees(np.arctan2(vel_ned[:, 1], vel_ned[:, 0])) % 360.0
-        self.course_cdeg = (np.round(cog * 100.0).astype(np.int64) % 36000).tolist()
-        self.heading_cdeg = (np.round(np.degrees(euler_ned[:, 2]) * 100.0).astype(np.int64) % 36000).tolist()
+        return GlobalFields(
+            lat_e7=np.round(lat * 1e7).astype(np.int64).tolist(),
+            lon_e7=np.round(lon * 1e7).astype(np.int64).tolist(),
+            alt_mm=np.round(alt * 1e3).astype(np.int64).tolist(),
+            vel_cm_s=np.clip(np.round(vel_ned * 100.0), -32767, 32767).astype(np.int64).tolist(),
+            ground_speed_cm_s=np.round(np.hypot(vel_ned[:, 0], vel_ned[:, 1]) * 100.0).astype(np.int64).tolist(),
+            course_cdeg=(np.round(cog * 100.0).astype(np.int64) % 36000).tolist(),
+            heading_cdeg=(np.round(np.degrees(euler_ned[:, 2]) * 100.0).astype(np.int64) % 36000).tolist())
 
     def state_payloads(self, time_ms: int) -> tuple[bytes, bytes, bytes]:
         """ATTITUDE, ATTITUDE_QUATERNION and LOCAL_POSITION_NED payloads stamped ``time_ms``
@@ -302,21 +325,21 @@ class MessageBuilder:
         return msg
 
     def fill_global_position(self, i: int, time_ms: int, s: Snapshot):
-        msg = self.global_position
+        msg, g = self.global_position, s.geo
         msg.time_boot_ms = time_ms
-        msg.lat, msg.lon, msg.alt = s.lat_e7[i], s.lon_e7[i], s.alt_mm[i]
-        msg.relative_alt = s.alt_mm[i] - self.home_alt_mm[i]
-        msg.vx, msg.vy, msg.vz = s.vel_cm_s[i]
-        msg.hdg = s.heading_cdeg[i]
+        msg.lat, msg.lon, msg.alt = g.lat_e7[i], g.lon_e7[i], g.alt_mm[i]
+        msg.relative_alt = g.alt_mm[i] - self.home_alt_mm[i]
+        msg.vx, msg.vy, msg.vz = g.vel_cm_s[i]
+        msg.hdg = g.heading_cdeg[i]
         return msg
 
     def fill_gps_raw(self, i: int, time_us: int, s: Snapshot):
         """GPS_RAW_INT from the same latitude/longitude/altitude as GLOBAL_POSITION_INT."""
-        msg = self.gps_raw
+        msg, g = self.gps_raw, s.geo
         msg.time_usec = time_us
-        msg.lat, msg.lon, msg.alt = s.lat_e7[i], s.lon_e7[i], s.alt_mm[i]
-        msg.alt_ellipsoid = s.alt_mm[i]
-        msg.vel, msg.cog = s.ground_speed_cm_s[i], s.course_cdeg[i]
+        msg.lat, msg.lon, msg.alt = g.lat_e7[i], g.lon_e7[i], g.alt_mm[i]
+        msg.alt_ellipsoid = g.alt_mm[i]
+        msg.vel, msg.cog = g.ground_speed_cm_s[i], g.course_cdeg[i]
         return msg
 
     def fill_sys_status(self, load_permille: int, errors_comm: int, rejected_setpoints: int,
