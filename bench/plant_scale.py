@@ -14,7 +14,8 @@ it leaves the plant its core. Then, over ``--window`` seconds of wall time, it m
 * the plant's CPU per vehicle-second of plant time [ms] (CPU / (N x plant time advanced)): the
   cost figure that does not change when a busy machine slows the plant below real time;
 * the ATTITUDE rate received and the setpoint rate sent per vehicle [Hz of wall time];
-* the load client's own CPU [cores].
+* the load client's own CPU [cores] and the plant's wake-ups per wall second (voluntary context
+  switches: each wait that slept).
 
 Goal (issue: sim_plant): 100 vehicles in real time on one core. Run:
 
@@ -48,6 +49,15 @@ OFFBOARD = 6
 ATTITUDE_ID = mavlink.MAVLINK_MSG_ID_ATTITUDE
 HEARTBEAT_ID = mavlink.MAVLINK_MSG_ID_HEARTBEAT
 _HEARTBEAT_HEAD = struct.Struct("<IBBB")      # custom_mode, type, autopilot, base_mode (wire order)
+
+
+def wakeups(pid: int) -> int:
+    """Voluntary context switches of process ``pid``'s threads so far (each wait that slept)."""
+    total = 0
+    for task in os.listdir(f"/proc/{pid}/task"):
+        with open(f"/proc/{pid}/task/{task}/status") as f:
+            total += sum(int(line.split()[1]) for line in f if line.startswith("voluntary_ctxt_switches"))
+    return total
 
 
 def cpu_seconds(pid: int) -> float:
@@ -142,17 +152,18 @@ def run_size(n: int, window_s: float, answer_every: int, warmup_s: float, log_pa
             until = time.monotonic() + 0.5
             while (now := time.monotonic()) < until:
                 load.serve(until - now)
-        wall0, cpu0, own0 = time.monotonic(), cpu_seconds(plant.pid), time.process_time()
+        wall0, cpu0, own0, wake0 = time.monotonic(), cpu_seconds(plant.pid), time.process_time(), wakeups(plant.pid)
         time0, count0, sent0 = list(load.time_ms), list(load.count), load.sent
         end = wall0 + window_s
         while (now := time.monotonic()) < end:
             load.serve(end - now)
         wall, cpu, own = time.monotonic() - wall0, cpu_seconds(plant.pid) - cpu0, time.process_time() - own0
+        woken = wakeups(plant.pid) - wake0
         sim = sum(b - a for a, b in zip(time0, load.time_ms)) / n / 1000.0
         rate = sum(b - a for a, b in zip(count0, load.count)) / n / wall
         return dict(n=n, rtf=sim / wall, cpu_core=cpu / wall, cpu_per_vehicle_ms=1000 * cpu / wall / n,
                     cpu_per_vehicle_plant_s_ms=1000 * cpu / (sim * n), attitude_hz=rate,
-                    setpoint_hz=(load.sent - sent0) / n / wall, client_core=own / wall)
+                    setpoint_hz=(load.sent - sent0) / n / wall, client_core=own / wall, wakeups_hz=woken / wall)
     finally:
         load.close()
         plant.terminate()
@@ -177,7 +188,7 @@ def main() -> None:
           f"window {args.window:g} s; load average {' / '.join(f'{x:.2f}' for x in os.getloadavg())}")
     print(f"{'N':>5} {'real-time factor':>17} {'plant CPU [cores]':>18} {'CPU per vehicle [ms/s]':>23} "
           f"{'per vehicle-s of plant time [ms]':>33} {'ATTITUDE rx [Hz]':>17} {'setpoints tx [Hz]':>18} "
-          f"{'client CPU [cores]':>19}")
+          f"{'client CPU [cores]':>19} {'plant wake-ups [1/s]':>21}")
     with tempfile.TemporaryDirectory() as tmp:
         for _ in range(args.repeat):
             for n in args.sizes:
@@ -185,7 +196,7 @@ def main() -> None:
                              Path(tmp) / f"plant_{n}.log")
                 print(f"{r['n']:>5} {r['rtf']:>17.3f} {r['cpu_core']:>18.3f} {r['cpu_per_vehicle_ms']:>23.2f} "
                       f"{r['cpu_per_vehicle_plant_s_ms']:>33.2f} {r['attitude_hz']:>17.1f} "
-                      f"{r['setpoint_hz']:>18.1f} {r['client_core']:>19.3f}", flush=True)
+                      f"{r['setpoint_hz']:>18.1f} {r['client_core']:>19.3f} {r['wakeups_hz']:>21.0f}", flush=True)
     print(f"load average after: {' / '.join(f'{x:.2f}' for x in os.getloadavg())}")
 
 
