@@ -3,7 +3,8 @@
 Per message (one frame, CPU only): pymavlink's ``parse_buffer`` against FastDecoder.parse for
 ATTITUDE and LOCAL_POSITION_NED; the signature check both paths share (MessageSigning.verify);
 SET_ATTITUDE_TARGET packed by pymavlink's ``pack`` against AttitudeTargetEncoder, unsigned and
-signed. Per poll: ``Link.poll`` fed, through an in-memory transport, one datagram a call of the
+signed; sim-plant's own codec (MessageEncoder for its streams, MessageDecoder for a setpoint and a
+command) against pymavlink's ``pack`` and ``decode``. Per poll: ``Link.poll`` fed, through an in-memory transport, one datagram a call of the
 mix sim-plant sends a companion at 100 Hz, with the tlog recorded as in every companion (ATTITUDE + LOCAL_POSITION_NED every 10 ms,
 GLOBAL_POSITION_INT at 10 Hz, GPS_RAW_INT and EXTENDED_SYS_STATE at 5 Hz, HEARTBEAT and
 SYS_STATUS at 1 Hz, concatenated per tick like sim_plant.endpoint), with the fast decoder and
@@ -30,7 +31,7 @@ from pathlib import Path
 
 from pymavlink.dialects.v20 import common as M
 
-from blf_companion.fast_mavlink import AttitudeTargetEncoder, FastDecoder, FastMessage
+from blf_companion.fast_mavlink import AttitudeTargetEncoder, FastDecoder, FastMessage, MessageDecoder, MessageEncoder
 from blf_companion.link import Link
 from blf_companion.signing import MessageSigning, signing_clock_now
 
@@ -146,6 +147,30 @@ def per_message(count: int, repeat: int) -> None:
                        count, repeat)
         label = f"encode SET_ATTITUDE_TARGET{' signed' if signed else ''}"
         print(f"  {label:<31} {slow:8.2f} {fast:8.2f} {slow / fast:6.1f}x")
+
+
+def plant_codec(count: int, repeat: int) -> None:
+    """sim-plant's codec (issue 15 item 3): pymavlink's ``pack`` against MessageEncoder for its
+    streams, pymavlink's ``decode`` against MessageDecoder for what companions send it."""
+    print("sim-plant per message [us]        pymavlink    fast   ratio")
+    for signed in (False, True):
+        mav = autopilot(signed)
+        for message in (M.MAVLink_attitude_message(1000, 0.01, -0.02, 1.3, 0.001, 0.002, 0.003),
+                        M.MAVLink_attitude_quaternion_message(1000, 0.9, 0.1, -0.2, 0.3, 0.001, 0.002, 0.003),
+                        M.MAVLink_heartbeat_message(2, 12, 157, 6 << 16, 4, 3)):
+            encoder = MessageEncoder.for_type(type(message))
+            slow = best_us(lambda: message.pack(mav), count, repeat)
+            fast = best_us(lambda: encoder.pack(mav, message), count, repeat)
+            label = f"encode {message.msgname}{' signed' if signed else ''}"
+            print(f"  {label:<31} {slow:8.2f} {fast:8.2f} {slow / fast:6.1f}x")
+    parser = M.MAVLink(None)                 # the plant's: no key (signatures checked apart)
+    for message in (M.MAVLink_set_attitude_target_message(1234, 1, 1, 0, [0.9, 0.1, -0.2, 0.3], 0.1, 0.2, 0.3, 0.55),
+                    M.MAVLink_command_long_message(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)):
+        frame = pack(autopilot(True), message)
+        decoder = MessageDecoder.for_id(message.id)
+        slow = best_us(lambda: parser.decode(bytearray(frame)), count, repeat)
+        fast = best_us(lambda: decoder.decode(frame), count, repeat)
+        print(f"  {'decode ' + message.msgname + ' signed':<31} {slow:8.2f} {fast:8.2f} {slow / fast:6.1f}x")
 
 
 def per_poll(count: int, repeat: int, folder: Path) -> None:
@@ -264,6 +289,7 @@ def main(argv=None) -> int:
         parser.exit(2, "link_decode: --count and --repeat must be at least 1\n")
     print(f"load average {os.getloadavg()[0]:.2f} (1 min), {args.repeat} rounds of {args.count} calls")
     per_message(args.count, args.repeat)
+    plant_codec(args.count, args.repeat)
     with tempfile.TemporaryDirectory(prefix="link-decode-") as folder:
         per_poll(args.count, args.repeat, Path(folder))
     socket_calls(args.count, args.repeat)
