@@ -101,8 +101,8 @@ class LoadClient:
                     if msg_id == ATTITUDE_ID:
                         self._answer(k, int.from_bytes(data[pos + 10:pos + 10 + min(length, 4)], "little"))
                     elif msg_id == HEARTBEAT_ID:
-                        custom_mode, _, _, base_mode = _HEARTBEAT_HEAD.unpack(
-                            data[pos + 10:pos + 10 + length].ljust(_HEARTBEAT_HEAD.size, b"\0")[:_HEARTBEAT_HEAD.size])
+                        head = data[pos + 10:pos + 10 + min(length, _HEARTBEAT_HEAD.size)]
+                        custom_mode, _, _, base_mode = _HEARTBEAT_HEAD.unpack(head.ljust(_HEARTBEAT_HEAD.size, b"\0"))
                         self.mode[k] = (bool(base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED), (custom_mode >> 16) & 0xFF)
                     pos += 12 + length
 

@@ -22,6 +22,8 @@ fields of a few telemetry messages and one SET_ATTITUDE_TARGET, so for those:
   number and signing timestamp of the sender's pymavlink MAVLink object so both can be
   interleaved. :class:`AttitudeTargetEncoder` packs the companion's SET_ATTITUDE_TARGET with it;
   :class:`MessageEncoder` packs any pymavlink message object with it (sim_plant's telemetry).
+- :class:`MessageDecoder` decodes one whole frame of any type into the message object
+  pymavlink's ``decode`` builds (sim_plant's receive path; tests/test_sim_plant_encoding.py).
 
 Signatures of incoming frames are not checked here: the link checks every frame, fast or not,
 with :class:`blf_companion.signing.MessageSigning`.

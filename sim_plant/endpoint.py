@@ -7,15 +7,17 @@ also get telemetry and their COMMAND_ACKs.
 
 Receive path, per datagram (a datagram holds whole frames; nothing is carried over to the next):
 find each MAVLink 2 frame, decode it into pymavlink's message object (CRC with crc_extra,
-payload; blf_companion.fast_mavlink.MessageDecoder, pymavlink's ``decode`` at a fraction of its
-cost; unknown ids through pymavlink), and, with signing on, verify it. Every failure is counted by reason (:class:`LinkCounters`) and the bytes
-after it are searched for the next frame; nothing raises out of :meth:`Endpoint.receive`. Junk,
-truncated frames, bad CRCs, MAVLink 1 frames and unknown message ids are all dropped.
+payload; by blf_companion.fast_mavlink.MessageDecoder, pymavlink's ``decode`` at half its cost;
+unknown ids through pymavlink), and, with signing on, verify it. Every failure is counted by
+reason (:class:`LinkCounters`) and the bytes after it are searched for the next frame; nothing
+raises out of :meth:`Endpoint.receive`. Junk, truncated frames, bad CRCs, MAVLink 1 frames and
+unknown message ids are all dropped.
 
 Send path: :meth:`Endpoint.queue` packs a message (one pymavlink MAVLink object per vehicle
 keeps the sequence number and the signing state; message objects may be shared by all
-vehicles; the bytes are pymavlink's ``pack``'s, built by blf_companion.fast_mavlink's
-precompiled encoder at a third of its cost) and :meth:`Endpoint.flush` sends everything queued as few datagrams as possible
+vehicles; the bytes are pymavlink's ``pack``'s, built by fast_mavlink.MessageEncoder at a third
+to a half of its cost; :meth:`Endpoint.queue_payload` frames a payload packed already) and
+:meth:`Endpoint.flush` sends everything queued as few datagrams as possible
 (≤ ``MAX_DATAGRAM_BYTES`` each, well below MAVSDK's 2048-byte receive buffer) to every peer.
 
 Impairment (sim_plant.impairment): with ``downlink`` / ``uplink`` set, what is sent / received

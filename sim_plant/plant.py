@@ -88,8 +88,9 @@ from sim_plant.fleet_sim import FleetSim
 from sim_plant.endpoint import HEADER_LEN, Endpoint, MessageSigning
 from sim_plant.impairment import ImpairedLink, Impairment
 from sim_plant.params import ParameterStore
-from sim_plant.telemetry import (FTP_ERROR_FILE_NOT_FOUND, RELEASE_BURST_INTERVAL_S, RELEASE_BURST_S, RELEASE_INTERVAL_S,
-                                 STATE_FRAMES, Home, LocalFrames, MessageBuilder, Snapshot, StreamSchedule, local_ned)
+from sim_plant.telemetry import (FTP_ERROR_FILE_NOT_FOUND, RELEASE_BURST_INTERVAL_S, RELEASE_BURST_S,
+                                 RELEASE_INTERVAL_S, STATE_FRAMES, Home, LocalFrames, MessageBuilder, Snapshot,
+                                 StreamSchedule, local_ned)
 
 log = logging.getLogger("sim_plant")
 M = mavlink
