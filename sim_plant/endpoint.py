@@ -6,14 +6,18 @@ an accepted message becomes a peer too (at most ``MAX_LEARNED_PEERS``), so ``udp
 also get telemetry and their COMMAND_ACKs.
 
 Receive path, per datagram (a datagram holds whole frames; nothing is carried over to the next):
-find each MAVLink 2 frame, decode it with pymavlink (CRC with crc_extra, payload), and, with
-signing on, verify it. Every failure is counted by reason (:class:`LinkCounters`) and the bytes
-after it are searched for the next frame; nothing raises out of :meth:`Endpoint.receive`. Junk,
-truncated frames, bad CRCs, MAVLink 1 frames and unknown message ids are all dropped.
+find each MAVLink 2 frame, decode it into pymavlink's message object (CRC with crc_extra,
+payload; by blf_companion.fast_mavlink.MessageDecoder, pymavlink's ``decode`` at half its cost;
+unknown ids through pymavlink), and, with signing on, verify it. Every failure is counted by
+reason (:class:`LinkCounters`) and the bytes after it are searched for the next frame; nothing
+raises out of :meth:`Endpoint.receive`. Junk, truncated frames, bad CRCs, MAVLink 1 frames and
+unknown message ids are all dropped.
 
 Send path: :meth:`Endpoint.queue` packs a message (one pymavlink MAVLink object per vehicle
 keeps the sequence number and the signing state; message objects may be shared by all
-vehicles) and :meth:`Endpoint.flush` sends everything queued as few datagrams as possible
+vehicles; the bytes are pymavlink's ``pack``'s, built by fast_mavlink.MessageEncoder at a third
+to a half of its cost; :meth:`Endpoint.queue_payload` frames a payload packed already) and
+:meth:`Endpoint.flush` sends everything queued as few datagrams as possible
 (≤ ``MAX_DATAGRAM_BYTES`` each, well below MAVSDK's 2048-byte receive buffer) to every peer.
 
 Impairment (sim_plant.impairment): with ``downlink`` / ``uplink`` set, what is sent / received
@@ -40,6 +44,7 @@ from dataclasses import dataclass, fields
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from blf_companion.fast_mavlink import FrameEncoder, MessageDecoder, MessageEncoder
 from blf_companion.signing import IFLAG_SIGNED, MessageSigning, signing_clock_now
 from sim_plant.impairment import ImpairedLink
 
@@ -117,9 +122,17 @@ class Endpoint:
 
     # ---- sending --------------------------------------------------------------------------
     def queue(self, message: mavlink.MAVLink_message) -> None:
-        """Pack ``message`` as this vehicle (next sequence number; signed if signing is on)."""
+        """Pack ``message`` as this vehicle (next sequence number; signed if signing is on), with
+        the precompiled :class:`MessageEncoder` of its type (pymavlink's ``pack`` byte for byte)."""
         tx = self._tx
-        self._queued.append(message.pack(tx))
+        self._queued.append(MessageEncoder.for_type(type(message)).pack(tx, message))
+        tx.seq = (tx.seq + 1) & 0xFF
+
+    def queue_payload(self, frames: FrameEncoder, payload: bytes) -> None:
+        """As :meth:`queue`, for a message already packed into its wire-order ``payload``
+        (``frames``: its type's framer)."""
+        tx = self._tx
+        self._queued.append(frames.frame(tx, payload))
         tx.seq = (tx.seq + 1) & 0xFF
 
     def flush(self) -> float | None:
@@ -241,8 +254,9 @@ class Endpoint:
                 i = start + 1
                 continue
             frame = data[start:start + length]
+            decoder = MessageDecoder.for_id(frame[7] | frame[8] << 8 | frame[9] << 16)
             try:
-                message = self._rx.decode(bytearray(frame))
+                message = self._rx.decode(bytearray(frame)) if decoder is None else decoder.decode(frame)
             except Exception:                       # noqa: BLE001 - untrusted input, never fatal
                 counters.bad_frames += 1
                 i = start + 1

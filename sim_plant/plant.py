@@ -3,7 +3,7 @@
 One thread, one event loop over non-blocking UDP sockets (selectors). Each iteration is one
 attitude-loop period (default 2 ms of plant time):
 
-    wait until wall time catches up with plant time / speed, handling datagrams as they arrive
+    wait until wall time catches up with plant time / speed, then handle the datagrams that arrived
     → autopilot step (fail-safes, Eq. 30) on the state at t → k physics steps (RK4, default
     2 × 1 ms) with thrust and torques held → measure at t + dt → send the telemetry that is due.
 
@@ -88,13 +88,15 @@ from sim_plant.fleet_sim import FleetSim
 from sim_plant.endpoint import HEADER_LEN, Endpoint, MessageSigning
 from sim_plant.impairment import ImpairedLink, Impairment
 from sim_plant.params import ParameterStore
-from sim_plant.telemetry import (FTP_ERROR_FILE_NOT_FOUND, RELEASE_BURST_INTERVAL_S, RELEASE_BURST_S, RELEASE_INTERVAL_S, Home, LocalFrames, MessageBuilder,
-                                 Snapshot, StreamSchedule, local_ned)
+from sim_plant.telemetry import (FTP_ERROR_FILE_NOT_FOUND, RELEASE_BURST_INTERVAL_S, RELEASE_BURST_S,
+                                 RELEASE_INTERVAL_S, STATE_FRAMES, Home, LocalFrames, MessageBuilder, Snapshot,
+                                 StreamSchedule, local_ned)
 
 log = logging.getLogger("sim_plant")
 M = mavlink
 
 MAX_LAG_S = 0.1            # behind wall time by more than this: stop trying to catch up
+MAX_DATAGRAMS_PER_SERVE = 64   # per vehicle and wake-up, so a flooded vehicle cannot stall the loop
 LOG_WINDOW_S = 10.0        # per vehicle, at most LOG_LINES_PER_WINDOW command/rejection lines per
 LOG_LINES_PER_WINDOW = 20  # window of wall time, so a flood of bad commands cannot flood the log
 _THRUST_BODY = struct.Struct("<3f")
@@ -250,6 +252,7 @@ class Plant(FleetSim):
         self.setpoints_received = np.zeros(n, dtype=int)
         self.setpoints_late = np.zeros(n, dtype=int)
         self._snapshot: Snapshot | None = None
+        self._state_payloads = (b"", b"", b"")         # the snapshot's (Snapshot.state_payloads)
         self._handlers = {
             M.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET: self._on_set_attitude_target,
             M.MAVLINK_MSG_ID_COMMAND_LONG: self._on_command_long,
@@ -326,17 +329,27 @@ class Plant(FleetSim):
             idle += self._serve(remaining)
 
     def _serve(self, timeout: float) -> float:
-        """Wait up to ``timeout`` s for datagrams and handle them; returns the time spent waiting.
-        Held (impaired) datagrams due are sent and handled first, and the wait ends when the next
-        is due."""
+        """Sleep ``timeout`` s, then handle every datagram that arrived; returns the time slept.
+        Held (impaired) datagrams due are sent and handled first, and the sleep ends when the next
+        is due.
+
+        One wake-up per loop period rather than one per datagram: what arrives meanwhile waits in
+        the socket, stamped with its kernel arrival time, and is handled before the next step,
+        as it would have been on arrival (a COMMAND_ACK may leave up to one period later)."""
         if self._impaired:
             timeout = min(timeout, max(self._serve_held(), 0.0))
         start = time.monotonic()
-        ready = self.selector.select(timeout)
+        if timeout > 0:
+            time.sleep(timeout)
         waited = time.monotonic() - start
-        for key, _ in ready:
-            i = key.data
-            self._handle(i, self.endpoints[i].receive_timed())
+        endpoints = self.endpoints
+        for _ in range(MAX_DATAGRAMS_PER_SERVE):      # a datagram per ready vehicle per round: fair
+            ready = self.selector.select(0)
+            if not ready:
+                break
+            for key, _ in ready:
+                i = key.data
+                self._handle(i, endpoints[i].receive_timed(1))
         return waited
 
     def _serve_held(self) -> float:
@@ -398,11 +411,14 @@ class Plant(FleetSim):
         if not due.any():
             return
         rows = self.schedule.row
+        time_ms, time_us = round(t * 1000), round(t * 1e6)
         if due[self.schedule.state_rows].any():
             self._snapshot = Snapshot(measured.position, measured.velocity, measured.euler,
                                       measured.euler_rate, self.config.home, self.local_frames)
+            self._state_payloads = self._snapshot.state_payloads(time_ms)
         snapshot = self._snapshot
-        time_ms, time_us = round(t * 1000), round(t * 1e6)
+        (attitude, quaternion, local), (f_att, f_quat, f_local) = self._state_payloads, STATE_FRAMES
+        s_att, s_quat, s_local = f_att.payload.size, f_quat.payload.size, f_local.payload.size
         builder, ap = self.builder, self.autopilot
         r_hb, r_sys, r_ext, r_home = (rows[M.MAVLINK_MSG_ID_HEARTBEAT], rows[M.MAVLINK_MSG_ID_SYS_STATUS],
                                       rows[M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE], rows[M.MAVLINK_MSG_ID_HOME_POSITION])
@@ -415,14 +431,14 @@ class Plant(FleetSim):
         for i in np.flatnonzero(due.any(axis=0)).tolist():
             d = due_t[i]
             endpoint = self.endpoints[i]
-            queue = endpoint.queue
+            queue, queue_payload = endpoint.queue, endpoint.queue_payload
             if d[r_att]:
-                queue(builder.fill_attitude(i, time_ms, snapshot))
+                queue_payload(f_att, attitude[i * s_att:(i + 1) * s_att])
                 self._samples_sent[i].append((time_ms, time.time()))
             if d[r_quat]:
-                queue(builder.fill_attitude_quaternion(i, time_ms, snapshot))
+                queue_payload(f_quat, quaternion[i * s_quat:(i + 1) * s_quat])
             if d[r_local]:
-                queue(builder.fill_local_position(i, time_ms, snapshot))
+                queue_payload(f_local, local[i * s_local:(i + 1) * s_local])
             if d[r_global]:
                 queue(builder.fill_global_position(i, time_ms, snapshot))
             if d[r_gps]:
@@ -509,7 +525,7 @@ class Plant(FleetSim):
         for k in range(len(sent) - 1, -1, -1):
             if sent[k][0] == sample_ms:
                 # late: a newer sample had gone out before this answer arrived
-                late = any(sent_s < arrival_s for _, sent_s in list(sent)[k + 1:])
+                late = any(sent[j][1] < arrival_s for j in range(k + 1, len(sent)))
                 self.setpoints_late[i] += late
                 if self._setpoint_logs and self.release_time_s is not None:
                     self._setpoint_logs[i].write((sample_ms / 1000 - self.release_time_s,
