@@ -86,8 +86,9 @@ def load() -> str:
     return "load average " + " / ".join(f"{x:.2f}" for x in os.getloadavg()) + " (1 / 5 / 15 min)"
 
 
-def fly(n: int, k: int, duration_s: float, port_base: int, tmp: Path) -> dict:
-    """One run through `blf-fleet run`: its metrics.json (with the run's CPU and wall time)."""
+def fly(n: int, k: int, duration_s: float, port_base: int, tmp: Path, gcs: bool) -> dict:
+    """One run through `blf-fleet run` (``gcs``: the plant also streams to a ground-station port):
+    its metrics.json (with the run's CPU and wall time)."""
     path = tmp / f"scale{n}.yaml"
     path.write_text(yaml.safe_dump(mission(n, duration_s)))
     out = tmp / f"run{n}-{k}"
@@ -95,7 +96,7 @@ def fly(n: int, k: int, duration_s: float, port_base: int, tmp: Path) -> dict:
     start = time.monotonic()
     subprocess.run([sys.executable, "-m", "blf_companion.tools.cli", "run", str(path), "--out", str(out),
                     "--quiet", "--no-compare", "--port-base", str(port_base),
-                    "--vehicles-per-process", str(k)], check=False,
+                    "--vehicles-per-process", str(k), *([] if gcs else ["--no-gcs"])], check=False,
                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     wall = time.monotonic() - start
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -138,6 +139,9 @@ def main() -> None:
                         help="leave out runs needing more than P companion processes (default 25)")
     parser.add_argument("--port-base", type=int, default=34540, metavar="PORT",
                         help="blf-fleet run --port-base (default 34540; another fleet on the machine needs another)")
+    parser.add_argument("--gcs", action="store_true",
+                        help="let the plant stream to a ground-station port too (blf-fleet run's default; "
+                             "the bench flies --no-gcs: no ground station watches 100 vehicles)")
     parser.add_argument("--readme", type=Path, metavar="README.md",
                         help="also write the table into this file, between its fleet_scale markers")
     args = parser.parse_args()
@@ -148,14 +152,15 @@ def main() -> None:
         fail(f"{args.readme}: no such file, or no '{README_BEGIN}' ... '{README_END}' markers in it")
     runs = [(n, k) for n in args.sizes for k in args.vehicles_per_process
             if (k == 1 or MESH_MAX_VEHICLES < n and k < n) and math.ceil(n / k) <= args.max_processes]
-    header = [f"Machine: {machine()}; Python {platform.python_version()}; {load()} before the runs."]
+    header = [f"Machine: {machine()}; Python {platform.python_version()}; {load()} before the runs; the plant "
+              f"streams {'to a ground-station port too' if args.gcs else 'to no ground station (--no-gcs)'}."]
     floor_before = floor_us()
     print(header[0], f"\nCPython floor of the control step (floor_step): p50 {floor_before:.2f} µs", flush=True)
     print(" ".join(f"{h:>10}" for h, _, _ in COLUMNS), flush=True)
     results = []
     with tempfile.TemporaryDirectory() as tmp:
         for n, k in runs:
-            m = fly(n, k, args.duration, args.port_base, Path(tmp)) | {"n": n, "k": k}
+            m = fly(n, k, args.duration, args.port_base, Path(tmp), args.gcs) | {"n": n, "k": k}
             m.setdefault("status", "no run")
             results.append(m)
             print(" ".join(f"{c:>10}" for c in cells(m | {"floor_ratio": None})), flush=True)

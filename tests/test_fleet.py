@@ -202,3 +202,14 @@ def test_vehicles_sharing_processes_fly_with_their_own_logs(tmp_path):
         lines = (out / f"companion_{vid}.log").read_text().splitlines()
         assert len(lines) > 10 and all(f" companion {vid} " in line for line in lines)
     assert not processes_mentioning(str(out))
+
+
+def test_no_gcs_leaves_the_plant_without_a_ground_station_stream(tmp_path):
+    from blf_companion.mission import load_mission
+    from blf_companion.tools.fleet import plan_fleet
+    paper = Path(__file__).resolve().parents[1] / "configs" / "paper_3quads.yaml"
+    mission = load_mission(paper)
+    plans = {gcs: plan_fleet(mission, paper, tmp_path, speed=1.0, port_base=27540, gcs=gcs) for gcs in (True, False)}
+    ports = {gcs: int(p.plant.argv[p.plant.argv.index("--gcs-port") + 1]) for gcs, p in plans.items()}
+    assert ports[True] == plans[True].network["gcs"] > 0          # the default: QGroundControl can watch
+    assert ports[False] == 0 and plans[False].network["gcs"] is None   # sim-plant: 0 is no ground station

@@ -317,6 +317,10 @@ def _comparison_variant(variant: str, mission_variant: str) -> str:
 def _add_neighbour_link_flags(run: argparse.ArgumentParser) -> None:
     """``blf-fleet run``'s neighbour-link flags: Zenoh's transport and kernel-level loss."""
     from .fleet import ZENOH_TRANSPORTS
+    run.add_argument("--no-gcs", action="store_true",
+                     help="sim-plant streams to no ground station (by default it also sends every vehicle's "
+                          "telemetry to a GCS port, for QGroundControl or MAVProxy: twice the datagrams, a "
+                          "noticeable share of the plant's CPU at 50-100 vehicles)")
     run.add_argument("--zenoh-transport", choices=tuple(ZENOH_TRANSPORTS), default="tcp",
                      help="Zenoh's links between the vehicles, on 127.0.0.1: tcp (default; a lost "
                           "segment is sent again, late), udp (unicast datagrams: a lost one is gone, "
@@ -395,7 +399,7 @@ def _run(args) -> int:
         return run_fleet(mission, config, out, speed=args.speed, port_base=args.port_base,
                          compare_offline=not args.no_compare, quiet=args.quiet,
                          vehicles_per_process=args.vehicles_per_process, key_file=args.key_file,
-                         unsigned=args.unsigned, transport=args.zenoh_transport,
+                         unsigned=args.unsigned, transport=args.zenoh_transport, gcs=not args.no_gcs,
                          neighbour_loss_kernel=args.neighbour_loss_kernel)
     except (PortsTaken, SigningKeyError) as problem:
         error(str(problem))

@@ -239,7 +239,7 @@ def transport_refusal(transport: str, mission: Mission) -> str | None:
 
 def plan_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: float,
                port_base: int, vehicles_per_process: int = 1, key_file: Path | None = None,
-               transport: str = "tcp") -> FleetPlan:
+               transport: str = "tcp", gcs: bool = True) -> FleetPlan:
     """The processes of a run: Zenoh layout, the plant (SITL missions) and the companions (one
     process per vehicle; with a router, up to ``vehicles_per_process`` vehicles per process).
     ``key_file``: the run's key, signing MAVLink (plant and companions) and authenticating the
@@ -281,13 +281,13 @@ def plan_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: fl
         plant = Child("plant", [python, "-m", "sim_plant.cli", "--config", str(mission_path),
                                 "--speed", repr(speed), "--companion-port-base", str(port_base),
                                 "--listen-port-base", str(listen_base),
-                                "--gcs-port", str(gcs_port(port_base, len(ids))), "--log-dir", str(run_dir),
+                                "--gcs-port", str(gcs_port(port_base, len(ids)) if gcs else 0), "--log-dir", str(run_dir),
                                 *key_args],
                       run_dir / "plant.log", death_signal=signal.SIGUSR1)
         urls = {vid: f"udpin:127.0.0.1:{port_base + i}" for i, vid in enumerate(ids)}
         network.update(companions={vid: port_base + i for i, vid in enumerate(ids)},
                          plant={vid: listen_base + i for i, vid in enumerate(ids)},
-                         gcs=gcs_port(port_base, len(ids)))
+                         gcs=gcs_port(port_base, len(ids)) if gcs else None)
     if key_file is not None:
         key_args += ["--fleet-key-file", str(key_file)]
     per_process = vehicles_per_process if router is not None else 1
@@ -467,7 +467,7 @@ def run_key(run_dir: Path, key_file: Path | None, unsigned: bool) -> Path | None
 def run_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: float = 1.0,
               port_base: int = COMPANION_PORT_BASE, compare_offline: bool = True, quiet: bool = False,
               vehicles_per_process: int = 1, key_file: Path | None = None, unsigned: bool = False,
-              transport: str = "tcp", neighbour_loss_kernel: float | None = None) -> int:
+              transport: str = "tcp", neighbour_loss_kernel: float | None = None, gcs: bool = True) -> int:
     """Fly ``mission`` with real processes; write the run folder and the report; return the exit status.
 
     Signed by default: MAVLink and the neighbour records use ``key_file``, else a fresh per-run
@@ -483,7 +483,7 @@ def run_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: flo
     if neighbour_loss_kernel is not None:
         netns.enter_private_network()        # before any socket: every child is born in it
     plan = plan_fleet(mission, mission_path.resolve(), run_dir.resolve(), speed=speed, port_base=port_base,
-                      vehicles_per_process=vehicles_per_process, key_file=key_path, transport=transport)
+                      vehicles_per_process=vehicles_per_process, key_file=key_path, transport=transport, gcs=gcs)
     kernel_loss = None if neighbour_loss_kernel is None else impair_neighbours(plan, neighbour_loss_kernel)
     bound = [*plan.network.get("companions", {}).values(), *plan.network.get("plant", {}).values()]
     taken = taken_udp_ports(bound)
