@@ -62,6 +62,7 @@ ORIGIN_WAIT_S = 1.0          # GPS_GLOBAL_ORIGIN expected this soon after its re
 AUTOPILOT_COMPONENT = M.MAV_COMP_ID_AUTOPILOT1
 COMPANION_COMPONENT = M.MAV_COMP_ID_ONBOARD_COMPUTER
 RECEIVE_BUFFER_BYTES = 1 << 22  # udpin socket receive buffer requested [bytes]
+_TLOG_STAMP = struct.Struct(">Q")  # a tlog record's UNIX time [µs]
 
 # ---------------------------------------------------------------------------------------------
 # Signing key and tlog
@@ -71,18 +72,23 @@ RECEIVE_BUFFER_BYTES = 1 << 22  # udpin socket receive buffer requested [bytes]
 class Tlog:
     """A ``.tlog`` file: per frame, the UNIX time [µs] as a big-endian u64, then the raw frame.
 
-    Buffered; flushed when a write finds the last flush ``flush_interval_s`` old (so a crash
-    loses at most that much) and on :meth:`close`. A full disk never raises
-    (runlog.FailSoftFile): ``frames_lost`` counts the frames that may not be on disk.
+    :meth:`write` only queues a record; :meth:`commit` (the link calls it once per poll) hands
+    the queue to the file in one write, so a loop iteration costs one file write, not one per
+    frame; the records keep their order. Buffered; flushed when a commit finds the last flush
+    ``flush_interval_s`` old (so a crash loses at most that much and one iteration's records)
+    and on :meth:`flush` and :meth:`close`. A full disk never raises (runlog.FailSoftFile):
+    ``frames_lost`` counts the frames that may not be on disk.
     """
 
     def __init__(self, path: str | os.PathLike, flush_interval_s: float = 1.0):
         self.path = Path(path)
         self._file = FailSoftFile(self.path, binary=True, flush_interval_s=flush_interval_s)
+        self._queued: list[bytes] = []     # records (stamp + frame) not yet handed to the file
 
     @property
     def frames_lost(self) -> int:
-        return self._file.lost
+        """Frames that may not be on disk (queued ones included once the file has failed)."""
+        return self._file.lost + (len(self._queued) if self._file.error is not None else 0)
 
     @property
     def error(self) -> str | None:
@@ -90,13 +96,23 @@ class Tlog:
         return self._file.error
 
     def write(self, frame: bytes, unix_time_s: float) -> None:
-        self._file.write(struct.pack(">Q", int(unix_time_s * 1e6)) + frame)
+        """Queue one frame, stamped ``unix_time_s`` [s; UNIX], until the next :meth:`commit`."""
+        self._queued.append(_TLOG_STAMP.pack(int(unix_time_s * 1e6)) + frame)
+
+    def commit(self) -> None:
+        """Hand the queued records to the file, in order, as one write."""
+        queued = self._queued
+        if queued:
+            self._file.write(b"".join(queued), items=len(queued))
+            queued.clear()
 
     def flush(self) -> None:
-        """Hand buffered frames to the OS now (a disk that refuses them sets ``error``)."""
+        """Hand queued and buffered frames to the OS now (a disk that refuses them sets ``error``)."""
+        self.commit()
         self._file.flush()
 
     def close(self) -> None:
+        self.commit()
         self._file.close()
 
 
@@ -326,29 +342,41 @@ class Link:
         sample = None
         if timeout_s > 0:
             select.select([self._transport.fd], [], [], timeout_s)
+        transport, decoder, admit = self._transport, self._decoder, self._admit
         while True:
             try:
-                data = self._transport.recv(65535)
+                data = transport.recv(65535)
             except OSError as error:           # e.g. ECONNREFUSED surfacing from an ICMP error
                 log.debug("receive: %s", error)
                 data = b""
             if not data:
                 break
-            received_s = time.perf_counter()
-            for item in self._decoder.parse(data):
-                completed = (self._handle_fast(*item, received_s) if type(item) is tuple
-                             else self._handle(item, received_s))
+            # One reading of each clock per datagram, shared by its frames.
+            received_s, heard_s, unix_s = time.perf_counter(), self._clock(), time.time()
+            signing_now = signing_clock_now() if self.signing is not None else 0
+            for item in decoder.parse(data):
+                if type(item) is tuple:        # FastDecoder's: (FastMessage, frame, system, component, values)
+                    fast = item[0]
+                    completed = (fast.handler(item[4], received_s)
+                                 if admit(item[1], item[2], item[3], heard_s, unix_s, signing_now)
+                                 and fast.handler is not None else None)
+                else:
+                    completed = self._handle(item, received_s, heard_s, unix_s, signing_now)
                 if completed is not None:
                     sample = completed
         self._run_timers()
+        if self.tlog is not None:
+            self.tlog.commit()
         return sample
 
-    def _admit(self, frame: bytes, src_system: int, src_component: int) -> bool:
-        """Signature (with signing on) and source checks of one MAVLink 2 frame, counted; an
-        admitted frame refreshes the link's liveness and goes into the tlog."""
+    def _admit(self, frame: bytes, src_system: int, src_component: int, heard_s: float, unix_s: float,
+               signing_now: int) -> bool:
+        """Signature (with signing on; ``signing_now`` our signing clock [10 µs]) and source
+        checks of one MAVLink 2 frame, counted; an admitted frame refreshes the link's liveness
+        (``heard_s`` [s; link clock]) and goes into the tlog (stamped ``unix_s`` [s; UNIX])."""
         counters = self.counters
         if self.signing is not None:
-            failure = self.signing.verify(frame, src_system, src_component, signing_clock_now())
+            failure = self.signing.verify(frame, src_system, src_component, signing_now)
             if failure is not None:
                 setattr(counters, failure, getattr(counters, failure) + 1)
                 return False
@@ -356,20 +384,14 @@ class Link:
             counters.other_source += 1
             return False
         counters.accepted += 1
-        self.last_heard_s = self._clock()
+        self.last_heard_s = heard_s
         if self.tlog is not None:
-            self.tlog.write(frame, time.time())
+            self.tlog.write(frame, unix_s)
         return True
 
-    def _handle_fast(self, fast: FastMessage, frame: bytes, src_system: int, src_component: int,
-                     values: tuple | None, received_s: float) -> Telemetry | None:
-        """A frame FastDecoder decoded: the same checks and handlers as :meth:`_handle`."""
-        if not self._admit(frame, src_system, src_component) or fast.handler is None:
-            return None
-        return fast.handler(values, received_s)
-
-    def _handle(self, message, received_s: float) -> Telemetry | None:
-        """A message pymavlink decoded (or could not: BAD_DATA)."""
+    def _handle(self, message, received_s: float, heard_s: float, unix_s: float,
+                signing_now: int) -> Telemetry | None:
+        """A message pymavlink decoded (or could not: BAD_DATA); the clocks as for :meth:`_admit`."""
         counters = self.counters
         if message.get_type() == "BAD_DATA":
             counters.bad_data += 1
@@ -379,7 +401,7 @@ class Link:
             counters.mavlink1 += 1
             return None
         header = message._header
-        if not self._admit(frame, header.srcSystem, header.srcComponent):
+        if not self._admit(frame, header.srcSystem, header.srcComponent, heard_s, unix_s, signing_now):
             return None
         msg_id = message.get_msgId()      # not .id: STATUSTEXT has a field of that name
         fast = self._decoder.messages.get(msg_id)
@@ -527,9 +549,7 @@ class Link:
         if self.connected and now >= self._next_timesync_s:
             self._next_timesync_s = now + TIMESYNC_INTERVAL_S
             self.send(M.MAVLink_timesync_message(0, self.round_trips.request(time.perf_counter())))
-        for queue in self._commands.values():
-            if not queue:
-                continue
+        for queue in list(self._commands.values()) if self._commands else ():
             command = queue[0]
             if command.sends == 0 or now >= command.deadline_s:
                 if command.sends >= COMMAND_TRIES:
@@ -564,6 +584,8 @@ class Link:
         command.result, command.done_at_s = result, self._clock()
         queue = self._commands[command.command]
         queue.popleft()
+        if not queue:
+            del self._commands[command.command]    # only ids with a command in flight stay
         level = logging.INFO if result is CommandResult.ACCEPTED else logging.WARNING
         log.log(level, "%s: %s%s", command.label, result.value,
                 f" (MAV_RESULT {command.mav_result})" if result is CommandResult.REJECTED else "")
