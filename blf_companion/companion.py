@@ -23,7 +23,7 @@ import gc
 import logging
 import math
 import os
-import selectors
+import select
 import threading
 import time
 from dataclasses import dataclass
@@ -210,10 +210,15 @@ def _serve_vehicles(mission, options, link_factory, bus_factory, stop) -> int:
             flight.bus.close()
             flight.link.close()
         raise
-    selector = selectors.DefaultSelector()
+    # One epoll for every link (select.epoll itself, not the selectors module: its Python layer
+    # costs a few µs per wake and per event).
+    epoll = hasattr(select, "epoll")           # Linux; select.poll elsewhere
+    poller = select.epoll() if epoll else select.poll()
+    by_fd: dict[int, VehicleFlight] = {}
     last_run_s: dict[VehicleFlight, float] = {}      # [s; monotonic] each vehicle's last iteration
     for flight in flights:
-        selector.register(flight.link.fileno(), selectors.EVENT_READ, flight)
+        poller.register(flight.link.fileno(), select.POLLIN)
+        by_fd[flight.link.fileno()] = flight
         last_run_s[flight] = -math.inf
         with serving(flight.vehicle_id):
             _begin(flight)
@@ -221,12 +226,13 @@ def _serve_vehicles(mission, options, link_factory, bus_factory, stop) -> int:
     sweep_s = -math.inf          # [s; monotonic] when the next vehicle may have gone LOOP_PERIOD_S unserved
     try:
         while active:
-            # One select per wake; every vehicle whose telemetry is in is served. The vehicles
+            # One epoll wait per wake; every vehicle whose telemetry is in is served. The vehicles
             # without telemetry are looked for only when one of them can be due (not on every
             # wake: with 50 vehicles a process wakes about 1000 times a second).
-            events = selector.select(max(0.0, min(LOOP_PERIOD_S, sweep_s - time.monotonic())))
+            wait_s = max(0.0, min(LOOP_PERIOD_S, sweep_s - time.monotonic()))
+            events = poller.poll(wait_s if epoll else wait_s * 1e3)     # select.poll's timeout is in ms
             now = time.monotonic()
-            due = [key.data for key, _ in events]
+            due = [by_fd[fd] for fd, _ in events]
             if now >= sweep_s:
                 ready = set(due)
                 due += [f for f in active if f not in ready and now - last_run_s[f] >= LOOP_PERIOD_S]
@@ -239,7 +245,8 @@ def _serve_vehicles(mission, options, link_factory, bus_factory, stop) -> int:
             for flight, answer in zip(due, answers):
                 _guarded(flight, flight.finish_iteration, answer)
                 if flight.phase is Phase.DONE:
-                    selector.unregister(flight.link.fileno())
+                    poller.unregister(flight.link.fileno())
+                    del by_fd[flight.link.fileno()]
                     with serving(flight.vehicle_id):
                         flight.close()
                     active.remove(flight)
@@ -247,6 +254,8 @@ def _serve_vehicles(mission, options, link_factory, bus_factory, stop) -> int:
             if now >= sweep_s and last_run_s:
                 sweep_s = min(last_run_s.values()) + LOOP_PERIOD_S
     finally:
+        if epoll:
+            poller.close()
         for flight in active:                   # only on an exception escaping the loop
             with serving(flight.vehicle_id):
                 flight.finish(FlightStatus.ABORTED, EXIT_FAILED, "the process stopped")

@@ -484,6 +484,9 @@ class CsvLog:
 
     def write(self, row: Sequence[float] | Mapping[str, float]) -> None:
         """Append one row: a sequence in column order, or a dict with exactly the columns."""
+        if type(row) is tuple and len(row) == len(self.columns):    # the companion's rows (controller_row)
+            self._file.write(self._format % row)
+            return
         if isinstance(row, Mapping):
             if row.keys() != self._index.keys():
                 missing = sorted(self._index.keys() - row.keys())
