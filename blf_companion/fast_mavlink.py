@@ -40,7 +40,10 @@ HEADER_LEN = 10                   # MAVLink 2: magic, len, incompat, compat, seq
 HEADER_LEN_V1 = 6
 CRC_LEN = 2
 SIGNATURE_LEN = M.MAVLINK_SIGNATURE_BLOCK_LEN   # 13: link id, 6-byte timestamp, 6-byte signature
+_V2, _V1 = M.PROTOCOL_MARKER_V2, M.PROTOCOL_MARKER_V1   # start markers
+_SIGNED = M.MAVLINK_IFLAG_SIGNED
 _HEADER = struct.Struct("<BBBBBBBHB")
+_CRC = struct.Struct("<H")
 _SIGNATURE_STAMP = struct.Struct("<BQ")          # link id + timestamp, of which 7 bytes are sent
 
 
@@ -117,22 +120,22 @@ class FastDecoder:
             messages = self.messages
             while size - pos >= 3:
                 marker = data[pos]
-                if marker == M.PROTOCOL_MARKER_V2:
+                if marker == _V2:
                     payload_len = data[pos + 1]
                     payload_end = pos + HEADER_LEN + payload_len
-                    end = payload_end + CRC_LEN + (SIGNATURE_LEN if data[pos + 2] & M.MAVLINK_IFLAG_SIGNED else 0)
-                elif marker == M.PROTOCOL_MARKER_V1:
+                    end = payload_end + CRC_LEN + (SIGNATURE_LEN if data[pos + 2] & _SIGNED else 0)
+                elif marker == _V1:
                     end = pos + HEADER_LEN_V1 + data[pos + 1] + CRC_LEN
                 else:                   # junk: pymavlink reads up to the next marker as one BAD_DATA
-                    end = min(_find(data, M.PROTOCOL_MARKER_V2, pos + 1), _find(data, M.PROTOCOL_MARKER_V1, pos + 1))
+                    end = min(_find(data, _V2, pos + 1), _find(data, _V1, pos + 1))
                     out.extend(parser.parse_buffer(data[pos:end]))
                     pos = end
                     continue
                 if end > size:
                     break               # incomplete: pymavlink keeps it for the next datagram
                 fast = messages.get(data[pos + 7] | data[pos + 8] << 8 | data[pos + 9] << 16) \
-                    if marker == M.PROTOCOL_MARKER_V2 else None
-                if (fast is None or data[pos + 2] & ~M.MAVLINK_IFLAG_SIGNED
+                    if marker == _V2 else None
+                if (fast is None or data[pos + 2] & ~_SIGNED
                         or _mcrf4xx(fast.extra, _mcrf4xx(data[pos + 1:payload_end], 0xFFFF))
                         != data[payload_end] | data[payload_end + 1] << 8):
                     out.extend(parser.parse_buffer(data[pos:end]) or ())   # exactly one frame
@@ -172,11 +175,11 @@ class AttitudeTargetEncoder:
         payload = payload.rstrip(b"\0") or b"\0"       # MAVLink 2 zero truncation, ≥ 1 byte kept
         signing = mav.signing
         signed = signing.sign_outgoing
-        frame = _HEADER.pack(M.PROTOCOL_MARKER_V2, len(payload), M.MAVLINK_IFLAG_SIGNED if signed else 0, 0,
+        frame = _HEADER.pack(_V2, len(payload), _SIGNED if signed else 0, 0,
                              mav.seq, mav.srcSystem, mav.srcComponent, self._msg_id & 0xFFFF,
                              self._msg_id >> 16) + payload
         crc = _mcrf4xx(self._extra, _mcrf4xx(frame[1:], 0xFFFF))
-        frame += bytes((crc & 0xFF, crc >> 8))
+        frame += _CRC.pack(crc)
         if signed:
             frame += _SIGNATURE_STAMP.pack(signing.link_id, signing.timestamp)[:7]
             frame += hashlib.sha256(signing.secret_key + frame).digest()[:6]
