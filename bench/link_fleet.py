@@ -54,7 +54,8 @@ def fail(message: str) -> None:
 
 
 def plant(vehicles: int, port_base: int, ticks: int, slots: int, ready) -> None:
-    """The fake plant: ``ticks`` datagrams per vehicle, every TICK_S, then exits (child process)."""
+    """The fake plant: ``ticks`` datagrams per vehicle, every TICK_S, then exits (child process);
+    sets ``ready`` when its frames are built and the first tick is about to go."""
     senders, schedule = [], []
     for i in range(vehicles):
         mav = M.MAVLink(None, srcSystem=i + 1, srcComponent=1)
@@ -71,7 +72,7 @@ def plant(vehicles: int, port_base: int, ticks: int, slots: int, ready) -> None:
         sock.setblocking(False)
         senders.append((sock, ("127.0.0.1", port_base + i), data))
         schedule.append((i % slots) * 0.001)
-    ready.wait()
+    ready.set()
     start = time.monotonic() + 0.05
     for k in range(ticks):
         for (sock, address, data), offset in zip(senders, schedule):
@@ -106,7 +107,9 @@ def companion(vehicles: int, port_base: int, duration_s: float, slots: int, fold
     child = context.Process(target=plant, args=(vehicles, port_base, int((WARMUP_S + duration_s) / TICK_S) + 20,
                                                 slots, ready))
     child.start()
-    ready.set()
+    if not ready.wait(timeout=120):
+        child.kill()
+        fail("the fake plant did not get ready within 120 s")
     steps, wakes, measuring, cpu0, wall0 = 0, 0, False, 0.0, 0.0
     end_s = time.monotonic() + WARMUP_S + duration_s + 0.05
     begin_s = end_s - duration_s
