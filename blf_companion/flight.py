@@ -750,8 +750,9 @@ class VehicleFlight:
 
     def _failsafe(self, now: float) -> None:
         command = self._policy_command
-        if command is not None and command.done and not self.offboard.awaiting_heartbeat(command):
-            if self.offboard.confirmed_without_ack(command):     # a lossy link lost its COMMAND_ACKs
+        shown = command is not None and self.offboard.confirmed_without_ack(command)   # its ACK lost or not yet in
+        if command is not None and (shown or (command.done and not self.offboard.awaiting_heartbeat(command))):
+            if shown:
                 self.event(EventKind.FAILSAFE_ACK, f"{command.label} accepted (no COMMAND_ACK: shown by HEARTBEAT)")
             else:
                 self.event(EventKind.FAILSAFE_ACK, f"{command.label} {command.result.value}",

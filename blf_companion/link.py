@@ -47,7 +47,7 @@ from . import frames
 from .fast_mavlink import AttitudeTargetEncoder, FastDecoder, FastMessage
 from .link_urls import DEFAULT_SERIAL_BAUD, parse_link_url
 from .protocol import REL_MS_NAME, px4_mode, px4_mode_name
-from .runlog import FailSoftFile
+from .runlog import FLUSH_INTERVAL_S, FailSoftFile
 from .interfaces import AutopilotStatus, Command, CommandResult, LinkCounters, Telemetry
 from .signing import MessageSigning, signing_clock_now
 
@@ -80,7 +80,7 @@ class Tlog:
     ``frames_lost`` counts the frames that may not be on disk.
     """
 
-    def __init__(self, path: str | os.PathLike, flush_interval_s: float = 1.0):
+    def __init__(self, path: str | os.PathLike, flush_interval_s: float = FLUSH_INTERVAL_S):
         self.path = Path(path)
         self._file = FailSoftFile(self.path, binary=True, flush_interval_s=flush_interval_s)
         self._queued: list[bytes] = []     # records (stamp + frame) not yet handed to the file

@@ -348,6 +348,11 @@ def drop_ballast() -> None:
         _ballast = None
 
 
+FLUSH_INTERVAL_S = 0.5
+"""logs are handed to the OS at least this often [s; wall]: what a crash or a full disk can cost
+(the fault matrix's bound is 1 s of log, and a full disk's count adds the row that met it)"""
+
+
 class FailSoftFile:
     """A buffered output file that never raises once open is attempted: a full disk, an I/O
     error or a vanished mount must not stop a flight or a plant.
@@ -363,7 +368,7 @@ class FailSoftFile:
     monotonic [s]), and on :meth:`close`.
     """
 
-    def __init__(self, path: str | os.PathLike, binary: bool, flush_interval_s: float = 1.0,
+    def __init__(self, path: str | os.PathLike, binary: bool, flush_interval_s: float = FLUSH_INTERVAL_S,
                  clock: Callable[[], float] = time.monotonic) -> None:
         self.path = Path(path)
         self.error: str | None = None
@@ -459,7 +464,7 @@ class CsvLog:
         self,
         path: str | os.PathLike,
         columns: Sequence[str],
-        flush_interval_s: float = 1.0,
+        flush_interval_s: float = FLUSH_INTERVAL_S,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
         if len(set(columns)) != len(columns):

@@ -226,7 +226,7 @@ def test_a_disk_filled_by_another_writer_costs_a_log_at_most_one_flush_interval(
             log.write([now[0], *[123456.789012] * 12])
         log.close()
         assert log.error is None                  # it went on
-        assert 0 < log.rows_lost <= 100 + 1        # at most one flush interval (1 s = 100 rows) counted lost
+        assert 0 < log.rows_lost <= 100 * runlog.FLUSH_INTERVAL_S + 1   # one flush interval of rows (100 a second), at most
         rows = load_log(small / "controller_1.csv")
         assert rows["t_s"][-1] == pytest.approx(7.99)            # to the end
         assert 800 - len(rows) <= log.rows_lost                  # the count bounds what is missing

@@ -113,7 +113,7 @@ def test_a_killed_companion_gives_the_same_failsafes_offline_as_in_the_sitl(tmp_
             launcher.wait(60)
     sitl_events = json.loads((out / "run.json").read_text())["events"]
     # Its last setpoint as the plant received it (the plant's log is complete; the killed
-    # companion's own CSV lost its last unflushed second).
+    # companion's own CSV lost its last unflushed half second).
     killed_sitl_s = load_log(out / "setpoints_2.csv")["t_s"][-1]
     # Offline: the same mission, vehicle 2's companion dies at that instant.
     mission = load_mission(mission_path)
