@@ -12,9 +12,9 @@ import sys
 from pathlib import Path
 
 import pytest
-import yaml
 
 from blf_companion import companion_cli
+from missions import shortened
 from blf_companion.link import Tlog
 from blf_companion.mission import load_mission
 from blf_companion.outdir import OutputDirError, check_output_dir, estimated_bytes, free_bytes
@@ -145,10 +145,7 @@ def test_a_vehicle_whose_log_cannot_be_written_refuses_to_fly_and_the_fleet_stay
 def test_a_sitl_companion_that_cannot_log_refuses_and_the_launcher_stops_the_fleet(tmp_path):
     # Real processes: companion 2 exits 3 (never commanded), the launcher stops the other two at
     # once instead of letting them wait out fleet_timeout_s; none of them was commanded either.
-    raw = yaml.safe_load(PAPER.read_text())
-    raw["duration_s"] = 5.0
-    mission = tmp_path / "paper_5s.yaml"
-    mission.write_text(yaml.safe_dump(raw, sort_keys=False))
+    mission = shortened(tmp_path, 5.0)
     out = tmp_path / "run"
     out.mkdir()
     controller_log_path(out, 2).symlink_to(DEV_FULL)

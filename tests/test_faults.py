@@ -13,7 +13,6 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-import yaml
 
 from blf_companion.bus import NeighbourState, StatusFlags
 from blf_companion.mission import FaultConfig, FaultKind, load_mission
@@ -24,6 +23,7 @@ from blf_companion.tools.fleet import Child, FleetPlan, StatusBoard
 from blf_companion.tools.simulate import simulate
 from sim_plant.autopilot import FlightMode
 from sim_plant.cli import outlive_launcher
+from missions import shortened
 from test_report import make_run, times, write_log
 from waiting import wait_for
 
@@ -199,10 +199,7 @@ def test_an_orphaned_plant_runs_on_until_every_vehicle_left_offboard_then_stops(
 
 
 def test_a_killed_launcher_leaves_every_vehicle_in_a_confirmed_hold(tmp_path):
-    raw = yaml.safe_load((ROOT / "configs" / "paper_3quads.yaml").read_text())
-    raw["duration_s"] = 20.0
-    mission = tmp_path / "paper_20s.yaml"
-    mission.write_text(yaml.safe_dump(raw, sort_keys=False))
+    mission = shortened(tmp_path, 20.0)
     out = tmp_path / "run"
     launcher = subprocess.Popen([sys.executable, "-m", "blf_companion.tools.cli", "run", str(mission), "--out", str(out),
                                  "--quiet", "--no-compare", "--port-base", "25540"], cwd=ROOT,

@@ -15,6 +15,7 @@ from blf_companion.mission import load_mission
 from blf_companion.runlog import controller_log_path, load_log
 from blf_companion.tools import netns
 from blf_companion.tools.cli import fleet
+from missions import shortened
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "configs" / "paper_3quads.yaml"
@@ -104,10 +105,7 @@ def test_with_data_only_the_kernel_drops_zenoh_data_datagrams_and_spares_the_lin
 
 @needs_kernel_loss
 def test_paper_mission_with_a_fifth_of_the_zenoh_packets_dropped_completes_or_holds_confirmed(tmp_path):
-    raw = yaml.safe_load(PAPER.read_text())
-    raw["duration_s"] = 6.0
-    mission = tmp_path / "paper_6s.yaml"
-    mission.write_text(yaml.safe_dump(raw, sort_keys=False))
+    mission = shortened(tmp_path, 6.0)
     out = tmp_path / "run"
     code = subprocess.run([sys.executable, "-m", "blf_companion.tools.cli", "run", str(mission), "--out", str(out),
                            "--quiet", "--no-compare", "--port-base", "29540", "--neighbour-loss-kernel", "0.2"],
@@ -134,10 +132,7 @@ def test_with_records_over_udp_a_fifth_of_them_lost_the_paper_mission_completes(
     # tcp+udp: the session, declarations and liveliness over TCP, the records (best effort) over
     # UDP, and only the UDP packets dropped. The records did take the lossy link (the kernel saw
     # about one packet per record and neighbour), a fifth were lost, and no neighbour was.
-    raw = yaml.safe_load(PAPER.read_text())
-    raw["duration_s"] = 6.0
-    mission_path = tmp_path / "paper_6s.yaml"
-    mission_path.write_text(yaml.safe_dump(raw, sort_keys=False))
+    mission_path = shortened(tmp_path, 6.0)
     mission = load_mission(mission_path)
     out = tmp_path / "run"
     done = subprocess.run([sys.executable, "-m", "blf_companion.tools.cli", "run", str(mission_path), "--out", str(out),

@@ -9,13 +9,13 @@ import sys
 from pathlib import Path
 
 import pytest
-import yaml
 
 from blf_companion.mission import FaultConfig, FaultKind, load_mission
 from blf_companion.runlog import load_log
 from blf_companion.tools.cli import fleet
 from blf_companion.tools.report import compute_metrics
 from blf_companion.tools.simulate import simulate
+from missions import shortened
 from waiting import wait_for
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -29,14 +29,6 @@ FAILSAFE_TOLERANCE_S = 0.2
 # speed 2 two shared cores add timing jitter that the figures compared here would show).
 SHIPPED = {"paper_3quads.yaml": (6.0, 1.0), "ground_helix_3quads.yaml": (9.0, 1.0),
            "rings_10quads.yaml": (20.0, 1.0)}
-
-
-def shortened(tmp_path, name, duration_s):
-    raw = yaml.safe_load((ROOT / "configs" / name).read_text())
-    raw["duration_s"] = duration_s
-    path = tmp_path / name
-    path.write_text(yaml.safe_dump(raw))
-    return path
 
 
 def kinds_by_vehicle(events):
@@ -56,7 +48,7 @@ def test_every_shipped_sitl_mission_has_a_config_here():
 @pytest.mark.parametrize("name", sorted(SHIPPED))
 def test_simulate_flies_the_sitl_runs_phases_events_and_rmse(tmp_path, name):
     duration_s, speed = SHIPPED[name]
-    mission = shortened(tmp_path, name, duration_s)
+    mission = shortened(tmp_path, duration_s, name)
     out = tmp_path / "sitl"
     port_base = 26000 + 100 * sorted(SHIPPED).index(name)
     assert fleet(["run", str(mission), "--out", str(out), "--speed", str(speed), "--port-base", str(port_base),
@@ -88,7 +80,7 @@ def failsafe_times(events, killed):
 
 
 def test_a_killed_companion_gives_the_same_failsafes_offline_as_in_the_sitl(tmp_path):
-    mission_path = shortened(tmp_path, "ground_helix_3quads.yaml", 12.0)
+    mission_path = shortened(tmp_path, 12.0, "ground_helix_3quads.yaml")
     kill_at_s = 3.0
     # SITL: SIGKILL vehicle 2's companion once its log shows mission time kill_at_s.
     out = tmp_path / "sitl"
