@@ -80,6 +80,9 @@ log = logging.getLogger("blf_companion.flight")
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2   # process exit statuses (every CLI of the project)
 EXIT_NOT_STARTED = 3     # the companion gave up before it commanded the vehicle at all (no autopilot
                          # heartbeat, fleet not ready, crashed in preflight): the one a service may retry
+NEVER_FLEW_EXITS = (EXIT_BAD_INPUT, EXIT_NOT_STARTED)
+"""a companion that exits so never commanded its vehicle: the fleet cannot fly as planned, the
+launcher and the offline simulator stop the others"""
 PREFETCH_MATCH_S = 1e-6      # a prefetched reference serves a sample this close in time [s]
 END_GRACE_S = 0.1            # the fleet's vehicles end within a telemetry period of each other [s]
 STOP_TIMEOUT_S = 3.0          # on a signal, wait this long for Hold/Land to be confirmed [s]

@@ -40,7 +40,7 @@ import zenoh
 
 from .. import assembly
 from ..bus import BusConfig, NeighbourState, StatusFlags, build_zenoh_config, state_key
-from ..flight import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_NOT_STARTED, EXIT_OK
+from ..flight import EXIT_FAILED, EXIT_OK, NEVER_FLEW_EXITS
 from ..mission import FaultKind, Mission
 from ..neighbours import DecodeError
 from ..protocol import COMPANION_PORT_BASE, GCS_PORT
@@ -532,7 +532,7 @@ def run_fleet(mission: Mission, mission_path: Path, run_dir: Path, *, speed: flo
             running = [c for c in plan.companion_processes if c.returncode is None]
             if not running:
                 break
-            gave_up = [c for c in plan.companion_processes if c.returncode in (EXIT_BAD_INPUT, EXIT_NOT_STARTED)]
+            gave_up = [c for c in plan.companion_processes if c.returncode in NEVER_FLEW_EXITS]
             if gave_up and running:           # it never commanded its vehicle: the fleet cannot fly as planned
                 events.append(make_event(board.mission_time(), EventKind.ABORTED, None,
                                          f"{gave_up[0].name} exited {gave_up[0].returncode} without flying "

@@ -39,7 +39,7 @@ import numpy as np
 import yaml
 
 from .. import assembly
-from ..flight import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_NOT_STARTED, Phase, VehicleFlight, VehicleTag, serving
+from ..flight import EXIT_FAILED, NEVER_FLEW_EXITS, Phase, VehicleFlight, VehicleTag, serving
 from ..mission import FaultConfig, FaultKind, Mission
 from ..runlog import (CONFIG_FILE, EventKind, FlightStatus, controller_log_path, fleet_outcome, last_logged_time,
                       make_event, write_run_info)
@@ -188,7 +188,7 @@ def _fly(mission: Mission, world: LockstepWorld, run_dir: Path, duration: float,
                     if flight.phase is Phase.DONE:
                         outcomes[flight.vehicle_id] = (flight.exit_code, flight.close())
                         active.remove(flight)
-                        if flight.exit_code in (EXIT_BAD_INPUT, EXIT_NOT_STARTED) and active:
+                        if flight.exit_code in NEVER_FLEW_EXITS and active:
                             _stop_the_others(flight, active, mission_t, run_events)
             if progress is not None and mission_t >= next_progress:
                 progress(min(mission_t, duration), duration)
