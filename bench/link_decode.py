@@ -6,8 +6,9 @@ SET_ATTITUDE_TARGET packed by pymavlink's ``pack`` against AttitudeTargetEncoder
 signed; sim-plant's own codec (MessageEncoder for its streams, MessageDecoder for a setpoint and a
 command) against pymavlink's ``pack`` and ``decode``. Per poll: ``Link.poll`` fed, through an in-memory transport, one datagram a call of the
 mix sim-plant sends a companion at 100 Hz, with the tlog recorded as in every companion (ATTITUDE + LOCAL_POSITION_NED every 10 ms,
-GLOBAL_POSITION_INT at 10 Hz, GPS_RAW_INT and EXTENDED_SYS_STATE at 5 Hz, HEARTBEAT and
-SYS_STATUS at 1 Hz, concatenated per tick like sim_plant.endpoint), with the fast decoder and
+GLOBAL_POSITION_INT and the release announcement (NAMED_VALUE_INT REL_MS) at 10 Hz, GPS_RAW_INT
+and EXTENDED_SYS_STATE at 5 Hz, HEARTBEAT and SYS_STATUS at 1 Hz, concatenated per tick like
+sim_plant.endpoint), with the fast decoder and
 with it switched off (every frame through pymavlink, as before issue 15); then
 ``send_attitude_target``. Last, the socket reads of a poll on loopback UDP with one datagram
 waiting (what sim-plant sends a vehicle per tick): recvfrom until EAGAIN, as the link does,
@@ -67,6 +68,8 @@ def tick_messages(k: int, t_ms: int) -> list:
     """What sim-plant sends vehicle 1 on its k-th 10 ms tick (see sim_plant/telemetry.py)."""
     out = [M.MAVLink_attitude_message(t_ms, 0.01, -0.02, 1.3, 0.001, 0.002, 0.003),
            M.MAVLink_local_position_ned_message(t_ms, 1.5, -2.25, -3.0, 0.1, 0.2, -0.05)]
+    if k % 10 == 5:      # sim-plant's release announcement, every 0.1 s once released
+        out.append(M.MAVLink_named_value_int_message(t_ms, b"REL_MS", 1000))
     if k % 10 == 0:
         out.append(M.MAVLink_global_position_int_message(t_ms, 473977420, 85455940, 491000, 3000, 10, 20, -5, 9000))
     if k % 20 == 0:

@@ -1,8 +1,8 @@
 """Benchmark: the MAVLink side of one companion process flying K vehicles, on loopback UDP.
 
 A fake plant (a child process, not measured) streams K vehicles the mix sim-plant sends at
-100 Hz (ATTITUDE + LOCAL_POSITION_NED every 10 ms, GLOBAL_POSITION_INT at 10 Hz, GPS_RAW_INT and
-EXTENDED_SYS_STATE at 5 Hz, HEARTBEAT and SYS_STATUS at 1 Hz: bench/link_decode.py's
+100 Hz (ATTITUDE + LOCAL_POSITION_NED every 10 ms, GLOBAL_POSITION_INT and NAMED_VALUE_INT REL_MS
+at 10 Hz, GPS_RAW_INT and EXTENDED_SYS_STATE at 5 Hz, HEARTBEAT and SYS_STATUS at 1 Hz: bench/link_decode.py's
 ``tick_messages``), one datagram per vehicle and tick, signed with one key, vehicle i's ticks
 offset by (i mod S) ms, S = ``--slots`` (10: sim-plant's staggered streams at 100 Hz with its 1 ms
 step; 1: every vehicle in the same millisecond, so one wake-up serves them all); it reads and

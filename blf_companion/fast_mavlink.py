@@ -58,6 +58,12 @@ def _find(data: bytes, byte: int, start: int) -> int:
     return len(data) if found < 0 else found
 
 
+def _wire_items(msgtype) -> list[tuple[str, str]]:
+    """(count, struct letter) of each wire field of ``msgtype``, in wire order (count "" for a
+    scalar; letter ``s``: a char array)."""
+    return re.findall(r"(\d*)([a-zA-Z?])", msgtype.unpacker.format.lstrip("<"))
+
+
 def _scalar_index(msgtype, name: str) -> int:
     """Where field ``name`` of ``msgtype`` lands in its wire-order unpacked tuple (pymavlink's
     decode rule: fields sorted by size on the wire, arrays flattened)."""
@@ -71,7 +77,9 @@ class FastMessage:
     """One message id decoded on the fast path: ``fields`` come out as a tuple, in that order.
 
     ``handler`` (the caller's: the link keeps its handler method there) receives that tuple;
-    None means the message is only admitted (counted, timed, recorded), never unpacked.
+    None means the message is only admitted (counted, timed, recorded), never unpacked. A char
+    array field comes out as bytes with its trailing NULs stripped, as pymavlink's ``decode``
+    leaves its raw value (``_<name>_raw``).
     """
 
     __slots__ = ("msgtype", "fields", "handler", "extra", "size", "struct", "zeros", "pick", "_attributes")
@@ -83,12 +91,20 @@ class FastMessage:
         self.struct = struct.Struct(msgtype.unpacker.format)
         self.zeros = bytes(self.size)
         indices = [_scalar_index(msgtype, name) for name in self.fields]
+        letters = {name: letter for name, (_, letter) in zip(msgtype.ordered_fieldnames, _wire_items(msgtype))}
+        strings = [k for k, name in enumerate(self.fields) if letters[name] == "s"]
         # itemgetter/attrgetter of one key return the item, not a tuple: always make it a tuple.
-        self.pick = (operator.itemgetter(*indices) if len(indices) > 1
-                     else (lambda values, i=indices[0]: (values[i],)) if indices else None)
-        self._attributes = (operator.attrgetter(*self.fields) if len(self.fields) > 1
-                            else (lambda message, name=self.fields[0]: (getattr(message, name),))
-                            if self.fields else (lambda message: ()))
+        pick = (operator.itemgetter(*indices) if len(indices) > 1
+                else (lambda values, i=indices[0]: (values[i],)) if indices else None)
+        if strings:
+            self.pick = lambda values, pick=pick: tuple(
+                value.rstrip(b"\0") if k in strings else value for k, value in enumerate(pick(values)))
+        else:
+            self.pick = pick
+        names = [f"_{name}_raw" if k in strings else name for k, name in enumerate(self.fields)]
+        self._attributes = (operator.attrgetter(*names) if len(names) > 1
+                            else (lambda message, name=names[0]: (getattr(message, name),))
+                            if names else (lambda message: ()))
 
     def values_of(self, message) -> tuple:
         """The same tuple from a message pymavlink decoded."""
@@ -206,7 +222,7 @@ class MessageEncoder:
 
     def __init__(self, msgtype: type):
         self.frames = FrameEncoder(msgtype)
-        items = re.findall(r"(\d*)([a-zA-Z?])", msgtype.unpacker.format.lstrip("<"))   # one per wire field
+        items = _wire_items(msgtype)
         names = [f"_{name}_raw" if letter == "s" else name
                  for name, (_, letter) in zip(msgtype.ordered_fieldnames, items)]
         self._arrays = [(k, int(count)) for k, (count, letter) in enumerate(items) if count and letter != "s"]
@@ -253,7 +269,7 @@ class MessageDecoder:
         lengths = msgtype.lengths
         # Declared field i is wire item tip (a scalar, or a string) or items tip..tip+L (an array).
         self._fields = [(sum(lengths[:order]), lengths[order]) for order in msgtype.orders]
-        unpacked = [letter for count, letter in re.findall(r"(\d*)([a-zA-Z?])", msgtype.unpacker.format.lstrip("<"))
+        unpacked = [letter for count, letter in _wire_items(msgtype)
                     for letter in [letter] * (1 if letter == "s" else int(count or 1))]   # one per tuple item
         self._strings = [i for i, (tip, _) in enumerate(self._fields) if unpacked[tip] == "s"]
 

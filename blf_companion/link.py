@@ -63,6 +63,7 @@ AUTOPILOT_COMPONENT = M.MAV_COMP_ID_AUTOPILOT1
 COMPANION_COMPONENT = M.MAV_COMP_ID_ONBOARD_COMPUTER
 RECEIVE_BUFFER_BYTES = 1 << 22  # udpin socket receive buffer requested [bytes]
 _TLOG_STAMP = struct.Struct(">Q")  # a tlog record's UNIX time [µs]
+_REL_MS_RAW = REL_MS_NAME.encode()  # the NAMED_VALUE_INT name announcing sim_plant's release
 
 # ---------------------------------------------------------------------------------------------
 # Signing key and tlog
@@ -295,6 +296,17 @@ class Link:
             FastMessage(M.MAVLink_extended_sys_state_message, ("landed_state",), self._on_extended_sys_state),
             FastMessage(M.MAVLink_gps_raw_int_message, (), None),       # streamed, not read
             FastMessage(M.MAVLink_sys_status_message, (), None),
+            # The slower messages too, so that pymavlink's parser sees only damage and the rare rest.
+            FastMessage(M.MAVLink_heartbeat_message, ("base_mode", "custom_mode", "system_status"),
+                        self._on_heartbeat),
+            FastMessage(M.MAVLink_named_value_int_message, ("name", "value"), self._on_named_value_int),
+            FastMessage(M.MAVLink_timesync_message, ("tc1", "ts1"), self._on_timesync),
+            FastMessage(M.MAVLink_command_ack_message, ("command", "result", "target_system", "target_component"),
+                        self._on_command_ack),
+            FastMessage(M.MAVLink_gps_global_origin_message, ("latitude", "longitude", "altitude"),
+                        self._on_gps_global_origin),
+            FastMessage(M.MAVLink_home_position_message, ("latitude", "longitude", "altitude", "x", "y", "z"),
+                        self._on_home_position),
         ])
         self._encoder = AttitudeTargetEncoder(self._tx)
         self.signing = MessageSigning(signing_key) if signing_key is not None else None
@@ -407,26 +419,8 @@ class Link:
         fast = self._decoder.messages.get(msg_id)
         if fast is not None:
             return fast.handler(fast.values_of(message), received_s) if fast.handler is not None else None
-        if msg_id == M.MAVLINK_MSG_ID_HEARTBEAT:
-            self._on_heartbeat(message)
-        elif msg_id == M.MAVLINK_MSG_ID_COMMAND_ACK:
-            self._on_command_ack(message)
-        elif msg_id == M.MAVLINK_MSG_ID_NAMED_VALUE_INT:
-            if message.name == REL_MS_NAME and self.release_ms != message.value:
-                self.release_ms = int(message.value)
-                log.info("autopilot release (mission time zero) at time_boot_ms %d", self.release_ms)
-        elif msg_id == M.MAVLINK_MSG_ID_STATUSTEXT:
+        if msg_id == M.MAVLINK_MSG_ID_STATUSTEXT:
             log.info("autopilot says: %s", message.text)
-        elif msg_id == M.MAVLINK_MSG_ID_TIMESYNC:
-            if message.tc1 != 0:            # an answer (the autopilot's own requests are not answered)
-                self.round_trips.answer(message.ts1, received_s)
-        elif self.fleet_origin is not None:
-            if msg_id == M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN:
-                self._set_ekf_origin(frames.Geodetic(message.latitude * 1e-7, message.longitude * 1e-7,
-                                                     message.altitude * 1e-3), "GPS_GLOBAL_ORIGIN")
-            elif msg_id == M.MAVLINK_MSG_ID_HOME_POSITION and self.ekf_origin is None:
-                home = frames.Geodetic(message.latitude * 1e-7, message.longitude * 1e-7, message.altitude * 1e-3)
-                self._origin_from_home = frames.ekf_origin_from_home(home, (message.x, message.y, message.z))
         return None
 
     # Handlers of the FastDecoder's messages: ``values`` in the order their FastMessage names.
@@ -439,6 +433,32 @@ class Link:
         """LOCAL_POSITION_NED (time_boot_ms, x, y, z, vx, vy, vz) [ms; m, m/s NED]."""
         self._position = (values[0], values[1:4], values[4:7])
         return self._complete(received_s)
+
+    def _on_named_value_int(self, values: tuple, received_s: float) -> None:
+        """NAMED_VALUE_INT (name [bytes, NULs stripped], value): sim_plant's release instant."""
+        name, value = values
+        # pymavlink's ``name`` is the raw name cut at its first NUL, decoded (non-ASCII replaced).
+        if name.split(b"\0", 1)[0] == _REL_MS_RAW and self.release_ms != value:
+            self.release_ms = int(value)
+            log.info("autopilot release (mission time zero) at time_boot_ms %d", self.release_ms)
+
+    def _on_timesync(self, values: tuple, received_s: float) -> None:
+        """TIMESYNC (tc1, ts1) [ns]: an answer (tc1 != 0) to our request; the autopilot's own
+        requests are not answered."""
+        if values[0] != 0:
+            self.round_trips.answer(values[1], received_s)
+
+    def _on_gps_global_origin(self, values: tuple, received_s: float) -> None:
+        """GPS_GLOBAL_ORIGIN (latitude, longitude [1e-7 deg], altitude [mm AMSL])."""
+        if self.fleet_origin is not None:
+            self._set_ekf_origin(frames.Geodetic(values[0] * 1e-7, values[1] * 1e-7, values[2] * 1e-3),
+                                 "GPS_GLOBAL_ORIGIN")
+
+    def _on_home_position(self, values: tuple, received_s: float) -> None:
+        """HOME_POSITION (latitude, longitude [1e-7 deg], altitude [mm AMSL], x, y, z [m; local NED])."""
+        if self.fleet_origin is not None and self.ekf_origin is None:
+            home = frames.Geodetic(values[0] * 1e-7, values[1] * 1e-7, values[2] * 1e-3)
+            self._origin_from_home = frames.ekf_origin_from_home(home, values[3:6])
 
     def _on_global_position(self, values: tuple, received_s: float) -> None:
         """GLOBAL_POSITION_INT (alt,) [mm AMSL]."""
@@ -485,14 +505,17 @@ class Link:
         self.latest = sample
         return sample
 
-    def _on_heartbeat(self, message) -> None:
+    def _on_heartbeat(self, values: tuple, received_s: float) -> None:
+        """HEARTBEAT (base_mode, custom_mode, system_status): the autopilot's status; the link
+        (re-)established on the first one after silence."""
+        base_mode, custom_mode, system_status = values
         status = self.status
-        armed = bool(message.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
-        main, sub = px4_mode(message.custom_mode)
+        armed = bool(base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
+        main, sub = px4_mode(custom_mode)
         if (armed, main, sub) != (status.armed, status.main_mode, status.sub_mode) or not status.heartbeats:
             log.info("autopilot: %s, mode %s", "armed" if armed else "disarmed", px4_mode_name(main, sub))
         status.armed, status.main_mode, status.sub_mode = armed, main, sub
-        status.system_status = message.system_status
+        status.system_status = system_status
         status.heartbeats += 1
         if not self.connected:
             lock = getattr(self._transport, "lock_to_last_sender", None)
@@ -511,19 +534,21 @@ class Link:
                                                             "request GPS_GLOBAL_ORIGIN")
                 self.request_message(M.MAVLINK_MSG_ID_HOME_POSITION, "request HOME_POSITION")
 
-    def _on_command_ack(self, message) -> None:
-        if (message.target_system, message.target_component) not in (
-                (self.source_system, self.source_component), (0, 0)):
+    def _on_command_ack(self, values: tuple, received_s: float) -> None:
+        """COMMAND_ACK (command, result, target_system, target_component): only one addressed to
+        us (or to 0/0) settles the oldest command in flight with that id."""
+        command_id, result, target_system, target_component = values
+        if (target_system, target_component) not in ((self.source_system, self.source_component), (0, 0)):
             return
-        queue = self._commands.get(message.command)
+        queue = self._commands.get(command_id)
         if not queue:
             return
         command = queue[0]
-        if message.result == M.MAV_RESULT_IN_PROGRESS:
+        if result == M.MAV_RESULT_IN_PROGRESS:
             command.deadline_s = self._clock() + COMMAND_TIMEOUT_S
             return
-        command.mav_result = message.result
-        self._finish(command, CommandResult.ACCEPTED if message.result == M.MAV_RESULT_ACCEPTED
+        command.mav_result = result
+        self._finish(command, CommandResult.ACCEPTED if result == M.MAV_RESULT_ACCEPTED
                      else CommandResult.REJECTED)
 
     # ---- timers -------------------------------------------------------------------------------

@@ -25,7 +25,7 @@ KEY = bytes(range(32))
 OTHER_KEY = bytes(range(1, 33))
 SEED = 15
 SPLIT_DATAGRAMS = 15      # datagrams of damaged_stream ending inside a frame
-FIELDS = {   # what the link reads of each (None: admitted, never unpacked)
+TELEMETRY = {   # what the link reads of each (None: admitted, never unpacked): the streams
     M.MAVLink_attitude_message: ("time_boot_ms", "roll", "pitch", "yaw", "yawspeed"),
     M.MAVLink_attitude_quaternion_message: ("time_boot_ms", "q1", "q2", "q3", "q4"),
     M.MAVLink_local_position_ned_message: ("time_boot_ms", "x", "y", "z", "vx", "vy", "vz"),
@@ -33,6 +33,15 @@ FIELDS = {   # what the link reads of each (None: admitted, never unpacked)
     M.MAVLink_extended_sys_state_message: ("landed_state",),
     M.MAVLink_gps_raw_int_message: (),
 }
+SLOW = {        # and the slower messages, every one the link reads but STATUSTEXT
+    M.MAVLink_heartbeat_message: ("base_mode", "custom_mode", "system_status"),
+    M.MAVLink_named_value_int_message: ("name", "value"),      # a char array: NULs stripped
+    M.MAVLink_timesync_message: ("tc1", "ts1"),
+    M.MAVLink_command_ack_message: ("command", "result", "target_system", "target_component"),
+    M.MAVLink_gps_global_origin_message: ("latitude", "longitude", "altitude"),
+    M.MAVLink_home_position_message: ("latitude", "longitude", "altitude", "x", "y", "z"),
+}
+FIELDS = {**TELEMETRY, **SLOW}
 SPECIAL_FLOATS = (0.0, -0.0, math.inf, -math.inf, math.nan, 1e-45, 3.4e38)
 
 
@@ -99,7 +108,7 @@ def normalised(items, decoder):
             assert (system, component) == (frame[5], frame[6])
             out.append((fast.msgtype.msgname, frame, repr(values) if fast.fields else None))
         else:
-            fast = decoder.messages.get(getattr(item, "id", None)) if item.get_type() != "BAD_DATA" else None
+            fast = decoder.messages.get(item.get_msgId()) if item.get_type() != "BAD_DATA" else None
             values = repr(fast.values_of(item)) if fast is not None and fast.fields else None
             out.append((item.get_type(), bytes(item.get_msgbuf()), values))
     return out
@@ -142,13 +151,12 @@ def damaged_stream(rng: random.Random, key):
         for _ in range(rng.randint(1, 6)):
             kind = rng.choice(kinds)
             if kind == "fast":
-                frame = pack(autopilot, random_message(rng, rng.choice(list(FIELDS))))
+                frame = pack(autopilot, random_message(rng, rng.choice(list(TELEMETRY))))
                 sent.append(frame)
-            elif kind == "other":
-                frame = pack(autopilot, rng.choice([
-                    M.MAVLink_heartbeat_message(2, 12, 0x81, 6 << 16, 4, 3),
-                    M.MAVLink_command_ack_message(176, 0, 0, 0, 1, 191),
-                    M.MAVLink_statustext_message(6, b"hello", 0, 0)]))
+            elif kind == "other":      # a slower message, or one the link leaves to pymavlink
+                frame = pack(autopilot, random_message(rng, rng.choice(list(SLOW))) if rng.random() < 0.5
+                             else rng.choice([M.MAVLink_param_value_message(b"MPC_XY_VEL_MAX", 12.0, 9, 100, 3),
+                                              M.MAVLink_statustext_message(6, b"hello", 0, 0)]))
             elif kind == "junk":
                 frame = bytes(rng.choice([0x00, 0x41, 0xFD, 0xFE, 0xFF]) for _ in range(rng.randint(1, 12)))
             elif kind == "bad_crc":
@@ -189,9 +197,9 @@ def test_damaged_streams_yield_pymavlinks_own_sequence(key):
     fast_types = {t.msgname for t in FIELDS}
     decodable = sum(kind in fast_types for kind, _, _ in reference)
     # All but the frames cut across two datagrams (pymavlink completes those: the 15 cut on
-    # purpose, and a few that junk holding a frame marker runs into), however damaged the
-    # datagrams around them.
-    assert decodable - 2 * SPLIT_DATAGRAMS <= decoder.fast_frames < decodable
+    # purpose) and those behind junk holding a frame marker that claims the datagram's rest (a
+    # few per split), however damaged the datagrams around them.
+    assert decodable - 3 * SPLIT_DATAGRAMS <= decoder.fast_frames < decodable
     assert sum(kind == "BAD_DATA" for kind, _, _ in fast) > 50      # and the damage was there
 
 
@@ -331,3 +339,22 @@ def test_a_statustext_is_not_taken_for_a_heartbeat(tmp_path):
     link.poll()
     assert (link.counters.accepted, link.status.heartbeats, link.connected) == (1, 0, False)
     link.close()
+
+
+def test_the_release_name_is_read_as_pymavlink_reads_it(tmp_path):
+    """NAMED_VALUE_INT's name on the fast path: the raw bytes cut at the first NUL, as pymavlink's
+    ``name`` is (only REL_MS, however padded, announces the release)."""
+    names = [b"REL_M", b"REL_MSX", b"REL_MS\xff", b"XREL_MS", b"REL_MS\0junk", b"REL_MS"]
+    links = [make_link(tmp_path, "fast", None), make_link(tmp_path, "reference", None, fast=False)]
+    releases = {0: [], 1: []}
+    mav = sender()
+    for value, name in enumerate(names, start=100):
+        frame = pack(mav, M.MAVLink_named_value_int_message(5, name, value))
+        for k, (link, transport) in enumerate(links):
+            transport.inbox.append(frame)
+            link.poll()
+            releases[k].append(link.release_ms)
+    assert links[0][0]._decoder.fast_frames == len(names)
+    assert releases[0] == releases[1] == [None, None, None, None, 104, 105]
+    for link, _ in links:
+        link.close()
