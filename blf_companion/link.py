@@ -49,7 +49,7 @@ from .link_urls import DEFAULT_SERIAL_BAUD, parse_link_url
 from .protocol import REL_MS_NAME, px4_mode, px4_mode_name
 from .runlog import FLUSH_INTERVAL_S, FailSoftFile
 from .interfaces import AutopilotStatus, Command, CommandResult, LinkCounters, Telemetry
-from .signing import MessageSigning, signing_clock_now
+from .signing import MessageSigning, signing_clock_at, signing_clock_now
 
 log = logging.getLogger("blf_companion.link")
 M = mavlink
@@ -365,7 +365,7 @@ class Link:
                 break
             # One reading of each clock per datagram, shared by its frames.
             received_s, heard_s, unix_s = time.perf_counter(), self._clock(), time.time()
-            signing_now = signing_clock_now() if self.signing is not None else 0
+            signing_now = signing_clock_at(unix_s) if self.signing is not None else 0
             for item in decoder.parse(data):
                 if type(item) is tuple:        # FastDecoder's: (FastMessage, frame, system, component, values)
                     fast = item[0]

@@ -26,7 +26,12 @@ SIGNING_NEW_STREAM_WINDOW = 6000 * 1000     # a new stream may lag our clock by 
 
 def signing_clock_now() -> int:
     """The MAVLink signing timestamp of the current wall time [10 µs since 2015-01-01]."""
-    return int((time.time() - SIGNING_EPOCH_S) * 100_000)
+    return signing_clock_at(time.time())
+
+
+def signing_clock_at(unix_s: float) -> int:
+    """The MAVLink signing timestamp of the wall time ``unix_s`` [s; UNIX] [10 µs since 2015-01-01]."""
+    return int((unix_s - SIGNING_EPOCH_S) * 100_000)
 
 
 class SigningKeyError(ValueError):
@@ -73,6 +78,7 @@ class MessageSigning:
         if len(key) != 32:
             raise ValueError("a MAVLink signing key is 32 bytes")
         self.key = bytes(key)
+        self._keyed = hashlib.sha256(self.key)   # SHA-256 state after the key: copied per frame
         self.link_id = link_id
         self._last_timestamp: dict[tuple[int, int, int], int] = {}   # per (link, sys, comp)
 
@@ -91,12 +97,12 @@ class MessageSigning:
         """
         if not frame[2] & IFLAG_SIGNED:
             return "unsigned"
-        link_id = frame[-13]
-        timestamp = int.from_bytes(frame[-12:-6], "little")
-        digest = hashlib.sha256(self.key + frame[:-6]).digest()[:6]
-        if digest != frame[-6:]:
+        digest = self._keyed.copy()           # SHA-256(key + frame so far), without joining them
+        digest.update(frame[:-6])
+        if digest.digest()[:6] != frame[-6:]:
             return "bad_signature"
-        stream = (link_id, src_system, src_component)
+        timestamp = int.from_bytes(frame[-12:-6], "little")
+        stream = (frame[-13], src_system, src_component)     # link id, source
         last = self._last_timestamp.get(stream)
         if (timestamp <= last) if last is not None else (timestamp + SIGNING_NEW_STREAM_WINDOW < now):
             return "replayed"
