@@ -85,6 +85,7 @@ class Tlog:
         self.path = Path(path)
         self._file = FailSoftFile(self.path, binary=True, flush_interval_s=flush_interval_s)
         self._queued: list[bytes] = []     # records (stamp + frame) not yet handed to the file
+        self._stamp_s, self._stamp = math.nan, b""   # the last stamp packed, and its time [s; UNIX]
 
     @property
     def frames_lost(self) -> int:
@@ -98,7 +99,9 @@ class Tlog:
 
     def write(self, frame: bytes, unix_time_s: float) -> None:
         """Queue one frame, stamped ``unix_time_s`` [s; UNIX], until the next :meth:`commit`."""
-        self._queued.append(_TLOG_STAMP.pack(int(unix_time_s * 1e6)) + frame)
+        if unix_time_s != self._stamp_s:    # the frames of one datagram share their stamp
+            self._stamp_s, self._stamp = unix_time_s, _TLOG_STAMP.pack(int(unix_time_s * 1e6))
+        self._queued.append(self._stamp + frame)
 
     def commit(self) -> None:
         """Hand the queued records to the file, in order, as one write."""
@@ -330,8 +333,8 @@ class Link:
         self._to_fleet: frames.FrameChange | None = None   # local ENU -> fleet ENU, once known
         self._origin_request: Command | None = None        # REQUEST_MESSAGE GPS_GLOBAL_ORIGIN
         self._origin_from_home: frames.Geodetic | None = None   # the fallback, from HOME_POSITION
-        self._attitude: tuple | None = None   # (time_boot_ms, NED/FRD Euler (3) or quaternion (4))
-        self._position: tuple | None = None   # (time_boot_ms, pos_ned, vel_ned)
+        self._attitude: tuple | None = None   # (time_boot_ms, NED/FRD Euler (3) or quaternion (4)) as decoded
+        self._position: tuple | None = None   # (time_boot_ms, x, y, z, vx, vy, vz) [ms; m, m/s NED] as decoded
         self._commands: dict[int, collections.deque[Command]] = collections.defaultdict(collections.deque)
         self._next_heartbeat_s = -math.inf
         self._next_timesync_s = -math.inf
@@ -368,9 +371,9 @@ class Link:
             signing_now = signing_clock_at(unix_s) if self.signing is not None else 0
             for item in decoder.parse(data):
                 if type(item) is tuple:        # FastDecoder's: (FastMessage, frame, system, component, values)
-                    fast = item[0]
-                    completed = (fast.handler(item[4], received_s)
-                                 if admit(item[1], item[2], item[3], heard_s, unix_s, signing_now)
+                    fast, frame, system, component, values = item
+                    completed = (fast.handler(values, received_s)
+                                 if admit(frame, system, component, heard_s, unix_s, signing_now)
                                  and fast.handler is not None else None)
                 else:
                     completed = self._handle(item, received_s, heard_s, unix_s, signing_now)
@@ -426,12 +429,12 @@ class Link:
     # Handlers of the FastDecoder's messages: ``values`` in the order their FastMessage names.
     def _on_attitude(self, values: tuple, received_s: float) -> Telemetry | None:
         """ATTITUDE (time_boot_ms, roll, pitch, yaw) or ATTITUDE_QUATERNION (time_boot_ms, q1..q4)."""
-        self._attitude = (values[0], values[1:])
+        self._attitude = values
         return self._complete(received_s)
 
     def _on_local_position(self, values: tuple, received_s: float) -> Telemetry | None:
         """LOCAL_POSITION_NED (time_boot_ms, x, y, z, vx, vy, vz) [ms; m, m/s NED]."""
-        self._position = (values[0], values[1:4], values[4:7])
+        self._position = values
         return self._complete(received_s)
 
     def _on_named_value_int(self, values: tuple, received_s: float) -> None:
@@ -490,9 +493,9 @@ class Link:
         if attitude is None or position is None:
             return None
         self._attitude = self._position = None
-        euler = (frames.euler_ned_frd_to_euler_enu_flu_tuple(attitude[1]) if len(attitude[1]) == 3
-                 else frames.quat_ned_frd_to_euler_enu_flu_tuple(attitude[1]))
-        position_m, velocity_mps = frames.ned_to_enu_tuple(position[1]), frames.ned_to_enu_tuple(position[2])
+        euler = (frames.euler_ned_frd_to_euler_enu_flu_tuple(attitude[1:]) if len(attitude) == 4
+                 else frames.quat_ned_frd_to_euler_enu_flu_tuple(attitude[1:]))
+        position_m, velocity_mps = frames.ned_to_enu_tuple(position[1:4]), frames.ned_to_enu_tuple(position[4:7])
         if self.fleet_origin is not None:
             to_fleet = self._to_fleet
             if to_fleet is None:

@@ -140,13 +140,16 @@ def test_a_payload_cut_to_one_byte_is_padded_with_zeros():
 
 
 def damaged_stream(rng: random.Random, key):
-    """Datagrams as a faulty or hostile peer might send them, with every kind of damage."""
+    """Datagrams as a faulty or hostile peer might send them, with every kind of damage.
+
+    Signed, the signatures (and their timestamps, from the wall clock) differ from run to run, and
+    with them where a parser resynchronises after junk: the counts asserted on leave room for that."""
     autopilot, other = sender(1, 1, key), sender(1, 1, OTHER_KEY if key else None)
     kinds = ("fast", "fast", "fast", "other", "junk", "bad_crc", "mavlink1", "unknown_id",
              "bad_incompat", "foreign_key", "replay", "other_source")
     datagrams = [pack(autopilot, M.MAVLink_heartbeat_message(2, 12, 0x81, 6 << 16, 4, 3))]
     sent = []
-    for _ in range(120):
+    for _ in range(150):
         chunk = b""
         for _ in range(rng.randint(1, 6)):
             kind = rng.choice(kinds)
