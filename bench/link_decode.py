@@ -19,12 +19,19 @@ rounds (about a millisecond each), so that on a shared machine some of them run 
 preempted; the ratio columns compare figures of the same run.
 
     .venv/bin/python bench/link_decode.py [--count 100] [--repeat 100]
+    .venv/bin/python bench/link_decode.py --against /work/main/blf_companion --repeat 300
+
+``--against DIR`` instead times poll + setpoint of another checkout's package (imported beside
+this one) and of this one, alternating rounds in one process, and prints both with the ratio.
 """
 from __future__ import annotations
 
 import argparse
+import importlib
+import importlib.util
 import os
 import socket
+import statistics
 import sys
 import tempfile
 import time
@@ -110,11 +117,11 @@ class MemoryTransport:
         pass
 
 
-def make_link(data: list[bytes], signed: bool, fast: bool, tlog: Path) -> Link:
-    """A link on ``data`` that records its tlog, as every companion does."""
+def make_link(data: list[bytes], signed: bool, fast: bool, tlog: Path, link_type: type = Link) -> Link:
+    """A link (``link_type``) on ``data`` that records its tlog, as every companion does."""
     transport = MemoryTransport(data)
-    link = Link(None, 1, source_system=1, signing_key=KEY if signed else None, transport=transport,
-                tlog_path=tlog)
+    link = link_type(None, 1, source_system=1, signing_key=KEY if signed else None, transport=transport,
+                     tlog_path=tlog)
     if not fast:
         # Every frame through pymavlink's parser and Link._handle: the path before issue 15.
         link._decoder.parse = lambda data: link._rx.parse_buffer(data) or ()
@@ -198,6 +205,47 @@ def per_poll(count: int, repeat: int, folder: Path) -> None:
                        count, repeat)
         link.close()
         print(f"  {'send_attitude_target' + (' signed' if signed else ''):<47} {'':8} {send:8.2f}")
+
+
+def other_link_type(package_dir: Path) -> type:
+    """The Link class of the blf_companion package in ``package_dir`` (another checkout's),
+    imported beside this one under another name (its modules import each other relatively)."""
+    spec = importlib.util.spec_from_file_location("blf_other", package_dir / "__init__.py",
+                                                  submodule_search_locations=[str(package_dir)])
+    if spec is None:
+        sys.exit(f"link_decode: --against {package_dir}: not a package")
+    sys.modules["blf_other"] = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(sys.modules["blf_other"])
+    return importlib.import_module("blf_other.link").Link
+
+
+def poll_against(package_dir: Path, count: int, repeat: int, folder: Path) -> None:
+    """Poll + setpoint (signed, tlog on, the 100 Hz mix) of the package in ``package_dir`` and
+    of this one in one process, in alternating rounds of ``count`` datagrams: the fair comparison
+    of two versions on a shared machine (both see the same moments of load)."""
+    data = datagrams(count * repeat + 1, True)
+    links = {"other": make_link(data, True, True, folder / "other.tlog", other_link_type(package_dir)),
+             "this": make_link(data, True, True, folder / "this.tlog")}
+    rounds = {name: [] for name in links}
+    for k in range(repeat):
+        for name in ("other", "this") if k % 2 else ("this", "other"):
+            link = links[name]
+            start = time.perf_counter()
+            for _ in range(count):
+                sample = link.poll()
+                if sample is not None:
+                    link.send_attitude_target((0.01, -0.02, 1.3), (0.1, 0.2, 0.3), 0.55, sample.time_s)
+            rounds[name].append((time.perf_counter() - start) / count * 1e6)
+    counters = {name: link.counters.as_dict() for name, link in links.items()}
+    for link in links.values():
+        link.close()
+    if counters["other"] != counters["this"] or counters["this"]["accepted"] < count:
+        sys.exit(f"link_decode: the two links disagree or accepted too little ({counters}): the benchmark is broken")
+    other, this = (statistics.median(rounds[name]) for name in ("other", "this"))
+    print(f"poll + setpoint signed, {package_dir} against this package [us per datagram]")
+    print(f"  median {other:8.2f} {this:8.2f}  ratio {this / other:5.3f}")
+    print(f"  best   {min(rounds['other']):8.2f} {min(rounds['this']):8.2f}  ratio "
+          f"{min(rounds['this']) / min(rounds['other']):5.3f}")
 
 
 class Recvmmsg:
@@ -287,10 +335,19 @@ def main(argv=None) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--count", type=int, default=100, help="calls per round (default 100)")
     parser.add_argument("--repeat", type=int, default=100, help="rounds; the best is reported (default 100)")
+    parser.add_argument("--against", type=Path, default=None, metavar="PACKAGE_DIR",
+                        help="only compare poll + setpoint with the blf_companion package in this folder "
+                             "(e.g. /work/main/blf_companion), alternating rounds in this process")
     args = parser.parse_args(argv)
     if args.count < 1 or args.repeat < 1:
         parser.exit(2, "link_decode: --count and --repeat must be at least 1\n")
+    if args.against is not None and not (args.against / "link.py").is_file():
+        parser.exit(2, f"link_decode: --against {args.against}: no blf_companion package there (no link.py)\n")
     print(f"load average {os.getloadavg()[0]:.2f} (1 min), {args.repeat} rounds of {args.count} calls")
+    if args.against is not None:
+        with tempfile.TemporaryDirectory(prefix="link-decode-") as folder:
+            poll_against(args.against.resolve(), args.count, args.repeat, Path(folder))
+        return 0
     per_message(args.count, args.repeat)
     plant_codec(args.count, args.repeat)
     with tempfile.TemporaryDirectory(prefix="link-decode-") as folder:
