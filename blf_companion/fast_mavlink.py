@@ -1,8 +1,9 @@
 """Precompiled MAVLink 2 decode and encode for the companion's hot path (issue 15).
 
 pymavlink's generic parser builds a message object per frame through several layers (about
-8 µs a message); its ``pack`` costs about 4 µs. Per control step the companion needs only the
-fields of a few telemetry messages and one SET_ATTITUDE_TARGET, so for those:
+8 µs a message); its ``pack`` costs about 4 µs. The companion needs only a few fields of the
+few messages it reads (per control step two telemetry messages) and sends one
+SET_ATTITUDE_TARGET per step, so for those:
 
 - :class:`FastDecoder` splits a datagram into frames itself, checks each frame's CRC-16/MCRF4XX
   (with the message's crc_extra; fastcrc, which pymavlink itself requires and uses) and unpacks

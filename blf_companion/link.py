@@ -12,8 +12,9 @@ Layers, from small to large:
   autopilot (pymavlink's own UDP server shares its port with any process that asks and streams
   to every address that ever sent it a byte).
 - :class:`Link`: transport by URL (MAVSDK's or pymavlink's forms, serial with baud and flow
-  control: :mod:`blf_companion.link_urls`), codec (the step's telemetry and SET_ATTITUDE_TARGET
-  by :mod:`blf_companion.fast_mavlink`'s precompiled structs, everything else by pymavlink),
+  control: :mod:`blf_companion.link_urls`), codec (every message it reads but STATUSTEXT, and
+  SET_ATTITUDE_TARGET, by :mod:`blf_companion.fast_mavlink`'s precompiled structs; damage,
+  split frames and the rest by pymavlink),
   signing, autopilot status from HEARTBEAT, telemetry pairing, setpoints, silence detection.
 
 The hand-over state machine that runs over it is :mod:`blf_companion.offboard`.
