@@ -260,7 +260,10 @@ def ecef_to_enu_rotation(origin: Geodetic) -> tuple:
 
 
 def _rotate(rows, v) -> tuple:
-    return tuple(r[0] * v[0] + r[1] * v[1] + r[2] * v[2] for r in rows)
+    # Row by row, spelt out: a generator costs twice the arithmetic (a step's velocity goes through it).
+    r0, r1, r2 = rows
+    return (r0[0] * v[0] + r0[1] * v[1] + r0[2] * v[2], r1[0] * v[0] + r1[1] * v[1] + r1[2] * v[2],
+            r2[0] * v[0] + r2[1] * v[1] + r2[2] * v[2])
 
 
 def _transpose(rows) -> tuple:
@@ -301,8 +304,9 @@ class FrameChange:
 
     def position(self, p) -> tuple:
         """Position [m; ENU at from_origin] -> [m; ENU at to_origin]."""
-        r, t = self.rotation, self.offset_m
-        return tuple(r[i][0] * p[0] + r[i][1] * p[1] + r[i][2] * p[2] + t[i] for i in range(3))
+        (r0, r1, r2), t = self.rotation, self.offset_m
+        return (r0[0] * p[0] + r0[1] * p[1] + r0[2] * p[2] + t[0], r1[0] * p[0] + r1[1] * p[1] + r1[2] * p[2] + t[1],
+                r2[0] * p[0] + r2[1] * p[1] + r2[2] * p[2] + t[2])
 
     def vector(self, v) -> tuple:
         """A free vector (velocity [m/s]) from the from-frame's axes to the to-frame's."""

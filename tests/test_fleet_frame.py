@@ -69,6 +69,18 @@ def test_frame_change_between_origins_tens_of_metres_apart():
     assert change.vector((0.0, 0.0, 1.0)) == pytest.approx((0.0, 0.0, 1.0), abs=1e-5)
 
 
+def test_frame_change_is_r_p_plus_t_to_the_last_bit():
+    """The per-step conversions (rows spelt out) against R p + t summed term by term in the same
+    order, exactly: the fleet frame's positions do not move by a rounding."""
+    change = FrameChange(frames.enu_to_geodetic((-700.0, 1200.0, 30.0), ZURICH), ZURICH)
+    rng = np.random.default_rng(15)
+    r, t = change.rotation, change.offset_m
+    for p in rng.uniform(-500.0, 500.0, (50, 3)).tolist():
+        rotated = [r[i][0] * p[0] + r[i][1] * p[1] + r[i][2] * p[2] for i in range(3)]
+        assert change.vector(p) == tuple(rotated)
+        assert change.position(p) == tuple(rotated[i] + t[i] for i in range(3))
+
+
 def test_ekf_origin_from_home_position():
     origin = frames.enu_to_geodetic((-25.0, 60.0, -1.0), ZURICH)
     home_local_enu = (3.0, -4.0, 0.5)
