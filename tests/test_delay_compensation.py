@@ -12,7 +12,10 @@ import pytest
 import yaml
 from pymavlink.dialects.v20 import common as mavlink
 
-from blf_companion.control.delay import DelayCompensator, VehicleModel, predict_state
+from blf_companion.control.compensated import realised_acceleration
+from blf_companion.control.delay import (MAX_DELAY_S, MIN_DELAY_S, SUBSTEP_S, DelayCompensator, VehicleModel,
+                                           predict_state)
+from blf_companion.frames import wrap_angle
 from blf_companion.flight import FlightStatus
 from blf_companion.interfaces import AutopilotStatus, Command, LinkCounters
 from blf_companion.link import RoundTripMeter
@@ -97,6 +100,81 @@ def test_the_delay_estimate_is_the_median_round_trip_and_bounded():
     assert t1 == pytest.approx(5.08)
     # hover thrust before 5.04 s (the first setpoint stands for what acted before it), 20 N after
     assert v[2] == pytest.approx((20.0 / M - G) * 0.08, abs=1e-12)
+
+
+# ---- the fast predictor against the plain one it replaced ----------------------------------------
+
+def reference_predict_state(position, velocity, euler, t0_s, t1_s, setpoints, model, disturbance=(0.0, 0.0, 0.0),
+                            substep_s=SUBSTEP_S):
+    """predict_state as it was (commit 86aed59): lists per axis, one loop per equation."""
+    p, v, eta = list(position), list(velocity), list(euler)
+    if not setpoints or not t1_s > t0_s:
+        return tuple(p), tuple(v), tuple(eta)
+    m, g, tau, rate = model.mass_kg, model.gravity_mps2, model.attitude_time_constant_s, model.max_rate_rad_s
+
+    def acceleration(thrust_n, euler):
+        a = realised_acceleration(thrust_n, euler, m, g)
+        return (a[0] + disturbance[0], a[1] + disturbance[1], a[2] + disturbance[2])
+    k = 0
+    while k + 1 < len(setpoints) and setpoints[k + 1][0] <= t0_s:
+        k += 1
+    t = t0_s
+    a = acceleration(setpoints[k][2], eta)
+    while t < t1_s - 1e-12:
+        if k + 1 < len(setpoints) and setpoints[k + 1][0] <= t + 1e-12:
+            while k + 1 < len(setpoints) and setpoints[k + 1][0] <= t + 1e-12:
+                k += 1
+            a = acceleration(setpoints[k][2], eta)
+        h = min(substep_s, t1_s - t)
+        if k + 1 < len(setpoints):
+            h = min(h, setpoints[k + 1][0] - t)
+        _, target, thrust = setpoints[k]
+        decay = math.exp(-h / tau) if tau > 0.0 else 0.0
+        cap = rate * h
+        for i in range(3):
+            error = target[i] - eta[i]
+            if i == 2:
+                error = wrap_angle(error)
+            eta[i] += max(-cap, min(cap, (1.0 - decay) * error))
+        a_next = acceleration(thrust, eta)
+        for i in range(3):
+            dv = 0.5 * h * (a[i] + a_next[i])
+            p[i] += h * v[i] + h * h * (a[i] / 3.0 + a_next[i] / 6.0)
+            v[i] += dv
+        a, t = a_next, t + h
+    return tuple(p), tuple(v), tuple(eta)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_compensator_matches_the_plain_predictor_bit_for_bit_through_rising_and_falling_delays(seed):
+    """Every step of a flight-like sequence (round trips jumping up and falling, then bimodal so
+    that the median flips every few steps and the setpoints kept zigzag in t_apply, where a
+    bisection would start elsewhere than the plain scan; a disturbance; yaw across ±π): the
+    compensator's estimate is the sorted median, and its prediction is the plain predictor's on
+    every setpoint kept, to the bit."""
+    rng = np.random.default_rng(seed)
+    model = VehicleModel(M, G, TAU, max_rate_rad_s=float(rng.uniform(1.0, 100.0)))
+    comp, trips = DelayCompensator(model), []
+    out_of_order = 0
+    for k in range(400):
+        level = (0.15 if (k // 60) % 2 else 0.02) if k < 200 else float(rng.choice([0.02, 0.18]))
+        trip = float(level + rng.normal(0.0, 0.004))
+        comp.observe_round_trip(trip)
+        trips = (trips + [trip])[-25:]
+        median = sorted(trips)[len(trips) // 2]
+        assert comp.round_trip_s == (0.0 if median < MIN_DELAY_S else min(median, MAX_DELAY_S))
+        t = 1.0 + 0.01 * k
+        state = (tuple(rng.normal(0.0, 1.0, 3)), tuple(rng.normal(0.0, 0.5, 3)),
+                 (*rng.normal(0.0, 0.2, 2), float(rng.uniform(-math.pi, math.pi))))
+        disturbance = tuple(rng.normal(0.0, 0.3, 3))
+        got = comp.predict(t, *state, disturbance)
+        kept = list(comp._sent)
+        out_of_order += any(b[0] < a[0] for a, b in zip(kept, kept[1:]))
+        assert got == (t + comp.round_trip_s, *reference_predict_state(*state, t, t + comp.round_trip_s, kept,
+                                                                       model, disturbance))
+        comp.sent(t + comp.downlink_s, (*rng.normal(0.0, 0.3, 2), float(rng.uniform(-math.pi, math.pi))),
+                  float(rng.uniform(5.0, 25.0)))
+    assert out_of_order > 0                                    # the slow path was exercised too
 
 
 # ---- the setting ---------------------------------------------------------------------------------
