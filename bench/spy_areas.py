@@ -22,7 +22,7 @@ AREAS = (  # (row, functions whose stacks it counts)
     ("MAVLink receive (Link.poll: recv, parse, signature, tlog)", ("Link.poll",)),
     ("setpoint out (Link.send_attitude_target)", ("Link.send_attitude_target",)),
     ("neighbour reads (rings, record open, decode, filter)", ("NeighbourBus.latest_states", "NeighbourBus.latest")),
-    ("neighbour checks (lost, ages, stale, stopped)", ("NeighbourBus.lost", "NeighbourBus.ages", "stopped_neighbours")),
+    ("neighbour checks (lost, ages, stale, stopped)", ("NeighbourBus.lost", "NeighbourBus.ages", "stop_reason")),
     ("control step (FormationController.step)", ("FormationController.step",)),
     ("state publish (encode, seal, zenoh put)", ("NeighbourBus.publish",)),
     ("CSV row (controller_row, CsvLog.write)", ("CsvLog.write", "controller_row")),

@@ -105,6 +105,8 @@ PRE_ENGAGE_PHASES = (Phase.PREFLIGHT, Phase.WAIT_FLEET)
 """phases before the companion commands anything: a failure there is EXIT_NOT_STARTED"""
 FLYING_PHASES = (Phase.ENGAGE, Phase.WAIT_START, Phase.TRACK)
 """phases in which the companion may be streaming setpoints"""
+_bits = int.__and__
+"""``_bits(flags, mask)``: a StatusFlags test as a plain int (``flags & mask`` builds an enum, ~1 µs)"""
 _STOPPED = StatusFlags.HOLD | StatusFlags.LANDING
 _ENGAGED = StatusFlags.TRACKING | StatusFlags.HOLD
 """a neighbour's error means something to our step only once it flies the formation or waits,
@@ -138,19 +140,13 @@ def join_reference(position, velocity, acceleration, jerk, hover_point, t_s: flo
                   for i in range(3)))
 
 
-def stopped_neighbours(latest: dict, own_started: bool) -> dict[int, str]:
-    """Neighbours that report holding or landing after their mission clock started.
-
-    ``latest``: id -> NeighbourState (or None). Before our own start nobody counts as stopped
-    (everyone holds while waiting). Returns id -> reason.
-    """
-    if not own_started:
-        return {}
-    out = {}
-    for vehicle_id, state in latest.items():
-        if state is not None and state.sample_time > 0.0 and state.flags & _STOPPED:
-            out[vehicle_id] = "holding" if state.flags & StatusFlags.HOLD else "landing"
-    return out
+def stop_reason(state, own_started: bool) -> str | None:
+    """"holding" or "landing" for a neighbour that reports so after its mission clock started,
+    else None. ``state``: its NeighbourState (or None); before our own start nobody counts as
+    stopped (everyone holds while waiting)."""
+    if own_started and state is not None and state.sample_time > 0.0 and _bits(state.flags, _STOPPED):
+        return "holding" if _bits(state.flags, StatusFlags.HOLD) else "landing"
+    return None
 
 
 def latency_summary(latencies_ms) -> dict:
@@ -394,7 +390,7 @@ class VehicleFlight:
         timeout_s = self.settings.neighbour_timeout_s
         for j in self.neighbours:
             state = states[j]
-            if (state is not None and state.flags & _ENGAGED and received_ages[j] <= timeout_s
+            if (state is not None and _bits(state.flags, _ENGAGED) and received_ages[j] <= timeout_s
                     and not self._stale(state, t)):
                 if started and state.sample_time <= 0.0 and self._reference_zero is not None:
                     age_s = received_ages[j]
@@ -720,13 +716,26 @@ class VehicleFlight:
         if self._neighbours_checked:
             return False    # judged on this iteration's reading already, before its step
         states = self.bus.latest_states() if states is None else states
-        lost = {j: reason.value for j, reason in self.bus.lost().items() if j in self.neighbours}
-        lost.update({j: reason for j, reason in stopped_neighbours(
-            states, self.t0_autopilot_s is not None).items() if j in self.neighbours and j not in lost})
-        lost.update({j: f"stale: its sample is {1e3 * (self.mission_time_s - states[j].sample_time):.0f} ms "
-                        f"behind our mission time" for j in self.neighbours
-                     if j not in lost and states[j] is not None and self._stale(states[j], self.mission_time_s)})
-        if not lost:
+        # Per used neighbour, the first that applies: the bus' loss, a stop, a stale sample.
+        bus_lost, own_started, t = self.bus.lost(), self.t0_autopilot_s is not None, self.mission_time_s
+        lost = None
+        for j in self.neighbours:
+            reason = bus_lost.get(j)
+            if reason is not None:
+                reason = reason.value
+            else:
+                state = states[j]
+                if state is None:
+                    continue
+                reason = stop_reason(state, own_started)
+                if reason is None:
+                    if not self._stale(state, t):
+                        continue
+                    reason = f"stale: its sample is {1e3 * (t - state.sample_time):.0f} ms behind our mission time"
+            if lost is None:
+                lost = {}
+            lost[j] = reason
+        if lost is None:
             return False
         detail = ", ".join(f"vehicle {j} ({reason})" for j, reason in sorted(lost.items()))
         self.event(EventKind.NEIGHBOUR_LOST, detail, logging.WARNING)

@@ -30,9 +30,12 @@ M = mavlink
 
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class Telemetry:
-    """One fresh sample of the vehicle's state, in the control frames."""
+    """One fresh sample of the vehicle's state, in the control frames. Treat it as immutable
+    (nothing assigns to one); it is not a frozen dataclass only because that costs four times as
+    much to build (its __init__ sets every field through object.__setattr__), and two are built
+    per control step (the link's sample and the delay-compensated one)."""
 
     time_s: float
     """autopilot clock: time_boot_ms of the attitude and position messages / 1000 [s]"""

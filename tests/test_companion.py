@@ -96,8 +96,9 @@ def state(vehicle_id, t, flags=StatusFlags.TRACKING, error=(0.0, 0.0, 0.0), sequ
 def test_a_neighbour_holding_after_its_start_counts_as_stopped():
     latest = {2: state(2, 1.0, StatusFlags.HOLD), 3: state(3, 0.0, StatusFlags.HOLD),
               4: state(4, 1.0, StatusFlags.LANDING), 5: state(5, 1.0), 6: None}
-    assert F.stopped_neighbours(latest, own_started=True) == {2: "holding", 4: "landing"}
-    assert F.stopped_neighbours(latest, own_started=False) == {}
+    assert {j: F.stop_reason(s, own_started=True) for j, s in latest.items()} == {
+        2: "holding", 3: None, 4: "landing", 5: None, 6: None}
+    assert {F.stop_reason(s, own_started=False) for s in latest.values()} == {None}
 
 
 def test_latency_summary():

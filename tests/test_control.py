@@ -6,8 +6,8 @@ import pytest
 
 from blf_companion.control.attitude import InnerAttitudeLoop, attitude_torque
 from blf_companion.control.filters import CommandFilter
-from blf_companion.control.formation import (PAPER, REGULARIZED, AxisParams, FormationController,
-                                             VehicleLawParams, axis_law, nominal_euler_rate)
+from blf_companion.control.formation import (PAPER, REGULARIZED, AxisParams, ControlOutput, FormationController,
+                                             VehicleLawParams, axis_law, desired_roll_pitch, nominal_euler_rate)
 
 G = 9.8
 MASS = 1.47
@@ -365,3 +365,60 @@ def test_compensated_law_is_the_regularized_one_near_the_origin():
     far_c = axis_law(0.15, 0.0, 0.0, 0.0, [], [], 3.5, 8.0, 0.25, 0.25, REGULARIZED)
     far_l = log_axis_law(0.15, 0.0, 0.0, 0.0, [], [], 3.5, 8.0, 0.25, 0.25, 1.0, 0.0)
     assert abs(far_c.A) > 9 * abs(far_l.A)
+
+
+def reference_step(ctrl, t_s, position_m, velocity_mps, euler_rad, ref_position_m, ref_velocity_mps,
+                   ref_acceleration_mps2, ref_jerk_mps3, neighbours=()):
+    """FormationController.step (regularized / paper) as it was (commit 86aed59): per-axis lists
+    and comprehensions; the fast step must give the same ControlOutput to the bit."""
+    p = ctrl.params
+    e = [position_m[i] - ref_position_m[i] for i in range(3)]
+    e_dot = [velocity_mps[i] - ref_velocity_mps[i] for i in range(3)]
+    results = []
+    for i in range(3):
+        ax = p.axes[i]
+        results.append(axis_law(e[i], e_dot[i], ref_velocity_mps[i], ref_acceleration_mps2[i],
+                                [nb[1][i] for nb in neighbours], [nb[2][i] for nb in neighbours],
+                                ax.k_pos, ax.k_vel, ax.omega_track_m, ax.omega_pair_m, p.variant))
+    rx, ry, rz = results
+    roll, pitch, yaw = euler_rad[0], euler_rad[1], euler_rad[2]
+    m = p.mass_kg
+    tilt_factor = max(math.cos(roll) * math.cos(pitch), 0.17)
+    u1 = (p.gravity_mps2 + rz.accel) * m / tilt_factor
+    sat_thrust = not (0.0 <= u1 <= p.max_thrust_n)
+    u1 = min(max(u1, 0.0), p.max_thrust_n)
+    inv_g4 = m / max(u1, 0.1 * m * p.gravity_mps2)
+    roll_d, pitch_d, sat_tilt = desired_roll_pitch(rx.accel * inv_g4, ry.accel * inv_g4, yaw,
+                                                   math.sin(p.tilt_max_rad))
+    breach = None
+    if rx.breached or ry.breached or rz.breached:
+        breach = ctrl._first_breach(t_s, e, neighbours)
+    return ControlOutput(u1, u1 / p.max_thrust_n, (roll_d, pitch_d, p.yaw_rad),
+                         nominal_euler_rate(ref_acceleration_mps2, ref_jerk_mps3, p.yaw_rad, p.gravity_mps2),
+                         tuple(e), tuple(e_dot), (rx.B, ry.B, rz.B), (rx.A, ry.A, rz.A),
+                         (rx.alpha, ry.alpha, rz.alpha), min(rx.margin, ry.margin, rz.margin), sat_tilt,
+                         sat_thrust, breach)
+
+
+@pytest.mark.parametrize("variant", [REGULARIZED, PAPER])
+def test_step_matches_the_plain_reference_bit_for_bit(variant):
+    """Off the symmetric start (every error, rate and neighbour different), 0-3 neighbours, up to
+    and past the barriers (breaches, tilt and thrust clipping), a moving reference and yaw."""
+    rng = np.random.default_rng(7)
+    breaches = clipped = 0
+    for _ in range(400):
+        ctrl = FormationController(law_params(variant=variant, k=tuple(rng.uniform(0.5, 6.0, 2)),
+                                              tilt_deg=float(rng.uniform(10.0, 45.0))))
+        ref = tuple(tuple(rng.normal(0.0, s, 3)) for s in (3.0, 1.0, 0.5, 0.2))
+        e = rng.normal(0.0, 0.12, 3)
+        position = tuple(ref[0] + e)
+        velocity = tuple(np.array(ref[1]) + rng.normal(0.0, 0.3, 3))
+        euler = (*rng.normal(0.0, 0.2, 2), float(rng.uniform(-math.pi, math.pi)))
+        neighbours = [(j, tuple(e + rng.normal(0.0, 0.1, 3)), tuple(rng.normal(0.0, 0.3, 3)))
+                      for j in range(int(rng.integers(0, 4)))]
+        args = (float(rng.uniform(0.0, 30.0)), position, velocity, euler, *ref, neighbours)
+        got = ctrl.step(*args)
+        assert got == reference_step(ctrl, *args)
+        breaches += got.breach is not None
+        clipped += got.sat_tilt or got.sat_thrust
+    assert breaches > 20 and clipped > 20

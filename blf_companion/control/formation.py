@@ -54,7 +54,8 @@ def axis_law(e: float, e_dot: float, v_d: float, a_d: float,
 
     α̇ is analytic (E6): d/dt(B e) = B ė (1 + 3|e|/(Ω − |e|)) and likewise for each pair term.
     """
-    gap = omega_track - abs(e)
+    size = abs(e)
+    gap = omega_track - size
     margin = gap / omega_track                   # true margin, negative once breached
     floor = GAP_FLOOR * omega_track
     breached = gap <= floor
@@ -63,12 +64,13 @@ def axis_law(e: float, e_dot: float, v_d: float, a_d: float,
     ratio = omega_track / gap
     b_track = ratio * ratio * ratio
     A = b_track * e
-    A_dot = b_track * e_dot * (1.0 + 3.0 * abs(e) / gap)
+    A_dot = b_track * e_dot * (1.0 + 3.0 * size / gap)
     D = b_track
     floor = GAP_FLOOR * omega_pair
     for e_j, e_dot_j in zip(nb_e, nb_e_dot):
         delta = e - e_j
-        gap = omega_pair - abs(delta)
+        size = abs(delta)
+        gap = omega_pair - size
         m = gap / omega_pair
         if m < margin:
             margin = m
@@ -78,7 +80,7 @@ def axis_law(e: float, e_dot: float, v_d: float, a_d: float,
         ratio = omega_pair / gap
         b_pair = ratio * ratio * ratio
         A += 2.0 * b_pair * delta
-        A_dot += 2.0 * b_pair * (e_dot - e_dot_j) * (1.0 + 3.0 * abs(delta) / gap)
+        A_dot += 2.0 * b_pair * (e_dot - e_dot_j) * (1.0 + 3.0 * size / gap)
         D += 2.0 * b_pair
     if variant == REGULARIZED:
         shaping = k_pos * A                      # α = v_d − k₁ A
@@ -227,7 +229,7 @@ class FormationController:
 
     def __init__(self, params: VehicleLawParams):
         self.params = params
-        self._s_max = math.sin(params.tilt_max_rad)                  # compensated: tilt limit as sin
+        self._s_max = math.sin(params.tilt_max_rad)                  # tilt limit as a sine
         self._u_min = 0.1 * params.mass_kg * params.gravity_mps2     # compensated: thrust floor [N]
         self.reset()
 
@@ -257,15 +259,23 @@ class FormationController:
         if p.variant == COMPENSATED:
             return self._step_compensated(t_s, position_m, velocity_mps, euler_rad, ref_position_m,
                                           ref_velocity_mps, ref_acceleration_mps2, ref_jerk_mps3, neighbours)
-        e = [position_m[i] - ref_position_m[i] for i in range(3)]
-        e_dot = [velocity_mps[i] - ref_velocity_mps[i] for i in range(3)]
-        results = []
-        for i in range(3):
-            ax = p.axes[i]
-            results.append(axis_law(e[i], e_dot[i], ref_velocity_mps[i], ref_acceleration_mps2[i],
-                                    [nb[1][i] for nb in neighbours], [nb[2][i] for nb in neighbours],
-                                    ax.k_pos, ax.k_vel, ax.omega_track_m, ax.omega_pair_m, p.variant))
-        rx, ry, rz = results
+        e = (position_m[0] - ref_position_m[0], position_m[1] - ref_position_m[1],
+             position_m[2] - ref_position_m[2])
+        e_dot = (velocity_mps[0] - ref_velocity_mps[0], velocity_mps[1] - ref_velocity_mps[1],
+                 velocity_mps[2] - ref_velocity_mps[2])
+        if neighbours:      # the neighbours' e_j and ė_j per axis
+            nb_e = tuple(zip(*[nb[1] for nb in neighbours]))
+            nb_e_dot = tuple(zip(*[nb[2] for nb in neighbours]))
+        else:
+            nb_e = nb_e_dot = ((), (), ())
+        variant = p.variant
+        ax, ay, az = p.axes
+        rx = axis_law(e[0], e_dot[0], ref_velocity_mps[0], ref_acceleration_mps2[0], nb_e[0], nb_e_dot[0],
+                      ax.k_pos, ax.k_vel, ax.omega_track_m, ax.omega_pair_m, variant)
+        ry = axis_law(e[1], e_dot[1], ref_velocity_mps[1], ref_acceleration_mps2[1], nb_e[1], nb_e_dot[1],
+                      ay.k_pos, ay.k_vel, ay.omega_track_m, ay.omega_pair_m, variant)
+        rz = axis_law(e[2], e_dot[2], ref_velocity_mps[2], ref_acceleration_mps2[2], nb_e[2], nb_e_dot[2],
+                      az.k_pos, az.k_vel, az.omega_track_m, az.omega_pair_m, variant)
         roll, pitch, yaw = euler_rad[0], euler_rad[1], euler_rad[2]
         m = p.mass_kg
         # Eq. 16: u1 = (g + α̇ − A − k₂z)·m/(cosφ cosθ), with the tilt factor floored at 80° of tilt.
@@ -277,7 +287,7 @@ class FormationController:
         inv_g4 = m / max(u1, 0.1 * m * p.gravity_mps2)
         u_v3 = rx.accel * inv_g4
         u_v5 = ry.accel * inv_g4
-        roll_d, pitch_d, sat_tilt = desired_roll_pitch(u_v3, u_v5, yaw, math.sin(p.tilt_max_rad))
+        roll_d, pitch_d, sat_tilt = desired_roll_pitch(u_v3, u_v5, yaw, self._s_max)
         euler_d = (roll_d, pitch_d, p.yaw_rad)
         if not math.isfinite(u1 + roll_d + euler_d[1]):
             raise ValueError(f"vehicle {p.vehicle_id}: non-finite control input at t={t_s} "
@@ -287,7 +297,7 @@ class FormationController:
         breach = None
         if rx.breached or ry.breached or rz.breached:
             breach = self._first_breach(t_s, e, neighbours)
-        return ControlOutput(u1, u1 / p.max_thrust_n, euler_d, euler_rate_d, tuple(e), tuple(e_dot),
+        return ControlOutput(u1, u1 / p.max_thrust_n, euler_d, euler_rate_d, e, e_dot,
                              (rx.B, ry.B, rz.B), (rx.A, ry.A, rz.A), (rx.alpha, ry.alpha, rz.alpha),
                              margin_min, sat_tilt, sat_thrust, breach)
 
