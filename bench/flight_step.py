@@ -108,6 +108,35 @@ def timed(steps: int, repeat: int, round_trip_s: float) -> float:
     return best
 
 
+PARTS = (("delay prediction", "flight", "_predict_over_delay"), ("neighbour checks", "flight", "_check_engaged_and_neighbours"),
+         ("control step", "controller", "step"), ("CSV row", "csv", "write"), ("phase logic", "flight", "advance"))
+"""(label, object, method) timed by --parts: VehicleFlight's own, its controller's, its CSV log's"""
+
+
+def parts(steps: int, round_trip_s: float) -> dict[str, float]:
+    """CPU per TRACK iteration inside each of PARTS [µs] (each call wrapped in process_time())."""
+    spent = dict.fromkeys([label for label, _, _ in PARTS], 0.0)
+    with tempfile.TemporaryDirectory() as folder:
+        drive = Drive(Path(folder), round_trip_s, duration_s=PERIOD_S * steps + 10.0, timed=True)
+        drive.to_tracking()
+        owners = {"flight": drive.flight, "controller": drive.flight.controller, "csv": drive.flight.csv}
+        for label, owner, name in PARTS:
+            target = owners[owner]
+            inner = getattr(target, name)
+
+            def timed_call(*args, _inner=inner, _label=label, **kwargs):
+                start = time.process_time()
+                try:
+                    return _inner(*args, **kwargs)
+                finally:
+                    spent[_label] += time.process_time() - start
+            setattr(target, name, timed_call)
+        for _ in range(steps):
+            drive.step()
+        drive.flight.close()
+    return {label: cpu / steps * 1e6 for label, cpu in spent.items()}
+
+
 def digest(steps: int, round_trip_s: float) -> str:
     """SHA-256 of the controller CSV, the setpoints and the bus records of an untimed flight."""
     with tempfile.TemporaryDirectory() as folder:
@@ -128,6 +157,9 @@ def main() -> int:
     parser.add_argument("--repeat", type=int, default=5, help="repeats (the best is printed)")
     parser.add_argument("--round-trip-ms", type=float, default=20.0,
                         help="the fake link's round trip [ms] (>= 10: compensated)")
+    parser.add_argument("--parts", action="store_true",
+                        help="also print the CPU per iteration in each part (delay prediction, neighbour "
+                             "checks, control step, CSV row, phase logic; one flight, each call timed)")
     args = parser.parse_args()
     if args.steps < 1 or args.repeat < 1 or not args.round_trip_ms >= 0.0:
         print("flight_step: --steps and --repeat must be >= 1, --round-trip-ms >= 0", file=sys.stderr)
@@ -138,6 +170,9 @@ def main() -> int:
     print(f"digest (controller CSV, setpoints, bus records, events): {digest(args.steps, round_trip_s)}")
     print(f"CPU per TRACK iteration: {timed(args.steps, args.repeat, round_trip_s):.1f} us "
           f"(best of {args.repeat} x {args.steps})")
+    if args.parts:
+        for label, us in parts(args.steps, round_trip_s).items():
+            print(f"  {label}: {us:.1f} us")
     return 0
 
 
