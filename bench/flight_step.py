@@ -171,8 +171,9 @@ def main() -> int:
     print(f"CPU per TRACK iteration: {timed(args.steps, args.repeat, round_trip_s):.1f} us "
           f"(best of {args.repeat} x {args.steps})")
     if args.parts:
-        for label, us in parts(args.steps, round_trip_s).items():
-            print(f"  {label}: {us:.1f} us")
+        runs = [parts(args.steps, round_trip_s) for _ in range(args.repeat)]
+        for label in runs[0]:
+            print(f"  {label}: {min(run[label] for run in runs):.1f} us (best of {args.repeat})")
     return 0
 
 
