@@ -3,18 +3,22 @@
 Flies vehicle 1 of the unit-test mission (tests/test_companion.py: three vehicles, two
 neighbours, the regularized law) through the tests' fake link and bus, with delay compensation
 on (the fake link reports a round trip of ``--round-trip-ms``), off the symmetric start: the
-vehicle and its neighbours wander a few cm off their slots (seeded), so every barrier and pair
-term is live. Past TRACK it times ``--steps`` iterations (``finish_iteration(answer_telemetry())``
-as the companion runs them), best of ``--repeat``, and prints µs per step.
+vehicle and its neighbours wander a few cm off their slots (fixed sinusoids), so every barrier
+and pair term is live. Past TRACK it times ``--steps`` iterations
+(``finish_iteration(answer_telemetry())`` as the companion runs them), best of ``--repeat``, and
+prints µs per step; ``--parts`` also times the delay prediction, the neighbour checks, the
+control step, the CSV row and the phase logic (each call wrapped in process_time(): the
+wrapper's cost is in every figure alike).
 
-A second, untimed flight (no stopwatch: the log's timing columns are NaN) hashes the controller
-CSV, the setpoints sent and the records published: the same digest from two checkouts means the
-same behaviour bit for bit. Compare old and new code in alternating runs:
+A second, untimed flight of ``--steps`` samples (no stopwatch: the log's timing columns are NaN)
+hashes the controller CSV, the setpoints sent, the records published and the events: the same
+digest from two checkouts means the same behaviour bit for bit. Compare old and new code in
+alternating runs:
 
     PYTHONPATH=/work/main .venv/bin/python bench/flight_step.py
     PYTHONPATH=.          .venv/bin/python bench/flight_step.py
 
-(the fakes are read from the checkout the bench runs in; they do not change between the two).
+(the fakes come from tests/test_companion.py of the first checkout on the path: the same in both).
 """
 from __future__ import annotations
 
@@ -58,7 +62,8 @@ class Drive:
         self.bus = FakeBus(self.mission.neighbours(1))
         self.now, self.k = 0.0, 0
         self.flight = F.VehicleFlight(self.mission, 1, self.link, self.bus, log_dir=folder,
-                                      duration_s=duration_s, clock=lambda: self.now, wall_clock=lambda: self.now,
+                                      duration_s=duration_s, clock=lambda: self.now,
+                                      wall_clock=lambda: self.now,
                                       stopwatch=time.perf_counter if timed else None)
 
     def offer(self) -> None:
@@ -108,7 +113,8 @@ def timed(steps: int, repeat: int, round_trip_s: float) -> float:
     return best
 
 
-PARTS = (("delay prediction", "flight", "_predict_over_delay"), ("neighbour checks", "flight", "_check_engaged_and_neighbours"),
+PARTS = (("delay prediction", "flight", "_predict_over_delay"),
+         ("neighbour checks", "flight", "_check_engaged_and_neighbours"),
          ("control step", "controller", "step"), ("CSV row", "csv", "write"), ("phase logic", "flight", "advance"))
 """(label, object, method) timed by --parts: VehicleFlight's own, its controller's, its CSV log's"""
 
