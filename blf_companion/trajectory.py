@@ -104,9 +104,10 @@ class Hover(ClosedForm):
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "point", _vector3(self.point, "point"))
+        object.__setattr__(self, "_point", tuple(self.point.tolist()))   # as floats, once
 
     def _terms(self, m, t) -> tuple:
-        return tuple(self.point.tolist()), _ZERO, _ZERO, _ZERO
+        return self._point, _ZERO, _ZERO, _ZERO
 
 
 @dataclass(frozen=True, eq=False)
@@ -121,9 +122,10 @@ class Line(ClosedForm):
     def __post_init__(self) -> None:
         object.__setattr__(self, "start", _vector3(self.start, "start"))
         object.__setattr__(self, "velocity", _vector3(self.velocity, "velocity"))
+        object.__setattr__(self, "_start_velocity", (self.start.tolist(), self.velocity.tolist()))   # once
 
     def _terms(self, m, t) -> tuple:
-        (x, y, z), (vx, vy, vz) = self.start.tolist(), self.velocity.tolist()
+        (x, y, z), (vx, vy, vz) = self._start_velocity
         return (x + vx * t, y + vy * t, z + vz * t), (vx, vy, vz), _ZERO, _ZERO
 
 
@@ -251,6 +253,7 @@ class Offset(Trajectory):
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "offset_m", _vector3(self.offset_m, "offset_m"))
+        object.__setattr__(self, "_offset", tuple(self.offset_m.tolist()))   # as floats, once
 
     def _derivatives(self, t: np.ndarray) -> np.ndarray:
         out = self.base._derivatives(t).copy()
@@ -259,5 +262,5 @@ class Offset(Trajectory):
 
     def sample_one(self, t: float) -> tuple[tuple, tuple, tuple, tuple]:
         (x, y, z), v, a, j = self.base.sample_one(t)
-        ox, oy, oz = self.offset_m.tolist()
+        ox, oy, oz = self._offset
         return (x + ox, y + oy, z + oz), v, a, j
