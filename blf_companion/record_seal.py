@@ -40,6 +40,7 @@ TAG_SIZE = 16                # bytes of HMAC-SHA256 kept (128 bits)
 _STAMP = struct.Struct("<Q")
 TRAILER_SIZE = _STAMP.size + TAG_SIZE
 _DOMAIN = b"blf-records-v1"
+_BLOCK_SIZE = 64             # SHA-256 block, the HMAC key pad length [bytes]
 
 
 def load_fleet_key(path: str | os.PathLike | None, environ=os.environ) -> bytes | None:
@@ -69,22 +70,29 @@ class RecordSeal:
                  clock: Callable[[], float] = time.time):
         if len(fleet_key) != 32:
             raise ValueError("a fleet key is 32 bytes")
-        self._key = hmac.digest(fleet_key, _DOMAIN, "sha256")
+        record_key = hmac.digest(fleet_key, _DOMAIN, "sha256").ljust(_BLOCK_SIZE, b"\0")
+        # HMAC(K, m) = H((K ^ opad) | H((K ^ ipad) | m)) (RFC 2104) on hashlib's SHA-256 states:
+        # the pads (and, per key expression, the key expression) are hashed once and the states
+        # copied per tag, all in C (hmac.HMAC's copy/digest are Python: this is 1.6x cheaper).
+        self._inner = hashlib.sha256(bytes(b ^ 0x36 for b in record_key))
+        self._outer = hashlib.sha256(bytes(b ^ 0x5C for b in record_key))
         self.window_us = int(window_s * 1e6)
         self._clock = clock
         self._last_sent_us = 0
         self._last_stamp: dict[str, int] = {}
-        self._macs: dict[str, hmac.HMAC] = {}   # key expression -> HMAC that has taken it (copied per tag)
+        self._inners: dict = {}   # key expression -> the inner SHA-256 state that has taken it
 
     def _tag(self, key_expr: str, body: bytes) -> bytes:
-        """HMAC-SHA256(key, key_expr NUL body), first TAG_SIZE bytes. The HMAC state after the
-        key expression is kept per key and copied: a third cheaper than hashing it all again."""
-        mac = self._macs.get(key_expr)
-        if mac is None:
-            mac = self._macs[key_expr] = hmac.new(self._key, key_expr.encode() + b"\0", "sha256")
-        mac = mac.copy()
-        mac.update(body)
-        return mac.digest()[:TAG_SIZE]
+        """HMAC-SHA256(K_r, key_expr NUL body), first TAG_SIZE bytes."""
+        inner = self._inners.get(key_expr)
+        if inner is None:
+            inner = self._inners[key_expr] = self._inner.copy()
+            inner.update(key_expr.encode() + b"\0")
+        inner = inner.copy()
+        inner.update(body)
+        outer = self._outer.copy()
+        outer.update(inner.digest())
+        return outer.digest()[:TAG_SIZE]
 
     def seal(self, key_expr: str, record: bytes) -> bytes:
         """``record`` with its stamp (strictly increasing, at or after our wall clock) and tag."""
