@@ -174,10 +174,13 @@ class NeighbourBus:
         if self._seal is None:
             log.warning("neighbour records are NOT authenticated (no fleet key): anyone who can "
                         "reach the bus can forge them")
-        self._state_keys = {j: state_key(fleet, j) for j in self.neighbour_ids}
         self._own_state_key = state_key(fleet, vehicle_id)
         self._start_payload: bytes | None = None   # the accepted start, as received
-        self._changed = threading.Condition()  # guards everything below; notified on any change
+        # One re-entrant lock guards everything below (wait_for's predicate calls bus methods);
+        # ``_changed`` is notified on any change. The per-step readers take the lock itself:
+        # entering the RLock is a C call, the Condition's __enter__ a Python one around it.
+        self._lock = threading.RLock()
+        self._changed = threading.Condition(self._lock)
         self._alive: set[int] = set()
         self._start: MissionStart | None = None
         self._rejected_starts = 0
@@ -204,11 +207,11 @@ class NeighbourBus:
     def _declare(self) -> None:
         # Everything we listen to is declared before the token announcing us.
         session = self._session
-        self._state_rings = {
-            j: session.declare_subscriber(state_key(self.fleet, j), zenoh.handlers.RingChannel(STATE_RING_CAPACITY))
-            for j in sorted(self.neighbour_ids)
-        }
-        self._subscribers = list(self._state_rings.values())
+        self._state_rings = [  # (sender id, its state key, the subscriber's ring)
+            (j, key, session.declare_subscriber(key, zenoh.handlers.RingChannel(STATE_RING_CAPACITY)))
+            for j in sorted(self.neighbour_ids) for key in (state_key(self.fleet, j),)
+        ]
+        self._subscribers = [ring for _, _, ring in self._state_rings]
         self._subscribers.append(
             session.liveliness().declare_subscriber(
                 alive_key(self.fleet, "*"), _on_network_thread(self._on_liveliness), history=True
@@ -245,20 +248,25 @@ class NeighbourBus:
         while declared:
             declared.pop().undeclare()
 
-    def _received(self, ring, key_expr: str, record_size: int | None,
+    @staticmethod
+    def _next_sample(ring) -> zenoh.Sample | None:
+        """The oldest sample waiting in ``ring``, None if none (or the subscriber is closed: the
+        bus is closing)."""
+        try:
+            return ring.try_recv()
+        except zenoh.ZError:
+            return None
+
+    def _received(self, sample: zenoh.Sample, ring, key_expr: str, record_size: int | None,
                   reject: Callable[[str], None]) -> list[bytes]:
-        """The payloads waiting in ``ring`` (a subscriber on ``key_expr``), opened with the fleet
-        key when there is one; those that do not open are passed to ``reject`` (their reason).
-        A list, not a generator: most reads find the ring empty, and run every control step."""
+        """The payloads of ``sample`` and of those waiting after it in ``ring`` (a subscriber on
+        ``key_expr``), opened with the fleet key when there is one; those that do not open are
+        passed to ``reject`` (their reason). Callers take the first sample themselves: most reads
+        find the ring empty, and run every control step."""
         payloads = []
-        while True:
-            try:
-                sample = ring.try_recv()
-            except zenoh.ZError:         # the subscriber is closed (the bus is closing)
-                return payloads
-            if sample is None:
-                return payloads
+        while sample is not None:
             payload = sample.payload.to_bytes()
+            sample = self._next_sample(ring)
             if self._seal is not None:
                 try:
                     payload = self._seal.open(key_expr, payload, record_size)
@@ -266,14 +274,18 @@ class NeighbourBus:
                     reject(error.reason.value)
                     continue
             payloads.append(payload)
+        return payloads
 
     def _read_states(self) -> None:
-        """Move every neighbour sample that has arrived into the filter (call under the lock)."""
+        """Move every neighbour sample that has arrived into the filter (call under the lock);
+        they are received now [s; bus clock]."""
         now = None
-        for sender_id, ring in self._state_rings.items():
-            for payload in self._received(ring, self._state_keys[sender_id], NeighbourState.SIZE,
-                                          self._filter.reject):
-                now = self._clock() if now is None else now
+        for sender_id, key_expr, ring in self._state_rings:
+            sample = self._next_sample(ring)
+            if sample is None:
+                continue
+            now = self._clock() if now is None else now
+            for payload in self._received(sample, ring, key_expr, NeighbourState.SIZE, self._filter.reject):
                 self._filter.offer(sender_id, payload, now)
 
     # -- zenoh callbacks (zenoh threads) ------------------------------------------------------
@@ -360,7 +372,7 @@ class NeighbourBus:
         The bus stamps its vehicle id and the next sequence number, and takes ``sample_time`` as
         its own mission time for the neighbours' staleness checks.
         """
-        with self._changed:
+        with self._lock:
             sequence = self._next_sequence
             self._next_sequence += 1
             self._filter.set_own_time(sample_time)
@@ -400,8 +412,11 @@ class NeighbourBus:
             for sender_id, ring in self._plan_rings.items():
                 if sender_id not in self._alive:
                     self._plans.forget(sender_id)     # a new session restarts its sequence
-                for payload in self._received(ring, plan_key(self.fleet, sender_id), None, self._plans.reject):
-                    self._plans.offer(sender_id, payload)
+                sample = self._next_sample(ring)
+                if sample is not None:
+                    for payload in self._received(sample, ring, plan_key(self.fleet, sender_id), None,
+                                                  self._plans.reject):
+                        self._plans.offer(sender_id, payload)
             return self._plans.latest()
 
     def plan_counts(self) -> dict[str, int]:
@@ -425,36 +440,35 @@ class NeighbourBus:
 
     def latest(self, vehicle_id: int) -> NeighbourState | None:
         """A neighbour's latest accepted state, or None."""
-        with self._changed:
+        with self._lock:
             self._read_states()
             return self._filter.latest(vehicle_id)
 
     def latest_states(self) -> dict[int, NeighbourState | None]:
         """Every neighbour's latest accepted state (None if none yet), read in one go."""
-        with self._changed:
+        with self._lock:
             self._read_states()
             return {j: self._filter.latest(j) for j in self.neighbour_ids}
 
     def alive(self, vehicle_id: int) -> bool:
         """Is the neighbour's liveliness token present?"""
-        with self._changed:
+        with self._lock:
             return vehicle_id in self._alive
 
     def ages(self, now: float | None = None) -> dict[int, float]:
         """Seconds since each neighbour's latest accepted sample (inf if never); ``now`` on the
         bus clock (default: now)."""
-        with self._changed:
+        with self._lock:
             self._read_states()
             return self._filter.ages(self._clock() if now is None else now)
 
     def lost(self, now: float | None = None) -> dict[int, LossReason]:
         """Lost neighbours and why (see lost_neighbours), with this bus' neighbour_timeout_s."""
-        with self._changed:
+        with self._lock:
             self._read_states()
             ages = self._filter.ages(self._clock() if now is None else now)
             alive = {j: j in self._alive for j in self.neighbour_ids}
-            faulty = set(self._filter.faulty)
-        return lost_neighbours(ages, alive, self.neighbour_timeout_s, faulty)
+            return lost_neighbours(ages, alive, self.neighbour_timeout_s, self._filter.faulty)
 
     def counts(self) -> dict[str, int]:
         """Received NeighbourStates per DropReason, ACCEPTED and MISSED, plus ``rejected_starts``."""
