@@ -49,7 +49,7 @@ def run(vehicles: int, steps: int, repeats: int, port: int, remote: str) -> dict
     buses = [NeighbourBus(BusConfig(), "bench", i, {(i - 1) % vehicles, (i + 1) % vehicles},
                           neighbour_timeout_s=0.5, plausibility=limits, fleet_key=key, session=session)
              for i in range(vehicles)]
-    figures = {name: [] for name in (*CALLS, "wall", "cpu")}
+    figures = {name: [] for name in (*CALLS, "wall", "cpu")}   # and "warm-up steps" (until all heard)
     try:
         step = 0
 
@@ -77,6 +77,7 @@ def run(vehicles: int, steps: int, repeats: int, port: int, remote: str) -> dict
             if time.monotonic() > deadline:
                 fail("the buses never heard their neighbours within 10 s")
             one_step(None)
+        figures["warm-up steps"] = [step]
         for _ in range(repeats):
             timed = dict.fromkeys(CALLS, 0.0)
             cpu_start = time.thread_time()
@@ -116,8 +117,10 @@ def main() -> None:
     print(f"bus per vehicle-step, K = {arguments.vehicles} on one session, ring graph, fleet key, "
           f"remote {arguments.remote} ({blf_companion.__file__}), µs per vehicle-step over "
           f"{arguments.repeats} x {arguments.steps} steps:")
-    for name, values in figures.items():
+    for name in (*CALLS, "wall", "cpu"):
+        values = figures[name]
         print(f"  {name:14s} best {min(values):7.1f}   median {statistics.median(values):7.1f}")
+    print(f"  (after {figures['warm-up steps'][0]} warm-up steps until every bus had heard its neighbours)")
 
 
 if __name__ == "__main__":
