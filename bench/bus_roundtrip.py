@@ -6,7 +6,8 @@ reached vehicle 1's zenoh-side ring and been read and accepted, as a control ste
 polled without pause, bounded by 1 s) is one latency sample. The receive-path figure is the
 Python work per sample (decode + filter, plausibility on), timed without the network; the seal
 figures are the record authentication each way (record_seal: HMAC-SHA256 seal on the sender,
-open = MAC + stamp checks on the receiver), and the round trip is measured both unauthenticated
+open = MAC + stamp checks on the receiver; the MAC is skipped for a payload this process sealed,
+so open is timed both ways), and the round trip is measured both unauthenticated
 and with a fleet key, so their difference is the whole cost of authentication on the path.
 
     .venv/bin/python bench/bus_roundtrip.py [--count 2000]
@@ -88,19 +89,30 @@ def records(count: int) -> list[bytes]:
             for k in range(count)]
 
 
-def seal_costs(count: int) -> tuple[list[float], list[float]]:
-    """(seal durations, open durations) per record [s]."""
+def seal_costs(count: int) -> tuple[list[float], list[float], list[float]]:
+    """Per record [s]: seal durations, open durations of records sealed in another process (the
+    tag is computed: here all are sealed before the first is opened, so none is the last payload
+    this process knows authentic on the key), and of records a vehicle of this process sealed
+    (their tag is known: record_seal's in-process memo)."""
     key = os.urandom(32)
     sender, receiver = RecordSeal(key), RecordSeal(key)
-    seal_s, open_s = [], []
+    seal_s, sealed = [], []
     for record in records(count):
         start = time.perf_counter()
-        sealed = sender.seal(KEY_EXPR, record)
-        sealed_at = time.perf_counter()
-        receiver.open(KEY_EXPR, sealed, NeighbourState.SIZE)
-        seal_s.append(sealed_at - start)
-        open_s.append(time.perf_counter() - sealed_at)
-    return seal_s, open_s
+        sealed.append(sender.seal(KEY_EXPR, record))
+        seal_s.append(time.perf_counter() - start)
+    elsewhere_s = []
+    for payload in sealed[:-1]:
+        start = time.perf_counter()
+        receiver.open(KEY_EXPR, payload, NeighbourState.SIZE)
+        elsewhere_s.append(time.perf_counter() - start)
+    here_s = []
+    for record in records(count):
+        payload = sender.seal(KEY_EXPR, record)
+        start = time.perf_counter()
+        receiver.open(KEY_EXPR, payload, NeighbourState.SIZE)
+        here_s.append(time.perf_counter() - start)
+    return seal_s, elsewhere_s, here_s
 
 
 def main(count: int = 2000, warmup: int = 100) -> None:
@@ -111,9 +123,10 @@ def main(count: int = 2000, warmup: int = 100) -> None:
         print(f"  publish -> read, accepted {percentiles_us(latencies)}")
         print(f"  mean latency {statistics.fmean(latencies) * 1e6:.1f} us")
     print(f"receive path (decode + filter with plausibility, no network) {percentiles_us(receive_path(count))}")
-    seal_s, open_s = seal_costs(count)
-    print(f"record seal (sender)   {percentiles_us(seal_s)}")
-    print(f"record open (receiver) {percentiles_us(open_s)}")
+    seal_s, elsewhere_s, here_s = seal_costs(count)
+    print(f"record seal (sender)                          {percentiles_us(seal_s)}")
+    print(f"record open (receiver), sealed elsewhere      {percentiles_us(elsewhere_s)}")
+    print(f"record open (receiver), sealed in the process {percentiles_us(here_s)}")
 
 
 if __name__ == "__main__":

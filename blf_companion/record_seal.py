@@ -42,6 +42,13 @@ TRAILER_SIZE = _STAMP.size + TAG_SIZE
 _DOMAIN = b"blf-records-v1"
 _BLOCK_SIZE = 64             # SHA-256 block, the HMAC key pad length [bytes]
 
+# Per record key (named by its hash), per key expression: the last payload known authentic in
+# this process, sealed here or with a tag that checked. The vehicles one process flies share the
+# fleet key, so a record one of them seals needs no tag computed by the others that receive it:
+# a payload equal to a known-authentic one has the same, right, tag. Only the tag is skipped
+# (open's stamp checks still run). Bounded by the fleet's key expressions.
+_AUTHENTIC: dict[bytes, dict[str, bytes]] = {}
+
 
 def load_fleet_key(path: str | os.PathLike | None, environ=os.environ) -> bytes | None:
     """The 32-byte fleet key from ``path``, else $BLF_FLEET_KEY_FILE, else $BLF_FLEET_KEY; None
@@ -74,6 +81,7 @@ class RecordSeal:
         # HMAC(K, m) = H((K ^ opad) | H((K ^ ipad) | m)) (RFC 2104) on hashlib's SHA-256 states:
         # the pads (and, per key expression, the key expression) are hashed once and the states
         # copied per tag, all in C (hmac.HMAC's copy/digest are Python: this is 1.6x cheaper).
+        self._authentic = _AUTHENTIC.setdefault(hashlib.sha256(record_key).digest(), {})
         self._inner = hashlib.sha256(bytes(b ^ 0x36 for b in record_key))
         self._outer = hashlib.sha256(bytes(b ^ 0x5C for b in record_key))
         self.window_us = int(window_s * 1e6)
@@ -98,7 +106,8 @@ class RecordSeal:
         """``record`` with its stamp (strictly increasing, at or after our wall clock) and tag."""
         stamp = self._last_sent_us = max(int(self._clock() * 1e6), self._last_sent_us + 1)
         body = record + _STAMP.pack(stamp)
-        return body + self._tag(key_expr, body)
+        sealed = self._authentic[key_expr] = body + self._tag(key_expr, body)
+        return sealed
 
     def verify(self, key_expr: str, payload: bytes, record_size: int | None) -> bytes:
         """The record inside ``payload`` if its tag is right (no replay check: for watchers that
@@ -109,9 +118,10 @@ class RecordSeal:
             raise DecodeError(DropReason.UNSIGNED, "no MAC")
         if len(payload) <= TRAILER_SIZE or (record_size is not None and len(payload) != record_size + TRAILER_SIZE):
             raise DecodeError(DropReason.WRONG_SIZE, f"{len(payload)} bytes")
-        body, tag = payload[:-TAG_SIZE], payload[-TAG_SIZE:]
-        if not hmac.compare_digest(tag, self._tag(key_expr, body)):
-            raise DecodeError(DropReason.BAD_MAC, "MAC does not match the fleet key")
+        if self._authentic.get(key_expr) != payload:
+            if not hmac.compare_digest(payload[-TAG_SIZE:], self._tag(key_expr, payload[:-TAG_SIZE])):
+                raise DecodeError(DropReason.BAD_MAC, "MAC does not match the fleet key")
+            self._authentic[key_expr] = payload
         return payload[:-TRAILER_SIZE]
 
     def open(self, key_expr: str, payload: bytes, record_size: int | None) -> bytes:

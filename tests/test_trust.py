@@ -87,6 +87,33 @@ def test_a_record_cannot_move_to_another_key_or_be_sealed_with_another_key():
     assert wrong_key.value.reason is DropReason.BAD_MAC
 
 
+def test_records_known_authentic_in_the_process_get_the_verdicts_of_the_tag():
+    """A payload sealed (or already checked) in this process skips its tag computation in the
+    other seals of the fleet key; every verdict is still the tag's: checked against hmac.digest
+    for the genuine payload, its tampered copies, another key expression and another fleet key."""
+    clock = Clock()
+    derived = hmac.digest(KEY, b"blf-records-v1", "sha256")
+    sender, receiver = RecordSeal(KEY, clock=clock), RecordSeal(KEY, clock=clock)
+    sealed = sender.seal(KEY_EXPR, state(3).encode())
+    candidates = [(KEY_EXPR, sealed), ("blf/test/3/state", sealed),
+                  (KEY_EXPR, sealed[:-1] + bytes([sealed[-1] ^ 1])),
+                  (KEY_EXPR, sealed[:20] + bytes([sealed[20] ^ 4]) + sealed[21:])]
+    for key_expr, payload in candidates * 2:          # twice: after each verdict is known
+        right = payload[-16:] == hmac.digest(derived, key_expr.encode() + b"\0" + payload[:-16], "sha256")[:16]
+        try:
+            verdict = receiver.verify(key_expr, payload, NeighbourState.SIZE) == payload[:-TRAILER_SIZE]
+        except DecodeError as refused:
+            verdict = refused.reason
+        assert verdict == (True if right else DropReason.BAD_MAC), (key_expr, payload)
+    with pytest.raises(DecodeError) as other_fleet:
+        RecordSeal(bytes(32), clock=clock).verify(KEY_EXPR, sealed, NeighbourState.SIZE)
+    assert other_fleet.value.reason is DropReason.BAD_MAC
+    assert receiver.open(KEY_EXPR, sealed, NeighbourState.SIZE) == state(3).encode()
+    with pytest.raises(DecodeError) as replay:        # the stamp checks still run
+        receiver.open(KEY_EXPR, sealed, NeighbourState.SIZE)
+    assert replay.value.reason is DropReason.OLD_STAMP
+
+
 def test_replays_and_records_outside_the_window_are_refused():
     clock = Clock()
     sender, receiver = RecordSeal(KEY, clock=clock), RecordSeal(KEY, clock=clock)
