@@ -1,16 +1,16 @@
 """Speed of the simulator's inner steps for N = 1, 3, 10, 100 vehicles: prints µs per step.
 
-* QuadcopterFleet.step (one RK4 step of the dynamics, 1 kHz in the SITL and the offline
-  simulator), plain and with wind + drag + ground;
+* QuadcopterFleet.step (one RK4 step of the dynamics, 500 Hz by default in the SITL and the
+  offline simulator), plain and with wind + drag + ground;
 * InnerAttitudeLoop.step (command filter + Eq. 30, 500 Hz), with the paper mission's gains
   and limits.
 
 Each is timed on the path the fleet size selects (plain floats up to
 ``sim_plant.dynamics.SCALAR_MAX_VEHICLES`` / ``blf_companion.control.attitude.SCALAR_MAX_VEHICLES``
 vehicles, numpy above), and with ``--both`` also on each path forced, to check the crossover.
-The SITL budget is 100 vehicles at 1 kHz on one core, i.e. well under 1000 µs per fleet step
-for dynamics + autopilot + MAVLink together; the offline simulator of the paper mission
-(3 vehicles, 60 s) needs 60 000 dynamics steps and 30 000 attitude steps.
+The SITL budget is 100 vehicles at 500 Hz on well under one core, i.e. well under 2000 µs per
+period for dynamics + autopilot + MAVLink together; the offline simulator of the paper mission
+(3 vehicles, 60 s) needs 30 000 dynamics steps and 30 000 attitude steps.
 
     .venv/bin/python bench/dynamics_step.py [--both] [--repeat R]
 
@@ -32,7 +32,7 @@ from blf_companion.control.attitude import InnerAttitudeLoop
 from sim_plant.dynamics import FleetParams, FleetState, QuadcopterFleet, WindModel
 
 STEPS = 5000
-DT_S = 1e-3
+DT_S = 2e-3
 ATTITUDE_DT_S = 2e-3
 SIZES = (1, 3, 10, 100)
 INERTIA = [0.01152, 0.01152, 0.0218]      # paper, Sec. 6

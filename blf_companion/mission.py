@@ -729,7 +729,7 @@ class ListOf:
 
 GROUND_TOLERANCE_M = 0.01
 """a ground start's vehicles stand within this of simulation.ground_z_m [m]"""
-DEFAULT_RATES_HZ = {"control_hz": 100.0, "attitude_hz": 500.0, "physics_hz": 1000.0}
+DEFAULT_RATES_HZ = {"control_hz": 100.0, "attitude_hz": 500.0, "physics_hz": 500.0}
 """the loops' rates when a mission gives none (the SITL's defaults too)"""
 _GAINS = Section({"k_pos": Key(positive), "k_vel": Key(positive)})
 _OMEGA = Section({"track_m": Key(positive), "pair_m": Key(positive)})

@@ -39,7 +39,7 @@ controller:
     attitude_rad: 1.5
   attitude_filter: {natural_freq_rad_s: 60.0, damping: 0.9, max_rate_deg_s: 200, max_acc_fraction: 0.9}
 
-rates: {control_hz: 100, attitude_hz: 500, physics_hz: 1000}
+rates: {control_hz: 100, attitude_hz: 500, physics_hz: 500}
 
 graph:
   complete: true

@@ -65,7 +65,7 @@ controller:
     max_rate_deg_s: 300            # rate limit of the filtered attitude reference
     max_acc_fraction: 0.9          # its acceleration limit, fraction of max torque / inertia
 
-rates: {control_hz: 100, attitude_hz: 500, physics_hz: 1000}   # [Hz]
+rates: {control_hz: 100, attitude_hz: 500, physics_hz: 500}   # [Hz]
 
 graph:
   complete: true                   # assumed (E9): every vehicle hears the other two

@@ -35,8 +35,9 @@ shutdown, plus `frozen`, `on_ground`, clip counters). `coupling_coefficients` an
 The derivative `_fleet_derivative` is pure (arrays in, arrays out) and states the model once;
 everything else is bookkeeping around it (saturation, ground, freezing, wind, noise).
 
-Speed: the offline simulator and the SITL step the fleet at 1 kHz, so the step's per-call cost
-matters more than its arithmetic. Fleets up to `SCALAR_MAX_VEHICLES` vehicles keep their state in
+Speed: the offline simulator and the SITL step the fleet at 500 Hz by default (one step per
+attitude period, mission.DEFAULT_RATES_HZ), so the step's per-call cost matters more than its
+arithmetic. Fleets up to `SCALAR_MAX_VEHICLES` vehicles keep their state in
 a flat list of floats and integrate each vehicle in plain floats (`_rk4_floats`, all four RK4
 stages written out); larger fleets use numpy over the packed (12,N) state with preallocated
 buffers (`_FleetArrays`). Both perform the same floating-point operations in the same order, so
@@ -567,7 +568,7 @@ class QuadcopterFleet:
 
     # ---- simulation ------------------------------------------------------------------------
     def step(self, dt: float, thrust_n, torque_nm) -> None:
-        """Advance every vehicle by one RK4 step of `dt` [s] (1 ms for the default 1 kHz rate).
+        """Advance every vehicle by one RK4 step of `dt` [s] (2 ms for the default 500 Hz rate).
 
         thrust_n: (N,) collective thrust [N] along body +z, clipped to [0, max_thrust_n]; with
         a thrust curve or battery sag (FleetParams) the rotors then give `rotor_thrust` of it.

@@ -5,7 +5,7 @@ attitude-loop period (default 2 ms of plant time):
 
     wait until wall time catches up with plant time / speed, then handle the datagrams that arrived
     → autopilot step (fail-safes, Eq. 30) on the state at t → k physics steps (RK4, default
-    2 × 1 ms) with thrust and torques held → measure at t + dt → send the telemetry that is due.
+    1 × 2 ms) with thrust and torques held → measure at t + dt → send the telemetry that is due.
 
 Telemetry for t + dt leaves as soon as that state is known, before the wait for its wall time,
 so a companion's answer arrives during the wait and is applied at t + dt itself.

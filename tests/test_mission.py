@@ -392,7 +392,7 @@ def test_defaults_are_filled_in(tmp_path):
     assert mission.controller.variant == "regularized"
     assert mission.controller.tilt_max_rad == pytest.approx(math.radians(35))
     assert (mission.rates.control_hz, mission.rates.attitude_hz, mission.rates.physics_hz) == (
-        100, 500, 1000)
+        100, 500, 500)
     assert mission.controller.attitude.filter_natural_freq_rad_s == 40.0
     assert mission.controller.attitude.filter_damping == 0.9
     assert mission.simulation.ground_z_m is None and mission.simulation.seed == 0
