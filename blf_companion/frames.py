@@ -37,10 +37,17 @@ _ENU_NED = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 _FLU_FRD = np.diag([1.0, -1.0, -1.0])
 
 
+def _stack_last(components) -> np.ndarray:
+    """``np.stack(components, axis=-1)`` for the fleet's arrays, at about a third of its cost: one
+    (k, ...) array with that axis moved last (a transposed view; the same values)."""
+    stacked = np.array(components, dtype=float)
+    return stacked.T if stacked.ndim <= 2 else np.moveaxis(stacked, 0, -1)
+
+
 def enu_to_ned(v):
     """World vector(s) [any unit; ENU] -> [same unit; NED]."""
     v = np.asarray(v, dtype=float)
-    return np.stack([v[..., 1], v[..., 0], -v[..., 2]], axis=-1)
+    return _stack_last([v[..., 1], v[..., 0], -v[..., 2]])
 
 
 ned_to_enu = enu_to_ned  # the permutation is an involution
@@ -49,7 +56,7 @@ ned_to_enu = enu_to_ned  # the permutation is an involution
 def flu_to_frd(w):
     """Body vector(s) [any unit; FLU] -> [same unit; FRD]; the inverse map is the same."""
     w = np.asarray(w, dtype=float)
-    return np.stack([w[..., 0], -w[..., 1], -w[..., 2]], axis=-1)
+    return _stack_last([w[..., 0], -w[..., 1], -w[..., 2]])
 
 
 frd_to_flu = flu_to_frd
@@ -79,7 +86,7 @@ def matrix_to_euler_zyx(m):
     roll = np.arctan2(m[..., 2, 1], m[..., 2, 2])
     pitch = -np.arcsin(np.clip(m[..., 2, 0], -1.0, 1.0))
     yaw = np.arctan2(m[..., 1, 0], m[..., 0, 0])
-    return np.stack([roll, pitch, yaw], axis=-1)
+    return _stack_last([roll, pitch, yaw])
 
 
 def _euler_flip(roll, pitch, yaw):
@@ -114,7 +121,7 @@ def _components(a, n: int = 3) -> list:
 
 def euler_enu_flu_to_euler_ned_frd(euler):
     """Attitude as ZYX Euler [rad; ENU world / FLU body] -> ZYX Euler [rad; NED / FRD]."""
-    return np.stack(_euler_flip(*_components(euler)), axis=-1)
+    return _stack_last(_euler_flip(*_components(euler)))
 
 
 def euler_ned_frd_to_euler_enu_flu(euler):
@@ -124,12 +131,12 @@ def euler_ned_frd_to_euler_enu_flu(euler):
 
 def euler_to_quat(euler):
     """ZYX Euler (roll, pitch, yaw) [rad] -> unit quaternion (w, x, y, z) of the same rotation (Hamilton)."""
-    return np.stack(_euler_to_quat(ARRAY_MATH, *_components(euler)), axis=-1)
+    return _stack_last(_euler_to_quat(ARRAY_MATH, *_components(euler)))
 
 
 def quat_to_euler(q):
     """Quaternion (w, x, y, z) (need not be unit) -> ZYX Euler (roll, pitch, yaw) [rad]."""
-    return np.stack(_quat_to_euler(ARRAY_MATH, *_components(q, 4)), axis=-1)
+    return _stack_last(_quat_to_euler(ARRAY_MATH, *_components(q, 4)))
 
 
 def euler_enu_flu_to_quat_ned_frd(euler):
@@ -149,7 +156,7 @@ def euler_rates_to_body_rates(euler, euler_rate):
     Valid in either convention as long as ``euler`` and the rates are in the same one.
     """
     roll, pitch, _ = _components(euler)
-    return np.stack(_body_rates(ARRAY_MATH, roll, pitch, *_components(euler_rate)), axis=-1)
+    return _stack_last(_body_rates(ARRAY_MATH, roll, pitch, *_components(euler_rate)))
 
 
 # ---- one vehicle, plain floats (tuples in, tuples out) ---------------------------------------
@@ -191,7 +198,7 @@ def body_rates_to_euler_rates(euler, body_rate):
     sr, cr = np.sin(euler[..., 0]), np.cos(euler[..., 0])
     cp, tp = np.cos(euler[..., 1]), np.tan(euler[..., 1])
     p, q, r = w[..., 0], w[..., 1], w[..., 2]
-    return np.stack([p + (sr * q + cr * r) * tp, cr * q - sr * r, (sr * q + cr * r) / cp], axis=-1)
+    return _stack_last([p + (sr * q + cr * r) * tp, cr * q - sr * r, (sr * q + cr * r) / cp])
 
 
 # ---- geodetic: one frame for the fleet (WGS-84) -----------------------------------------------
