@@ -670,7 +670,9 @@ class QuadcopterFleet:
 
     def _step_arrays(self, dt: float, thrust: np.ndarray, torque: np.ndarray) -> None:
         """`step` for a large fleet: numpy over the packed (12,N) state."""
-        if not (np.isfinite(thrust).all() and np.isfinite(torque).all()):
+        count = np.count_nonzero             # a C call; ndarray.any() / .all() go through Python
+        n = self._n
+        if count(np.isfinite(thrust)) != n or count(np.isfinite(torque)) != 3 * n:
             raise ValueError("thrust_n and torque_nm must be finite")
         p = self._params
         thrust_used = np.minimum(np.maximum(thrust, 0.0), p.max_thrust_n)
@@ -679,7 +681,8 @@ class QuadcopterFleet:
         self._thrust_clip_count += (thrust_used != thrust) & moving
         if self._thrust_scale is not None:
             thrust_used = rotor_thrust(thrust_used, p.max_thrust_n, p.thrust_model_factor, self._thrust_scale)
-        self._torque_clip_count += (torque_used != torque).any(axis=1) & moving
+        clipped = torque_used != torque
+        self._torque_clip_count += (clipped[:, 0] | clipped[:, 1] | clipped[:, 2]) & moving
 
         resting = self._on_ground & (thrust_used <= self._weight_n) & moving
         held = self._frozen | resting
@@ -687,14 +690,14 @@ class QuadcopterFleet:
         y_old = self._y
         y_new = self._arrays.rk4(y_old, dt, thrust_used * self._inv_mass,
                                  torque_used.T * self._inv_inertia, self._wind_now)
-        if held.any():
+        if count(held):
             y_new[:, held] = y_old[:, held]
-            if resting.any():
+            if count(resting):
                 y_new[3:8, resting] = 0.0     # velocity, roll, pitch (level)
                 y_new[_RATE, resting] = 0.0   # euler rates; yaw angle kept
         if p.ground_z_m is not None:
             below = moving & (y_new[2] < p.ground_z_m)
-            if below.any():
+            if count(below):
                 y_new[2, below] = p.ground_z_m
                 y_new[5, below] = np.maximum(y_new[5, below], 0.0)   # remove downward velocity
             self._on_ground = np.where(moving, resting | below, self._on_ground)

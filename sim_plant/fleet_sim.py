@@ -151,15 +151,21 @@ class FleetSim:
 
     # ---- logs ------------------------------------------------------------------------------------
     def _write_csv_rows(self, t: float) -> None:
+        """One PLANT_COLUMNS row per vehicle: the fleet's table built column-first with one
+        array per quantity, each row handed to its log as a tuple (CsvLog.write's fast path;
+        the same ``%.17g`` text)."""
         self._next_log_s += self._log_period_s
         state, ap = self.fleet.state, self.autopilot
-        thrust = np.clip(ap.thrust_n, 0.0, self.fleet.params.max_thrust_n)
-        saturated = np.any(np.abs(ap.torque_nm) > self.max_torque, axis=1)
-        table = np.column_stack([
-            np.full(self.n, t - self.release_time_s), state.position, state.velocity, state.euler,
-            ap.loop.reference, thrust, ap.torque_nm, ap.loop.margin, saturated.astype(float)])
-        for csv_log, row in zip(self._csv_logs, table.tolist()):
-            csv_log.write(row)
+        thrust = np.minimum(np.maximum(ap.thrust_n, 0.0), self.fleet.params.max_thrust_n)   # np.clip's values
+        over = np.abs(ap.torque_nm) > self.max_torque
+        saturated = over[:, 0] | over[:, 1] | over[:, 2]
+        table = np.empty((len(PLANT_COLUMNS), self.n))
+        table[0] = t - self.release_time_s
+        table[1:4], table[4:7], table[7:10] = state.position.T, state.velocity.T, state.euler.T
+        table[10:13], table[13], table[14:17] = ap.loop.reference.T, thrust, ap.torque_nm.T
+        table[17], table[18] = ap.loop.margin, saturated
+        for csv_log, row in zip(self._csv_logs, table.T.tolist()):
+            csv_log.write(tuple(row))
 
 
 def _finite(*values: float) -> bool:

@@ -408,11 +408,12 @@ class Plant(FleetSim):
     # ---- telemetry -----------------------------------------------------------------------------
     def _send_telemetry(self, t: float, measured: FleetState) -> None:
         due = self.schedule.pop_due(t)
-        if not due.any():
+        count = np.count_nonzero             # a C call; ndarray.any() goes through Python
+        if not count(due):
             return
         rows = self.schedule.row
         time_ms, time_us = round(t * 1000), round(t * 1e6)
-        if due[self.schedule.state_rows].any():
+        if count(due[self.schedule.state_rows]):
             self._snapshot = Snapshot(measured.position, measured.velocity, measured.euler,
                                       measured.euler_rate, self.config.home, self.local_frames)
             self._state_payloads = self._snapshot.state_payloads(time_ms)
@@ -426,7 +427,7 @@ class Plant(FleetSim):
             rows[M.MAVLINK_MSG_ID_ATTITUDE], rows[M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION],
             rows[M.MAVLINK_MSG_ID_LOCAL_POSITION_NED], rows[M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT],
             rows[M.MAVLINK_MSG_ID_GPS_RAW_INT], rows[M.MAVLINK_MSG_ID_NAMED_VALUE_INT])
-        landed = ap.landed_state() if due[r_ext].any() else None
+        landed = ap.landed_state() if count(due[r_ext]) else None
         due_t = due.T.tolist()
         for i in np.flatnonzero(due.any(axis=0)).tolist():
             d = due_t[i]

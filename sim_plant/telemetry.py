@@ -176,7 +176,7 @@ class StreamSchedule:
     def pop_due(self, t: float) -> np.ndarray:
         """(S,N) mask of the streams due at ``t``; their next due times move one interval on."""
         due = self.next_due_s <= t + 1e-9
-        if due.any():
+        if np.count_nonzero(due):
             interval = self.interval_s[due]
             phase = np.broadcast_to(self.phase_s, due.shape)[due]
             following = self.next_due_s[due] + interval

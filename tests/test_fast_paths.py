@@ -677,3 +677,46 @@ def test_telemetry_snapshot_is_the_frames_conversions_bit_for_bit(n, local):
             array = getattr(got, name)
             assert array.shape == value.shape, name
             assert np.ascontiguousarray(array).tobytes() == value.tobytes(), f"{name}, trial {trial}"
+
+
+@pytest.mark.parametrize("n", [3, 30])
+def test_plant_log_rows_are_the_per_vehicle_rows_byte_for_byte(tmp_path, n):
+    """FleetSim's fleet-at-once plant rows against the per-vehicle way they were written (np.clip,
+    np.any over the axes, one column_stack, each row formatted by CsvLog from a list): the same
+    file bytes, clipped thrust and saturated torques included."""
+    from blf_companion.runlog import PLANT_COLUMNS, CsvLog
+    from sim_plant.fleet_sim import FleetSim
+    fleet, loop, _ = ground_fleet(n, 0, DEFAULT_ATTITUDE)
+    sim = FleetSim(fleet, loop, list(range(1, n + 1)), physics_hz=500.0, attitude_hz=500.0,
+                   log_dir=tmp_path / "fast")
+    for i in range(n):
+        sim.execute(i, 400, (1, 0, 0, 0, 0, 0, 0))            # arm
+        sim.execute(i, 22, (0, 0, 0, 0, 0, 0, 2.0))           # take off to 2 m above home
+    sim.release(0.0, "test")
+    sim._next_log_s = math.inf                                # rows only where this test writes them
+    reference = [CsvLog(tmp_path / f"reference_{i}.csv", PLANT_COLUMNS) for i in range(n)]
+    rng = np.random.default_rng(n)
+    for k in range(60):
+        sim.step()
+        ap = sim.autopilot
+        if k % 3 == 0:                                        # out-of-range outputs, as logged
+            ap.thrust_n = ap.thrust_n + rng.normal(0.0, 40.0, n)
+            ap.torque_nm = ap.torque_nm + rng.normal(0.0, 2.0, (n, 3))
+        t = sim.t
+        sim._write_csv_rows(t)
+        state = sim.fleet.state
+        table = np.column_stack([
+            np.full(n, t - sim.release_time_s), state.position, state.velocity, state.euler,
+            ap.loop.reference, np.clip(ap.thrust_n, 0.0, sim.fleet.params.max_thrust_n), ap.torque_nm,
+            ap.loop.margin, np.any(np.abs(ap.torque_nm) > sim.max_torque, axis=1).astype(float)])
+        for csv_log, row in zip(reference, table.tolist()):
+            csv_log.write(row)
+    sim.shutdown()
+    for csv_log in reference:
+        csv_log.close()
+    saturated = 0
+    for i in range(n):
+        got = (tmp_path / "fast" / f"plant_{i + 1}.csv").read_bytes()
+        assert got == (tmp_path / f"reference_{i}.csv").read_bytes(), f"vehicle {i + 1}"
+        saturated += got.count(b",1\n")
+    assert saturated > 0

@@ -38,10 +38,16 @@ class AttitudeOutput:
     breach: np.ndarray      # (N,) bool, ‖e7‖ ≥ Ω7 (B7 was evaluated at the clamped gap)
 
 
+# Index arrays of the per-axis products (f₂ of Eq. 9 and its coefficients), made once: a list
+# index is converted to an array on every use.
+_NEXT, _AFTER = np.array([1, 2, 0]), np.array([2, 0, 1])
+_RATE_FIRST, _RATE_SECOND = np.array([1, 0, 0]), np.array([2, 2, 1])
+
+
 def _f2_coefficients(inertia: np.ndarray) -> np.ndarray:
     """(…,3) [Ixx, Iyy, Izz] -> (…,3) Eq. 9 coefficients with erratum E2:
     a1 = (Iyy−Izz)/Ixx, a3 = (Izz−Ixx)/Iyy, a5 = (Ixx−Iyy)/Izz."""
-    return (inertia[..., [1, 2, 0]] - inertia[..., [2, 0, 1]]) / inertia
+    return (inertia[..., _NEXT] - inertia[..., _AFTER]) / inertia
 
 
 def attitude_torque(euler, euler_rate, euler_ref, euler_rate_ref, euler_acc_ref,
@@ -86,8 +92,8 @@ def _attitude_torque_arrays(euler, euler_rate, euler_ref, euler_rate_ref, euler_
     np.subtract(euler_acc_ref, alpha8_dot, out=alpha8_dot)          # α̇8
     z8 = rate - alpha8
     # f2 = [a1 θ'ψ', a3 φ'ψ', a5 φ'θ'] (Eq. 9, E2).
-    f2 = f2_coefficients * rate[..., [1, 0, 0]]
-    f2 *= rate[..., [2, 2, 1]]
+    f2 = f2_coefficients * rate[..., _RATE_FIRST]
+    f2 *= rate[..., _RATE_SECOND]
     torque = np.negative(f2, out=f2)
     torque += alpha8_dot
     torque -= b7[..., None] * e7
@@ -143,6 +149,7 @@ class InnerAttitudeLoop:
                  max_rate_rad_s=np.inf, max_acc_rad_s2=np.inf,
                  initial_euler=None, max_extrapolation_s: float = 0.1):
         self.inertia = np.array(inertia_kgm2, dtype=float)
+        self._f2_coefficients = _f2_coefficients(self.inertia)      # Eq. 9 (E2), constant
         n = self.inertia.shape[0]
         start = np.zeros((n, 3)) if initial_euler is None else np.array(initial_euler, dtype=float)
         self.k_att, self.k_rate, self.omega = float(k_att), float(k_rate), float(omega_rad)
@@ -181,7 +188,7 @@ class InnerAttitudeLoop:
         command += self.setpoint
         ref, ref_rate, ref_acc = self.filter.update(dt, command, self.rate_ff)
         out = _attitude_torque_arrays(euler_rad, euler_rate_rad_s, ref, ref_rate, ref_acc,
-                                      self.inertia, _f2_coefficients(self.inertia), self.k_att,
+                                      self.inertia, self._f2_coefficients, self.k_att,
                                       self.k_rate, self.omega)
         self.reference, self.margin, self.breach = ref, out.margin, out.breach
         return out.torque_nm
