@@ -178,11 +178,13 @@ class StreamSchedule:
         due = self.next_due_s <= t + 1e-9
         if np.count_nonzero(due):
             interval = self.interval_s[due]
-            phase = np.broadcast_to(self.phase_s, due.shape)[due]
             following = self.next_due_s[due] + interval
             behind = following <= t                  # skipped a period: back onto the grid
-            grid = phase + (np.floor((t - phase) / interval + 1e-9) + 1) * interval
-            self.next_due_s[due] = np.where(behind, grid, following)
+            if np.count_nonzero(behind):
+                phase = np.broadcast_to(self.phase_s, due.shape)[due]
+                grid = phase + (np.floor((t - phase) / interval + 1e-9) + 1) * interval
+                following = np.where(behind, grid, following)
+            self.next_due_s[due] = following
         return due
 
 

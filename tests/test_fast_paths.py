@@ -720,3 +720,29 @@ def test_plant_log_rows_are_the_per_vehicle_rows_byte_for_byte(tmp_path, n):
         assert got == (tmp_path / f"reference_{i}.csv").read_bytes(), f"vehicle {i + 1}"
         saturated += got.count(b",1\n")
     assert saturated > 0
+
+
+def test_stream_schedule_pop_due_matches_the_plain_rule_through_skipped_periods():
+    """StreamSchedule.pop_due (the grid computed only when a stream fell behind) against the
+    plain rule: every due stream moves one interval on, or back onto its vehicle's grid when
+    that is still not after t; staggered vehicles, changed intervals and a stalled loop."""
+    from pymavlink.dialects.v20 import common as mavlink
+    from sim_plant.telemetry import StreamSchedule
+    fast = StreamSchedule(7, 0.01, 0.002)
+    fast.set_interval(slice(None), mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 50_000, 0.0)   # 20 Hz
+    fast.set_interval(3, mavlink.MAVLINK_MSG_ID_HEARTBEAT, 250_000, 0.0)                      # 4 Hz
+    next_due = fast.next_due_s.copy()
+    t, behind_seen = 0.0, 0
+    for k in range(3000):
+        t += 0.002 if k % 400 else 0.137                      # now and then the loop stalls
+        due = fast.pop_due(t)
+        expected_due = next_due <= t + 1e-9
+        np.testing.assert_array_equal(due, expected_due)
+        interval = fast.interval_s[due]
+        phase = np.broadcast_to(fast.phase_s, due.shape)[due]
+        following = next_due[due] + interval
+        behind_seen += int(np.count_nonzero(following <= t))
+        grid = phase + (np.floor((t - phase) / interval + 1e-9) + 1) * interval
+        next_due[due] = np.where(following <= t, grid, following)
+        np.testing.assert_array_equal(fast.next_due_s, next_due)
+    assert behind_seen > 0
