@@ -6,9 +6,11 @@ Record a companion process in TRACK (its pid: ``pgrep -f "companion_cli.*--vehic
 
 then ``.venv/bin/python bench/spy_areas.py spy.txt=0.39 [other.txt=0.47 ...]`` with, after each
 file, the run's companion CPU per vehicle-step [ms] (metrics.json companion_cpu_per_step_ms, or
-bench/fleet_scale.py's column). Samples inside the selector's wait are idle; each area's share of
-the busy samples (stacks through any of its functions) times the CPU per step is its µs per
-vehicle-step; "the rest" is what no area names (the loop itself, select's Python side). Prints
+bench/fleet_scale.py's column). py-spy leaves a sleeping thread's samples out by itself (no
+``--idle``); a sample on run_several's epoll line is a woken thread waiting for a core, counted
+busy, so on a saturated machine "the rest" holds that wait too. Each area's share of the busy
+samples (stacks through any of its functions) times the CPU per step is its µs per
+vehicle-step; "the rest" is what no area names (the loop itself, the wait above). Prints
 one Markdown row per area, a column per file. py-spy is a profiling tool, not a dependency
 (``.venv/bin/python -m pip install py-spy``).
 """
@@ -17,12 +19,12 @@ import collections
 import sys
 from pathlib import Path
 
-IDLE = "EpollSelector.select"
 AREAS = (  # (row, functions whose stacks it counts)
     ("MAVLink receive (Link.poll: recv, parse, signature, tlog)", ("Link.poll",)),
     ("setpoint out (Link.send_attitude_target)", ("Link.send_attitude_target",)),
     ("neighbour reads (rings, record open, decode, filter)", ("NeighbourBus.latest_states", "NeighbourBus.latest")),
     ("neighbour checks (lost, ages, stale, stopped)", ("NeighbourBus.lost", "NeighbourBus.ages", "stop_reason")),
+    ("delay prediction (VehicleFlight._predict_over_delay)", ("VehicleFlight._predict_over_delay",)),
     ("control step (FormationController.step)", ("FormationController.step",)),
     ("state publish (encode, seal, zenoh put)", ("NeighbourBus.publish",)),
     ("CSV row (controller_row, CsvLog.write)", ("CsvLog.write", "controller_row")),
@@ -43,8 +45,6 @@ def area_us(path: Path, cpu_per_step_ms: float) -> dict[str, float]:
     for line in path.read_text().splitlines():
         stack, _, n = line.rpartition(" ")
         functions = {frame.split(" (")[0] for frame in stack.split(";")}
-        if IDLE in functions:
-            continue
         busy += int(n)
         for row, names in AREAS:
             if functions.intersection(names):
