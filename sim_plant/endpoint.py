@@ -108,8 +108,9 @@ class Endpoint:
             except OSError:
                 pass
         self.listen_address = self.sock.getsockname()
-        self.fixed_peers = list(destinations)
+        self.fixed_peers = tuple(destinations)
         self.learned_peers: list[tuple[str, int]] = []
+        self._peers = self.fixed_peers      # fixed then learned: who each datagram goes to
         self._tx = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=self.component_id)
         self._rx = mavlink.MAVLink(None)      # decoder only: no key, signatures checked here
         if signing is not None:
@@ -149,13 +150,15 @@ class Endpoint:
             # frame), so a receiver that joins late does not take our stream for an old replay.
             tx_signing = self._tx.signing
             tx_signing.timestamp = max(tx_signing.timestamp, signing_clock_now())
+        data = b"".join(queued)           # the usual case: one datagram (what _datagrams yields then)
+        datagrams = (data,) if len(data) <= MAX_DATAGRAM_BYTES else _datagrams(queued)
         downlink = self.downlink
         if downlink is None:
-            for datagram in _datagrams(queued):
+            for datagram in datagrams:
                 self._send(datagram)
             return 0.0
         now, first = time.time(), None
-        for k, datagram in enumerate(_datagrams(queued)):
+        for k, datagram in enumerate(datagrams):
             times = downlink.send(now, datagram)
             if k == 0 and times:
                 first = min(times) - now
@@ -173,9 +176,10 @@ class Endpoint:
                    self.uplink.next_due if self.uplink is not None else math.inf)
 
     def _send(self, datagram: bytes) -> None:
-        for peer in self.fixed_peers + self.learned_peers:
+        sendto = self.sock.sendto
+        for peer in self._peers:
             try:
-                self.sock.sendto(datagram, peer)
+                sendto(datagram, peer)
             except OSError as exc:   # e.g. ENOBUFS, or ECONNREFUSED reported by a late ICMP
                 self.counters.send_errors += 1
                 if exc.errno not in (errno.ECONNREFUSED, errno.ENOBUFS, errno.EAGAIN):
@@ -282,6 +286,7 @@ class Endpoint:
         if len(self.learned_peers) >= MAX_LEARNED_PEERS:
             self.learned_peers.pop(0)
         self.learned_peers.append(address)
+        self._peers = self.fixed_peers + tuple(self.learned_peers)
         log.info("vehicle sysid %d: new peer %s:%d", self.system_id, *address)
 
     def close(self) -> None:

@@ -428,14 +428,15 @@ class Plant(FleetSim):
             rows[M.MAVLINK_MSG_ID_LOCAL_POSITION_NED], rows[M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT],
             rows[M.MAVLINK_MSG_ID_GPS_RAW_INT], rows[M.MAVLINK_MSG_ID_NAMED_VALUE_INT])
         landed = ap.landed_state() if count(due[r_ext]) else None
-        due_t = due.T.tolist()
-        for i in np.flatnonzero(due.any(axis=0)).tolist():
-            d = due_t[i]
-            endpoint = self.endpoints[i]
+        release_ms = self.release_ms
+        endpoints, samples_sent = self.endpoints, self._samples_sent
+        vehicles = np.flatnonzero(np.logical_or.reduce(due, axis=0))      # a ufunc: C, not ndarray.any()
+        for i, d in zip(vehicles.tolist(), due[:, vehicles].T.tolist()):
+            endpoint = endpoints[i]
             queue, queue_payload = endpoint.queue, endpoint.queue_payload
             if d[r_att]:
                 queue_payload(f_att, attitude[i * s_att:(i + 1) * s_att])
-                self._samples_sent[i].append((time_ms, time.time()))
+                samples_sent[i].append((time_ms, time.time()))
             if d[r_quat]:
                 queue_payload(f_quat, quaternion[i * s_quat:(i + 1) * s_quat])
             if d[r_local]:
@@ -452,11 +453,11 @@ class Plant(FleetSim):
                 queue(self._sys_status(i))
             if d[r_home]:
                 queue(builder.fill_home_position(i, time_us))
-            if d[r_rel] and self.release_time_s is not None:
-                queue(builder.fill_release(time_ms, self.release_ms))
+            if d[r_rel] and release_ms is not None:
+                queue(builder.fill_release(time_ms, release_ms))
             delay_s = endpoint.flush()
             if d[r_att] and delay_s != 0.0:   # held by the downlink: the sample leaves later, or never
-                sent = self._samples_sent[i]
+                sent = samples_sent[i]
                 if delay_s is None:
                     sent.pop()
                 else:
