@@ -56,6 +56,7 @@ from __future__ import annotations
 import enum
 import logging
 import math
+import operator
 from collections import deque
 from dataclasses import dataclass
 
@@ -144,6 +145,8 @@ _AUTO_TAKEOFF = int(FlightMode.AUTO_TAKEOFF)
 _AUTO_LOITER = int(FlightMode.AUTO_LOITER)
 _AUTO_LAND = int(FlightMode.AUTO_LAND)
 _AUTO_RTL = int(FlightMode.AUTO_RTL)
+_RATE_IGNORE_BITS = (TYPEMASK_ROLL_RATE_IGNORE, TYPEMASK_PITCH_RATE_IGNORE, TYPEMASK_YAW_RATE_IGNORE)
+"""SET_ATTITUDE_TARGET type_mask bits of the roll, pitch and yaw rates"""
 
 ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
 DENIED = mavlink.MAV_RESULT_DENIED
@@ -402,9 +405,7 @@ class FleetAutopilot:
         use_attitude = not type_mask & TYPEMASK_ATTITUDE_IGNORE
         use_thrust_body = bool(type_mask & TYPEMASK_THRUST_BODY_SET)
         use_thrust = not type_mask & TYPEMASK_THROTTLE_IGNORE and not use_thrust_body
-        rates = [0.0 if type_mask & bit else float(w) for bit, w in
-                 zip((TYPEMASK_ROLL_RATE_IGNORE, TYPEMASK_PITCH_RATE_IGNORE,
-                      TYPEMASK_YAW_RATE_IGNORE), body_rate_frd)]
+        rates = [0.0 if type_mask & bit else float(w) for bit, w in zip(_RATE_IGNORE_BITS, body_rate_frd)]
         used = list(rates)
         if use_attitude:
             used += q
@@ -412,10 +413,10 @@ class FleetAutopilot:
             used.append(thrust)
         if use_thrust_body:
             used += thrust_body_frd
-        if not all(math.isfinite(v) for v in used):
+        if not all(map(math.isfinite, used)):
             return self.reject_setpoint(i, "NaN or inf in a used field")
         if use_attitude:
-            norm = math.sqrt(sum(c * c for c in q))
+            norm = math.sqrt(sum(map(operator.mul, q, q)))      # Σ c·c, in order
             if abs(norm - 1.0) > self.params.quaternion_norm_tolerance:
                 return self.reject_setpoint(i, "non-unit quaternion")
             self._sp_quat[i] = q

@@ -523,16 +523,17 @@ class Plant(FleetSim):
         """Count a setpoint; if it names a recent telemetry sample, log how long the loop took:
         from that sample's send to the setpoint's arrival at our socket (both UNIX wall time)."""
         self.setpoints_received[i] += 1
-        sent, arrival_s = self._samples_sent[i], self._arrival_s
-        for k in range(len(sent) - 1, -1, -1):
-            if sent[k][0] == sample_ms:
-                # late: a newer sample had gone out before this answer arrived
-                late = any(sent[j][1] < arrival_s for j in range(k + 1, len(sent)))
-                self.setpoints_late[i] += late
+        arrival_s = self._arrival_s
+        late = False          # a newer sample had gone out before this answer arrived
+        for sent_ms, sent_s in reversed(self._samples_sent[i]):       # newest first
+            if sent_ms == sample_ms:
+                if late:
+                    self.setpoints_late[i] += 1
                 if self._setpoint_logs and self.release_time_s is not None:
                     self._setpoint_logs[i].write((sample_ms / 1000 - self.release_time_s,
-                                                  (arrival_s - sent[k][1]) * 1e3, late))
+                                                  (arrival_s - sent_s) * 1e3, late))
                 return
+            late = late or sent_s < arrival_s
 
     def _on_command_long(self, i: int, msg, frame: bytes) -> None:
         params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)

@@ -189,3 +189,39 @@ def test_flush_cuts_and_sends_datagrams_as_before(monkeypatch, key):
     finally:
         for endpoint in endpoints:
             endpoint.close()
+
+
+def test_loop_latency_bookkeeping_matches_the_plain_rule(tmp_path):
+    """Plant._record_loop_latency against the rule as it was written: the newest sent sample with
+    the setpoint's time_boot_ms, late when any newer sample left before the setpoint arrived;
+    the same counters and setpoints_<id>.csv bytes, for answers to the newest, older, duplicated
+    and unknown samples."""
+    from blf_companion.runlog import SETPOINT_COLUMNS, CsvLog
+    fleet, loop, identities = ground_fleet(2, 0, DEFAULT_ATTITUDE)
+    p = Plant(fleet, loop, identities, PlantConfig(network=NetworkConfig(listen_port_base=0, gcs_port=None),
+                                                   log_dir=tmp_path / "fast"))
+    reference = CsvLog(tmp_path / "reference.csv", SETPOINT_COLUMNS)
+    rng = np.random.default_rng(11)
+    received = late_count = 0
+    try:
+        p.release(0.5, "test")
+        sent = p._samples_sent[1]
+        for k in range(400):
+            sent.append((int(rng.integers(500, 520)), 100.0 + 0.01 * k + rng.normal(0.0, 0.003)))
+            sample_ms = sent[-1 - int(rng.integers(0, min(len(sent), 6)))][0] if k % 7 else 999
+            p._arrival_s = arrival_s = sent[-1][1] + rng.normal(0.0, 0.01)
+            p._record_loop_latency(1, sample_ms)
+            received += 1
+            for j in range(len(sent) - 1, -1, -1):                       # the plain rule
+                if sent[j][0] == sample_ms:
+                    late = any(sent[m][1] < arrival_s for m in range(j + 1, len(sent)))
+                    late_count += late
+                    reference.write((sample_ms / 1000 - 0.5, (arrival_s - sent[j][1]) * 1e3, late))
+                    break
+        assert (p.setpoints_received[1], p.setpoints_late[1]) == (received, late_count)
+        assert 50 < late_count < received
+    finally:
+        p.close()
+        reference.close()
+    got = (tmp_path / "fast" / "setpoints_2.csv").read_bytes()
+    assert got == (tmp_path / "reference.csv").read_bytes() and got.count(b"\n") > 300
