@@ -1,5 +1,5 @@
-"""sim-plant's telemetry send path against the plain way it was written (main 4.x, issue 15
-branch plant3): the per-period loop over the due vehicles (Plant._send_telemetry) and the
+"""sim-plant's telemetry send path against the plain way it was written (main c88f4dc, before
+issue 15's branch plant3): the per-period loop over the due vehicles (Plant._send_telemetry) and the
 endpoint's flush (one datagram when everything fits, to the fixed then the learned peers) must
 put the same datagrams on the wire, to the same peers, in the same order, and record the same
 samples for the loop latency.
