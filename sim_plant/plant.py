@@ -428,14 +428,15 @@ class Plant(FleetSim):
             rows[M.MAVLINK_MSG_ID_LOCAL_POSITION_NED], rows[M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT],
             rows[M.MAVLINK_MSG_ID_GPS_RAW_INT], rows[M.MAVLINK_MSG_ID_NAMED_VALUE_INT])
         landed = ap.landed_state() if count(due[r_ext]) else None
-        due_t = due.T.tolist()
-        for i in np.flatnonzero(due.any(axis=0)).tolist():
-            d = due_t[i]
-            endpoint = self.endpoints[i]
+        release_ms = self.release_ms
+        endpoints, samples_sent = self.endpoints, self._samples_sent
+        vehicles = np.flatnonzero(np.logical_or.reduce(due, axis=0))      # a ufunc: C, not ndarray.any()
+        for i, d in zip(vehicles.tolist(), due[:, vehicles].T.tolist()):
+            endpoint = endpoints[i]
             queue, queue_payload = endpoint.queue, endpoint.queue_payload
             if d[r_att]:
                 queue_payload(f_att, attitude[i * s_att:(i + 1) * s_att])
-                self._samples_sent[i].append((time_ms, time.time()))
+                samples_sent[i].append((time_ms, time.time()))
             if d[r_quat]:
                 queue_payload(f_quat, quaternion[i * s_quat:(i + 1) * s_quat])
             if d[r_local]:
@@ -452,11 +453,11 @@ class Plant(FleetSim):
                 queue(self._sys_status(i))
             if d[r_home]:
                 queue(builder.fill_home_position(i, time_us))
-            if d[r_rel] and self.release_time_s is not None:
-                queue(builder.fill_release(time_ms, self.release_ms))
+            if d[r_rel] and release_ms is not None:
+                queue(builder.fill_release(time_ms, release_ms))
             delay_s = endpoint.flush()
             if d[r_att] and delay_s != 0.0:   # held by the downlink: the sample leaves later, or never
-                sent = self._samples_sent[i]
+                sent = samples_sent[i]
                 if delay_s is None:
                     sent.pop()
                 else:
@@ -522,16 +523,17 @@ class Plant(FleetSim):
         """Count a setpoint; if it names a recent telemetry sample, log how long the loop took:
         from that sample's send to the setpoint's arrival at our socket (both UNIX wall time)."""
         self.setpoints_received[i] += 1
-        sent, arrival_s = self._samples_sent[i], self._arrival_s
-        for k in range(len(sent) - 1, -1, -1):
-            if sent[k][0] == sample_ms:
-                # late: a newer sample had gone out before this answer arrived
-                late = any(sent[j][1] < arrival_s for j in range(k + 1, len(sent)))
-                self.setpoints_late[i] += late
+        arrival_s = self._arrival_s
+        late = False          # a newer sample had gone out before this answer arrived
+        for sent_ms, sent_s in reversed(self._samples_sent[i]):       # newest first
+            if sent_ms == sample_ms:
+                if late:
+                    self.setpoints_late[i] += 1
                 if self._setpoint_logs and self.release_time_s is not None:
                     self._setpoint_logs[i].write((sample_ms / 1000 - self.release_time_s,
-                                                  (arrival_s - sent[k][1]) * 1e3, late))
+                                                  (arrival_s - sent_s) * 1e3, late))
                 return
+            late = late or sent_s < arrival_s
 
     def _on_command_long(self, i: int, msg, frame: bytes) -> None:
         params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
