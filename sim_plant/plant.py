@@ -389,7 +389,7 @@ class Plant(FleetSim):
         self._release_clocks = (time.monotonic(), time.process_time())
         self.schedule.set_interval(slice(None), M.MAVLINK_MSG_ID_NAMED_VALUE_INT, RELEASE_BURST_INTERVAL_S * 1e6, t)
         self._release_burst_until_s = t + RELEASE_BURST_S
-        self.schedule.send_now(slice(None), M.MAVLINK_MSG_ID_NAMED_VALUE_INT, t)   # companions start now
+        self.schedule.send_now(slice(None), M.MAVLINK_MSG_ID_NAMED_VALUE_INT)   # companions start now
         if self.config.log_dir is not None:
             self._setpoint_logs = [CsvLog(setpoint_log_path(self.config.log_dir, v.vehicle_id), SETPOINT_COLUMNS)
                                    for v in self.vehicles]

@@ -139,6 +139,7 @@ class StreamSchedule:
         self.min_interval_s = min_interval_s
         self.interval_s = np.repeat(self.default_s[:, None], n_vehicles, axis=1)
         self.next_due_s = np.where(np.isfinite(self.interval_s), self.phase_s[None, :], np.inf)
+        self._once: np.ndarray | None = None     # (S,N) sends asked for by send_now, off the grid
         self.state_rows = [self.row[m] for m in _STATE_STREAMS]
 
     def set_interval(self, i, msg_id: int, interval_us: float, t: float) -> bool:
@@ -161,9 +162,14 @@ class StreamSchedule:
                                    if math.isfinite(interval) else math.inf)
         return True
 
-    def send_now(self, i, msg_id: int, t: float) -> None:
-        """Make stream ``msg_id`` of vehicle(s) ``i`` due at ``t`` (then on its own period)."""
-        self.next_due_s[self.row[msg_id], i] = t
+    def send_now(self, i, msg_id: int) -> None:
+        """One extra send of stream ``msg_id`` of vehicle(s) ``i`` at the next pop_due; its
+        regular sends stay on the vehicle's grid, so a stream at the telemetry rate goes on
+        riding in the vehicle's state datagram (sim-plant's REL_MS burst after the release:
+        one datagram per vehicle and tick, not two)."""
+        if self._once is None:
+            self._once = np.zeros(self.next_due_s.shape, dtype=bool)
+        self._once[self.row[msg_id], i] = True
 
     def interval_us(self, i: int, msg_id: int) -> int | None:
         """Current interval [µs] (−1: off) or None for a message that is not streamed."""
@@ -174,7 +180,8 @@ class StreamSchedule:
         return -1 if not math.isfinite(interval) else int(round(interval * 1e6))
 
     def pop_due(self, t: float) -> np.ndarray:
-        """(S,N) mask of the streams due at ``t``; their next due times move one interval on."""
+        """(S,N) mask of the streams due at ``t`` (and of those send_now asked for); the due
+        ones' next due times move one interval on."""
         due = self.next_due_s <= t + 1e-9
         if np.count_nonzero(due):
             interval = self.interval_s[due]
@@ -185,6 +192,9 @@ class StreamSchedule:
                 grid = phase + (np.floor((t - phase) / interval + 1e-9) + 1) * interval
                 following = np.where(behind, grid, following)
             self.next_due_s[due] = following
+        if self._once is not None:
+            due |= self._once
+            self._once = None
         return due
 
 

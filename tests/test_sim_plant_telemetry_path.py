@@ -225,3 +225,30 @@ def test_loop_latency_bookkeeping_matches_the_plain_rule(tmp_path):
         reference.close()
     got = (tmp_path / "fast" / "setpoints_2.csv").read_bytes()
     assert got == (tmp_path / "reference.csv").read_bytes() and got.count(b"\n") > 300
+
+
+def test_release_burst_rides_in_the_state_datagrams():
+    """After the release's immediate REL_MS, the burst's REL_MS (100 Hz for RELEASE_BURST_S) goes
+    out on each vehicle's stagger grid, in the datagram of its 100 Hz state streams: no vehicle
+    sends a datagram of REL_MS alone after its first (the burst used to double the datagrams of
+    every vehicle off the release instant's phase, just when the fleet starts)."""
+    n = 7
+    p = plant(Plant, n, np.zeros((n, 3)))
+    try:
+        run(p, 2.0)
+        parser = M.MAVLink(None)
+        parser.robust_parsing = True
+        burst_seen = 0
+        for i in range(n):
+            companion = p.endpoints[i].fixed_peers[0]
+            with_release = [{m.get_msgId() for m in parser.parse_buffer(datagram) or []}
+                            for peer, datagram in p.endpoints[i].sock.sent if peer == companion]
+            with_release = [ids for ids in with_release if M.MAVLINK_MSG_ID_NAMED_VALUE_INT in ids]
+            assert len(with_release) > 90, f"vehicle {i}: the burst's REL_MS"
+            burst_seen += len(with_release)
+            alone = [ids for ids in with_release[1:]
+                     if not ids & {M.MAVLINK_MSG_ID_ATTITUDE, M.MAVLINK_MSG_ID_LOCAL_POSITION_NED}]
+            assert not alone, f"vehicle {i}: {len(alone)} REL_MS datagrams off its state grid"
+        assert burst_seen > n * 90
+    finally:
+        p.close()
