@@ -198,20 +198,18 @@ class StreamSchedule:
         return due
 
 
-# The state streams at the telemetry rate, packed for the whole fleet at once (pymavlink's wire
-# order, float32 rounded to nearest as struct's "f" does) and framed per vehicle by
-# fast_mavlink.FrameEncoder: pymavlink's bytes (tests/test_sim_plant_encoding.py). The payloads
-# are rows of one float32 table with a column per vehicle: ATTITUDE (time_boot_ms, roll, pitch,
-# yaw, 3 rates), ATTITUDE_QUATERNION (time_boot_ms, q, 3 rates, repr_offset_q),
-# LOCAL_POSITION_NED (time_boot_ms, x, y, z, vx, vy, vz); time_boot_ms is the uint32 in its
-# row's four bytes.
-_STATE_RECORDS = ((0, 7), (7, 19), (19, 26))         # [start, stop) rows of each payload
-_STATE_ROWS = 26
+# The state streams at the telemetry rate, packed for the whole fleet at once (numpy records in
+# pymavlink's wire order, float32 rounded to nearest as struct's "f" does) and framed per vehicle
+# by fast_mavlink.FrameEncoder: pymavlink's bytes (tests/test_sim_plant_encoding.py).
+_ATTITUDE_WIRE = np.dtype([("time_boot_ms", "<u4"), ("euler", "<f4", 3), ("rates", "<f4", 3)])
+_QUATERNION_WIRE = np.dtype([("time_boot_ms", "<u4"), ("q", "<f4", 4), ("rates", "<f4", 3),
+                             ("repr_offset_q", "<f4", 4)])
+_LOCAL_POSITION_WIRE = np.dtype([("time_boot_ms", "<u4"), ("position", "<f4", 3), ("velocity", "<f4", 3)])
 STATE_FRAMES = (FrameEncoder(M.MAVLink_attitude_message), FrameEncoder(M.MAVLink_attitude_quaternion_message),
                 FrameEncoder(M.MAVLink_local_position_ned_message))
 """framers of :meth:`Snapshot.state_payloads`' three payloads, in that order"""
-for (_start, _stop), _frames in zip(_STATE_RECORDS, STATE_FRAMES):
-    assert 4 * (_stop - _start) == _frames.payload.size
+for _wire, _frames in zip((_ATTITUDE_WIRE, _QUATERNION_WIRE, _LOCAL_POSITION_WIRE), STATE_FRAMES):
+    assert _wire.itemsize == _frames.payload.size
 
 
 class GlobalFields(NamedTuple):
@@ -227,80 +225,27 @@ class GlobalFields(NamedTuple):
     heading_cdeg: list
 
 
-# Gathers of `_fleet_attitude` (row indices into its component-first tables, (k,N)), so each
-# conversion is a few numpy calls over the whole fleet instead of several per component.
-_NED_FROM_ENU = np.array([1, 0, 2])                  # ENU (x, y, z) -> NED (y, x, −z) ...
-_NED_SIGN = np.array([[1.0], [1.0], [-1.0]])         # ... with z negated
-_PITCH_SIGN = np.array([[1.0], [-1.0], [1.0]])       # ENU/FLU -> NED/FRD Euler: (φ, −θ, ·)
-# Body rates, from the table [sin φ, sin θ, cos φ, cos θ, 1, φ', θ', ψ', −1]: FLU (p, q, r) = U + V
-# with U = (φ'·1·1, θ'·cos φ·1, θ'·sin φ·(−1)), V = (sin θ·(−1)·ψ', sin φ·cos θ·ψ', cos φ·cos θ·ψ'),
-# then FRD = FLU·(1, −1, −1).
-_RATES_GATHER = np.array([[5, 6, 6, 1, 0, 2], [4, 2, 0, 8, 3, 3], [4, 4, 8, 7, 7, 7]])
-_FRD_SIGN = np.array([[1.0], [-1.0], [-1.0]])
-# Quaternion, from the table [cos φ/2, cos θ/2, cos ψ/2, sin φ/2, sin θ/2, sin ψ/2] (NED/FRD):
-# (w, x, y, z) = A + B·(1, −1, 1, −1), A = (cr cp cy, sr cp cy, cr sp cy, cr cp sy),
-# B = (sr sp sy, cr sp sy, sr cp sy, sr sp cy).
-_QUAT_GATHER = np.array([[0, 3, 0, 0, 3, 0, 3, 3], [1, 1, 4, 1, 4, 4, 1, 4], [2, 2, 2, 5, 5, 5, 5, 2]])
-_QUAT_SIGN = np.array([[1.0], [-1.0], [1.0], [-1.0]])
-
-
-def _fleet_attitude(euler_enu, euler_rate, yaw_offset_rad=None):
-    """(N,3) ZYX Euler [rad; ENU/FLU] and Euler rates [rad/s] -> component-first body rates
-    [rad/s; FRD] (3,N), Euler [rad; NED/FRD, yaw + ``yaw_offset_rad`` (N,) before the flip] (3,N)
-    and quaternion (w, x, y, z) [NED/FRD] (4,N): the formulas of frames.euler_rates_to_body_rates,
-    flu_to_frd, euler_enu_flu_to_euler_ned_frd and euler_to_quat with the same floating-point
-    operations in the same order (bit for bit: tests/test_fast_paths.py), gathered into a few
-    calls over the fleet (a·1 is a, a·(−1) is −a and a − b is a + (−b), exactly). Rows of N
-    contiguous values: numpy's loops then run over the fleet, not over 3-vectors."""
-    n = euler_enu.shape[0]
-    euler = euler_enu.T
-    table = np.empty((9, n))
-    np.sin(euler[:2], out=table[0:2])
-    np.cos(euler[:2], out=table[2:4])
-    table[4] = 1.0
-    table[5:8] = euler_rate.T
-    table[8] = -1.0
-    factors = table[_RATES_GATHER]                           # (3,6,N)
-    products = factors[0] * factors[1]
-    products *= factors[2]
-    rates_frd = products[:3] + products[3:]
-    rates_frd *= _FRD_SIGN
-    euler_ned = euler * _PITCH_SIGN
-    yaw = euler[2] if yaw_offset_rad is None else euler[2] + yaw_offset_rad
-    euler_ned[2] = frames.wrap_angle(math.pi / 2 - yaw)
-    half = euler_ned * 0.5                                   # x/2, exactly
-    trig = np.empty((6, n))
-    np.cos(half, out=trig[:3])
-    np.sin(half, out=trig[3:])
-    factors = trig[_QUAT_GATHER]                             # (3,8,N)
-    products = factors[0] * factors[1]
-    products *= factors[2]
-    quat = products[4:] * _QUAT_SIGN
-    quat += products[:4]
-    return rates_frd, euler_ned, quat
-
-
 class Snapshot:
     """Telemetry quantities of all vehicles at one instant: arrays (N,3)/(N,4) for the state
     streams (:meth:`state_payloads`), Python lists for cheap indexing for the others (:attr:`geo`)."""
 
     def __init__(self, position_enu, velocity_enu, euler_enu, euler_rate, home: Home,
                  local_frames: LocalFrames | None = None):
-        position_enu, velocity_enu = np.asarray(position_enu, dtype=float), np.asarray(velocity_enu, dtype=float)
-        euler_enu, euler_rate = np.asarray(euler_enu, dtype=float), np.asarray(euler_rate, dtype=float)
-        pos_ned = (position_enu.T[_NED_FROM_ENU] * _NED_SIGN).T     # frames.enu_to_ned, bit for bit
-        vel_ned = (velocity_enu.T[_NED_FROM_ENU] * _NED_SIGN).T
+        pos_ned = frames.enu_to_ned(position_enu)
+        vel_ned = frames.enu_to_ned(velocity_enu)
+        self.rates_frd = frames.flu_to_frd(frames.euler_rates_to_body_rates(euler_enu, euler_rate))
+        """body rates [rad/s; FRD]"""
         if local_frames is not None:        # each vehicle's own EKF origin (absolute positions below stay world)
+            euler_enu = np.column_stack([euler_enu[:, :2], euler_enu[:, 2] + local_frames.yaw_offset_rad])
             self.pos_ned = frames.enu_to_ned(local_frames.position(position_enu))
             self.vel_ned = frames.enu_to_ned(local_frames.vector(velocity_enu))
         else:
             self.pos_ned, self.vel_ned = pos_ned, vel_ned
         """position [m] and velocity [m/s] in each vehicle's LOCAL_POSITION_NED frame"""
-        rates_frd, euler_ned, quat = _fleet_attitude(
-            euler_enu, euler_rate, None if local_frames is None else local_frames.yaw_offset_rad)
-        self.rates_frd, self.euler_ned, self.quat = rates_frd.T, euler_ned.T, quat.T
-        """(N,3), (N,3), (N,4): body rates [rad/s; FRD]; roll, pitch, yaw [rad; NED/FRD, yaw in
-        the local frame]; attitude quaternion (w, x, y, z) [NED/FRD]"""
+        euler_ned = self.euler_ned = frames.euler_enu_flu_to_euler_ned_frd(euler_enu)
+        """roll, pitch, yaw [rad; NED/FRD, yaw in the local frame]"""
+        self.quat = frames.euler_to_quat(euler_ned)
+        """attitude quaternion (w, x, y, z) [NED/FRD]"""
         self._world_ned, self._home = (pos_ned, vel_ned), home
 
     @cached_property
@@ -322,17 +267,15 @@ class Snapshot:
     def state_payloads(self, time_ms: int) -> tuple[bytes, bytes, bytes]:
         """ATTITUDE, ATTITUDE_QUATERNION and LOCAL_POSITION_NED payloads stamped ``time_ms``
         [ms; time_boot_ms]: each N whole wire-order payloads end to end (vehicle i's is bytes
-        i·size..(i+1)·size; :data:`STATE_FRAMES` frames them). All three are filled in one
-        float32 table (a column per vehicle: the three records one above the other,
-        _STATE_RECORDS), the float64 values rounded to nearest as struct's "f" does."""
-        table = np.empty((_STATE_ROWS, len(self.pos_ned)), "<f4")       # component-first
-        times = table.view("<u4")
-        for start, _ in _STATE_RECORDS:
-            times[start] = time_ms
-        table[1:4], table[4:7] = self.euler_ned.T, self.rates_frd.T                # ATTITUDE
-        table[8:12], table[12:15], table[15:19] = self.quat.T, self.rates_frd.T, 0.0
-        table[20:23], table[23:26] = self.pos_ned.T, self.vel_ned.T                # LOCAL_POSITION_NED
-        return tuple(table[start:stop].T.tobytes() for start, stop in _STATE_RECORDS)
+        i·size..(i+1)·size; :data:`STATE_FRAMES` frames them)."""
+        n = len(self.pos_ned)
+        attitude = np.empty(n, _ATTITUDE_WIRE)
+        attitude["time_boot_ms"], attitude["euler"], attitude["rates"] = time_ms, self.euler_ned, self.rates_frd
+        quaternion = np.zeros(n, _QUATERNION_WIRE)
+        quaternion["time_boot_ms"], quaternion["q"], quaternion["rates"] = time_ms, self.quat, self.rates_frd
+        local = np.empty(n, _LOCAL_POSITION_WIRE)
+        local["time_boot_ms"], local["position"], local["velocity"] = time_ms, self.pos_ned, self.vel_ned
+        return attitude.tobytes(), quaternion.tobytes(), local.tobytes()
 
 
 def geodetic(pos_ned, home: Home):

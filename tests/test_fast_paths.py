@@ -647,38 +647,6 @@ def test_command_filter_on_a_scalar_state_with_an_angle_axis():
     assert float(np.ravel(acc)[0]) == pytest.approx(expected, rel=1e-12)
 
 
-@pytest.mark.parametrize("n", [1, 3, 50])
-@pytest.mark.parametrize("local", [False, True])
-def test_telemetry_snapshot_is_the_frames_conversions_bit_for_bit(n, local):
-    """Snapshot's fused fleet conversions give frames' per-component results to the bit, signed
-    zeros included (zeros of both signs, yaw on the ±π wrap, large and tiny angles), with and
-    without per-vehicle EKF origins; the payloads then carry the same float32 bytes."""
-    from blf_companion import frames
-    from sim_plant.telemetry import Home, LocalFrames, Snapshot
-    rng = np.random.default_rng(n + 10 * local)
-    home = Home()
-    for trial in range(20):
-        state = [rng.normal(0.0, rng.choice([1e-3, 1.0, 20.0]), (n, 3)) for _ in range(4)]
-        for array in state:
-            array[rng.random((n, 3)) < 0.15] = 0.0
-            array[rng.random((n, 3)) < 0.15] = -0.0
-        state[2][rng.random(n) < 0.2, 2] = rng.choice([math.pi / 2, -math.pi / 2, 1.5 * math.pi])
-        position, velocity, euler, rate = state
-        frames_of = LocalFrames(home, rng.normal(0.0, 20.0, (n, 3))) if local else None
-        got = Snapshot(position, velocity, euler, rate, home, frames_of)
-        yaw = euler if frames_of is None else np.column_stack([euler[:, :2], euler[:, 2] + frames_of.yaw_offset_rad])
-        euler_ned = frames.euler_enu_flu_to_euler_ned_frd(yaw)
-        expected = {
-            "pos_ned": frames.enu_to_ned(position if frames_of is None else frames_of.position(position)),
-            "vel_ned": frames.enu_to_ned(velocity if frames_of is None else frames_of.vector(velocity)),
-            "rates_frd": frames.flu_to_frd(frames.euler_rates_to_body_rates(euler, rate)),
-            "euler_ned": euler_ned, "quat": frames.euler_to_quat(euler_ned)}
-        for name, value in expected.items():
-            array = getattr(got, name)
-            assert array.shape == value.shape, name
-            assert np.ascontiguousarray(array).tobytes() == value.tobytes(), f"{name}, trial {trial}"
-
-
 @pytest.mark.parametrize("n", [3, 30])
 def test_plant_log_rows_are_the_per_vehicle_rows_byte_for_byte(tmp_path, n):
     """FleetSim's fleet-at-once plant rows against the per-vehicle way they were written (np.clip,
