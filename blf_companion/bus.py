@@ -207,10 +207,11 @@ class NeighbourBus:
     def _declare(self) -> None:
         # Everything we listen to is declared before the token announcing us.
         session = self._session
-        self._state_rings = [  # (sender id, its state key, the subscriber's ring)
-            (j, key, session.declare_subscriber(key, zenoh.handlers.RingChannel(STATE_RING_CAPACITY)))
-            for j in sorted(self.neighbour_ids) for key in (state_key(self.fleet, j),)
-        ]
+        self._state_rings = []  # (sender id, its state key, the subscriber's ring)
+        for j in sorted(self.neighbour_ids):
+            key = state_key(self.fleet, j)
+            self._state_rings.append(
+                (j, key, session.declare_subscriber(key, zenoh.handlers.RingChannel(STATE_RING_CAPACITY))))
         self._subscribers = [ring for _, _, ring in self._state_rings]
         self._subscribers.append(
             session.liveliness().declare_subscriber(
