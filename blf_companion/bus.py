@@ -44,7 +44,16 @@ from .record_seal import RecordSeal
 log = logging.getLogger("blf_companion.bus")
 
 START_QUERY_PERIOD_S = 0.1  # late joiners re-ask for the mission start this often
-STATE_RING_CAPACITY = 64  # per neighbour: newest samples zenoh keeps between two reads of the bus
+STATE_RING_CAPACITY = 512
+"""per neighbour key: the newest samples zenoh keeps between two reads of the bus (one per control
+step). A flood on a neighbour's key pushes that neighbour's genuine record out only when more than
+this many arrive after it before the next read: 64 let tests/test_hostile.py's flood (about
+30 000 records/s there, 300 per 10 ms step) hide vehicle 2 from vehicle 1 past the 0.2 s
+neighbour timeout. 512 holds 51 000 records/s at 100 Hz, or that flood through a 17 ms stall;
+faster floods (one Python client puts 240 000-470 000/s through the router: bench/record_flood.py) still
+hide the neighbour, whose loss policy then holds the fleet (the router's access control,
+configs/zenoh_secure_example.json5, is what stops them). The bound is also the most a read opens
+under a flood (2-13 ms: the same bench). Only what arrived is held (no memory reserved)."""
 STATE_POLL_S = 0.005  # wait_for re-reads the state rings this often [s]
 
 _FLEET_NAME = re.compile(r"[A-Za-z0-9_-]+")  # no '/', '*', '$', '?', '#': one plain key chunk

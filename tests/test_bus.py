@@ -20,6 +20,7 @@ import zenoh
 from blf_companion.bus import BusConfig, NeighbourBus, alive_key, build_zenoh_config, mission_start_key, state_key
 from blf_companion.neighbours import (
     ACCEPTED,
+    MISSED,
     STATE_VERSION,
     DecodeError,
     DropReason,
@@ -31,6 +32,7 @@ from blf_companion.neighbours import (
     lost_neighbours,
 )
 from blf_companion.tools.fleet import free_tcp_ports
+from waiting import wait_for
 
 SECURE_EXAMPLE = Path(__file__).resolve().parents[1] / "configs" / "zenoh_secure_example.json5"
 WAIT_S = 5.0  # upper bound on any network wait; on a healthy loopback they take milliseconds
@@ -411,6 +413,60 @@ def test_hostile_raw_publisher_on_a_neighbours_key(fleet):
     # The honest neighbour still gets through.
     following = publish_step(honest, k + 1)
     assert receiver.wait_for(lambda: receiver.latest(1) == following, WAIT_S)
+
+
+FLOOD = 400  # forgeries between two reads of the bus: 6x the old 64-deep ring, within STATE_RING_CAPACITY
+
+
+def test_a_flood_on_a_neighbours_key_does_not_push_its_genuine_record_out():
+    """A genuine record followed, before the bus is next read, by FLOOD replays on the same key is
+    still read (a 64-deep ring kept only the last 64 replays: the neighbour went unheard)."""
+    port = free_port()
+    session = zenoh.open(build_zenoh_config(BusConfig(listen=[f"tcp/127.0.0.1:{port}"])))
+    receiver = honest = attacker = None
+    try:
+        receiver = NeighbourBus(BusConfig(), "test", 0, [1], neighbour_timeout_s=0.2, session=session)
+        # In the receiver's session: every sample it gets reaches this FIFO and the bus' ring in
+        # one dispatch, so the FIFO tells when the whole flood is in without reading the bus.
+        arrivals = session.declare_subscriber(state_key("test", 1), zenoh.handlers.FifoChannel(2 * FLOOD))
+        honest, _ = open_bus(1, [0], connect_ports=[port])
+        k, sent = exchange_until_ready([receiver, honest])
+        last = sent[1]
+        genuine = dataclasses.replace(last, sequence=last.sequence + 1, sample_time=last.sample_time + STEP_S,
+                                      position=(1.0, k + 1, 0.0))
+        attacker = zenoh.open(build_zenoh_config(BusConfig(connect=[f"tcp/127.0.0.1:{port}"])))
+        # One publisher for the genuine record and the flood: one link, so they arrive in order;
+        # BLOCK so that zenoh's send queue does not drop part of the burst.
+        publisher = attacker.declare_publisher(state_key("test", 1), congestion_control=zenoh.CongestionControl.BLOCK)
+        matched = threading.Event()
+        listener = publisher.declare_matching_listener(lambda status: status.matching and matched.set())
+        assert matched.wait(WAIT_S) or publisher.matching_status
+        while arrivals.try_recv() is not None:      # what the exchange left
+            pass
+        before = receiver.counts()
+        publisher.put(genuine.encode())
+        for _ in range(FLOOD):
+            publisher.put(last.encode())
+        received = []
+
+        def flood_in() -> bool:
+            while (sample := arrivals.try_recv()) is not None:
+                received.append(sample)
+            return len(received) == FLOOD + 1
+        wait_for(flood_in, WAIT_S, "the flood in the receiver's session")
+        listener.undeclare()
+
+        assert receiver.latest(1) == genuine
+        assert receiver.wait_for(lambda: receiver.counts()[DropReason.REPLAY.value]
+                                 == before[DropReason.REPLAY.value] + FLOOD, WAIT_S)
+        after = receiver.counts()
+        assert after[ACCEPTED] == before[ACCEPTED] + 1
+        assert after[MISSED] == before[MISSED]
+    finally:
+        for closable in (honest, attacker, receiver):
+            if closable is not None:
+                closable.close()
+        session.close()
 
 
 def test_liveliness_loss_and_restart(fleet):
