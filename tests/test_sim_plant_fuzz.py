@@ -7,6 +7,7 @@ vehicle 1 must still answer commands, both vehicles' telemetry must still flow, 
 telemetry must not have stalled during the fuzzing, and no handler may have raised.
 """
 import math
+import socket
 import struct
 import time
 
@@ -15,6 +16,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from sim_plant.client import running_plant, wait_until
+from sim_plant.endpoint import _ANCILLARY_BYTES, SO_TIMESTAMPNS, _arrival_time
 
 M = mavlink
 N_DATAGRAMS = 10_000
@@ -90,6 +92,22 @@ def corpus(rng):
         yield bytes(data)
 
 
+def drain_with_arrival_times(client, arrivals: list) -> None:
+    """``client.drain()``, appending the kernel's receive time [s; CLOCK_REALTIME] of each datagram
+    that brought an ATTITUDE to ``arrivals``: when the plant sent it, not when this busy process
+    got round to reading it."""
+    while True:
+        try:
+            data, ancillary, _, address = client.sock.recvmsg(65535, _ANCILLARY_BYTES)
+        except (BlockingIOError, InterruptedError):
+            return
+        assert ancillary, "no SO_TIMESTAMPNS on the datagram"      # (_arrival_time would take now)
+        count = client.received["ATTITUDE"]
+        client.handle(data, address)
+        if client.received["ATTITUDE"] != count:
+            arrivals.append(_arrival_time(ancillary))
+
+
 @pytest.fixture(scope="module")
 def fuzzed(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("fuzz")
@@ -97,21 +115,22 @@ def fuzzed(tmp_path_factory):
     with running_plant(["--vehicles", "2"], 2, log_path) as (proc, clients):
         target, bystander = clients
         wait_until(clients, lambda: all("ATTITUDE" in c.latest for c in clients), 10, "telemetry")
+        bystander.sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+        bystander.drain()                                    # what came before the option
         arrivals = []
-        count = bystander.received["ATTITUDE"]
         rng = np.random.default_rng(SEED)
         sent = 0
         started = time.monotonic()
+        started_unix = time.time()
         for k, datagram in enumerate(corpus(rng)):
             target.sock.sendto(datagram, target.plant_address)
             sent += 1
             if k % BATCH == BATCH - 1:                       # let the plant breathe, read telemetry
                 time.sleep(0.002)
-                for c in clients:
-                    c.drain()
-                if bystander.received["ATTITUDE"] != count:
-                    count = bystander.received["ATTITUDE"]
-                    arrivals.append(time.monotonic())
+                target.drain()
+                drain_with_arrival_times(bystander, arrivals)
+        drain_with_arrival_times(bystander, arrivals)
+        finished_unix = time.time()
         fuzz_s = time.monotonic() - started
         # Afterwards: the target still answers and reports what it dropped.
         target.record.add("SYS_STATUS")
@@ -121,7 +140,7 @@ def fuzzed(tmp_path_factory):
         wait_until(clients, lambda: all(c.received["ATTITUDE"] > after[c.target_system] + 50 for c in clients),
                    10, "telemetry after the fuzzing")
         alive = proc.poll() is None
-    return dict(sent=sent, ack=ack, status=status, arrivals=[started] + arrivals, fuzz_s=fuzz_s,
+    return dict(sent=sent, ack=ack, status=status, arrivals=[started_unix] + arrivals + [finished_unix], fuzz_s=fuzz_s,
                 alive=alive, log=log_path.read_text())
 
 
