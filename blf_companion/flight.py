@@ -73,7 +73,7 @@ from .neighbours import StatusFlags
 from .offboard import Offboard, OffboardState
 from .protocol import PX4_AUTO, PX4_AUTO_LAND, PX4_AUTO_LOITER
 from .runlog import CONTROLLER_COLUMNS, CsvLog, EventKind, FlightStatus, controller_log_path, controller_row, make_event
-from .trajectory import septic_smoothstep
+from .trajectory import septic_smoothstep_at
 
 log = logging.getLogger("blf_companion.flight")
 
@@ -130,7 +130,7 @@ def join_reference(position, velocity, acceleration, jerk, hover_point, t_s: flo
     """
     if join_s <= 0.0 or t_s >= join_s:
         return tuple(position), tuple(velocity), tuple(acceleration), tuple(jerk)
-    s, s1, s2, s3 = septic_smoothstep(np.array([max(t_s, 0.0) / join_s]))[:, 0]
+    s, s1, s2, s3 = septic_smoothstep_at(t_s / join_s)          # clipped: held at 0 before the start
     s1, s2, s3 = s1 / join_s, s2 / join_s ** 2, s3 / join_s ** 3
     d = [position[i] - hover_point[i] for i in range(3)]
     return (tuple(hover_point[i] + s * d[i] for i in range(3)),

@@ -26,9 +26,9 @@ from types import SimpleNamespace
 import numpy as np
 
 # The math a formula needs, for numpy arrays or plain floats: one formula serves both.
-ARRAY_MATH = SimpleNamespace(sin=np.sin, cos=np.cos, atan2=np.arctan2, asin=np.arcsin,
+ARRAY_MATH = SimpleNamespace(sin=np.sin, cos=np.cos, tan=np.tan, atan2=np.arctan2, asin=np.arcsin,
                              sqrt=np.sqrt, clip=np.clip)
-FLOAT_MATH = SimpleNamespace(sin=math.sin, cos=math.cos, atan2=math.atan2, asin=math.asin,
+FLOAT_MATH = SimpleNamespace(sin=math.sin, cos=math.cos, tan=math.tan, atan2=math.atan2, asin=math.asin,
                              sqrt=math.sqrt, clip=lambda x, lo, hi: min(max(x, lo), hi))
 
 # ENU <-> NED: swap x/y, negate z (the map is its own inverse).
@@ -114,6 +114,11 @@ def _body_rates(m, roll, pitch, droll, dpitch, dyaw):
     return droll - sp * dyaw, cr * dpitch + sr * cp * dyaw, -sr * dpitch + cr * cp * dyaw
 
 
+def _euler_rates(m, roll, pitch, p, q, r):
+    sr, cr, cp, tp = m.sin(roll), m.cos(roll), m.cos(pitch), m.tan(pitch)
+    return p + (sr * q + cr * r) * tp, cr * q - sr * r, (sr * q + cr * r) / cp
+
+
 def _components(a, n: int = 3) -> list:
     a = np.asarray(a, dtype=float)
     return [a[..., k] for k in range(n)]
@@ -193,12 +198,13 @@ def euler_rates_to_body_rates_tuple(euler, euler_rate) -> tuple:
 
 def body_rates_to_euler_rates(euler, body_rate):
     """Body rates (p, q, r) [rad/s] -> ZYX Euler rates (φ̇, θ̇, ψ̇) [rad/s]; singular at pitch ±90°."""
-    euler = np.asarray(euler, dtype=float)
-    w = np.asarray(body_rate, dtype=float)
-    sr, cr = np.sin(euler[..., 0]), np.cos(euler[..., 0])
-    cp, tp = np.cos(euler[..., 1]), np.tan(euler[..., 1])
-    p, q, r = w[..., 0], w[..., 1], w[..., 2]
-    return _stack_last([p + (sr * q + cr * r) * tp, cr * q - sr * r, (sr * q + cr * r) / cp])
+    roll, pitch, _ = _components(euler)
+    return _stack_last(_euler_rates(ARRAY_MATH, roll, pitch, *_components(body_rate)))
+
+
+def body_rates_to_euler_rates_tuple(euler, body_rate) -> tuple:
+    """As :func:`body_rates_to_euler_rates` for one attitude."""
+    return _euler_rates(FLOAT_MATH, euler[0], euler[1], *body_rate)
 
 
 # ---- geodetic: one frame for the fleet (WGS-84) -----------------------------------------------

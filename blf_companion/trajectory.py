@@ -170,6 +170,15 @@ class Helix(ClosedForm):
                 (-radius * rate**3 * cos, radius * rate**3 * sin, 0.0))
 
 
+def _septic_terms(tau, rest) -> tuple:
+    # s = 35 tau^4 - 84 tau^5 + 70 tau^6 - 20 tau^7 and its three derivatives (rest = 1 - tau),
+    # for floats and arrays alike.
+    return (tau**4 * (35.0 - 84.0 * tau + 70.0 * tau**2 - 20.0 * tau**3),
+            140.0 * tau**3 * rest**3,
+            420.0 * tau**2 * rest**2 * (1.0 - 2.0 * tau),
+            840.0 * tau * rest * (1.0 - 5.0 * tau + 5.0 * tau**2))
+
+
 def septic_smoothstep(tau: np.ndarray) -> np.ndarray:
     """Array (4, n): s(tau) = 35 tau^4 - 84 tau^5 + 70 tau^6 - 20 tau^7 and its 3 derivatives.
 
@@ -177,15 +186,13 @@ def septic_smoothstep(tau: np.ndarray) -> np.ndarray:
     keeps position, velocity, acceleration and jerk continuous. ``tau`` is clipped to [0, 1].
     """
     tau = np.clip(tau, 0.0, 1.0)
-    rest = 1.0 - tau
-    return np.stack(
-        [
-            tau**4 * (35.0 - 84.0 * tau + 70.0 * tau**2 - 20.0 * tau**3),
-            140.0 * tau**3 * rest**3,
-            420.0 * tau**2 * rest**2 * (1.0 - 2.0 * tau),
-            840.0 * tau * rest * (1.0 - 5.0 * tau + 5.0 * tau**2),
-        ]
-    )
+    return np.stack(_septic_terms(tau, 1.0 - tau))
+
+
+def septic_smoothstep_at(tau: float) -> tuple:
+    """As :func:`septic_smoothstep` for one float: a tuple of s and its first three derivatives."""
+    tau = min(max(float(tau), 0.0), 1.0)
+    return _septic_terms(tau, 1.0 - tau)
 
 
 @dataclass(frozen=True, eq=False)

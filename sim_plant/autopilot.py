@@ -145,6 +145,10 @@ _AUTO_TAKEOFF = int(FlightMode.AUTO_TAKEOFF)
 _AUTO_LOITER = int(FlightMode.AUTO_LOITER)
 _AUTO_LAND = int(FlightMode.AUTO_LAND)
 _AUTO_RTL = int(FlightMode.AUTO_RTL)
+# Up to this many setpoints converted in one step, plain floats per vehicle beat numpy (timed:
+# 3 + 4.3 µs a setpoint against 66-80 µs for any number; break-even near 15). The lockstep world
+# converts one or two per step, sim-plant about N/5 per period at N vehicles.
+FEW_SETPOINTS = 12
 _RATE_IGNORE_BITS = (TYPEMASK_ROLL_RATE_IGNORE, TYPEMASK_PITCH_RATE_IGNORE, TYPEMASK_YAW_RATE_IGNORE)
 """SET_ATTITUDE_TARGET type_mask bits of the roll, pitch and yaw rates"""
 
@@ -310,16 +314,17 @@ class FleetAutopilot:
         self.notices.clear()
         return notices
 
-    def landed_state(self) -> np.ndarray:
-        """(N,) MAV_LANDED_STATE for EXTENDED_SYS_STATE."""
-        state = np.where(self.on_ground, mavlink.MAV_LANDED_STATE_ON_GROUND,
-                         mavlink.MAV_LANDED_STATE_IN_AIR)
-        airborne = ~self.on_ground
-        state[airborne & (self.mode == FlightMode.AUTO_TAKEOFF)] = mavlink.MAV_LANDED_STATE_TAKEOFF
-        landing = (self.mode == FlightMode.AUTO_LAND) | ((self.mode == FlightMode.AUTO_RTL)
-                                                         & (self.rtl_phase == RTL_LAND))
-        state[airborne & landing] = mavlink.MAV_LANDED_STATE_LANDING
-        return state
+    def landed_state(self, i: int) -> int:
+        """Vehicle i's MAV_LANDED_STATE for EXTENDED_SYS_STATE (plain ints: the plant asks per
+        message and the lockstep world per sample)."""
+        if self.on_ground[i]:
+            return mavlink.MAV_LANDED_STATE_ON_GROUND
+        mode = self.mode[i]
+        if mode == _AUTO_TAKEOFF:
+            return mavlink.MAV_LANDED_STATE_TAKEOFF
+        if mode == _AUTO_LAND or (mode == _AUTO_RTL and self.rtl_phase[i] == RTL_LAND):
+            return mavlink.MAV_LANDED_STATE_LANDING
+        return mavlink.MAV_LANDED_STATE_IN_AIR
 
     # ---- commands (each returns (MAV_RESULT, reason)) -------------------------------------
     def arm(self, i: int, t: float, arm: bool, force: bool = False) -> tuple[int, str]:
@@ -472,9 +477,19 @@ class FleetAutopilot:
         return reason
 
     def _convert_pending_setpoints(self) -> None:
-        """Turn the setpoints received since the last step into ENU/FLU Euler targets."""
+        """Turn the setpoints received since the last step into ENU/FLU Euler targets (a few:
+        plain floats per vehicle; more: numpy for them all at once, whose per-call cost is the
+        larger below FEW_SETPOINTS)."""
         idx = np.flatnonzero(self._sp_pending)
         self._sp_pending[idx] = False
+        if len(idx) <= FEW_SETPOINTS:
+            for i in idx.tolist():
+                euler = (self.euler[i].tolist() if self._sp_attitude_ignored[i]
+                         else frames.quat_ned_frd_to_euler_enu_flu_tuple(self._sp_quat[i].tolist()))
+                rate_flu = frames.flu_to_frd_tuple(self._sp_rate_frd[i].tolist())   # FRD -> FLU (an involution)
+                self.offboard_euler[i] = euler
+                self.offboard_rate_ff[i] = frames.body_rates_to_euler_rates_tuple(euler, rate_flu)
+            return
         euler = frames.quat_ned_frd_to_euler_enu_flu(self._sp_quat[idx])
         ignored = self._sp_attitude_ignored[idx]
         euler[ignored] = self.euler[idx[ignored]]

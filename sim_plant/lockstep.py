@@ -178,7 +178,7 @@ class LockstepLink:
         """A sample arrived at plant time ``t``: with it, the HEARTBEAT's status."""
         self._refresh_status()
         self.status.heartbeats += 1
-        self.status.landed_state = int(self.world.autopilot.landed_state()[self.index])
+        self.status.landed_state = self.world.autopilot.landed_state(self.index)
         self.status.altitude_amsl_m = self.world.home_alt_m + self._pending.position_m[2]   # ENU z -> AMSL
         self.counters.accepted += 1
         self._last_heard_s = t

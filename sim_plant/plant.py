@@ -427,7 +427,6 @@ class Plant(FleetSim):
             rows[M.MAVLINK_MSG_ID_ATTITUDE], rows[M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION],
             rows[M.MAVLINK_MSG_ID_LOCAL_POSITION_NED], rows[M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT],
             rows[M.MAVLINK_MSG_ID_GPS_RAW_INT], rows[M.MAVLINK_MSG_ID_NAMED_VALUE_INT])
-        landed = ap.landed_state() if count(due[r_ext]) else None
         release_ms = self.release_ms
         endpoints, samples_sent = self.endpoints, self._samples_sent
         vehicles = np.flatnonzero(np.logical_or.reduce(due, axis=0))      # a ufunc: C, not ndarray.any()
@@ -448,7 +447,7 @@ class Plant(FleetSim):
             if d[r_hb]:
                 queue(self._heartbeat(i))
             if d[r_ext]:
-                queue(builder.fill_extended_sys_state(landed[i]))
+                queue(builder.fill_extended_sys_state(ap.landed_state(i)))
             if d[r_sys]:
                 queue(self._sys_status(i))
             if d[r_home]:
@@ -492,7 +491,7 @@ class Plant(FleetSim):
         if msg_id == M.MAVLINK_MSG_ID_SYS_STATUS:
             return ACCEPTED, [self._sys_status(i)]
         if msg_id == M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
-            return ACCEPTED, [self.builder.fill_extended_sys_state(self.autopilot.landed_state()[i])]
+            return ACCEPTED, [self.builder.fill_extended_sys_state(self.autopilot.landed_state(i))]
         if msg_id in self.schedule.row:   # a state stream: it goes out with the next telemetry
             self.schedule.next_due_s[self.schedule.row[msg_id], i] = t
             return ACCEPTED, []

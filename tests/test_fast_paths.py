@@ -639,6 +639,38 @@ def test_autopilot_step_matches_reference_through_takeoff_offboard_failsafe_land
     assert fast.flight_mode(0) == FlightMode.OFFBOARD and fast.armed[0]
 
 
+@pytest.mark.parametrize("pending", [1, 12, 13, 30])
+def test_setpoint_conversion_in_floats_and_in_numpy_agree(monkeypatch, pending):
+    """SET_ATTITUDE_TARGETs to Euler targets and feed-forward: the per-vehicle float path (a few
+    setpoints in a step) and the numpy one (many) give the same numbers, attitude-ignored included."""
+    import sim_plant.autopilot as autopilot_module
+    from sim_plant.autopilot import TYPEMASK_ATTITUDE_IGNORE
+    rng = np.random.default_rng(7)
+    n = 30
+    quats = rng.normal(size=(n, 4))
+    quats[::5] = [[math.cos(0.7), 0.0, math.sin(0.7), 0.0]] * len(quats[::5])   # pitch 80 deg
+    quats /= np.linalg.norm(quats, axis=1)[:, None]
+    rates = rng.uniform(-3.0, 3.0, (n, 3))
+    results = []
+    for few in (n, 0):                                   # every count in floats / every count in numpy
+        monkeypatch.setattr(autopilot_module, "FEW_SETPOINTS", few)
+        fleet, loop, _ = ground_fleet(n, 0, DEFAULT_ATTITUDE)
+        p, start = fleet.params, fleet.state
+        euler = rng.uniform(-0.5, 0.5, (n, 3)) if not results else results[0][2]
+        ap = FleetAutopilot(p.mass_kg, p.max_thrust_n, p.gravity_mps2, start.position, euler,
+                            fleet.on_ground, loop, AutopilotParams())
+        ap.euler = euler
+        for i in range(pending):
+            mask = TYPEMASK_ATTITUDE_IGNORE if i % 4 == 3 else 0
+            assert ap.attitude_target(i, 0.0, mask, quats[i].tolist(), rates[i].tolist(), 0.5, [0.0] * 3) is None
+        ap._convert_pending_setpoints()
+        results.append((ap.offboard_euler.copy(), ap.offboard_rate_ff.copy(), euler))
+    (euler_f, ff_f, _), (euler_a, ff_a, _) = results
+    np.testing.assert_allclose(euler_f, euler_a, rtol=RTOL, atol=1e-15)
+    np.testing.assert_allclose(ff_f, ff_a, rtol=RTOL, atol=1e-15)
+    assert np.abs(ff_f[:pending]).max() > 0.1                # the setpoints did arrive
+
+
 def test_command_filter_on_a_scalar_state_with_an_angle_axis():
     f = CommandFilter(3.0, 40.0, 0.8, angle_axes=[True])
     value, rate, acc = f.update(0.002, -3.0)            # −3 is 2π − 6 ≈ 0.28 rad ahead of 3

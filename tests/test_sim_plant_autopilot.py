@@ -188,13 +188,13 @@ def test_commanded_mode_clears_failsafe():
 def test_landed_state_reporting():
     ap = make_autopilot(n=3)
     step(ap, 0.0)
-    assert list(ap.landed_state()) == [mavlink.MAV_LANDED_STATE_ON_GROUND] * 3
+    assert [ap.landed_state(i) for i in range(3)] == [mavlink.MAV_LANDED_STATE_ON_GROUND] * 3
     ap.arm(1, 0.0, True)
     ap.arm(2, 0.0, True)
     ap.takeoff(1, 0.0, None)
     ap.land(2, 0.0)
     step(ap, 0.1, z=1.0, on_ground=False)
-    assert list(ap.landed_state()) == [mavlink.MAV_LANDED_STATE_IN_AIR, mavlink.MAV_LANDED_STATE_TAKEOFF,
+    assert [ap.landed_state(i) for i in range(3)] == [mavlink.MAV_LANDED_STATE_IN_AIR, mavlink.MAV_LANDED_STATE_TAKEOFF,
                                        mavlink.MAV_LANDED_STATE_LANDING]
 
 

@@ -57,14 +57,12 @@ class ReferencePlant(Plant):
         due = self.schedule.pop_due(t)
         if not due.any():
             return
-        rows = self.schedule.row
         time_ms, time_us = round(t * 1000), round(t * 1e6)
         if due[self.schedule.state_rows].any():
             self._snapshot = Snapshot(measured.position, measured.velocity, measured.euler,
                                       measured.euler_rate, self.config.home, self.local_frames)
             self._state_payloads = self._snapshot.state_payloads(time_ms)
         snapshot, payloads = self._snapshot, self._state_payloads
-        landed = self.autopilot.landed_state() if due[rows[M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE]].any() else None
         due_t = due.T.tolist()
         for i in np.flatnonzero(due.any(axis=0)).tolist():
             d = dict(zip(self.schedule.message_ids, due_t[i]))
@@ -80,7 +78,7 @@ class ReferencePlant(Plant):
             for msg_id, build in ((M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, lambda: b.fill_global_position(i, time_ms, snapshot)),
                                   (M.MAVLINK_MSG_ID_GPS_RAW_INT, lambda: b.fill_gps_raw(i, time_us, snapshot)),
                                   (M.MAVLINK_MSG_ID_HEARTBEAT, lambda: self._heartbeat(i)),
-                                  (M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, lambda: b.fill_extended_sys_state(landed[i])),
+                                  (M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, lambda: b.fill_extended_sys_state(self.autopilot.landed_state(i))),
                                   (M.MAVLINK_MSG_ID_SYS_STATUS, lambda: self._sys_status(i)),
                                   (M.MAVLINK_MSG_ID_HOME_POSITION, lambda: b.fill_home_position(i, time_us))):
                 if d[msg_id]:

@@ -10,6 +10,7 @@ from blf_companion.trajectory import (
     Offset,
     Waypoints,
     septic_smoothstep,
+    septic_smoothstep_at,
 )
 
 LEVELS = ("position_m", "velocity_mps", "acceleration_mps2", "jerk_mps3")
@@ -108,6 +109,12 @@ def test_septic_smoothstep_derivatives_match_central_difference():
     tau, h = np.linspace(0.05, 0.95, 19), 1e-5
     ahead, behind, here = (septic_smoothstep(tau + dt) for dt in (h, -h, 0.0))
     np.testing.assert_allclose(here[1:], (ahead[:-1] - behind[:-1]) / (2 * h), atol=1e-6)
+
+
+def test_septic_smoothstep_at_one_float_is_the_array_column():
+    tau = np.array([-0.5, 0.0, 1e-3, 0.25, 0.5, 0.7, 0.999, 1.0, 2.0])
+    np.testing.assert_allclose(np.array([septic_smoothstep_at(t) for t in tau]).T, septic_smoothstep(tau),
+                               rtol=1e-14, atol=1e-15)
 
 
 def test_waypoint_leg_times_come_from_length_and_mean_speed():
