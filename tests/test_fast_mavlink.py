@@ -9,6 +9,7 @@ and end with the same counters (signed: good signatures accepted, wrong key, uns
 replayed rejected), telemetry, status and tlog. Encoder: SET_ATTITUDE_TARGET byte for byte as
 pymavlink's pack(), which parses (and verifies) it.
 """
+import itertools
 import math
 import random
 import re
@@ -19,11 +20,15 @@ from pymavlink.dialects.v20 import common as M
 
 from blf_companion.fast_mavlink import AttitudeTargetEncoder, FastDecoder, FastMessage
 from blf_companion.link import AUTOPILOT_COMPONENT, COMPANION_COMPONENT, Link
-from blf_companion.signing import MessageSigning, signing_clock_now
+from blf_companion.signing import MessageSigning, signing_clock_at, signing_clock_now
 
 KEY = bytes(range(32))
 OTHER_KEY = bytes(range(1, 33))
 SEED = 15
+# The damaged streams' signing timestamps: fixed, so their signatures, and with them where a
+# parser resynchronises after junk, are the same in every run (in the future, so a link still
+# takes each of their streams as new: a new stream may not lag the wall clock by a minute).
+STREAM_SIGNING_BASE = signing_clock_at(4.0e9)
 SPLIT_DATAGRAMS = 15      # datagrams of damaged_stream ending inside a frame
 TELEMETRY = {   # what the link reads of each (None: admitted, never unpacked): the streams
     M.MAVLink_attitude_message: ("time_boot_ms", "roll", "pitch", "yaw", "yawspeed"),
@@ -74,11 +79,14 @@ def random_message(rng: random.Random, msgtype):
     return msgtype(*args)
 
 
-def sender(system=1, component=1, key=None, seq=0):
+def sender(system=1, component=1, key=None, seq=0, timestamp=None):
+    """A pymavlink sender; signed with ``key``, from ``timestamp`` [10 µs since 2015] (default now)."""
     mav = M.MAVLink(None, srcSystem=system, srcComponent=component)
     mav.seq = seq
     if key is not None:
         MessageSigning(key).configure_sender(mav)
+        if timestamp is not None:
+            mav.signing.timestamp = timestamp
     return mav
 
 
@@ -142,9 +150,10 @@ def test_a_payload_cut_to_one_byte_is_padded_with_zeros():
 def damaged_stream(rng: random.Random, key):
     """Datagrams as a faulty or hostile peer might send them, with every kind of damage.
 
-    Signed, the signatures (and their timestamps, from the wall clock) differ from run to run, and
-    with them where a parser resynchronises after junk: the counts asserted on leave room for that."""
-    autopilot, other = sender(1, 1, key), sender(1, 1, OTHER_KEY if key else None)
+    Signed, the timestamps count from STREAM_SIGNING_BASE, so the stream is the same in every run."""
+    clock = itertools.count(STREAM_SIGNING_BASE, 1000)          # each sender 10 ms after the last
+    autopilot, other = sender(1, 1, key, timestamp=next(clock)), sender(1, 1, OTHER_KEY if key else None,
+                                                                       timestamp=next(clock))
     kinds = ("fast", "fast", "fast", "other", "junk", "bad_crc", "mavlink1", "unknown_id",
              "bad_incompat", "foreign_key", "replay", "other_source")
     datagrams = [pack(autopilot, M.MAVLink_heartbeat_message(2, 12, 0x81, 6 << 16, 4, 3))]
@@ -179,7 +188,7 @@ def damaged_stream(rng: random.Random, key):
             elif kind == "replay":
                 frame = rng.choice(sent) if sent else b"\x00"
             else:
-                frame = pack(sender(7, 1, key), M.MAVLink_attitude_message(8, 0.1, 0.1, 0.1, 0, 0, 0))
+                frame = pack(sender(7, 1, key, timestamp=next(clock)), M.MAVLink_attitude_message(8, 0.1, 0.1, 0.1, 0, 0, 0))
             chunk += frame
         datagrams.append(chunk)
     # Some datagrams end in the middle of a frame that the next one completes.
