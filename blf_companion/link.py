@@ -331,6 +331,8 @@ class Link:
         """the fleet frame's origin; None: positions stay in the autopilot's local frame"""
         self.ekf_origin: frames.Geodetic | None = None
         """the autopilot's EKF (LOCAL_POSITION_NED) origin, once reported"""
+        self.ekf_origin_source: str | None = None
+        """the message it came from: GPS_GLOBAL_ORIGIN, or HOME_POSITION (the fallback)"""
         self._to_fleet: frames.FrameChange | None = None   # local ENU -> fleet ENU, once known
         self._origin_request: Command | None = None        # REQUEST_MESSAGE GPS_GLOBAL_ORIGIN
         self._origin_from_home: frames.Geodetic | None = None   # the fallback, from HOME_POSITION
@@ -477,11 +479,21 @@ class Link:
         """A fleet frame is configured but the autopilot's EKF origin is not known yet."""
         return self.fleet_origin is not None and self._to_fleet is None
 
+    def ekf_origin_summary(self) -> dict | None:
+        """The EKF origin the link converts from (companion_<id>.json): the message it came from,
+        its geodetic position (frames.Geodetic's lat_deg, lon_deg, alt_m) and where it lies in the
+        fleet frame [m; ENU]; None while it is not known (or no fleet frame is configured)."""
+        if self.ekf_origin is None:
+            return None
+        return {"source": self.ekf_origin_source, "lat_deg": self.ekf_origin.lat_deg,
+                "lon_deg": self.ekf_origin.lon_deg, "alt_m": self.ekf_origin.alt_m,
+                "in_fleet_frame_m": [float(c) for c in self._to_fleet.offset_m]}
+
     def _set_ekf_origin(self, origin: frames.Geodetic, source: str) -> None:
         """The first origin reported is used for the whole flight (a moved origin would move
         every position; it is logged, not applied)."""
         if self.ekf_origin is None:
-            self.ekf_origin = origin
+            self.ekf_origin, self.ekf_origin_source = origin, source
             self._to_fleet = frames.FrameChange(origin, self.fleet_origin)
             log.info("EKF origin from %s: %.7f deg, %.7f deg, %.3f m; in the fleet frame at %s m", source,
                      *origin, [round(c, 3) for c in self._to_fleet.offset_m])

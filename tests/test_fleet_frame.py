@@ -118,7 +118,7 @@ def test_the_link_emits_no_position_until_it_knows_the_ekf_origin_then_converts(
                                                                 0.5, 0.0, 0.0))
             return link.poll()
 
-        assert sample() is None and link.awaiting_origin
+        assert sample() is None and link.awaiting_origin and link.ekf_origin_summary() is None
         autopilot.send(M.MAVLink_gps_global_origin_message(round(ekf_origin.lat_deg * 1e7),
                                                            round(ekf_origin.lon_deg * 1e7),
                                                            round(ekf_origin.alt_m * 1e3), 0))
@@ -128,6 +128,9 @@ def test_the_link_emits_no_position_until_it_knows_the_ekf_origin_then_converts(
         assert telemetry.position_m == pytest.approx((31.0, -18.0, 4.0), abs=0.02)
         assert telemetry.velocity_mps == pytest.approx((0.0, 0.5, 0.0), abs=1e-4)     # north, rotated by µrad
         assert telemetry.euler_rad[2] == pytest.approx(math.pi / 2, abs=1e-4)
+        summary = link.ekf_origin_summary()
+        assert summary["source"] == "GPS_GLOBAL_ORIGIN"
+        assert summary["in_fleet_frame_m"] == pytest.approx((30.0, -20.0, 1.0), abs=0.02)
     finally:
         link.close()
         autopilot.close()
@@ -154,6 +157,8 @@ def test_without_gps_global_origin_the_origin_comes_from_home_position():
         link.poll()
         assert not link.awaiting_origin
         assert frames.geodetic_to_enu(link.ekf_origin, ekf_origin) == pytest.approx((0, 0, 0), abs=0.02)
+        assert link.ekf_origin_summary()["source"] == "HOME_POSITION"
+        assert link.ekf_origin_summary()["in_fleet_frame_m"] == pytest.approx((-12.0, 25.0, 0.0), abs=0.02)
     finally:
         link.close()
         autopilot.close()
@@ -221,7 +226,12 @@ def test_vehicles_with_ekf_origins_tens_of_metres_apart_fly_the_formation_as_wit
     _, shared_margin, shared_final = fly_formation(tmp_path / "shared", [[0, 0, 0]] * 3, duration)
     sitl, apart_margin, apart_final = fly_formation(
         tmp_path / "apart", [[0, 0, 0], [35.0, -20.0, 0.0], [-15.0, 40.0, 2.0]], duration)
-    assert "EKF origin from GPS_GLOBAL_ORIGIN" in sitl.companion_log(2)
+    for vehicle_id, offset in ((2, [35.0, -20.0, 0.0]), (3, [-15.0, 40.0, 2.0])):
+        origin = sitl.summary(vehicle_id)["ekf_origin"]
+        assert origin["source"] == "GPS_GLOBAL_ORIGIN"
+        # Where the companion placed its autopilot's origin: the plant's, to GPS_GLOBAL_ORIGIN's
+        # resolution (1e-7 deg, about 1 cm; 1 mm in height).
+        assert origin["in_fleet_frame_m"] == pytest.approx(offset, abs=0.02)
     assert apart_margin == pytest.approx(shared_margin, abs=0.01)
     assert apart_margin > 0.5
     assert apart_final < 0.01 and shared_final < 0.01
