@@ -45,8 +45,9 @@ neighbour sample that old, and one from a neighbour not yet engaged (still takin
 is relative to a reference it does not fly yet; a slow engage once pulled a waiting fleet 0.8 m
 down through the pair terms).
 
-Logs (``log_dir``): controller_<id>.csv (runlog.CONTROLLER_COLUMNS) and, on close,
-companion_<id>.json (status, events, counters, latency).
+Logs (``log_dir``): controller_<id>.csv (runlog.CONTROLLER_COLUMNS), events_<id>.jsonl (each
+event as it happens, flushed at once) and, on close, companion_<id>.json (status, events,
+counters, latency).
 """
 from __future__ import annotations
 
@@ -72,7 +73,8 @@ from .mission import HandBack, LinkLoss, LossPolicy, Mission, StartMode, check_b
 from .neighbours import StatusFlags
 from .offboard import Offboard, OffboardState
 from .protocol import PX4_AUTO, PX4_AUTO_LAND, PX4_AUTO_LOITER
-from .runlog import CONTROLLER_COLUMNS, CsvLog, EventKind, FlightStatus, controller_log_path, controller_row, make_event
+from .runlog import (CONTROLLER_COLUMNS, CsvLog, EventKind, FailSoftFile, FlightStatus, controller_log_path,
+                     controller_row, events_log_path, make_event)
 from .trajectory import septic_smoothstep_at
 
 log = logging.getLogger("blf_companion.flight")
@@ -216,6 +218,8 @@ class VehicleFlight:
         self.neighbours = set(mission.neighbours(vehicle_id))
         """neighbours whose barrier terms are used (``continue`` drops lost ones)"""
         self.csv = CsvLog(controller_log_path(self.log_dir, vehicle_id), CONTROLLER_COLUMNS)
+        self.event_log = FailSoftFile(events_log_path(self.log_dir, vehicle_id), binary=False, flush_interval_s=0.0)
+        """events_<id>.jsonl: each event on disk as it happens (a killed companion's story)"""
         self.phase = Phase.PREFLIGHT
         self.phase_since_s = clock()
         self.started_s = clock()
@@ -259,6 +263,7 @@ class VehicleFlight:
         entry = make_event(self.mission_time_s, kind, self.vehicle_id, detail)
         entry["wall_time_s"] = self.wall_clock()
         self.events.append(entry)
+        self.event_log.write(json.dumps(entry, default=float) + "\n")
         log.log(level, "%s: %s", kind, detail)
 
     def enter(self, phase: Phase) -> None:
@@ -335,8 +340,9 @@ class VehicleFlight:
                 "errors": errors}
 
     def close(self) -> dict:
-        """Close the CSV, write companion_<id>.json, close the bus and the link; returns the summary."""
+        """Close the logs, write companion_<id>.json, close the bus and the link; returns the summary."""
         self.csv.close()
+        self.event_log.close()
         summary = {
             "vehicle": self.vehicle_id, "fleet": self.mission.fleet, "status": self.status.value,
             "exit_code": self.exit_code, "start": self.start_mode.value, "steps": self.steps,

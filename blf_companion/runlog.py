@@ -30,7 +30,7 @@ import logging
 import math
 import os
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -152,6 +152,33 @@ def plant_log_path(run_dir: str | os.PathLike, vehicle_id: int) -> Path:
     return Path(run_dir) / f"plant_{vehicle_id}.csv"
 
 
+def events_log_path(run_dir: str | os.PathLike, vehicle_id: int) -> Path:
+    """Path of vehicle ``vehicle_id``'s events as they happened, one JSON object a line (its
+    companion writes and flushes each at once: what a killed companion leaves)."""
+    return Path(run_dir) / f"events_{vehicle_id}.jsonl"
+
+
+def read_events(path: str | os.PathLike) -> list[dict]:
+    """The events of an events_<id>.jsonl ([] if it is absent); a line cut short (the writer
+    killed mid-line, a full disk) and anything after it are left out."""
+    try:
+        lines = Path(path).read_text().split("\n")
+    except OSError:
+        return []
+    events = []
+    for line in lines[:-1]:                 # the last is "" after a complete line, else cut short
+        try:
+            events.append(json.loads(line))
+        except ValueError:
+            break
+    return events
+
+
+def live_events(run_dir: str | os.PathLike, vehicle_ids: Iterable[int]) -> dict[int, list[dict]]:
+    """Per vehicle, the events its events_<id>.jsonl holds (for fleet_outcome's ``live_events``)."""
+    return {vid: read_events(events_log_path(run_dir, vid)) for vid in vehicle_ids}
+
+
 def setpoint_log_path(run_dir: str | os.PathLike, vehicle_id: int) -> Path:
     """Path of the plant's per-setpoint loop-latency log of ``vehicle_id`` (SITL runs only)."""
     return Path(run_dir) / f"setpoints_{vehicle_id}.csv"
@@ -199,15 +226,17 @@ interval), else by that row [s]"""
 
 def fleet_outcome(vehicles: Mapping[int, tuple[int | None, Mapping[str, Any]]], run_events: Sequence[dict] = (),
                   log_name: str = "companion_{vehicle}.log",
-                  last_t_s: Mapping[int, float | None] | None = None) -> tuple[FlightStatus, list[dict]]:
+                  last_t_s: Mapping[int, float | None] | None = None,
+                  live_events: Mapping[int, Sequence[dict]] | None = None) -> tuple[FlightStatus, list[dict]]:
     """The run's status and events from its vehicles' flights (SITL and offline alike).
 
     ``vehicles``: id -> (exit status of its flight or process, None if unknown; its
     companion_<id>.json summary, {} if none); ``run_events``: the run's own (the launcher's, the
-    simulator's), which come first; then the vehicles', vehicle by vehicle, each in its own order;
-    last, an ``aborted`` event per vehicle that left no summary, dated as NOTICED_WITHIN_S says
-    from ``last_t_s`` (per vehicle, the mission time of its log's last row [s], see
-    last_logged_time; 0 if unknown).
+    simulator's), which come first; then the vehicles', vehicle by vehicle, each in its own order
+    (a vehicle without a summary: those it logged as they happened, ``live_events``, see
+    :func:`live_events`); last, an ``aborted`` event per vehicle that left no summary, dated as
+    NOTICED_WITHIN_S says from ``last_t_s`` (per vehicle, the mission time of its log's last row
+    [s], see last_logged_time; 0 if unknown).
     The run completed only if every vehicle exited 0 with a completed flight; a breach event
     anywhere makes it a breach. ``log_name``: where a vehicle without a summary left its story
     ({vehicle}: its id).
@@ -215,7 +244,7 @@ def fleet_outcome(vehicles: Mapping[int, tuple[int | None, Mapping[str, Any]]], 
     status, events = FlightStatus.COMPLETED, list(run_events)
     silent = []
     for vehicle_id, (exit_code, summary) in vehicles.items():
-        for event in summary.get("events", []):
+        for event in summary.get("events", []) if summary else (live_events or {}).get(vehicle_id, []):
             events.append(make_event(event.get("t_s") or 0.0, event.get("kind", "event"), vehicle_id,
                                      event.get("detail", "")))
         if exit_code != 0 or summary.get("status") != FlightStatus.COMPLETED:

@@ -16,8 +16,9 @@ import pytest
 
 from blf_companion.bus import NeighbourState, StatusFlags
 from blf_companion.mission import FaultConfig, FaultKind, load_mission
-from blf_companion.runlog import (CONTROLLER_COLUMNS, PLANT_COLUMNS, FlightStatus, EventKind, fleet_outcome, last_logged_time,
-                                  load_log, make_event, plant_log_path)
+from blf_companion.runlog import (CONTROLLER_COLUMNS, PLANT_COLUMNS, FlightStatus, EventKind, events_log_path,
+                                  fleet_outcome, last_logged_time, live_events, load_log, make_event, plant_log_path,
+                                  read_events)
 from blf_companion.tools import report
 from blf_companion.tools.fleet import Child, FleetPlan, StatusBoard
 from blf_companion.tools.simulate import simulate
@@ -84,6 +85,23 @@ def test_a_vehicle_that_left_no_summary_is_dated_by_its_last_logged_row(tmp_path
     assert [e["t_s"] for e in events if e["kind"] == EventKind.ABORTED] == [8.6]
 
 
+def test_a_vehicle_without_a_summary_brings_the_events_it_logged_as_they_happened(tmp_path):
+    started = make_event(0.0, EventKind.START, 2, "mission time zero")
+    lost = make_event(4.2, EventKind.NEIGHBOUR_LOST, 2, "vehicle 3")
+    # Killed while writing its third line: the two complete ones count, the cut one does not.
+    events_log_path(tmp_path, 2).write_text(json.dumps(started) + "\n" + json.dumps(lost) + "\n" + '{"t_s": 5.')
+    assert read_events(events_log_path(tmp_path, 2)) == [started, lost]
+    assert read_events(events_log_path(tmp_path, 9)) == []
+    summary = {"status": "completed", "events": [make_event(0.0, EventKind.START, 1, "mission time zero")]}
+    events_log_path(tmp_path, 1).write_text(json.dumps(summary["events"][0]) + "\n")
+    _, events = fleet_outcome({1: (0, summary), 2: (-9, {})}, last_t_s={2: 4.5},
+                              live_events=live_events(tmp_path, [1, 2]))
+    # Vehicle 1's from its summary (not twice), vehicle 2's from its live log, then its abort.
+    assert [(e["vehicle"], e["kind"], e["t_s"]) for e in events] == [
+        (1, EventKind.START, 0.0), (2, EventKind.START, 0.0), (2, EventKind.NEIGHBOUR_LOST, 4.2),
+        (2, EventKind.ABORTED, 4.5)]
+
+
 def test_companion_killed_at_8_s_offline_shows_at_8_s_with_the_post_fault_separation(tmp_path):
     mission = load_mission(ROOT / "configs" / "paper_3quads.yaml")
     result = simulate(mission, tmp_path, duration_s=14.0,
@@ -93,6 +111,10 @@ def test_companion_killed_at_8_s_offline_shows_at_8_s_with_the_post_fault_separa
     assert m["first_fault_t_s"] == pytest.approx(8.0, abs=0.05)
     dated = re.match(r"aborted at t=([\d.]+) s \(vehicle 2: exited -9", m["status_detail"])   # the fault itself
     assert dated and float(dated.group(1)) == pytest.approx(8.0, abs=2 * CONTROL_PERIOD_S)
+    # The fault (the simulator's event), what the killed vehicle logged before it died (its
+    # events_2.jsonl), its abort.
+    assert [e["kind"] for e in result.events if e["vehicle"] == 2] == [EventKind.FAULT, EventKind.FLEET_READY,
+                                                                        EventKind.START, EventKind.ABORTED]
     # Independently: the plant logs share one time grid offline; separation from t = 8 s on.
     plant = {v: load_log(plant_log_path(tmp_path, v)) for v in mission.vehicle_ids}
     n = min(len(p) for p in plant.values())

@@ -111,6 +111,9 @@ def test_a_killed_companion_gives_the_same_failsafes_offline_as_in_the_sitl(tmp_
     mission = load_mission(mission_path)
     result = simulate(mission, tmp_path / "offline",
                       faults=[FaultConfig(FaultKind.COMPANION_DIES, 2, killed_sitl_s + CONTROL_PERIOD_S, float("inf"))])
+    # The killed companion's story up to its death (its events_<id>.jsonl), then its abort, in both.
+    for events in (sitl_events, result.events):
+        assert [k for k in kinds_by_vehicle(events)[2] if k != "fault"] == ["fleet_ready", "start", "aborted"]
     offline = failsafe_times(result.events, killed=2)
     sitl = failsafe_times(sitl_events, killed=2)
     assert set(offline) == set(sitl) == {1, 3}

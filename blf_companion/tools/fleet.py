@@ -46,7 +46,7 @@ from ..neighbours import DecodeError
 from ..protocol import COMPANION_PORT_BASE, GCS_PORT
 from ..record_seal import RecordSeal, load_fleet_key, new_key_file
 from ..runlog import (CONFIG_FILE, EventKind, FlightStatus, controller_log_path, figure, fleet_outcome,
-                      last_logged_time, make_event, read_json_or_none, write_run_info)
+                      last_logged_time, live_events, make_event, read_json_or_none, write_run_info)
 from . import netns
 
 MESH_MAX_VEHICLES = 5          # above this, a router instead of a full mesh of peers
@@ -681,5 +681,6 @@ def _fleet_status(plan: FleetPlan, run_dir: Path, events: list) -> str:
     for vid, child in plan.companions.items():
         vehicles[vid] = (child.returncode, read_json_or_none(run_dir / f"companion_{vid}.json") or {})
     status, events[:] = fleet_outcome(vehicles, events, last_t_s={vid: last_logged_time(controller_log_path(run_dir, vid))
-                                                                   for vid in plan.companions})
+                                                                   for vid in plan.companions},
+                                      live_events=live_events(run_dir, plan.companions))
     return status

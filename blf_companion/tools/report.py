@@ -25,7 +25,7 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from ..runlog import (CONFIG_FILE, PLANT_SUMMARY_FILE, RUN_INFO_FILE, SETPOINT_COLUMNS, EventKind, FlightStatus, RunLogs,
-                      controller_log_path, fleet_outcome, last_logged_time, empty_log, load_log, load_run, read_json_or_none, read_run_info, setpoint_log_path, variant_dirs)
+                      controller_log_path, fleet_outcome, last_logged_time, live_events, empty_log, load_log, load_run, read_json_or_none, read_run_info, setpoint_log_path, variant_dirs)
 
 SETTLING_BAND_M = 0.01          # settling band on |p - p_d| [m] (the paper's Fig. 9 / Table 1)
 STEADY_STATE_WINDOW_S = 10.0    # steady-state error: max |p - p_d| over the last 10 s [s]
@@ -652,7 +652,8 @@ def _with_vehicle_events(run_dir: Path, info: dict) -> dict:
     ids = [int(v["id"]) for v in info["vehicles"]]
     summaries = {v: read_json_or_none(run_dir / f"companion_{v}.json") or {} for v in ids}
     _, events = fleet_outcome({v: (s.get("exit_code"), s) for v, s in summaries.items()}, info["events"],
-                              last_t_s={v: last_logged_time(controller_log_path(run_dir, v)) for v in ids})
+                              last_t_s={v: last_logged_time(controller_log_path(run_dir, v)) for v in ids},
+                              live_events=live_events(run_dir, ids))
     return {**info, "events": events}
 
 

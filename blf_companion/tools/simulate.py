@@ -42,7 +42,7 @@ from .. import assembly
 from ..flight import EXIT_FAILED, NEVER_FLEW_EXITS, Phase, VehicleFlight, VehicleTag, serving
 from ..mission import FaultConfig, FaultKind, Mission
 from ..runlog import (CONFIG_FILE, EventKind, FlightStatus, controller_log_path, fleet_outcome, last_logged_time,
-                      make_event, write_run_info)
+                      live_events, make_event, write_run_info)
 from sim_plant.lockstep import LockstepWorld
 
 log = logging.getLogger("blf_companion.simulate")
@@ -201,7 +201,8 @@ def _fly(mission: Mission, world: LockstepWorld, run_dir: Path, duration: float,
         world.shutdown()
     status, events = fleet_outcome({vid: outcomes[vid] for vid in mission.vehicle_ids}, run_events, log_name=LOG_FILE,
                                    last_t_s={vid: last_logged_time(controller_log_path(run_dir, vid))
-                                             for vid in mission.vehicle_ids})
+                                             for vid in mission.vehicle_ids},
+                                   live_events=live_events(run_dir, mission.vehicle_ids))
     end_t = world.t - world.release_time_s if world.release_time_s is not None else 0.0
     if progress is not None:
         progress(min(end_t, duration), duration)
