@@ -26,7 +26,7 @@ from pymavlink.dialects.v20 import common as M
 
 from blf_companion.bus import NeighbourState, StatusFlags, state_key
 from blf_companion.tools.fleet import free_tcp_ports
-from blf_companion.runlog import controller_log_path, load_log, plant_log_path
+from blf_companion.runlog import controller_log_path, events_log_path, load_log, plant_log_path, read_events
 from sim_plant.client import bind_consecutive, start_plant
 from waiting import wait_for
 
@@ -108,6 +108,10 @@ class Sitl:
     def events(self, vehicle_id, kind):
         return [e for e in self.summary(vehicle_id)["events"] if e["kind"] == kind]
 
+    def live_events(self, vehicle_id, kind):
+        """The vehicle's events of ``kind`` so far (events_<id>.jsonl, written as they happen)."""
+        return [e for e in read_events(events_log_path(self.run, vehicle_id)) if e["kind"] == kind]
+
     def controller(self, vehicle_id):
         return load_log(controller_log_path(self.run, vehicle_id))
 
@@ -115,7 +119,7 @@ class Sitl:
         return load_log(plant_log_path(self.run, vehicle_id))
 
     def tracking(self, vehicle_id):
-        return "phase: wait for start -> track" in self.companion_log(vehicle_id)
+        return bool(self.live_events(vehicle_id, "start"))          # mission time zero: TRACK begins
 
     def close(self):
         for process in [*self.companions.values(), self.plant]:
@@ -271,10 +275,10 @@ def test_plant_killed_the_companion_stops_streaming_within_a_second(sitl_factory
         exited_at = time.time()
         assert exited_at - killed_at < 2.5
     else:
-        wait_for(lambda: "link lost, setpoint stream stopped" in sitl.companion_log(1), 5, "link loss")
+        wait_for(lambda: sitl.live_events(1, "link_lost"), 5, "link loss")
         assert sitl.companions[1].poll() is None            # still there, waiting
         sitl.start_plant()
-        wait_for(lambda: "link re-established" in sitl.companion_log(1), 20, "the link back")
+        wait_for(lambda: sitl.live_events(1, "link_restored"), 20, "the link back")
         wait_for(lambda: "stream ATTITUDE every" in sitl.companion_log(1).split("re-established")[1],
                  10, "streams reconfigured")
         sitl.companions[1].send_signal(signal.SIGTERM)
@@ -300,7 +304,7 @@ def test_hostile_publisher_on_the_neighbour_key_changes_nothing(sitl_factory):
     config.insert_json5("scouting/multicast/enabled", "false")
     captured = []
     sitl.start_all()
-    wait_for(lambda: "wait for fleet -> engage" in sitl.companion_log(2), 30, "the fleet's buses up")
+    wait_for(lambda: sitl.live_events(2, "fleet_ready"), 30, "the fleet's buses up")
     with zenoh.open(config) as session:
         key = state_key(sitl.mission["fleet"], 2)
         subscriber = session.declare_subscriber(key, lambda s: captured.append(s.payload.to_bytes()))
@@ -378,9 +382,8 @@ def test_a_stalled_and_resumed_companion_never_steps_on_stale_neighbour_data(sit
         time.sleep(0.6)      # the stimulus: a 0.6 s stall (as an overloaded board might)
     finally:
         stalled.send_signal(signal.SIGCONT)
-    # (event kinds are logged as "<kind>: <detail>")
-    wait_for(lambda: "neighbour_lost:" in sitl.companion_log(2), 5, "vehicle 2 losing vehicle 1")
-    wait_for(lambda: "failsafe:" in sitl.companion_log(1), 10, "vehicle 1's fail-safe")
+    wait_for(lambda: sitl.live_events(2, "neighbour_lost"), 5, "vehicle 2 losing vehicle 1")
+    wait_for(lambda: sitl.live_events(1, "failsafe"), 10, "vehicle 1's fail-safe")
     for process in sitl.companions.values():
         process.send_signal(signal.SIGTERM)
     assert sitl.wait_companions(timeout=30) == {1: 1, 2: 1}       # both left for a fail-safe
