@@ -176,7 +176,8 @@ def run_several(mission: Mission, options: dict[int, Options], *,
     For SITL fleets too large for a process per vehicle on one machine: each vehicle still has
     its own VehicleFlight, link, bus, logs and fail-safes, exactly as with :func:`run`; one event
     loop serves them all (a vehicle steps when its telemetry arrives, and runs its phase logic at
-    least every LOOP_PERIOD_S). A vehicle whose loop raises is aborted, handed to Hold and closed;
+    least every LOOP_PERIOD_S; the setpoints of the telemetry in go out before anyone's
+    bookkeeping, which then runs a vehicle at a time with a look for new telemetry between two). A vehicle whose loop raises is aborted, handed to Hold and closed;
     the others fly on. Log records are tagged with the vehicle being served (:func:`serving`).
     Without a ``bus_factory`` the buses share one zenoh session (the vehicles' Zenoh settings
     must then agree): traffic between vehicles of this process stays in it, and the router
@@ -225,33 +226,48 @@ def _serve_vehicles(mission, options, link_factory, bus_factory, stop) -> int:
             _begin(flight)
     active = list(flights)
     sweep_s = -math.inf          # [s; monotonic] when the next vehicle may have gone LOOP_PERIOD_S unserved
+    # Answered, not yet recorded (insertion order): the bookkeeping is done one vehicle at a time,
+    # and telemetry that arrives meanwhile is answered first.
+    unrecorded: dict[VehicleFlight, object] = {}
+
+    def record(flight: VehicleFlight) -> None:
+        """The second half of ``flight``'s iteration; a flight that is done leaves the loop."""
+        _guarded(flight, tags[flight], flight.finish_iteration, unrecorded.pop(flight))
+        if flight.phase is Phase.DONE:
+            poller.unregister(flight.link.fileno())
+            del by_fd[flight.link.fileno()]
+            with serving(flight.vehicle_id):
+                flight.close()
+            active.remove(flight)
+            del last_run_s[flight]
+
     try:
         while active:
-            # One epoll wait per wake; every vehicle whose telemetry is in is served. The vehicles
-            # without telemetry are looked for only when one of them can be due (not on every
-            # wake: with 50 vehicles a process wakes about 1000 times a second).
-            wait_s = max(0.0, min(LOOP_PERIOD_S, sweep_s - time.monotonic()))
+            # One epoll wait per wake (no wait while bookkeeping is left); every vehicle whose
+            # telemetry is in is answered. The vehicles without telemetry are looked for only
+            # when one of them can be due (not on every wake: with 50 vehicles a process wakes
+            # about 1000 times a second).
+            wait_s = 0.0 if unrecorded else max(0.0, min(LOOP_PERIOD_S, sweep_s - time.monotonic()))
             events = poller.poll(wait_s if epoll else wait_s * 1e3)     # select.poll's timeout is in ms
             now = time.monotonic()
             due = [by_fd[fd] for fd, _ in events]
             if now >= sweep_s:
                 ready = set(due)
-                due += [f for f in active if f not in ready and now - last_run_s[f] >= LOOP_PERIOD_S]
-            # Every due vehicle's setpoint first, then everyone's bookkeeping: a vehicle whose
-            # telemetry came in the same wake-up does not wait for the others' logs.
-            answers = []
+                due += [f for f in active if f not in ready and f not in unrecorded
+                        and now - last_run_s[f] >= LOOP_PERIOD_S]
+            # Every due vehicle's setpoint first, then one vehicle's bookkeeping (its log row,
+            # its state on the bus, its phase logic), then a look for telemetry again: a vehicle
+            # whose telemetry comes in does not wait for the others' logs. A vehicle answers
+            # again only after its previous answer is recorded.
             for flight in due:
+                if flight in unrecorded:
+                    record(flight)
+                    if flight.phase is Phase.DONE:
+                        continue
                 last_run_s[flight] = now
-                answers.append(_guarded(flight, tags[flight], flight.answer_telemetry, 0.0))
-            for flight, answer in zip(due, answers):
-                _guarded(flight, tags[flight], flight.finish_iteration, answer)
-                if flight.phase is Phase.DONE:
-                    poller.unregister(flight.link.fileno())
-                    del by_fd[flight.link.fileno()]
-                    with serving(flight.vehicle_id):
-                        flight.close()
-                    active.remove(flight)
-                    del last_run_s[flight]
+                unrecorded[flight] = _guarded(flight, tags[flight], flight.answer_telemetry, 0.0)
+            if unrecorded:
+                record(next(iter(unrecorded)))
             if now >= sweep_s and last_run_s:
                 sweep_s = min(last_run_s.values()) + LOOP_PERIOD_S
     finally:

@@ -673,6 +673,60 @@ def test_a_vehicle_whose_loop_raises_is_aborted_and_the_others_fly_on(tmp_path):
     assert status == F.EXIT_NOT_STARTED       # the worse of the two (0 and 3)
 
 
+class ReadableLink(SharedProcessLink):
+    """A SharedProcessLink that has telemetry only when some arrived: a byte on its socket."""
+
+    def arrive(self):
+        self._pair[1].send(b"t")
+
+    def poll(self, timeout_s=0.0):
+        try:
+            self._pair[0].recv(64, socket.MSG_DONTWAIT)
+        except BlockingIOError:
+            return None
+        return Telemetry(0.01, (0.0, 0.0, 5.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), time.perf_counter())
+
+
+def test_telemetry_that_arrives_during_the_bookkeeping_is_answered_before_the_rest_of_it(tmp_path, monkeypatch):
+    """run_several answers every vehicle whose telemetry is in, then records one vehicle at a time,
+    looking for telemetry between two: a vehicle's new sample is answered before the other
+    vehicles' log rows, and each vehicle's answer is recorded before its next one."""
+    mission = load_mission(write_mission(tmp_path))
+    stop = C.threading.Event()
+    links = {vid: ReadableLink() for vid in (1, 2, 3)}
+    calls = []                                  # (vehicle, "answer" | "record"), in call order
+    injected = []                               # where in calls vehicle 3's sample arrived
+    answer, finish = F.VehicleFlight.answer_telemetry, F.VehicleFlight.finish_iteration
+
+    def answer_logged(self, timeout_s):
+        calls.append((self.vehicle_id, "answer"))
+        return answer(self, timeout_s)
+
+    def finish_logged(self, result):
+        calls.append((self.vehicle_id, "record"))
+        if not injected and len(calls) > 20 and calls[-4:] == [(1, "answer"), (2, "answer"), (3, "answer"),
+                                                               (1, "record")]:
+            injected.append(len(calls))
+            links[3].arrive()                  # vehicle 3's sample, while 2 and 3 wait for their rows
+        if len(calls) > 100:
+            stop.set()
+        return finish(self, result)
+
+    monkeypatch.setattr(F.VehicleFlight, "answer_telemetry", answer_logged)
+    monkeypatch.setattr(F.VehicleFlight, "finish_iteration", finish_logged)
+    options = {vid: C.Options(autopilot_url="fake", bus=None, log_dir=tmp_path, duration_s=mission.duration_s)
+               for vid in links}
+    C.run_several(mission, options, link_factory=lambda m, vid, o: links[vid],
+                  bus_factory=lambda m, vid, o: FakeBus(m.neighbours(vid)), stop=stop)
+    assert injected, "the three were never answered in one wake"
+    after = calls[injected[0]:]
+    # vehicle 3's row first (its previous answer), then its new answer, then vehicle 2's row
+    assert after[:3] == [(3, "record"), (3, "answer"), (2, "record")]
+    for vid in links:                          # answer, record, answer, record, ...
+        own = [kind for v, kind in calls if v == vid]
+        assert own[::2] == ["answer"] * len(own[::2]) and own[1::2] == ["record"] * len(own[1::2])
+
+
 class CountingBus(FakeBus):
     """A FakeBus that counts the reads the flight makes of it."""
 
