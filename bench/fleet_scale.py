@@ -7,7 +7,8 @@ wall second in flight: "real time" means 1.00; below it the machine could not ke
 latencies are those of a slowed-down fleet), the companions' mean CPU per vehicle-step (every
 thread of a companion process in TRACK, shared among its vehicles) and its ratio to the CPython
 floor of the control step (bench/control_step.py, floor_step: the law's arithmetic in
-straight-line plain floats, measured in the same run, before and after the flights), the plant's
+straight-line plain floats, p50, measured just before and just after each flight and the two
+averaged, so that each row is divided by the speed the shared machine had around it), the plant's
 CPU in flight, and the CPU the whole run used (all processes, start-up included, cores = CPU
 seconds / wall seconds). The machine (CPUs, model) and its load average before and after are
 printed with the table. Goal (issue 15): 50 vehicles (K = 25) and 100 vehicles (K = 50) in real
@@ -112,7 +113,7 @@ COLUMNS = (  # header, metrics key, format
     ("N", "n", "d"), ("K", "k", "d"), ("status", "status", "s"), ("real time", "real_time_factor", ".2f"),
     ("loop latency p50 [ms]", "loop_latency_ms_p50", ".2f"), ("p99 [ms]", "loop_latency_ms_p99", ".2f"),
     ("missed deadlines", "deadline_miss_ratio", ".2%"), ("companion CPU per vehicle-step [µs]", "companion_cpu_us", ".0f"),
-    ("× floor", "floor_ratio", ".0f"), ("plant CPU [cores]", "plant_cpu_cores", ".2f"),
+    ("floor [µs]", "floor_us", ".2f"), ("× floor", "floor_ratio", ".0f"), ("plant CPU [cores]", "plant_cpu_cores", ".2f"),
     ("run CPU [cores]", "run_cores", ".2f"), ("wall [s]", "wall_s", ".0f"))
 
 
@@ -154,28 +155,26 @@ def main() -> None:
             if (k == 1 or MESH_MAX_VEHICLES < n and k < n) and math.ceil(n / k) <= args.max_processes]
     header = [f"Machine: {machine()}; Python {platform.python_version()}; {load()} before the runs; the plant "
               f"streams {'to a ground-station port too' if args.gcs else 'to no ground station (--no-gcs)'}."]
-    floor_before = floor_us()
-    print(header[0], f"\nCPython floor of the control step (floor_step): p50 {floor_before:.2f} µs", flush=True)
+    floors = [floor_us()]      # [µs] before the first run, then after each: a row's own phase of the machine
+    print(header[0], f"\nCPython floor of the control step (floor_step): p50 {floors[0]:.2f} µs", flush=True)
     print(" ".join(f"{h:>10}" for h, _, _ in COLUMNS), flush=True)
     results = []
     with tempfile.TemporaryDirectory() as tmp:
         for n, k in runs:
             m = fly(n, k, args.duration, args.port_base, Path(tmp), args.gcs) | {"n": n, "k": k}
             m.setdefault("status", "no run")
+            floors.append(floor_us())
+            m["floor_us"] = (floors[-2] + floors[-1]) / 2
+            if m["companion_cpu_us"] is not None:
+                m["floor_ratio"] = m["companion_cpu_us"] / m["floor_us"]
             results.append(m)
-            print(" ".join(f"{c:>10}" for c in cells(m | {"floor_ratio": None})), flush=True)
-    floor_after = floor_us()
-    floor = min(floor_before, floor_after)
-    for m in results:
-        if m["companion_cpu_us"] is not None:
-            m["floor_ratio"] = m["companion_cpu_us"] / floor
+            print(" ".join(f"{c:>10}" for c in cells(m)), flush=True)
     rows = [cells(m) for m in results]
-    header.append(f"CPython floor of the control step (bench/control_step.py floor_step, p50): {floor_before:.2f} µs "
-                  f"before, {floor_after:.2f} µs after the runs; × floor uses {floor:.2f} µs. {load()} after the runs.")
+    header.append(f"floor: the CPython floor of the control step (bench/control_step.py floor_step, p50), measured "
+                  f"just before and just after each row's run, the two averaged (a shared machine's speed drifts; "
+                  f"from {min(floors):.2f} to {max(floors):.2f} µs in these runs); × floor divides the companion "
+                  f"CPU by it. {load()} after the runs.")
     print(header[1])
-    print(" ".join(f"{h:>10}" for h, _, _ in COLUMNS))
-    for row in rows:
-        print(" ".join(f"{c:>10}" for c in row))
     if args.readme is not None:
         write_readme(args.readme, [line + "\n" for line in header], rows)
 
