@@ -83,6 +83,7 @@ YAW_IGNORE = 1024
 YAW_RATE_IGNORE = 2048
 
 MAX_NOTICES = 100                            # notices kept when nobody takes them (offline runs)
+MAX_MODE_CHANGES = 200                       # per vehicle, the newest kept (a companion may toggle modes)
 RTL_CLIMB, RTL_RETURN, RTL_LAND = 0, 1, 2    # RTL phases
 RTL_ARRIVED_M = 0.3                          # RTL: within this horizontal distance of home: land
 
@@ -273,6 +274,12 @@ class FleetAutopilot:
         self.torque_nm = np.zeros((n, 3))
         self.rejected_setpoints = np.zeros(n, dtype=np.int64)
         self.notices: deque[tuple[int, int, str]] = deque(maxlen=MAX_NOTICES)
+        self.mode_changes: list[deque[tuple[float, str, str, str]]] = [
+            deque(maxlen=MAX_MODE_CHANGES) for _ in range(n)]
+        """per vehicle, its newest mode changes: (t [s; plant time], from, to, why), the labels and
+        the reasons of the log's "mode A -> B (why, t)" lines (why: commanded, setpoint loss,
+        fail-safe, takeoff complete)"""
+        self.mode_change_count = np.zeros(n, dtype=np.int64)    # every change, kept or not
         self.rtl_phase = np.zeros(n, dtype=int)                  # RTL_CLIMB / RTL_RETURN / RTL_LAND
         # Offboard setpoints: raw as received (MAVLink frames), converted once per step.
         self.last_setpoint_s = np.full(n, -np.inf)               # [s] newest valid setpoint
@@ -400,6 +407,8 @@ class FleetAutopilot:
             if hold_here and mode != FlightMode.OFFBOARD:
                 self._hold_here(i)
             self.mode[i] = int(mode)
+            self.mode_changes[i].append((t, previous.label, mode.label, why))
+            self.mode_change_count[i] += 1
             log.info("vehicle %d: mode %s -> %s (%s, t=%.3f s)", self.ids[i], previous.label, mode.label, why, t)
 
     # ---- offboard setpoints -------------------------------------------------------------

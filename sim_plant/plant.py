@@ -774,13 +774,18 @@ class Plant(FleetSim):
         return figures
 
     def _write_summary(self) -> None:
-        """PLANT_SUMMARY_FILE: pace, per-vehicle link counters and setpoint counts, for the fleet report."""
+        """PLANT_SUMMARY_FILE: pace, per-vehicle link counters, setpoint counts and mode changes
+        (the newest MAX_MODE_CHANGES, plant time [s]; with their total), for the fleet report and
+        the tests."""
         summary = {"release_time_s": self.release_time_s, "end_time_s": self.t, **self.pace(), "vehicles": {
             str(v.vehicle_id): {"link": self.endpoints[i].counters.as_dict(),
                                 "mavlink_bad_packets": self.endpoints[i].counters.dropped,
                                 "setpoints_received": int(self.setpoints_received[i]),
                                 "setpoints_late": int(self.setpoints_late[i]),
-                                "setpoints_rejected": int(self.autopilot.rejected_setpoints[i])}
+                                "setpoints_rejected": int(self.autopilot.rejected_setpoints[i]),
+                                "mode_changes": [{"t_s": t, "from": a, "to": b, "why": why}
+                                                 for t, a, b, why in self.autopilot.mode_changes[i]],
+                                "mode_changes_total": int(self.autopilot.mode_change_count[i])}
             for i, v in enumerate(self.vehicles)}}
         for i, endpoint in self._impaired:
             summary["vehicles"][str(self.vehicles[i].vehicle_id)]["link_impairment"] = {

@@ -26,7 +26,8 @@ from pymavlink.dialects.v20 import common as M
 
 from blf_companion.bus import NeighbourState, StatusFlags, state_key
 from blf_companion.tools.fleet import free_tcp_ports
-from blf_companion.runlog import controller_log_path, events_log_path, load_log, plant_log_path, read_events
+from blf_companion.runlog import (PLANT_SUMMARY_FILE, controller_log_path, events_log_path, load_log, plant_log_path,
+                                  read_events)
 from sim_plant.client import bind_consecutive, start_plant
 from waiting import wait_for
 
@@ -104,6 +105,11 @@ class Sitl:
 
     def summary(self, vehicle_id):
         return json.loads((self.run / f"companion_{vehicle_id}.json").read_text())
+
+    def plant_mode_changes(self):
+        """{vehicle id: [(from, to, why), ...]} from the plant's summary (written as it exits)."""
+        vehicles = json.loads((self.run / PLANT_SUMMARY_FILE).read_text())["vehicles"]
+        return {int(v): [(c["from"], c["to"], c["why"]) for c in s["mode_changes"]] for v, s in vehicles.items()}
 
     def events(self, vehicle_id, kind):
         return [e for e in self.summary(vehicle_id)["events"] if e["kind"] == kind]
@@ -253,10 +259,10 @@ def test_killed_neighbour_makes_the_others_hold_within_half_a_second(sitl_factor
             lost["wall_time_s"] - killed_at, ack["wall_time_s"] - killed_at)
     sitl.plant.send_signal(signal.SIGTERM)
     sitl.plant.wait(timeout=10)
-    plant_log = sitl.plant_log()
-    assert "vehicle 1: mode OFFBOARD -> HOLD (commanded" in plant_log
-    assert "vehicle 2: mode OFFBOARD -> HOLD (commanded" in plant_log
-    assert "vehicle 3: offboard setpoints lost" in plant_log      # the killed one's autopilot
+    changes = sitl.plant_mode_changes()
+    assert ("OFFBOARD", "HOLD", "commanded") in changes[1]
+    assert ("OFFBOARD", "HOLD", "commanded") in changes[2]
+    assert ("OFFBOARD", "HOLD", "setpoint loss") in changes[3]     # the killed one's autopilot
     # Nothing collides: the column is 0.5 m apart; nobody came within 0.3 m of another.
     assert min_pairwise_distance(sitl) > 0.3
 

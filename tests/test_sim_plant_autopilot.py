@@ -7,7 +7,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from blf_companion.protocol import TYPEMASK_ATTITUDE_IGNORE, TYPEMASK_THROTTLE_IGNORE, TYPEMASK_THRUST_BODY_SET
-from sim_plant.autopilot import AutopilotParams, FleetAutopilot, FlightMode, position_control
+from sim_plant.autopilot import MAX_MODE_CHANGES, AutopilotParams, FleetAutopilot, FlightMode, position_control
 from sim_plant.cli import DEFAULT_ATTITUDE, ground_fleet
 
 ACCEPTED, DENIED = mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_DENIED
@@ -168,6 +168,25 @@ def test_setpoint_loss_holds_then_lands_then_disarms():
     assert ap.armed[0]
     step(ap, touchdown + 2.01, z=0.0, on_ground=True)
     assert not ap.armed[0]
+    # the plant summary's record of it: (t, from, to, why)
+    hold, offboard, land = (m.label for m in (FlightMode.AUTO_LOITER, FlightMode.OFFBOARD, FlightMode.AUTO_LAND))
+    assert list(ap.mode_changes[0]) == [(0.1, hold, offboard, "commanded"),
+                                        (last + 1.01, offboard, hold, "setpoint loss"),
+                                        (last + 1.01 + 3.01, hold, land, "fail-safe")]
+
+
+def test_mode_changes_keep_the_newest_and_count_them_all():
+    ap = make_autopilot()
+    step(ap, 0.0, z=5.0, on_ground=False)
+    ap.arm(0, 0.0, True)
+    modes = (FlightMode.POSCTL, FlightMode.AUTO_LOITER)
+    changes = MAX_MODE_CHANGES + 7
+    for k in range(changes):
+        assert ap.set_mode(0, 0.01 * (k + 1), modes[k % 2])[0] == ACCEPTED
+    assert ap.mode_change_count[0] == changes
+    assert len(ap.mode_changes[0]) == MAX_MODE_CHANGES
+    assert ap.mode_changes[0][-1][0] == pytest.approx(0.01 * changes)          # the newest is kept
+    assert ap.mode_changes[0][0][0] == pytest.approx(0.01 * (changes - MAX_MODE_CHANGES + 1))
 
 
 def test_commanded_mode_clears_failsafe():
