@@ -187,7 +187,8 @@ class VehicleFlight:
     ``stopwatch`` [s] times the control step and the setpoint latency (None: not timed, the log
     columns are NaN, as in the deterministic lockstep simulator); ``step_stopwatch`` [s], if
     given, times the control step alone (``blf-fleet simulate --time-steps``: the latency stays
-    untimed). ``autopilot_label`` names the link in messages (e.g. its URL).
+    untimed). ``autopilot_label`` names the link in messages and in companion_<id>.json
+    (``autopilot``: its URL, or the lockstep vehicle offline).
     """
 
     def __init__(self, mission: Mission, vehicle_id: int, link: AutopilotLink, bus: NeighbourLink, *,
@@ -344,7 +345,8 @@ class VehicleFlight:
         self.csv.close()
         self.event_log.close()
         summary = {
-            "vehicle": self.vehicle_id, "fleet": self.mission.fleet, "status": self.status.value,
+            "vehicle": self.vehicle_id, "fleet": self.mission.fleet, "autopilot": self.autopilot_label,
+            "status": self.status.value,
             "exit_code": self.exit_code, "start": self.start_mode.value, "steps": self.steps,
             "latency": latency_summary(self.latencies_ms), "track_cpu": self.track_cpu,
             "events": self.events,

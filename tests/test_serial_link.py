@@ -65,7 +65,7 @@ def test_a_companion_flies_over_a_pseudo_terminal_at_921600_baud(sitl_factory, t
     assert summary["link"]["bad_data"] <= 3
     # ATTITUDE and LOCAL_POSITION_NED at 100 Hz for the whole flight came over the line.
     assert summary["link"]["accepted"] > 2 * 100 * duration
-    assert f"serial://{device}:{BAUD}" in sitl.companion_log(1)
+    assert summary["autopilot"] == f"serial://{device}:{BAUD}"        # the link it flew on
     log = sitl.controller(1)
     assert np.all(log["margin_min"] > 0) and not np.any(log["breach"])
     # 100 Hz telemetry over the line: every sample answered (one row per step).
