@@ -35,7 +35,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from . import assembly
 from .bus import BusConfig, NeighbourBus, build_zenoh_config
-from .flight import EXIT_FAILED, Phase, VehicleFlight, serving
+from .flight import EXIT_FAILED, Answer, Phase, VehicleFlight, serving
 from .link import COMPANION_COMPONENT, Link
 from .mission import Mission
 from .runlog import FlightStatus
@@ -177,8 +177,8 @@ def run_several(mission: Mission, options: dict[int, Options], *,
     its own VehicleFlight, link, bus, logs and fail-safes, exactly as with :func:`run`; one event
     loop serves them all (a vehicle steps when its telemetry arrives, and runs its phase logic at
     least every LOOP_PERIOD_S; the setpoints of the telemetry in go out before anyone's
-    bookkeeping, which then runs a vehicle at a time with a look for new telemetry between two). A vehicle whose loop raises is aborted, handed to Hold and closed;
-    the others fly on. Log records are tagged with the vehicle being served (:func:`serving`).
+    bookkeeping, which then runs a vehicle at a time with a look for new telemetry between two).
+    A vehicle whose loop raises is aborted, handed to Hold and closed; the others fly on. Log records are tagged with the vehicle being served (:func:`serving`).
     Without a ``bus_factory`` the buses share one zenoh session (the vehicles' Zenoh settings
     must then agree): traffic between vehicles of this process stays in it, and the router
     sees one client.
@@ -228,7 +228,7 @@ def _serve_vehicles(mission, options, link_factory, bus_factory, stop) -> int:
     sweep_s = -math.inf          # [s; monotonic] when the next vehicle may have gone LOOP_PERIOD_S unserved
     # Answered, not yet recorded (insertion order): the bookkeeping is done one vehicle at a time,
     # and telemetry that arrives meanwhile is answered first.
-    unrecorded: dict[VehicleFlight, object] = {}
+    unrecorded: dict[VehicleFlight, Answer | None] = {}
 
     def record(flight: VehicleFlight) -> None:
         """The second half of ``flight``'s iteration; a flight that is done leaves the loop."""
