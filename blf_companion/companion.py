@@ -178,7 +178,8 @@ def run_several(mission: Mission, options: dict[int, Options], *,
     loop serves them all (a vehicle steps when its telemetry arrives, and runs its phase logic at
     least every LOOP_PERIOD_S; the setpoints of the telemetry in go out before anyone's
     bookkeeping, which then runs a vehicle at a time with a look for new telemetry between two).
-    A vehicle whose loop raises is aborted, handed to Hold and closed; the others fly on. Log records are tagged with the vehicle being served (:func:`serving`).
+    A vehicle whose loop raises is aborted, handed to Hold and closed; the others fly on. Log
+    records are tagged with the vehicle being served (:func:`serving`).
     Without a ``bus_factory`` the buses share one zenoh session (the vehicles' Zenoh settings
     must then agree): traffic between vehicles of this process stays in it, and the router
     sees one client.

@@ -356,9 +356,10 @@ class VehicleFlight:
         }
         if self.hover_thrust is not None:
             summary["hover_thrust"] = self.hover_thrust.summary()
-        ekf_origin = getattr(self.link, "ekf_origin_summary", None)      # a MAVLink link with a fleet frame
-        if ekf_origin is not None and ekf_origin() is not None:
-            summary["ekf_origin"] = ekf_origin()
+        ekf_origin_summary = getattr(self.link, "ekf_origin_summary", None)   # a MAVLink link with a fleet frame
+        ekf_origin = ekf_origin_summary() if ekf_origin_summary is not None else None
+        if ekf_origin is not None:
+            summary["ekf_origin"] = ekf_origin
         summary["delay_compensation"] = {"setting": self.settings.delay_compensation, "round_trip_ms":
                                          1e3 * self.delay.round_trip_s if self.delay is not None else 0.0}
         if self.exchanges_plans:   # solver outcomes, fallbacks, plans received (dmpc variant)
