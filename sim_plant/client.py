@@ -228,13 +228,15 @@ def clients_for_fleet(n: int, signing_key: bytes | None = None) -> list[VehicleC
             for i, s in enumerate(bind_consecutive(n))]
 
 
-def start_plant(args: list[str], companion_port_base: int, log_path, env: dict | None = None) -> subprocess.Popen:
-    """Start ``sim-plant`` as a process on loopback: OS-assigned listen ports, no GCS output,
-    telemetry to ``companion_port_base + i``; its log goes to ``log_path``."""
+def start_plant(args: list[str], companion_port_base: int, log_path, env: dict | None = None,
+                listen_port_base: int = 0) -> subprocess.Popen:
+    """Start ``sim-plant`` as a process on loopback: vehicle i listens on ``listen_port_base + i``
+    (0: OS-assigned ports), no GCS output, telemetry to ``companion_port_base + i``; its log goes
+    to ``log_path``."""
     with open(log_path, "w") as log_file:
         return subprocess.Popen(
-            [sys.executable, "-m", "sim_plant.cli", *args, "--listen-port-base", "0", "--gcs-port", "0",
-             "--companion-port-base", str(companion_port_base)],
+            [sys.executable, "-m", "sim_plant.cli", *args, "--listen-port-base", str(listen_port_base),
+             "--gcs-port", "0", "--companion-port-base", str(companion_port_base)],
             stdout=log_file, stderr=subprocess.STDOUT, env=env)
 
 

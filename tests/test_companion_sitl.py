@@ -1,7 +1,7 @@
 """blf-companion processes flying the real sim_plant over loopback (the issue's Done-when).
 
 Every test starts sim-plant and one or more ``python -m blf_companion.companion`` processes on
-ports no other test uses (OS-assigned UDP/TCP ports), Zenoh on explicit tcp/127.0.0.1 endpoints
+ports no other test uses (free loopback UDP/TCP ports found by binding), Zenoh on explicit tcp/127.0.0.1 endpoints
 with multicast scouting off, then judges the run from the files it leaves: the controller CSVs,
 the plant CSVs, the companions' JSON summaries and logs, and the tlogs.
 """
@@ -43,9 +43,11 @@ class Sitl:
         self.run.mkdir()
         self.mission = copy.deepcopy(mission)
         self.ids = [v["id"] for v in self.mission["vehicles"]]
-        udp = bind_consecutive(len(self.ids))
+        udp = bind_consecutive(len(self.ids))             # the companions' telemetry ports
+        plant_udp = bind_consecutive(len(self.ids))       # the plant's listen ports (another range)
         self.udp_base = udp[0].getsockname()[1]
-        for s in udp:
+        self.plant_udp_base = plant_udp[0].getsockname()[1]
+        for s in udp + plant_udp:
             s.close()
         self.zenoh_ports = free_tcp_ports(len(self.ids))
         for k, vehicle in enumerate(self.mission["vehicles"]):
@@ -68,19 +70,15 @@ class Sitl:
         self.plant_starts += 1
         self.plant = start_plant(["--config", str(self.config), "--speed", str(self.speed),
                                   "--log-dir", str(self.run), *extra], self.udp_base,
-                                 self.run / f"plant{self.plant_starts}.log")
+                                 self.run / f"plant{self.plant_starts}.log", listen_port_base=self.plant_udp_base)
         return self.plant
 
     def plant_log(self, start=1):
         return (self.run / f"plant{start}.log").read_text()
 
     def plant_port(self, vehicle_index=0):
-        """The UDP port the plant's vehicle listens on (from its start-up log)."""
-        def port():
-            for line in self.plant_log().splitlines():
-                if f"vehicle {self.ids[vehicle_index]} (sysid" in line and "listening on" in line:
-                    return int(line.split("listening on 127.0.0.1:")[1].split(",")[0])
-        return wait_for(port, 20, "the plant's listen port")
+        """The UDP port the plant's vehicle listens on (the plant is started on plant_udp_base)."""
+        return self.plant_udp_base + vehicle_index
 
     def start_companion(self, vehicle_id, *extra, env=None):
         self.companions[vehicle_id] = subprocess.Popen(
@@ -110,6 +108,15 @@ class Sitl:
         """{vehicle id: [(from, to, why), ...]} from the plant's summary (written as it exits)."""
         vehicles = json.loads((self.run / PLANT_SUMMARY_FILE).read_text())["vehicles"]
         return {int(v): [(c["from"], c["to"], c["why"]) for c in s["mode_changes"]] for v, s in vehicles.items()}
+
+    def tlog(self, vehicle_id, message_type):
+        """The messages of ``message_type`` in the vehicle's tlog so far (sent and heard, in order;
+        ``_timestamp`` is the UNIX time [s] the companion stamped; flushed every half second)."""
+        tlog = mavutil.mavlink_connection(str(self.run / f"mavlink_{vehicle_id}.tlog"))
+        try:
+            return list(iter(lambda: tlog.recv_match(type=message_type), None))
+        finally:
+            tlog.close()
 
     def events(self, vehicle_id, kind):
         return [e for e in self.summary(vehicle_id)["events"] if e["kind"] == kind]
@@ -283,20 +290,26 @@ def test_plant_killed_the_companion_stops_streaming_within_a_second(sitl_factory
     else:
         wait_for(lambda: sitl.live_events(1, "link_lost"), 5, "link loss")
         assert sitl.companions[1].poll() is None            # still there, waiting
+        restarted_at = time.time()
         sitl.start_plant()
         wait_for(lambda: sitl.live_events(1, "link_restored"), 20, "the link back")
-        wait_for(lambda: "stream ATTITUDE every" in sitl.companion_log(1).split("re-established")[1],
-                 10, "streams reconfigured")
+
+        def streams_reconfigured():
+            """The ATTITUDE stream's interval sent again after the restart, and a
+            SET_MESSAGE_INTERVAL accepted by the new plant after that."""
+            sent = [m._timestamp for m in sitl.tlog(1, "COMMAND_LONG")
+                    if m.command == M.MAV_CMD_SET_MESSAGE_INTERVAL and m.param1 == M.MAVLINK_MSG_ID_ATTITUDE
+                    and m._timestamp > restarted_at]
+            return sent and any(a._timestamp > sent[0] and a.command == M.MAV_CMD_SET_MESSAGE_INTERVAL
+                                and a.result == M.MAV_RESULT_ACCEPTED for a in sitl.tlog(1, "COMMAND_ACK"))
+        wait_for(streams_reconfigured, 10, "streams reconfigured")
         sitl.companions[1].send_signal(signal.SIGTERM)
         assert sitl.wait_companions(timeout=10) == {1: 1}   # the mission had failed
         assert sitl.events(1, "link_restored")
     (lost,) = sitl.events(1, "link_lost")
     assert 0.9 < lost["wall_time_s"] - killed_at < 1.5
     # The tlog's last setpoint left within a second of the plant's death.
-    setpoint_times = []
-    tlog = mavutil.mavlink_connection(str(sitl.run / "mavlink_1.tlog"))
-    while (message := tlog.recv_match(type="SET_ATTITUDE_TARGET")) is not None:
-        setpoint_times.append(message._timestamp)
+    setpoint_times = [m._timestamp for m in sitl.tlog(1, "SET_ATTITUDE_TARGET")]
     assert setpoint_times and max(setpoint_times) - killed_at < 1.0
 
 
@@ -364,11 +377,7 @@ def test_unsigned_setpoints_are_ignored_when_signing_is_on(sitl_factory, tmp_pat
     # The fake telemetry came from another address than the autopilot's: dropped unread.
     assert sitl.summary(1)["link"]["other_address"] >= 100
     # The autopilot counted the unsigned frames as signing failures (SYS_STATUS.errors_count2).
-    tlog = mavutil.mavlink_connection(str(sitl.run / "mavlink_1.tlog"))
-    failures = 0
-    while (status := tlog.recv_match(type="SYS_STATUS")) is not None:
-        failures = max(failures, status.errors_count2)
-    assert failures >= 100
+    assert max(status.errors_count2 for status in sitl.tlog(1, "SYS_STATUS")) >= 100
 
 
 def test_a_stalled_and_resumed_companion_never_steps_on_stale_neighbour_data(sitl_factory):
