@@ -73,9 +73,6 @@ class Sitl:
                                  self.run / f"plant{self.plant_starts}.log", listen_port_base=self.plant_udp_base)
         return self.plant
 
-    def plant_log(self, start=1):
-        return (self.run / f"plant{start}.log").read_text()
-
     def plant_port(self, vehicle_index=0):
         """The UDP port the plant's vehicle listens on (the plant is started on plant_udp_base)."""
         return self.plant_udp_base + vehicle_index
