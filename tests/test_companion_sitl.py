@@ -1,9 +1,10 @@
 """blf-companion processes flying the real sim_plant over loopback (the issue's Done-when).
 
 Every test starts sim-plant and one or more ``python -m blf_companion.companion`` processes on
-ports no other test uses (free loopback UDP/TCP ports found by binding), Zenoh on explicit tcp/127.0.0.1 endpoints
-with multicast scouting off, then judges the run from the files it leaves: the controller CSVs,
-the plant CSVs, the companions' JSON summaries and logs, and the tlogs.
+ports no other test uses (free loopback UDP/TCP ports found by binding), Zenoh on explicit
+tcp/127.0.0.1 endpoints with multicast scouting off, then judges the run from the files it
+leaves: the controller CSVs, the plant CSVs, the companions' JSON summaries, events and logs,
+and the tlogs.
 """
 from __future__ import annotations
 
